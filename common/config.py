@@ -1,0 +1,255 @@
+"""One typed config tree for every process: paper defaults, a TOML file, CLI overrides.
+
+Every process reads the same `RunConfig`; each uses the sections it needs.  Precedence:
+dataclass defaults (the paper's values, SPEC.md) < TOML file < `--set section.key=value`.
+Unknown keys and values of the wrong type are errors that name the key.
+"""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A config file or override names an unknown key or holds a value of the wrong type."""
+
+
+@dataclass
+class EnvConfig:
+    """SPEC §1-2: the SUMO highway and the MDP."""
+    n_lanes: int = 3
+    lane_width: float = 3.2
+    start_zone: float = 1000.0          # vehicles are spread over [0, start_zone]
+    road_length: float = 7000.0          # >= start_zone + 35 m/s * 100 s + margin
+    n_vehicles: int = 25
+    v_min: float = 15.0
+    v_max: float = 35.0
+    ego_v_max: float = 25.0
+    ego_start_speed: float = 25.0
+    ego_length: float = 16.0
+    ego_width: float = 2.55
+    car_length: float = 4.8
+    min_insert_gap: float = 30.0
+    sensor_range: float = 200.0
+    max_steps: int = 100
+    step_length: float = 1.0
+    lc_duration: float = 4.0
+    t_gap: float = 2.5
+    a_emergency: float = 4.5
+    r_col: float = -10.0
+    r_near: float = -10.0
+    r_lc: float = -1.0
+
+
+@dataclass
+class AgentConfig:
+    """SPEC §3: network, ensemble RPF, Double DQN update, DQN baseline, safe policy."""
+    algo: str = "rpf"                    # "rpf" (K members + prior) or "dqn" (K=1, no prior)
+    n_members: int = 10
+    prior_scale: float = 50.0
+    gamma: float = 0.99
+    lr: float = 5e-4
+    batch_size: int = 32
+    huber_delta: float = 10.0
+    target_update_period: int = 20_000
+    eps_start: float = 1.0
+    eps_end: float = 0.05
+    eps_decay_steps: int = 1_000_000
+    c_v_safe: float = 0.02
+    c_v_min: float = 0.01
+    torch_threads: int = 1
+    seed: int = 0
+
+    @property
+    def k(self) -> int:
+        """Members actually trained: 1 for the DQN baseline."""
+        return 1 if self.algo == "dqn" else self.n_members
+
+    @property
+    def beta(self) -> float:
+        """Prior scale actually used: 0 for the DQN baseline."""
+        return 0.0 if self.algo == "dqn" else self.prior_scale
+
+
+@dataclass
+class TransportConfig:
+    """Zenoh sessions: peer mode, explicit endpoints, no multicast scouting."""
+    replay_listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    learner_listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7448"])
+    connect: list[str] = field(default_factory=list)   # extra endpoints to connect to
+    multicast_scouting: bool = False
+    namespace: str = "rpf"                 # prefix of every key expression
+
+
+@dataclass
+class ReplayConfig:
+    """Replay service: ring buffer with per-member Bernoulli(p_add) masks."""
+    capacity: int = 500_000
+    p_add: float = 0.5
+    learning_starts: int = 50_000
+    samples_per_insert: float = 1.0        # K-member updates per inserted transition; <=0: no limit
+    error_buffer: float = 1000.0           # Reverb-style slack around the ratio
+    prefetch: int = 4                      # batches kept ready for the learner
+    max_message_bytes: int = 16 * 1024 * 1024
+    snapshot_interval_s: float = 600.0
+    seed: int = 0
+
+
+@dataclass
+class ActorConfig:
+    n_actors: int = 2
+    send_every: int = 100                   # flush a batch at episode end or every N steps
+    seed: int = 0
+
+
+@dataclass
+class LearnerConfig:
+    total_transitions: int = 5_000_000
+    broadcast_every: int = 100              # updates between weight broadcasts
+    checkpoint_every: int = 50_000          # transitions between checkpoints
+
+
+@dataclass
+class EvalConfig:
+    n_episodes: int = 100
+    test_seed_base: int = 1_000_000         # test seeds never used in training
+    every: int = 50_000                     # transitions between periodic evaluations
+    policy: str = "greedy"                  # "greedy" (mean Q) or "safe"
+
+
+@dataclass
+class RunConfig:
+    run_dir: str = "runs/default"
+    log_level: str = "INFO"
+    env: EnvConfig = field(default_factory=EnvConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    transport: TransportConfig = field(default_factory=TransportConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """Convert a TOML value or CLI string to the field's type, or raise ConfigError."""
+    origin = typing.get_origin(tp)
+    if origin is list:
+        (item_tp,) = typing.get_args(tp)
+        if isinstance(value, str):
+            value = [v for v in value.split(",") if v] if value else []
+        if not isinstance(value, list):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        return [_coerce(v, item_tp, key) for v in value]
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None or value == "none":
+            return None
+        return _coerce(value, args[0], key)
+    try:
+        if tp is bool:
+            if isinstance(value, bool):
+                return value
+            if isinstance(value, str) and value.lower() in ("true", "1", "yes", "on"):
+                return True
+            if isinstance(value, str) and value.lower() in ("false", "0", "no", "off"):
+                return False
+            raise ValueError(value)
+        if tp is int:
+            if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+                raise ValueError(value)
+            return int(value.replace("_", "")) if isinstance(value, str) else int(value)
+        if tp is float:
+            if isinstance(value, bool):
+                raise ValueError(value)
+            return float(value)
+        if tp is str:
+            if not isinstance(value, str):
+                raise ValueError(value)
+            return value
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key}: expected {getattr(tp, '__name__', tp)}, got {value!r}") from None
+    raise ConfigError(f"{key}: unsupported field type {tp!r}")
+
+
+def _apply(obj: Any, data: dict[str, Any], prefix: str) -> None:
+    hints = typing.get_type_hints(type(obj))
+    names = {f.name for f in dataclasses.fields(obj)}
+    for key, value in data.items():
+        full = f"{prefix}{key}"
+        if key not in names:
+            raise ConfigError(f"unknown config key {full!r}")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{full}: expected a table, got {value!r}")
+            _apply(current, value, full + ".")
+        else:
+            setattr(obj, key, _coerce(value, hints[key], full))
+
+
+def _nest(dotted: str, value: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    parts = dotted.split(".")
+    cur = out
+    for p in parts[:-1]:
+        cur = cur.setdefault(p, {})
+    cur[parts[-1]] = value
+    return out
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> RunConfig:
+    """Defaults, then the TOML file at `path`, then `key.path=value` overrides."""
+    cfg = RunConfig()
+    if path is not None:
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {p}") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"config file {p} is not valid TOML: {e}") from None
+        _apply(cfg, data, "")
+    for item in overrides or []:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} must look like section.key=value")
+        key, value = item.split("=", 1)
+        _apply(cfg, _nest(key.strip(), value.strip()), "")
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: RunConfig) -> None:
+    """Cross-field checks that a type alone cannot express."""
+    if cfg.agent.algo not in ("rpf", "dqn"):
+        raise ConfigError(f"agent.algo: expected 'rpf' or 'dqn', got {cfg.agent.algo!r}")
+    if cfg.agent.n_members < 1:
+        raise ConfigError(f"agent.n_members must be >= 1, got {cfg.agent.n_members}")
+    if not 0.0 < cfg.replay.p_add <= 1.0:
+        raise ConfigError(f"replay.p_add must be in (0, 1], got {cfg.replay.p_add}")
+    if cfg.replay.capacity < cfg.agent.batch_size:
+        raise ConfigError(f"replay.capacity {cfg.replay.capacity} < batch size {cfg.agent.batch_size}")
+    if cfg.eval.policy not in ("greedy", "safe"):
+        raise ConfigError(f"eval.policy: expected 'greedy' or 'safe', got {cfg.eval.policy!r}")
+
+
+def to_dict(cfg: RunConfig) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
+
+
+def save_config(cfg: RunConfig, path: str | Path) -> None:
+    """Write the resolved config as TOML (what a run actually used)."""
+    import tomli_w
+
+    Path(path).write_text(tomli_w.dumps(to_dict(cfg)))
+
+
+def add_config_args(parser: Any) -> None:
+    """The two config flags every command shares."""
+    parser.add_argument("--config", help="TOML file (sections as in RunConfig)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE", help="override, e.g. --set agent.lr=1e-4 (repeatable)")
