@@ -44,6 +44,18 @@ class EnvConfig:
     r_col: float = -10.0
     r_near: float = -10.0
     r_lc: float = -1.0
+    # Vehicle types (actors/sumo_net.py writes them as SUMO vTypes).  The SUMO driver's
+    # headway tau is t_gap.  The ego's accel/decel match the agent's actions (+1, -4 m/s^2).
+    car_width: float = 1.8
+    min_gap: float = 2.5
+    car_accel: float = 2.6
+    car_decel: float = 4.5
+    car_emergency_decel: float = 9.0
+    car_tau: float = 1.0
+    ego_accel: float = 1.0
+    ego_decel: float = 4.0
+    ego_emergency_decel: float = 4.0
+    sumo_seed: int = 0                   # SUMO's --seed (nothing random is left in the models)
 
 
 @dataclass
@@ -64,6 +76,7 @@ class AgentConfig:
     c_v_min: float = 0.01
     torch_threads: int = 1
     seed: int = 0
+    prior_cache: bool = True               # learner-side cache of prior outputs per replay slot (RPF)
 
     @property
     def k(self) -> int:
@@ -84,6 +97,8 @@ class TransportConfig:
     connect: list[str] = field(default_factory=list)   # extra endpoints to connect to
     multicast_scouting: bool = False
     namespace: str = "rpf"                 # prefix of every key expression
+    block_close_s: float = 5.0             # a BLOCK sender stuck this long closes its link
+    query_timeout_s: float = 5.0           # default timeout of status queries
 
 
 @dataclass
@@ -94,10 +109,16 @@ class ReplayConfig:
     learning_starts: int = 50_000
     samples_per_insert: float = 1.0        # K-member updates per inserted transition; <=0: no limit
     error_buffer: float = 1000.0           # Reverb-style slack around the ratio
-    prefetch: int = 4                      # batches kept ready for the learner
+    prefetch: int = 8                      # batches in flight or ready for the learner
     max_message_bytes: int = 16 * 1024 * 1024
     snapshot_interval_s: float = 600.0
     seed: int = 0
+    snapshot_path: str = ""                # "" -> <run_dir>/replay/snapshot.bin
+    restore: bool = True                   # load the snapshot at start if there is one
+    writer_window: int = 4                 # unacknowledged messages a ReplayWriter may have
+    writer_resend_s: float = 3.0           # resend messages the service has not received by then
+    max_pending: int = 4096                # received messages waiting for the rate limiter
+    prefault: bool = True                  # touch all buffer memory at start (first touch is slow)
 
 
 @dataclass
