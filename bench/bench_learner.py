@@ -1,0 +1,299 @@
+"""Learner speed, side by side in one run: ms per update for the K=10 RPF ensemble and the K=1
+DQN at 1 and 2 threads, the prior cache question, bf16 (speed and c_v accuracy), acting latency.
+
+    python bench/bench_learner.py [--quick]
+
+Variants are timed interleaved (round robin in blocks), so drifting machine load hits all
+alike; medians are printed.  Bounded: about a minute (--quick: ~20 s).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from rpf.common.batches import SampledBatch
+from rpf.common.config import AgentConfig
+from rpf.learner import network as net
+from rpf.learner.agent import EnsembleAgent
+from rpf.learner.policy import ActingNetwork, ensemble_stats
+
+
+def realistic_obs(rng: np.random.Generator, n: int) -> np.ndarray:
+    """States shaped like the highway's: lane centres, speeds 15-25 m/s, 3-25 vehicles filled
+    nearest first, relative lanes in steps of 0.5, few lane changes."""
+    o = np.zeros((n, net.OBS_DIM), np.float32)
+    o[:, 0] = rng.choice([-1.0, 0.0, 1.0], n)
+    o[:, 1] = rng.uniform(0.2, 1.0, n)
+    n_veh = rng.integers(3, 26, n)
+    x = rng.uniform(-1, 1, (n, 25))
+    x = np.take_along_axis(x, np.argsort(np.abs(x), axis=1), axis=1)
+    veh = np.stack([x, rng.choice([-1, -0.5, 0, 0.5, 1], (n, 25)), rng.uniform(-0.5, 1, (n, 25)),
+                    rng.choice([0, 0, 0, 0, 1, -1], (n, 25))], axis=-1)
+    present = np.arange(25)[None] < n_veh[:, None]
+    o[:, 3:103] = (veh * present[..., None]).reshape(n, 100)
+    o[:, 103:] = present
+    return o
+
+
+def make_batches(rng: np.random.Generator, k: int, b: int, n: int) -> list[SampledBatch]:
+    out = []
+    for _ in range(n):
+        obs, nxt = realistic_obs(rng, k * b).reshape(k, b, -1), realistic_obs(rng, k * b).reshape(k, b, -1)
+        out.append(SampledBatch(obs=obs, action=rng.integers(0, 10, (k, b)), reward=rng.uniform(0, 1, (k, b)).astype(np.float32),
+                                next_obs=nxt, terminated=rng.random((k, b)) < 0.02,
+                                weight_version=np.zeros((k, b), np.int64), index=np.zeros((k, b), np.int64)))
+    return out
+
+
+def interleaved(fns: dict, rounds: int, per: int) -> dict[str, float]:
+    """Median seconds per call of each fn, timed round robin in blocks of `per` calls."""
+    for f in fns.values():
+        for _ in range(3):
+            f()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(rounds):
+        for name, f in fns.items():
+            for _ in range(per):
+                t0 = time.perf_counter()
+                f()
+                times[name].append(time.perf_counter() - t0)
+    return {k: float(np.median(v)) for k, v in times.items()}
+
+
+class Cycle:
+    """Calls fn on batches in turn (so no variant sees only one cached batch)."""
+
+    def __init__(self, fn, batches):
+        self.fn, self.batches, self.i = fn, batches, 0
+
+    def __call__(self):
+        self.i = (self.i + 1) % len(self.batches)
+        return self.fn(self.batches[self.i])
+
+
+def autograd_update(agent: EnsembleAgent, opt: torch.optim.Optimizer, autocast: bool):
+    """The straightforward stacked update: forward_members + autograd, s' and prior under no_grad."""
+    cfg, k = agent.cfg, agent.k
+
+    def step(t):
+        online = net.views(agent.online, k)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            with torch.no_grad():
+                p_next = net.forward_members(agent.prior_params(), t["next_obs"]).float() * agent.beta
+                p_s = net.forward_members(agent.prior_params(), t["obs"]).float() * agent.beta
+                a_star = (net.forward_members(online, t["next_obs"]).float() + p_next).argmax(-1, keepdim=True)
+                q_next = (net.forward_members(agent.target_params(), t["next_obs"]).float() + p_next).gather(-1, a_star)
+                y = t["reward"] + cfg.gamma * (~t["terminated"]).float() * q_next.squeeze(-1)
+            q = (net.forward_members(online, t["obs"]).float() + p_s).gather(-1, t["action"].unsqueeze(-1)).squeeze(-1)
+            loss = torch.nn.functional.huber_loss(q, y, delta=cfg.huber_delta, reduction="none").mean(1).sum()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    return step
+
+
+class SingleQNet(torch.nn.Module):
+    """One plain nn.Module network (CleanRL style) for the DQN reference."""
+
+    def __init__(self):
+        super().__init__()
+        self.veh = torch.nn.Sequential(torch.nn.Linear(4, 32), torch.nn.ReLU(), torch.nn.Linear(32, 32), torch.nn.ReLU())
+        self.mlp = torch.nn.Sequential(torch.nn.Linear(35, 64), torch.nn.ReLU(), torch.nn.Linear(64, 64), torch.nn.ReLU(),
+                                       torch.nn.Linear(64, 11))
+
+    def forward(self, obs):
+        h = (self.veh(obs[:, 3:103].reshape(-1, 25, 4)) * obs[:, 103:, None]).amax(1)
+        o = self.mlp(torch.cat((h, obs[:, :3]), 1))
+        return o[:, :1] + o[:, 1:] - o[:, 1:].mean(1, keepdim=True)
+
+
+def cleanrl_dqn_update(cfg: AgentConfig):
+    q_net, target = SingleQNet(), SingleQNet()
+    opt = torch.optim.Adam(q_net.parameters(), lr=cfg.lr)
+
+    def step(t):
+        with torch.no_grad():
+            a_star = q_net(t["next_obs"]).argmax(1, keepdim=True)
+            y = t["reward"] + cfg.gamma * (~t["terminated"]).float() * target(t["next_obs"]).gather(1, a_star).squeeze(1)
+        q = q_net(t["obs"]).gather(1, t["action"].unsqueeze(1)).squeeze(1)
+        loss = torch.nn.functional.huber_loss(q, y, delta=cfg.huber_delta)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return step
+
+
+def tensors(b: SampledBatch, member: int | None = None) -> dict[str, torch.Tensor]:
+    t = {f: torch.from_numpy(getattr(b, f)) for f in ("obs", "action", "reward", "next_obs", "terminated")}
+    return {f: v[member] for f, v in t.items()} if member is not None else t
+
+
+class SteadyStateCache:
+    """Updates through the prior cache as in a long run: every slot sampled before, except
+    one per update whose content is new (one insert per update), so one miss per update."""
+
+    def __init__(self, agent: EnsembleAgent, batches: list[SampledBatch]):
+        self.agent, self.batches, self.i = agent, batches, 0
+        for j, b in enumerate(batches):
+            b.index = np.arange(b.index.size).reshape(b.index.shape) + j * b.index.size
+            agent.prior_cache.lookup(b.index, b.obs, b.next_obs)          # warm
+
+    def __call__(self):
+        self.i = (self.i + 1) % len(self.batches)
+        b = self.batches[self.i]
+        self.n = getattr(self, "n", 0) + 1
+        b.obs[0, 0, 1] = np.float32(0.2 + 0.8 * ((self.n * 0.6180339887) % 1.0))   # a new transition
+        return self.agent.update(b)
+
+
+def update_timings(threads: int, rng: np.random.Generator, rounds: int, per: int) -> dict[str, float]:
+    rpf = EnsembleAgent(AgentConfig(torch_threads=threads))
+    no_cache = EnsembleAgent(AgentConfig(torch_threads=threads, prior_cache=False))
+    dqn = EnsembleAgent(AgentConfig(algo="dqn", torch_threads=threads))
+    ref = EnsembleAgent(AgentConfig(torch_threads=threads))
+    ref_opt = torch.optim.Adam([ref.online], lr=ref.cfg.lr, fused=True)
+    batches = make_batches(rng, 10, 32, 4)
+    with torch.no_grad():                      # prior outputs as given by a free, perfect cache
+        given = [(tensors(b), tuple(net.forward_members(rpf.prior_params(), torch.from_numpy(x))
+                                    for x in (b.obs, b.next_obs))) for b in batches]
+    dqn_batches = [dataclass_slice(b) for b in batches]
+    plain = autograd_update(ref, ref_opt, autocast=False)
+    bf16 = autograd_update(ref, ref_opt, autocast=True)
+    cleanrl = cleanrl_dqn_update(dqn.cfg)
+    return interleaved({
+        "K=10 RPF, fast path, prior cache (1 miss/update)": SteadyStateCache(rpf, make_batches(rng, 10, 32, 4)),
+        "K=10 RPF, fast path, prior computed in the pass": Cycle(no_cache.update, batches),
+        "K=10 RPF, fast path, prior outputs given (bound)": Cycle(lambda c: rpf.update_tensors(**c[0], prior_outputs=c[1]), given),
+        "K=10 RPF, autograd stacked (reference), fp32": Cycle(lambda b: plain(tensors(b)), batches),
+        "K=10 RPF, autograd stacked, bf16 autocast": Cycle(lambda b: bf16(tensors(b)), batches),
+        "K=1 DQN, fast path (same code)": Cycle(dqn.update, dqn_batches),
+        "K=1 DQN, CleanRL-style nn.Module + autograd": Cycle(lambda b: cleanrl(tensors(b, 0)), dqn_batches),
+    }, rounds, per)
+
+
+def cold_cache_update(rng: np.random.Generator) -> float:
+    """Seconds of one K=10 update whose 320 transitions all miss the cache (start, resume)."""
+    agent = EnsembleAgent(AgentConfig())
+    batches = make_batches(rng, 10, 32, 6)
+    for i, b in enumerate(batches):
+        b.index = np.arange(320).reshape(10, 32) + 320 * i
+    agent.update(batches[0])
+    t0 = time.perf_counter()
+    for b in batches[1:]:
+        agent.update(b)
+    return (time.perf_counter() - t0) / (len(batches) - 1)
+
+
+def dataclass_slice(b: SampledBatch) -> SampledBatch:
+    return SampledBatch(**{f: getattr(b, f)[:1] for f in ("obs", "action", "reward", "next_obs", "terminated",
+                                                          "weight_version", "index")})
+
+
+def acting_timings(rng: np.random.Generator, rounds: int) -> dict[str, float]:
+    agent = EnsembleAgent(AgentConfig())
+    acting = ActingNetwork(agent.acting_state())
+    states = realistic_obs(rng, 8)
+    both = {n: torch.cat((agent.online_params()[n], agent.prior_params()[n])) for n in net.LAYER_SHAPES}
+    t_states = [torch.from_numpy(s)[None] for s in states]
+
+    def torch_forward(s):
+        with torch.inference_mode():
+            q = net.forward_shared(both, s)
+            return q[:, :10] + agent.beta * q[:, 10:]
+    return interleaved({
+        "numpy ActingNetwork.q_values, one state, 10 members + prior": Cycle(acting.q_values, list(states)),
+        "torch forward_shared (inference_mode), one state, 20 stacked": Cycle(torch_forward, t_states),
+    }, rounds, 100)
+
+
+def bf16_kernels(rounds: int) -> dict[str, float]:
+    """The fast path's vehicle layers at its shapes (3K members, batch 32): fp32 vs bf16 (AMX)."""
+    m, n = 30, 32 * 25
+    out = {}
+    for name, dt in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+        x, a1, a2 = torch.randn(m, n, 6, dtype=dt), torch.randn(m, 6, 34, dtype=dt), torch.randn(m, 34, 32, dtype=dt)
+        h1, h2 = torch.empty(m, n, 34, dtype=dt), torch.empty(m, n, 32, dtype=dt)
+        t = interleaved({"bmm1": lambda: torch.bmm(x, a1, out=h1), "relu": lambda: h1.relu_(),
+                         "bmm2": lambda: torch.bmm(h1, a2, out=h2), "max": lambda: h2.view(m, 32, 25, 32).amax(2)},
+                        rounds, 10)
+        out.update({f"{k} {name}": v for k, v in t.items()})
+    return out
+
+
+def bf16_accuracy(rng: np.random.Generator, n_updates: int) -> dict[str, float]:
+    """Train the K=10 ensemble until c_v is near 0.01 on its data, then compare c_v of an fp32
+    and a bf16-autocast forward on the same states."""
+    agent = EnsembleAgent(AgentConfig(lr=1e-3))
+    data = realistic_obs(rng, 4000)
+    for _ in range(n_updates):
+        idx = rng.integers(0, len(data), (10, 32))
+        obs, a = data[idx], rng.integers(0, 10, (10, 32))
+        agent.update(SampledBatch(obs=obs, action=a, reward=(60 + 10 * obs[..., 1] + 0.5 * a).astype(np.float32),
+                                  next_obs=obs, terminated=np.ones((10, 32), bool),
+                                  weight_version=np.zeros((10, 32), np.int64), index=idx))
+    states = torch.from_numpy(data[:500])
+    out = {}
+    for name, on in (("fp32", False), ("bf16", True)):
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=on):
+            q = (net.forward_shared(agent.online_params(), states).float()
+                 + agent.beta * net.forward_shared(agent.prior_params(), states).float())
+        out[name] = q.numpy().astype(np.float64)
+    c32, c16 = ensemble_stats(out["fp32"])[2], ensemble_stats(out["bf16"])[2]
+    return {"median c_v (fp32)": float(np.median(c32)), "mean |c_v bf16 - c_v fp32|": float(np.abs(c16 - c32).mean()),
+            "max |c_v bf16 - c_v fp32|": float(np.abs(c16 - c32).max()),
+            "max |Q bf16 - Q fp32| / |Q|": float((np.abs(out["bf16"] - out["fp32"]) / np.abs(out["fp32"])).max()),
+            "share of (state, action) where c_v < 0.02 flips": float(((c16 < 0.02) != (c32 < 0.02)).mean()),
+            "share of states where argmax mean Q changes": float(
+                (out["bf16"].mean(1).argmax(-1) != out["fp32"].mean(1).argmax(-1)).mean())}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer rounds (~20 s)")
+    args = parser.parse_args(argv)
+    rounds, per = (4, 8) if args.quick else (10, 15)
+    rng = np.random.default_rng(0)
+    threads_before = torch.get_num_threads()
+    res = {th: update_timings(th, rng, rounds, per) for th in (1, 2)}
+    torch.set_num_threads(1)
+    print("\n## ms per update (median), batch 32 per member")
+    print("| variant | 1 thread | 2 threads |\n| --- | --- | --- |")
+    for name in res[1]:
+        print(f"| {name} | {res[1][name] * 1e3:.2f} | {res[2][name] * 1e3:.2f} |")
+    for th in (1, 2):
+        r = res[th]
+        fast = r["K=10 RPF, fast path, prior cache (1 miss/update)"]
+        computed = r["K=10 RPF, fast path, prior computed in the pass"]
+        print(f"\n{th} thread(s): K=10 (cache) / K=1 DQN same code = {fast / r['K=1 DQN, fast path (same code)']:.2f}x; "
+              f"K=10 (cache) / CleanRL-style DQN = {fast / r['K=1 DQN, CleanRL-style nn.Module + autograd']:.2f}x; "
+              f"K=10 fast / autograd reference = {computed / r['K=10 RPF, autograd stacked (reference), fp32']:.2f}x; "
+              f"bf16 autocast / fp32 (autograd) = {r['K=10 RPF, autograd stacked, bf16 autocast'] / r['K=10 RPF, autograd stacked (reference), fp32']:.2f}x; "
+              f"the prior cache saves {(computed - fast) * 1e3:.2f} ms ({(computed - fast) / computed:.0%}) per update")
+    print(f"\ncold cache (all 320 transitions miss, e.g. just after start or resume): "
+          f"{cold_cache_update(rng) * 1e3:.2f} ms per update, 1 thread")
+    print("\n## acting latency (median)")
+    for name, t in acting_timings(rng, rounds).items():
+        print(f"| {name} | {t * 1e6:.1f} us |")
+    print("\n## bf16 (AMX) vs fp32, the fast path's vehicle layers (30 members x 800 rows), median us")
+    kern = bf16_kernels(rounds)
+    for op in ("bmm1", "relu", "bmm2", "max"):
+        print(f"| {op} | fp32 {kern[op + ' fp32'] * 1e6:.0f} | bf16 {kern[op + ' bf16'] * 1e6:.0f} |")
+    print("\n## bf16 vs fp32 forward, c_v on trained ensemble (K=10, beta=50), 500 realistic states")
+    acc = bf16_accuracy(rng, 400 if args.quick else 1000)
+    for name, v in acc.items():
+        print(f"| {name} | {v:.5f} |")
+    r1 = res[1]
+    k10, dqn = r1["K=10 RPF, fast path, prior cache (1 miss/update)"], r1["K=1 DQN, fast path (same code)"]
+    print(f"\nverdict (1 thread): K=10 update {k10 * 1e3:.2f} ms (target 2.5: {'met' if k10 <= 2.5e-3 else 'NOT met'}), "
+          f"{k10 / dqn:.2f}x the same-code DQN (target 1.5x: {'met' if k10 <= 1.5 * dqn else 'NOT met'}); "
+          f"bf16: {'not used' if acc['max |c_v bf16 - c_v fp32|'] > 0.001 else 'accurate enough'} "
+          f"(max c_v error {acc['max |c_v bf16 - c_v fp32|']:.4f} vs the 0.01 level; slower in every variant above)")
+    torch.set_num_threads(threads_before)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,220 @@
+"""The learner's core: K online networks, their target networks and fixed priors, one Adam, the update.
+
+Reads like CleanRL's dqn.py, for K members at once.  Per member k, on its own minibatch:
+
+    a*   = argmax_a [f_k(s', a) + beta * p_k(s', a)]                    (online + prior choose)
+    y    = r + gamma * (1 - terminated) * [f_k^-(s', a*) + beta * p_k(s', a*)]  (target + prior evaluate)
+    loss = sum_k mean_b Huber_delta(f_k(s, a) + beta * p_k(s, a) - y)
+
+Summing over members (not averaging) gives every member exactly its own single-network
+gradient.  The DQN baseline is the same code with K=1 and beta=0 (AgentConfig.k / .beta).
+
+Speed (see bench/bench_learner.py): all forwards of an update run as ONE stacked pass over
+the member blocks [target on s' (| prior on s' | prior on s) | online on s' | online on s]
+(network.PackedMembers; online weights copied in each update; online-on-s last, so that its
+activations are the freshest in cache), then the hand-written backward of that block only (tested against autograd) into a flat .grad that one
+fused Adam steps.  With cfg.prior_cache (default) the prior's outputs come from a
+learner-side cache keyed by replay slot (learner/prior_cache.py) and the pass has 3 blocks;
+`update_tensors` without prior outputs computes them in the pass.
+
+Threads: the constructor calls torch.set_num_threads(cfg.torch_threads) (process-wide), so
+the process that builds the agent owns that setting.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from rpf.common.batches import BatchError, SampledBatch
+from rpf.common.config import AgentConfig
+from rpf.learner import network as net
+from rpf.learner.prior_cache import PriorCache
+
+
+def keep_freed_memory() -> bool:
+    """Ask glibc to serve allocations up to 32 MB from its heap and not to return freed
+    memory to the OS.  Why: by default every tensor over 128 KB is a fresh mmap, and the page
+    faults on first touch cost ~1.5 us per 4 KB: measured, 40% of a K=10 update.  Process-wide,
+    like torch.set_num_threads; a no-op returning False where glibc's mallopt is absent."""
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError, TypeError):
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    return bool(mallopt(m_mmap_threshold, 32 * 1024 * 1024)) and bool(mallopt(m_trim_threshold, 1 << 30))
+
+
+@dataclass
+class UpdateStats:
+    """What one update reports: per-member loss and mean Q(s, a) (numpy [K]), and counters."""
+    loss: np.ndarray       # [K] mean Huber loss of each member's minibatch
+    q_mean: np.ndarray     # [K] mean Q_k(s, a) over the minibatch
+    td_target: np.ndarray  # [K, B] y = r + gamma * (1 - terminated) * Q_k^-(s', a*)
+    updates: int           # updates done so far, this one included
+    target_synced: bool    # True when this update copied online -> target
+
+
+class EnsembleAgent:
+    """Online, target and prior stacked networks for cfg.k members, and the Double-DQN update."""
+
+    def __init__(self, cfg: AgentConfig):
+        if cfg.algo not in ("rpf", "dqn"):
+            raise ValueError(f"agent.algo must be 'rpf' or 'dqn', got {cfg.algo!r}")
+        if cfg.torch_threads < 1:
+            raise ValueError(f"agent.torch_threads must be >= 1, got {cfg.torch_threads}")
+        torch.set_num_threads(cfg.torch_threads)
+        keep_freed_memory()
+        self.cfg = cfg
+        self.k = k = cfg.k
+        self.beta = float(cfg.beta)
+        self.has_prior = self.beta != 0.0
+        gen = torch.Generator().manual_seed(cfg.seed)
+        self.online = torch.nn.Parameter(net.init_flat(k, gen))
+        self.target = self.online.detach().clone()
+        # The prior has its own init (drawn after the online one) and is never trained:
+        # a plain tensor, not a Parameter, not in the optimiser.
+        self.prior = net.init_flat(k, gen) if self.has_prior else None
+        self._online_views = net.views(self.online.detach(), k)   # stay valid: Adam steps in place
+        self.online.grad = torch.zeros_like(self.online)
+        self._grads = net.views(self.online.grad, k)
+        self.optimizer = torch.optim.Adam([self.online], lr=cfg.lr, fused=True)
+        self.updates = 0
+        # Packed copies for the one stacked forward of each update.  Members, in K-blocks:
+        #   [target on s' | prior on s' | prior on s | online on s' | online on s]   (prior in the pass)
+        #   [target on s' | online on s' | online on s]                              (prior cached)
+        self._pack = self._make_pack(with_prior=self.has_prior)
+        self._pack_cached_prior: net.PackedMembers | None = None
+        self.prior_cache = PriorCache(self.prior_params(), k) if self.has_prior and cfg.prior_cache else None
+
+    def _make_pack(self, with_prior: bool) -> net.PackedMembers:
+        k = self.k
+        pack = net.PackedMembers((5 if with_prior else 3) * k)
+        pack.load(0, self.target_params())
+        if with_prior:
+            pack.load(k, self.prior_params(), repeat=2)
+        return pack
+
+    # --- views on the three networks (name -> [K, ...]) -------------------------------
+    def online_params(self) -> dict[str, torch.Tensor]:
+        return net.views(self.online.detach(), self.k)
+
+    def target_params(self) -> dict[str, torch.Tensor]:
+        return net.views(self.target, self.k)
+
+    def prior_params(self) -> dict[str, torch.Tensor] | None:
+        return net.views(self.prior, self.k) if self.has_prior else None
+
+    def sync_target(self) -> None:
+        """Target <- online (every cfg.target_update_period updates)."""
+        self.target.copy_(self.online.detach())
+        for pack in (self._pack, self._pack_cached_prior):
+            if pack is not None:
+                pack.load(0, self.target_params())
+
+    # --- the update -----------------------------------------------------------------
+    def update(self, batch: SampledBatch) -> UpdateStats:
+        """One gradient step of every member on its own minibatch batch[k] ([K, B, ...] arrays,
+        values as SampledBatch.validate() admits them; only shapes and dtypes are checked here)."""
+        if batch.k != self.k:
+            raise BatchError(f"batch has K={batch.k} member minibatches, agent has K={self.k}")
+        b = batch.batch_size
+        for name, want, tail in (("obs", np.float32, (net.OBS_DIM,)), ("next_obs", np.float32, (net.OBS_DIM,)),
+                                 ("action", np.int64, ()), ("reward", np.float32, ()), ("terminated", np.bool_, ())):
+            arr = getattr(batch, name)
+            if arr.dtype != want or arr.shape != (self.k, b, *tail):
+                raise BatchError(f"field {name!r}: {arr.dtype} {arr.shape}, expected {np.dtype(want)} "
+                                 f"{(self.k, b, *tail)}")
+        prior = None
+        if self.prior_cache is not None:
+            prior = self.prior_cache.lookup(batch.index, batch.obs, batch.next_obs)
+        return self.update_tensors(torch.from_numpy(batch.obs), torch.from_numpy(batch.action),
+                                   torch.from_numpy(batch.reward), torch.from_numpy(batch.next_obs),
+                                   torch.from_numpy(batch.terminated), prior_outputs=prior)
+
+    @torch.no_grad()
+    def update_tensors(self, obs: torch.Tensor, action: torch.Tensor, reward: torch.Tensor,
+                       next_obs: torch.Tensor, terminated: torch.Tensor,
+                       prior_outputs: tuple[torch.Tensor, torch.Tensor] | None = None) -> UpdateStats:
+        """`update` on tensors.  `prior_outputs` = (p(s), p(s')) [K, B, 10], this agent's prior
+        on the batch (from the PriorCache), saves computing them; None computes them here."""
+        k, b = action.shape
+        cfg = self.cfg
+        if prior_outputs is None or not self.has_prior:
+            pack, p_s, p_next = self._pack, None, None
+        else:
+            if self._pack_cached_prior is None:
+                self._pack_cached_prior = self._make_pack(with_prior=False)
+            pack, (p_s, p_next) = self._pack_cached_prior, prior_outputs
+        online_block = pack.m - 2 * k
+        pack.load(online_block, self._online_views, repeat=2)
+        inputs = (next_obs,) + ((next_obs, obs) if pack.m == 5 * k else ()) + (next_obs, obs)
+        o, saved = pack.forward(torch.cat(inputs, out=pack.input_buffer(b)))
+        q = net.dueling(o).split(k)
+        q_target_next, q_online_next, q_s = q[0], q[-2], q[-1]
+        if pack.m == 5 * k:
+            p_next, p_s = q[1], q[2]
+        if p_s is not None:                                     # Q_k = f_k + beta * p_k
+            q_online_next = q_online_next.add(p_next, alpha=self.beta)
+            q_target_next = q_target_next.add(p_next, alpha=self.beta)
+        a_star = q_online_next.argmax(dim=-1, keepdim=True)       # Double DQN: online chooses,
+        q_next = q_target_next.gather(-1, a_star).squeeze(-1)     # target evaluates
+        y = reward + cfg.gamma * (~terminated).to(reward.dtype) * q_next
+
+        a = action.unsqueeze(-1)
+        q_sa = q_s.gather(-1, a).squeeze(-1)
+        if p_s is not None:
+            q_sa = q_sa.add(p_s.gather(-1, a).squeeze(-1), alpha=self.beta)
+        loss = torch.nn.functional.huber_loss(q_sa, y, reduction="none", delta=cfg.huber_delta).mean(dim=1)
+        # dLoss/dQ(s,a) = clamp(err)/B; through the dueling head: dV = g, dA_j = g*(1[j=a] - 1/n).
+        g = (q_sa - y).clamp_(-cfg.huber_delta, cfg.huber_delta).div_(b).unsqueeze(-1)
+        g_o = torch.empty(k, b, net.N_HEAD)
+        g_o[..., :1] = g
+        g_o[..., 1:] = -g / net.N_ACTIONS
+        g_o[..., 1:].scatter_add_(-1, a, g)
+        pack.backward(saved, g_o, self._grads, start=pack.m - k)
+        self.optimizer.step()
+
+        self.updates += 1
+        synced = self.updates % cfg.target_update_period == 0
+        if synced:
+            self.sync_target()
+        return UpdateStats(loss=loss.numpy(), q_mean=q_sa.mean(dim=1).numpy(), td_target=y.numpy(),
+                           updates=self.updates, target_synced=synced)
+
+    # --- acting weights --------------------------------------------------------------
+    def acting_state(self) -> dict[str, np.ndarray]:
+        """Online + prior weights for actors: {"online.w1": [K,4,32], ..., "prior.w1": ...},
+        float32 C-contiguous copies, plus "beta" (a 0-d array)."""
+        out = net.named_arrays(self.online, self.k, "online.")
+        if self.has_prior:
+            out.update(net.named_arrays(self.prior, self.k, "prior."))
+        out["beta"] = np.array(self.beta, dtype=np.float32)
+        return out
+
+    # --- resuming (file handling and validation: learner/checkpoint.py) ----------------
+    def state_dict(self) -> dict:
+        """Everything the next update depends on, as tensors and plain values."""
+        return {"algo": self.cfg.algo, "k": self.k, "beta": self.beta,
+                "layer_shapes": {n: list(s) for n, s in net.LAYER_SHAPES.items()},
+                "online": self.online.detach().clone(), "target": self.target.clone(),
+                "prior": None if self.prior is None else self.prior.clone(),
+                "optimizer": self.optimizer.state_dict(), "updates": self.updates}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Inverse of state_dict(); the caller (checkpoint.load_checkpoint) has validated it."""
+        self.online.data.copy_(state["online"])
+        self.target.copy_(state["target"])
+        if self.prior is not None:
+            self.prior.copy_(state["prior"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.updates = int(state["updates"])
+        self._pack = self._make_pack(with_prior=self.has_prior)
+        self._pack_cached_prior = None
+        if self.prior_cache is not None:
+            self.prior_cache.reload(self.prior_params())

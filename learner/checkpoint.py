@@ -1,0 +1,134 @@
+"""Learner checkpoints: everything needed to resume a run exactly, written atomically.
+
+A checkpoint holds the agent's online, target and prior weights, Adam's state, the update
+counter, the torch and numpy global RNG states and a caller-supplied dict of counters
+(`extra`, e.g. transitions seen, replay position).  It is written to a temporary file in
+the same folder, fsync'ed, then os.replace'd over the old one, so a crash leaves either the
+old or the new checkpoint, never half of one.  It is read with torch.load(weights_only=True):
+only tensors and plain values, no arbitrary code.
+"""
+from __future__ import annotations
+
+import os
+import pickle
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from rpf.learner import network as net
+from rpf.learner.agent import EnsembleAgent
+
+FORMAT = "rpf-highway-learner-checkpoint/1"
+_PLAIN = (bool, int, float, str, type(None))
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is unreadable, or does not fit the agent it is loaded into; says what differs."""
+
+
+def _check_plain(value: Any, where: str) -> None:
+    """`extra` must survive weights_only loading: plain values, lists, string-keyed dicts, tensors."""
+    if isinstance(value, _PLAIN) or isinstance(value, torch.Tensor):
+        return
+    if isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            _check_plain(v, f"{where}[{i}]")
+        return
+    if isinstance(value, dict):
+        for key, v in value.items():
+            if not isinstance(key, str):
+                raise CheckpointError(f"{where}: dict keys must be str, got {key!r}")
+            _check_plain(v, f"{where}.{key}")
+        return
+    raise CheckpointError(f"{where}: {type(value).__name__} cannot be stored (plain values, lists, dicts, tensors)")
+
+
+def _numpy_rng_state() -> dict[str, Any]:
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    return {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+            "has_gauss": int(has_gauss), "cached_gaussian": float(cached)}
+
+
+def _set_numpy_rng_state(st: dict[str, Any]) -> None:
+    np.random.set_state((st["name"], st["keys"].numpy().astype(np.uint32), st["pos"], st["has_gauss"],
+                         st["cached_gaussian"]))
+
+
+def save_checkpoint(path: str | Path, agent: EnsembleAgent, extra: dict[str, Any] | None = None) -> None:
+    """Write `agent` + RNG states + `extra` to `path` atomically (tmp file, fsync, os.replace)."""
+    extra = dict(extra or {})
+    _check_plain(extra, "extra")
+    path = Path(path)
+    payload = {"format": FORMAT, "agent": agent.state_dict(), "extra": extra,
+               "rng": {"torch": torch.get_rng_state(), "numpy": _numpy_rng_state()}}
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)               # make the rename itself durable
+    finally:
+        os.close(dir_fd)
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """The raw checkpoint dict, or CheckpointError if the file is missing, corrupt or foreign."""
+    path = Path(path)
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(f"checkpoint {path} does not exist") from None
+    except (RuntimeError, pickle.UnpicklingError, EOFError, zipfile.BadZipFile, ValueError, OSError) as e:
+        first = (str(e).strip().splitlines() or [""])[0][:200]
+        raise CheckpointError(f"checkpoint {path} is corrupt or not a checkpoint ({type(e).__name__}: {first})") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        got = data.get("format") if isinstance(data, dict) else type(data).__name__
+        raise CheckpointError(f"checkpoint {path}: format {got!r}, expected {FORMAT!r}")
+    return data
+
+
+def _check_fits(path: Path, state: dict[str, Any], agent: EnsembleAgent) -> None:
+    diffs = []
+    for key, mine in (("algo", agent.cfg.algo), ("k", agent.k), ("beta", agent.beta)):
+        if state.get(key) != mine:
+            diffs.append(f"{key}: checkpoint {state.get(key)!r}, agent {mine!r}")
+    shapes = {n: list(s) for n, s in net.LAYER_SHAPES.items()}
+    if state.get("layer_shapes") != shapes:
+        diffs.append(f"layer shapes: checkpoint {state.get('layer_shapes')}, agent {shapes}")
+    want = (net.flat_size(agent.k),)
+    for key in ("online", "target") + (("prior",) if agent.has_prior else ()):
+        t = state.get(key)
+        if not isinstance(t, torch.Tensor) or tuple(t.shape) != want or t.dtype != torch.float32:
+            got = (t.dtype, tuple(t.shape)) if isinstance(t, torch.Tensor) else type(t).__name__
+            diffs.append(f"{key} weights: checkpoint {got}, agent float32 {want}")
+    if diffs:
+        raise CheckpointError(f"checkpoint {path} does not fit this agent: " + "; ".join(diffs))
+
+
+def load_checkpoint(path: str | Path, agent: EnsembleAgent, restore_rng: bool = True) -> dict[str, Any]:
+    """Restore `agent` (built with the same config) and, by default, the global torch/numpy RNG
+    states from `path`; return the `extra` dict saved with it."""
+    path = Path(path)
+    data = read_checkpoint(path)
+    state = data.get("agent")
+    if not isinstance(state, dict):
+        raise CheckpointError(f"checkpoint {path} has no agent state")
+    _check_fits(path, state, agent)
+    try:
+        agent.load_state_dict(state)
+    except (KeyError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"checkpoint {path}: optimizer or counter state does not fit: {e}") from None
+    if restore_rng:
+        torch.set_rng_state(data["rng"]["torch"])
+        _set_numpy_rng_state(data["rng"]["numpy"])
+    return data["extra"]

@@ -1,0 +1,203 @@
+"""EnsembleAgent: the Double-DQN update against autograd, member independence, prior, target, learning."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from rpf.common.batches import BatchError, SampledBatch
+from rpf.common.config import AgentConfig
+from rpf.common.spaces import MASK, N_SLOTS, OBS_DIM
+from rpf.learner import network as net
+from rpf.learner.agent import EnsembleAgent
+from rpf.learner.policy import ActingNetwork, ensemble_stats
+from rpf.learner.prior_cache import PriorCache
+
+
+def make_batch(k: int, b: int, seed: int, p_terminal: float = 0.2) -> SampledBatch:
+    rng = np.random.default_rng(seed)
+
+    def obs() -> np.ndarray:
+        o = rng.uniform(-1, 1, (k, b, OBS_DIM)).astype(np.float32)
+        o[..., MASK] = rng.random((k, b, N_SLOTS)) < 0.6
+        return o
+
+    return SampledBatch(obs=obs(), action=rng.integers(0, 10, (k, b)), reward=rng.uniform(-1, 1, (k, b)).astype(np.float32),
+                        next_obs=obs(), terminated=rng.random((k, b)) < p_terminal,
+                        weight_version=np.zeros((k, b), np.int64), index=np.arange(k * b).reshape(k, b)).validate()
+
+
+def reference_loss(agent: EnsembleAgent, online: torch.Tensor, batch: SampledBatch) -> torch.Tensor:
+    """The SPEC's loss written plainly with autograd (sum over members of mean Huber)."""
+    cfg, k = agent.cfg, agent.k
+    t = {f: torch.from_numpy(getattr(batch, f)) for f in ("obs", "action", "reward", "next_obs", "terminated")}
+    po = net.views(online, k)
+
+    def q(p, x):
+        return net.forward_members(p, x)
+
+    with torch.no_grad():
+        prior_next = agent.beta * q(agent.prior_params(), t["next_obs"]) if agent.has_prior else 0.0
+        a_star = (q(po, t["next_obs"]) + prior_next).argmax(-1, keepdim=True)
+        q_next = (q(agent.target_params(), t["next_obs"]) + prior_next).gather(-1, a_star).squeeze(-1)
+        y = t["reward"] + cfg.gamma * (~t["terminated"]).float() * q_next
+        prior_s = agent.beta * q(agent.prior_params(), t["obs"]) if agent.has_prior else 0.0
+    q_sa = (q(po, t["obs"]) + prior_s).gather(-1, t["action"].unsqueeze(-1)).squeeze(-1)
+    return torch.nn.functional.huber_loss(q_sa, y, reduction="none", delta=cfg.huber_delta).mean(1).sum()
+
+
+@pytest.mark.parametrize("algo,cache", [("rpf", True), ("rpf", False), ("dqn", False)])
+def test_update_gradient_and_step_equal_autograd_and_adam(algo, cache):
+    cfg = AgentConfig(algo=algo, n_members=3, seed=1, prior_cache=cache)
+    agent = EnsembleAgent(cfg)
+    agent.target.add_(0.01)                       # target != online, to see who evaluates
+    agent.load_state_dict(agent.state_dict())
+    batch = make_batch(agent.k, 16, seed=2)
+    ref = agent.online.detach().clone().requires_grad_(True)
+    loss = reference_loss(agent, ref, batch)
+    loss.backward()
+    stats = agent.update(batch)
+    assert stats.loss.shape == (agent.k,)
+    assert np.isclose(stats.loss.sum(), loss.item(), rtol=1e-5)
+    torch.testing.assert_close(agent.online.grad, ref.grad, atol=1e-5, rtol=1e-5)
+    opt = torch.optim.Adam([ref], lr=cfg.lr)
+    opt.step()
+    torch.testing.assert_close(agent.online.detach(), ref.detach(), atol=1e-6, rtol=0)
+
+
+def test_member_gradient_depends_only_on_its_own_batch():
+    agent = EnsembleAgent(AgentConfig(n_members=4))
+    batch = make_batch(4, 8, seed=3)
+    agent.update(batch)
+    before = net.views(agent.online.grad.clone(), 4)
+    agent.load_state_dict(EnsembleAgent(AgentConfig(n_members=4)).state_dict())
+    changed = dataclasses.replace(batch, obs=batch.obs.copy(), reward=batch.reward.copy())
+    changed.obs[2] = make_batch(4, 8, seed=4).obs[2]
+    changed.reward[2] += 1.0
+    agent.update(changed)
+    after = net.views(agent.online.grad, 4)
+    for name in net.LAYER_SHAPES:
+        for k in (0, 1, 3):
+            assert torch.equal(before[name][k], after[name][k]), (name, k)
+        assert not torch.equal(before[name][2], after[name][2]), name
+
+
+def test_prior_is_never_trained_and_target_moves_only_at_sync():
+    cfg = AgentConfig(n_members=3, target_update_period=3)
+    agent = EnsembleAgent(cfg)
+    assert all(p is agent.online for g in agent.optimizer.param_groups for p in g["params"])
+    assert not agent.prior.requires_grad
+    prior0, target0 = agent.prior.clone(), agent.target.clone()
+    for i in range(1, 7):
+        stats = agent.update(make_batch(3, 8, seed=10 + i))
+        assert torch.equal(agent.prior, prior0)
+        assert stats.target_synced == (i % 3 == 0)
+        if i % 3:
+            assert torch.equal(agent.target, target0)
+        else:
+            assert not torch.equal(agent.target, target0)
+            assert torch.equal(agent.target, agent.online.detach())
+            target0 = agent.target.clone()
+
+
+def test_terminal_transition_target_is_the_reward():
+    agent = EnsembleAgent(AgentConfig(n_members=2))
+    batch = make_batch(2, 8, seed=5, p_terminal=0.5)
+    y = agent.update(batch).td_target
+    term = batch.terminated
+    assert term.any() and (~term).any()
+    np.testing.assert_array_equal(y[term], batch.reward[term])
+    assert np.all(np.abs(y[~term] - batch.reward[~term]) > 1e-3)     # bootstraps elsewhere
+
+
+def test_bad_batches_are_refused_with_the_field_named():
+    agent = EnsembleAgent(AgentConfig(n_members=2))
+    with pytest.raises(BatchError, match="K=3"):
+        agent.update(make_batch(3, 4, seed=0))
+    bad = make_batch(2, 4, seed=0)
+    bad.reward = bad.reward.astype(np.float64)
+    with pytest.raises(BatchError, match="reward"):
+        agent.update(bad)
+
+
+def test_threads_follow_the_config():
+    before = torch.get_num_threads()
+    try:
+        EnsembleAgent(AgentConfig(n_members=1, torch_threads=1))
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    with pytest.raises(ValueError, match="torch_threads"):
+        EnsembleAgent(AgentConfig(torch_threads=0))
+
+
+def test_prior_cache_serves_each_member_its_own_prior_and_notices_overwritten_slots():
+    agent = EnsembleAgent(AgentConfig(n_members=3))
+    cache = agent.prior_cache
+    first = make_batch(3, 8, seed=20)
+
+    def direct(b):
+        with torch.no_grad():
+            return [net.forward_members(agent.prior_params(), torch.from_numpy(x)) for x in (b.obs, b.next_obs)]
+
+    for got, want in zip(cache.lookup(first.index, first.obs, first.next_obs), direct(first)):
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    assert cache.misses == 24 and cache.hits == 0
+    again = cache.lookup(first.index, first.obs, first.next_obs)
+    assert cache.hits == 24
+    overwritten = make_batch(3, 8, seed=21)                 # same slots, new transitions
+    for got, want in zip(cache.lookup(overwritten.index, overwritten.obs, overwritten.next_obs), direct(overwritten)):
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    assert cache.misses == 48
+    same_slot = dataclasses.replace(overwritten, index=np.zeros((3, 8), np.int64))   # a meaningless index
+    for got, want in zip(cache.lookup(same_slot.index, same_slot.obs, same_slot.next_obs), direct(same_slot)):
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    assert again[0].shape == (3, 8, 10)
+    with pytest.raises(ValueError, match="index must be >= 0"):
+        cache.lookup(-first.index - 1, first.obs, first.next_obs)
+
+
+def test_prior_cache_values_do_not_depend_on_other_transitions():
+    """What makes a resumed run (empty cache) repeat the uninterrupted run's numbers."""
+    agent = EnsembleAgent(AgentConfig(n_members=4))
+    cache = PriorCache(agent.prior_params(), 4)
+    b = make_batch(1, 8, seed=22)
+    obs, nxt = b.obs[0], b.next_obs[0]
+    together = cache.compute(obs, nxt)
+    for i in (0, 3, 7):
+        alone = cache.compute(obs[i:i + 1], nxt[i:i + 1])
+        np.testing.assert_array_equal(alone[0], together[i])
+
+
+def _cluster(rng: np.random.Generator, n: int, centre: float) -> np.ndarray:
+    o = np.zeros((n, OBS_DIM), np.float32)
+    o[:, :3] = rng.normal(centre, 0.05, (n, 3))
+    o[:, 3:7] = rng.normal(centre, 0.05, (n, 4))       # one vehicle
+    o[:, MASK.start] = 1.0
+    return np.clip(o, -1, 1)
+
+
+def test_ensemble_learns_known_values_and_is_uncertain_off_its_data():
+    """One-step MDP: every transition is terminal with reward 5 + a, so Q(s, a) = 5 + a.
+    Each member trains on its own disjoint set of states from one cluster; afterwards Q fits
+    on held-out states of that cluster and c_v is larger on a far-away cluster."""
+    k, b, n_per_member = 5, 32, 64
+    cfg = AgentConfig(n_members=k, prior_scale=3.0, lr=3e-3, seed=0)
+    agent = EnsembleAgent(cfg)
+    rng = np.random.default_rng(0)
+    data = _cluster(rng, k * n_per_member, -0.3).reshape(k, n_per_member, OBS_DIM)
+    for _ in range(1200):
+        idx = rng.integers(0, n_per_member, (k, b))
+        obs = np.take_along_axis(data, idx[..., None], axis=1)
+        action = rng.integers(0, 10, (k, b))
+        agent.update(SampledBatch(obs=obs, action=action, reward=(5.0 + action).astype(np.float32), next_obs=obs,
+                                  terminated=np.ones((k, b), bool), weight_version=np.zeros((k, b), np.int64),
+                                  index=idx + n_per_member * np.arange(k)[:, None]))
+    acting = ActingNetwork(agent.acting_state())
+    inside = acting.q_values_batch(_cluster(rng, 50, -0.3))
+    outside = acting.q_values_batch(_cluster(rng, 50, 0.7))
+    np.testing.assert_allclose(inside.mean(axis=1), np.broadcast_to(5.0 + np.arange(10), (50, 10)), atol=0.3)
+    c_in, c_out = ensemble_stats(inside)[2].mean(), ensemble_stats(outside)[2].mean()
+    assert c_in < 0.01 and c_out > 5 * c_in, (c_in, c_out)

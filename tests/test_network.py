@@ -1,0 +1,162 @@
+"""The stacked K-member network against K independent nn.Module networks, and the fast path."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from rpf.common.spaces import EGO, MASK, N_SLOTS, OBS_DIM, VEHICLES
+from rpf.learner import network as net
+
+K, B = 3, 7
+
+
+class ReferenceQNet(torch.nn.Module):
+    """One member written plainly with nn.Linear, as the SPEC describes it."""
+
+    def __init__(self):
+        super().__init__()
+        self.l1, self.l2 = torch.nn.Linear(4, 32), torch.nn.Linear(32, 32)
+        self.l3, self.l4 = torch.nn.Linear(35, 64), torch.nn.Linear(64, 64)
+        self.v, self.a = torch.nn.Linear(64, 1), torch.nn.Linear(64, 10)
+
+    def load_member(self, p: dict[str, torch.Tensor], k: int) -> "ReferenceQNet":
+        with torch.no_grad():
+            for lin, i in ((self.l1, 1), (self.l2, 2), (self.l3, 3), (self.l4, 4)):
+                lin.weight.copy_(p[f"w{i}"][k].T)
+                lin.bias.copy_(p[f"b{i}"][k, 0])
+            self.v.weight.copy_(p["w5"][k, :, :1].T)
+            self.v.bias.copy_(p["b5"][k, 0, :1])
+            self.a.weight.copy_(p["w5"][k, :, 1:].T)
+            self.a.bias.copy_(p["b5"][k, 0, 1:])
+        return self
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        veh = obs[:, VEHICLES].reshape(-1, N_SLOTS, 4)
+        present = obs[:, MASK] > 0.5
+        h = torch.relu(self.l2(torch.relu(self.l1(veh))))
+        h = torch.where(present.unsqueeze(-1), h, torch.tensor(-math.inf)).amax(dim=1)
+        h = torch.where(present.any(dim=1, keepdim=True), h, torch.zeros(()))   # no vehicle -> zeros
+        h = torch.relu(self.l4(torch.relu(self.l3(torch.cat((h, obs[:, EGO]), dim=1)))))
+        adv = self.a(h)
+        return self.v(h) + adv - adv.mean(dim=1, keepdim=True)
+
+
+def random_obs(shape: tuple[int, ...], seed: int, p_present: float = 0.6) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.rand(*shape, OBS_DIM, generator=g) * 2 - 1
+    obs[..., MASK] = (torch.rand(*shape, N_SLOTS, generator=g) < p_present).float()
+    flat = obs.reshape(-1, OBS_DIM)
+    flat[0, MASK] = 0.0            # one state with no vehicle at all
+    flat[1, MASK] = 1.0            # one with every slot filled
+    return obs
+
+
+def stacked(k: int = K, seed: int = 0) -> torch.Tensor:
+    return net.init_flat(k, torch.Generator().manual_seed(seed)).requires_grad_(True)
+
+
+def test_stacked_equals_independent_modules_forward_and_gradients():
+    flat = stacked()
+    p = net.views(flat, K)
+    obs = random_obs((K, B), seed=1)
+    q = net.forward_members(p, obs)
+    weights = torch.randn(K, B, 10, generator=torch.Generator().manual_seed(2))
+    (q * weights).sum().backward()
+    for k in range(K):
+        ref = ReferenceQNet().load_member(p, k)
+        q_ref = ref(obs[k])
+        torch.testing.assert_close(q[k], q_ref, atol=1e-5, rtol=1e-5)
+        (q_ref * weights[k]).sum().backward()
+        g = net.views(flat.grad, K)
+        for i, lin in ((1, ref.l1), (2, ref.l2), (3, ref.l3), (4, ref.l4)):
+            torch.testing.assert_close(g[f"w{i}"][k], lin.weight.grad.T, atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(g[f"b{i}"][k, 0], lin.bias.grad, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(g["w5"][k], torch.cat((ref.v.weight.grad, ref.a.weight.grad)).T,
+                                   atol=1e-5, rtol=1e-5)
+
+
+def test_shared_form_runs_every_member_on_the_same_states():
+    p = net.views(stacked().detach(), K)
+    obs = random_obs((B,), seed=3)
+    q = net.forward_shared(p, obs)
+    assert q.shape == (B, K, 10)
+    for k in range(K):
+        torch.testing.assert_close(q[:, k], ReferenceQNet().load_member(p, k)(obs), atol=1e-5, rtol=1e-5)
+
+
+def test_dueling_mean_is_per_state_not_per_batch():
+    p = net.views(stacked().detach(), K)
+    obs = random_obs((B,), seed=4)
+    together = net.forward_shared(p, obs)
+    alone = torch.cat([net.forward_shared(p, obs[i:i + 1]) for i in range(B)])
+    torch.testing.assert_close(together, alone, atol=1e-6, rtol=1e-6)
+    o = net.head_outputs(p, obs.unsqueeze(0).expand(K, -1, -1))
+    adv = o[..., 1:]
+    torch.testing.assert_close(net.dueling(o), o[..., :1] + adv - adv.mean(-1, keepdim=True))
+
+
+def test_absent_slots_cannot_change_the_output():
+    p = net.views(stacked().detach(), K)
+    obs = random_obs((K, B), seed=5)
+    other = obs.clone()
+    absent = (other[..., MASK] == 0).repeat_interleave(4, dim=-1)
+    noise = torch.rand(other[..., VEHICLES].shape, generator=torch.Generator().manual_seed(6)) * 2 - 1
+    other[..., VEHICLES] = torch.where(absent, noise, other[..., VEHICLES])
+    assert not torch.equal(obs, other)
+    assert torch.equal(net.forward_members(p, obs), net.forward_members(p, other))
+    pack = net.PackedMembers(K)
+    pack.load(0, p)
+    assert torch.equal(pack.forward(obs)[0].clone(), pack.forward(other)[0].clone())
+
+
+def test_init_is_nn_linear_default_and_independent_per_member():
+    k = 10
+    p = net.views(net.init_flat(k, torch.Generator().manual_seed(0)), k)
+    for name, fan_in in net.FAN_IN.items():
+        bound = 1 / math.sqrt(fan_in)
+        v = p[name]
+        assert v.abs().max() <= bound
+        assert v.abs().max() > 0.9 * bound                      # uses the whole range
+        assert abs(v.std().item() - bound / math.sqrt(3)) < 0.25 * bound   # uniform's std
+        assert not torch.equal(v[0], v[1])                      # members differ
+
+
+def test_packed_fast_path_matches_autograd():
+    """PackedMembers.forward/backward (hand-written) against autograd on forward_members,
+    with extra members after the first K (as in the learner's update), ties in the pool
+    (duplicate vehicles) and states with no or all vehicles."""
+    flat = stacked()
+    p = net.views(flat, K)
+    obs = random_obs((K, B), seed=7)
+    obs[0, 2, VEHICLES.start + 4:VEHICLES.start + 8] = obs[0, 2, VEHICLES.start:VEHICLES.start + 4]
+    obs[0, 2, MASK.start:MASK.start + 2] = 1.0
+    g_o = torch.randn(K, B, net.N_HEAD, generator=torch.Generator().manual_seed(8))
+    (net.head_outputs(p, obs) * g_o).sum().backward()
+    ref = net.views(flat.grad, K)
+
+    other = net.views(stacked(seed=9).detach(), K)
+    pack = net.PackedMembers(2 * K)
+    pack.load(0, {n: v.detach() for n, v in p.items()})
+    pack.load(K, other)
+    both = torch.cat((obs, random_obs((K, B), seed=10)))
+    o, saved = pack.forward(both)
+    with torch.no_grad():
+        torch.testing.assert_close(o[:K], net.head_outputs(p, obs), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(o[K:], net.head_outputs(other, both[K:]), atol=1e-5, rtol=1e-5)
+    grads = net.views(torch.full((net.flat_size(K),), np.nan), K)
+    pack.backward(saved, g_o, grads)
+    for name in net.LAYER_SHAPES:
+        torch.testing.assert_close(grads[name], ref[name], atol=1e-5, rtol=1e-5, msg=name)
+
+
+def test_bad_shapes_are_named():
+    p = net.views(stacked().detach(), K)
+    with pytest.raises(ValueError, match="does not fit a K=3"):
+        net.forward_members(p, torch.zeros(K + 1, B, OBS_DIM))
+    with pytest.raises(ValueError, match="expected"):
+        net.views(torch.zeros(5), K)
+    with pytest.raises(ValueError, match="must be"):
+        net.forward_shared(p, torch.zeros(OBS_DIM))
