@@ -126,6 +126,7 @@ class ActorConfig:
     n_actors: int = 2
     send_every: int = 100                   # flush a batch at episode end or every N steps
     seed: int = 0
+    weights_timeout_s: float = 120.0        # give up (exit 1) when no weights arrive by then
 
 
 @dataclass
@@ -141,6 +142,9 @@ class EvalConfig:
     test_seed_base: int = 1_000_000         # test seeds never used in training
     every: int = 50_000                     # transitions between periodic evaluations
     policy: str = "greedy"                  # "greedy" (mean Q) or "safe"
+    poll_s: float = 5.0                     # rpf-eval --watch: seconds between looks for checkpoints
+    cache_dir: str = ""                     # SUMO-driver return cache; "" -> <run_dir>/eval
+    gif_fps: float = 4.0                    # frames (= simulated seconds) per second in GIFs
 
 
 @dataclass

@@ -91,7 +91,10 @@ def validate_acting_state(state: dict[str, np.ndarray]) -> tuple[int, float]:
         raise WeightsError(f"acting state must be a dict of numpy arrays, got {type(state).__name__}")
     if "beta" not in state or "online.w1" not in state:
         raise WeightsError(f"acting state lacks 'beta' or 'online.w1' (has {sorted(state)[:6]}...)")
-    beta = float(np.asarray(state["beta"]))
+    b = np.asarray(state["beta"])
+    if b.shape != () or not np.isfinite(b) or b.dtype.kind != "f":
+        raise WeightsError(f"beta: expected a finite 0-d float array, got shape {b.shape} dtype {b.dtype}")
+    beta = float(b)
     k = int(np.asarray(state["online.w1"]).shape[0]) if np.ndim(state["online.w1"]) == 3 else -1
     want = expected_shapes(k, with_prior=beta != 0.0)
     missing, extra = sorted(set(want) - set(state)), sorted(set(state) - set(want))

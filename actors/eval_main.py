@@ -1,0 +1,185 @@
+"""`rpf-eval` (python -m rpf.actors.eval_main): evaluation, OOD cases and figures.
+
+    rpf-eval --checkpoint CKPT [--policy greedy|safe] [--c-v-safe 0.02] [--episodes N] [--out DIR]
+    rpf-eval --sumo-driver [--episodes N] [--out DIR]        (the baseline through the same code)
+    rpf-eval --watch RUN_DIR [--once] [--poll-s S]           (periodic evaluation during training)
+    rpf-eval --ood --checkpoint RPF_CKPT [--dqn-checkpoint DQN_CKPT] [--cases standstill,speeding]
+    rpf-eval --figures RUN_DIR [RUN_DIR ...] [--out DIR] [--no-gif]
+
+The config is --config if given, else RUN_DIR/config.toml (RUN_DIR = the folder above a
+checkpoints/ folder, or --run-dir), else the defaults; --set overrides on top.  Outputs go to
+RUN_DIR/eval, RUN_DIR/ood and RUN_DIR/figures unless --out says otherwise (no RUN_DIR: next to
+the checkpoint).  Exit codes: 0 done, 1 failed (bad checkpoint, SUMO error, ...), 2 bad usage
+or config, 130 interrupted.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from rpf.common.config import ConfigError, add_config_args
+from rpf.common.logs import setup_logging
+from rpf.common.shutdown import ShutdownFlag
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rpf-eval", description=__doc__.splitlines()[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    add_config_args(p)
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--watch", metavar="RUN_DIR", help="evaluate every new checkpoint of a training run")
+    mode.add_argument("--ood", action="store_true", help="run the out-of-distribution cases")
+    mode.add_argument("--figures", metavar="RUN_DIR", nargs="+", help="make the paper's figures")
+    mode.add_argument("--sumo-driver", action="store_true", help="evaluate the SUMO driver as an agent")
+    p.add_argument("--checkpoint", help="checkpoint to evaluate (the RPF one with --ood)")
+    p.add_argument("--dqn-checkpoint", help="with --ood: the DQN checkpoint to compare")
+    p.add_argument("--run-dir", help="run directory (config.toml and default outputs)")
+    p.add_argument("--out", help="output folder (default: RUN_DIR/eval, RUN_DIR/ood or RUN_DIR/figures)")
+    p.add_argument("--policy", choices=("greedy", "safe"), help="action rule (default eval.policy)")
+    p.add_argument("--c-v-safe", type=float, help="safe-policy threshold (default agent.c_v_safe)")
+    p.add_argument("--episodes", type=int, help="first N of the 100 test episodes (default eval.n_episodes)")
+    p.add_argument("--cases", help="with --ood: comma-separated subset of standstill,speeding,oncoming")
+    p.add_argument("--ood-steps", type=int, help="with --ood: decisions per case (default per case)")
+    p.add_argument("--once", action="store_true", help="with --watch: evaluate what is there, then exit")
+    p.add_argument("--poll-s", type=float, help="with --watch: seconds between looks (default eval.poll_s)")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    p.add_argument("--no-gif", action="store_true", help="with --figures: skip the animations")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logger = setup_logging("eval")
+    if not (args.watch or args.ood or args.figures or args.sumo_driver or args.checkpoint):
+        parser.print_usage(sys.stderr)
+        logger.error("nothing to do: give --checkpoint, --sumo-driver, --watch, --ood or --figures")
+        return 2
+    if args.ood and not args.checkpoint:
+        logger.error("--ood needs --checkpoint (the RPF checkpoint)")
+        return 2
+    if args.episodes is not None and not 1 <= args.episodes <= 100:
+        logger.error("--episodes must be in 1..100, got %d", args.episodes)
+        return 2
+    if args.c_v_safe is not None and not args.c_v_safe > 0:
+        logger.error("--c-v-safe must be positive, got %r", args.c_v_safe)
+        return 2
+    # Imported here so --help and usage errors stay fast (torch, SUMO, matplotlib).
+    from rpf.actors import eval_outputs as io
+    from rpf.actors.highway_env import SimulationError
+    from rpf.actors.scenario import ScenarioError
+    from rpf.learner.checkpoint import CheckpointError
+
+    stop = ShutdownFlag()
+    try:
+        return _run(args, logger, stop, io)
+    except ConfigError as e:
+        logger.error("bad config: %s", e)
+        return 2
+    except (CheckpointError, ScenarioError, SimulationError, FileNotFoundError, ValueError) as e:
+        logger.error("%s", e)
+        return 1
+
+
+def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
+    for flag in ("checkpoint", "dqn_checkpoint"):
+        value = getattr(args, flag)
+        if value is not None and not Path(value).is_file():
+            raise FileNotFoundError(f"--{flag.replace('_', '-')} {value}: no such file")
+        if value is not None:
+            io.read_checkpoint(value)            # fail fast on a corrupt file, before any SUMO run
+    if args.figures:
+        run_dirs = [Path(d) for d in args.figures]
+        cfg = io.resolve_config(run_dirs[0] if run_dirs[0].is_dir() else None, args.config, args.overrides)
+        from rpf.actors.figures import make_figures
+
+        made = make_figures(run_dirs, Path(args.out) if args.out else run_dirs[0] / "figures", cfg,
+                            gif=not args.no_gif)
+        for p in made:
+            print(p)
+        return 0
+    if args.watch:
+        run_dir = Path(args.watch)
+        if not run_dir.is_dir():
+            raise FileNotFoundError(f"--watch {run_dir}: no such run directory")
+        cfg = io.resolve_config(run_dir, args.config, args.overrides)
+        from rpf.actors.eval_watch import CheckpointEvaluator, watch
+
+        rule = args.policy or cfg.eval.policy
+        evaluator = CheckpointEvaluator(cfg, _cache_dir(cfg, run_dir / "eval"), args.episodes,
+                                        progress=False, stop=stop)
+        try:
+            n = watch(run_dir, evaluator, stop, args.poll_s if args.poll_s is not None else cfg.eval.poll_s,
+                      once=args.once, rule=rule)
+        finally:
+            evaluator.close()
+        logger.info("watch ends after %d evaluations%s", n, f" ({stop.signal_name})" if stop.signal_name else "")
+        return 0
+    ckpt = Path(args.checkpoint) if args.checkpoint else None
+    run_dir = Path(args.run_dir) if args.run_dir else (io.run_dir_of_checkpoint(ckpt) if ckpt else None)
+    cfg = io.resolve_config(run_dir, args.config, args.overrides)
+    base = run_dir or (ckpt.resolve().parent if ckpt else Path.cwd())
+    if args.ood:
+        from rpf.actors.ood_scenarios import run_ood_suite
+
+        cases = [c.strip() for c in args.cases.split(",") if c.strip()] if args.cases else None
+        out = run_ood_suite(cfg, ckpt, Path(args.dqn_checkpoint) if args.dqn_checkpoint else None,
+                            Path(args.out) if args.out else base / "ood", cases, args.c_v_safe, args.ood_steps)
+        for row in out:
+            keys = ("case", "agent", "collision", "off_road", "steps", "min_gap", "fallbacks")
+            print(json.dumps(io.json_ready({k: row[k] for k in keys})))
+        return 0
+    out_dir = Path(args.out) if args.out else base / "eval"
+    if args.sumo_driver:
+        summary = _evaluate_sumo_driver(cfg, out_dir, args, stop, io)
+    else:
+        from rpf.actors.eval_watch import CheckpointEvaluator
+
+        evaluator = CheckpointEvaluator(cfg, _cache_dir(cfg, out_dir), args.episodes,
+                                        progress=not args.no_progress, stop=stop)
+        try:
+            summary = evaluator.evaluate(ckpt, args.policy or cfg.eval.policy, args.c_v_safe, out_dir)
+        finally:
+            evaluator.close()
+    if summary is None:
+        logger.warning("interrupted by %s", stop.signal_name)
+        return 130
+    print(json.dumps(io.json_ready({k: v for k, v in summary.items() if k != "seeds"})))
+    return 0
+
+
+def _cache_dir(cfg, default: Path) -> Path:
+    return Path(cfg.eval.cache_dir) if cfg.eval.cache_dir else default
+
+
+def _evaluate_sumo_driver(cfg, out_dir: Path, args: argparse.Namespace, stop: ShutdownFlag, io) -> dict | None:
+    """SUMO's driver through the agents' code path: its normalised return must be 1.0."""
+    from rpf.actors.eval_watch import eval_seeds
+    from rpf.actors.evaluation import SumoDriverAgent, episode_rows, run_test_episodes, summarise
+    from rpf.actors.highway_env import HighwayEnv
+
+    seeds = eval_seeds(args.episodes or cfg.eval.n_episodes)
+    returns = io.sumo_driver_returns(cfg.env, seeds, _cache_dir(cfg, out_dir), progress=not args.no_progress)
+    env = HighwayEnv(cfg.env, ego_driver="sumo")
+    try:
+        results = run_test_episodes(env, SumoDriverAgent(), seeds, progress=not args.no_progress, stop=stop,
+                                    desc="SUMO driver as agent")
+    finally:
+        env.close()
+    if len(results) < len(seeds):
+        return None
+    summary = {"checkpoint": None, "algo": "sumo_driver", "policy": "sumo", "seeds": seeds}
+    summary.update(summarise(results, returns))
+    io.write_json(out_dir / "sumo_driver" / "summary.json", summary)
+    io.write_csv(out_dir / "sumo_driver" / "episodes.csv", episode_rows(results, returns))
+    return summary
+
+
+def cli() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,166 @@
+"""Evaluating checkpoints: one at a time (`CheckpointEvaluator`), or every new one a training
+run writes (`watch`), each appended as a row to RUN_DIR/eval/history.csv.
+
+Why a separate long-running process: evaluating 100 episodes costs a few seconds of CPU that
+the learner should not pay.  `watch` polls RUN_DIR/checkpoints, evaluates the newest
+checkpoint not yet in history.csv first (so a lagging evaluator reports the current state
+of training), then goes back for the older ones it skipped; a restart re-reads history.csv
+and evaluates only what is missing.  A checkpoint that cannot be read is logged once and
+left out (retried after a restart).
+"""
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+from rpf.actors.eval_outputs import (list_checkpoints, load_policy_checkpoint, read_csv, sumo_driver_returns,
+                                     write_csv, write_json)
+from rpf.actors.evaluation import NetworkAgent, episode_rows, run_test_episodes, step_rows, summarise
+from rpf.actors.highway_env import HighwayEnv
+from rpf.common.config import RunConfig
+from rpf.common.shutdown import ShutdownFlag
+from rpf.common.test_episodes import TEST_SEEDS
+from rpf.learner.checkpoint import CheckpointError
+
+log = logging.getLogger(__name__)
+HISTORY_COLUMNS = ["checkpoint", "transitions", "updates", "algo", "seed", "k", "policy", "c_v_safe",
+                   "n_episodes", "collision_free_share", "normalised_return", "mean_return",
+                   "sumo_mean_return", "cv_mean", "cv_std", "cv_p1", "cv_p99", "cv_max", "cv_nonfinite",
+                   "fallback_share", "collisions", "off_road", "near_time_gap", "near_emergency_brake",
+                   "lane_changes", "wall_s", "evaluated_at"]
+
+
+def eval_seeds(n_episodes: int) -> list[int]:
+    if isinstance(n_episodes, bool) or not isinstance(n_episodes, int) or not 1 <= n_episodes <= len(TEST_SEEDS):
+        raise ValueError(f"the number of test episodes must be in 1..{len(TEST_SEEDS)}, got {n_episodes!r}")
+    return list(TEST_SEEDS[:n_episodes])
+
+
+class CheckpointEvaluator:
+    """The SUMO driver's returns (cached) and one agent env, kept across checkpoints: libsumo
+    allows one env per process, so do not open another HighwayEnv while this one lives."""
+
+    def __init__(self, cfg: RunConfig, cache_dir: Path, n_episodes: int | None = None,
+                 progress: bool = False, stop: ShutdownFlag | None = None):
+        self.cfg, self.progress, self.stop = cfg, progress, stop
+        self.seeds = eval_seeds(cfg.eval.n_episodes if n_episodes is None else n_episodes)
+        self.sumo_returns = sumo_driver_returns(cfg.env, self.seeds, cache_dir, progress=progress)
+        self.env = HighwayEnv(cfg.env)
+
+    def evaluate(self, path: Path, rule: str = "greedy", c_v_safe: float | None = None,
+                 out_dir: Path | None = None, write_steps: bool = True) -> dict[str, Any] | None:
+        """Evaluate one checkpoint; write summary.json, episodes.csv (and steps.csv) under
+        out_dir/<checkpoint stem>/<rule>/.  None when interrupted by `stop`."""
+        c_v_safe = self.cfg.agent.c_v_safe if c_v_safe is None else c_v_safe
+        t0 = time.perf_counter()
+        ck = load_policy_checkpoint(path)
+        agent = NetworkAgent(ck.net, rule, c_v_safe, name=f"{ck.algo}_{rule}")
+        results = run_test_episodes(self.env, agent, self.seeds, c_v_min=self.cfg.agent.c_v_min,
+                                    c_v_safe=c_v_safe, progress=self.progress, stop=self.stop,
+                                    desc=f"{Path(path).name} {rule}")
+        if len(results) < len(self.seeds):
+            return None
+        summary: dict[str, Any] = {"checkpoint": Path(path).name, "path": str(path),
+                                   "transitions": ck.transitions, "updates": ck.updates, "algo": ck.algo,
+                                   "seed": ck.seed, "k": ck.k, "policy": rule, "c_v_safe": c_v_safe,
+                                   "c_v_min": self.cfg.agent.c_v_min, "seeds": self.seeds}
+        summary.update(summarise(results, self.sumo_returns))
+        summary["wall_s"] = time.perf_counter() - t0
+        summary["evaluated_at"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+        if out_dir is not None:
+            d = Path(out_dir) / Path(path).stem / rule
+            write_json(d / "summary.json", summary)
+            write_csv(d / "episodes.csv", episode_rows(results, self.sumo_returns))
+            if write_steps:
+                write_csv(d / "steps.csv", step_rows(results))
+        return summary
+
+    def close(self) -> None:
+        self.env.close()
+
+
+# ------------------------------------------------------------------------- history
+def read_history(path: Path) -> list[dict[str, str]]:
+    """Complete rows of history.csv (a row cut short by a crash is dropped)."""
+    if not path.exists():
+        return []
+    return [r for r in read_csv(path) if r.get("checkpoint") and None not in r.values()]
+
+
+def append_history(path: Path, summary: dict[str, Any]) -> None:
+    """Append one row (header first for a new file); flushed and fsync'ed."""
+    import os
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    new = not path.exists() or path.stat().st_size == 0
+    columns = HISTORY_COLUMNS
+    if not new:
+        with open(path, newline="") as f:
+            header = next(csv.reader(f), None)
+        if header and header != HISTORY_COLUMNS:
+            log.warning("%s has other columns than this version writes; keeping its header", path)
+            columns = header
+    row = {c: _cell(summary.get(c)) for c in columns}
+    with open(path, "a+", newline="") as f:
+        if not new:
+            f.seek(0, os.SEEK_END)
+            f.seek(f.tell() - 1)
+            if f.read(1) != "\n":       # a line cut short by a crash: end it before appending
+                f.write("\n")
+        w = csv.DictWriter(f, fieldnames=columns)
+        if new:
+            w.writeheader()
+        w.writerow(row)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _cell(value: Any) -> Any:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "nan" if value is not None else ""
+    if isinstance(value, float):
+        return repr(value)
+    return value
+
+
+def watch(run_dir: Path, evaluator: CheckpointEvaluator, stop: ShutdownFlag, poll_s: float,
+          once: bool = False, rule: str = "greedy") -> int:
+    """Evaluate every checkpoint of RUN_DIR not yet in history.csv, newest first, appending a
+    row each; poll every `poll_s` s until `stop` (or, with `once`, until none is left).
+    Returns how many were evaluated."""
+    history = run_dir / "eval" / "history.csv"
+    done = {(r["checkpoint"], r.get("policy", "greedy")) for r in read_history(history)}
+    if done:
+        log.info("%d checkpoint evaluations already in %s", len(done), history)
+    failed: set[str] = set()
+    n_done = 0
+    while not stop.requested:
+        pending = [p for _, p in list_checkpoints(run_dir) if (p.name, rule) not in done and p.name not in failed]
+        if not pending:
+            if once:
+                break
+            stop.wait(poll_s)
+            continue
+        if len(pending) > 1:
+            log.info("%d checkpoints pending; evaluating the newest (%s) first, older ones after",
+                     len(pending), pending[-1].name)
+        path = pending[-1]
+        try:
+            summary = evaluator.evaluate(path, rule=rule, out_dir=run_dir / "eval", write_steps=False)
+        except CheckpointError as e:
+            log.error("skipping %s: %s", path.name, e)
+            failed.add(path.name)
+            continue
+        if summary is None:
+            break                                   # interrupted: this one is not recorded
+        append_history(history, summary)
+        done.add((path.name, rule))
+        n_done += 1
+        log.info("%s: collision-free %.2f, normalised return %.3f, c_v mean %.4f (%.1f s)",
+                 path.name, summary["collision_free_share"], summary["normalised_return"],
+                 summary["cv_mean"], summary["wall_s"])
+    return n_done

@@ -1,0 +1,224 @@
+"""The paper's figures from run directories (`rpf-eval --figures RUN_DIR [RUN_DIR ...]`).
+
+Made from what the evaluator wrote (RUN_DIR/eval/history.csv, RUN_DIR/ood/*.json):
+  learning_curves.png   share of collision-free test episodes (dashed) and normalised return
+                        (solid) vs training transitions, RPF and DQN, mean and std band over runs
+  cv_evolution.png      c_v of the chosen action vs transitions (RPF): mean, std band,
+                        percentile 1-99 band (the mean over runs of each run's figures)
+  ood_<case>_cv.png     c_v per action over time in an OOD case, ego speed, the c_v_safe line
+  ood_<case>_topdown.png  initial state, then DQN and RPF (safe) at the paper's time
+  ood_<case>_<agent>.gif  the whole OOD episode
+  test_episode.png/.gif initial state of a test episode, and the episode driven by the newest
+                        RPF checkpoint (run here: needs SUMO, about a second)
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rpf.actors import render
+from rpf.actors.eval_outputs import list_checkpoints, load_policy_checkpoint, to_float
+from rpf.actors.eval_watch import read_history
+from rpf.common.config import RunConfig
+from rpf.common.spaces import ACTION_NAMES
+from rpf.common.test_episodes import TEST_SEEDS
+
+plt = render.plt
+log = logging.getLogger(__name__)
+logging.getLogger("matplotlib").setLevel(logging.WARNING)     # its INFO lines are noise here
+ALGO_COLOURS = {"rpf": "tab:blue", "dqn": "tab:orange"}
+
+
+def collect_histories(run_dirs: list[Path], policy: str = "greedy") -> dict[str, list[dict[int, dict]]]:
+    """algo -> one {transitions: row} per run (rows of `policy` only)."""
+    groups: dict[str, list[dict[int, dict]]] = defaultdict(list)
+    for d in run_dirs:
+        per_algo: dict[str, dict[int, dict]] = defaultdict(dict)
+        for row in read_history(d / "eval" / "history.csv"):
+            if row.get("policy", "greedy") == policy and row.get("transitions", "") not in ("", "nan"):
+                per_algo[row["algo"]][int(float(row["transitions"]))] = row
+        for algo, rows in per_algo.items():
+            groups[algo].append(rows)
+    return dict(groups)
+
+
+def across_runs(runs: list[dict[int, dict]], column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(transitions, mean, std) of `column` over the runs that have each transition count."""
+    xs = sorted({t for r in runs for t in r})
+    mean, std = [], []
+    for t in xs:
+        vals = np.array([to_float(r[t].get(column)) for r in runs if t in r])
+        vals = vals[np.isfinite(vals)]
+        mean.append(vals.mean() if vals.size else math.nan)
+        std.append(vals.std() if vals.size else math.nan)
+    return np.array(xs, dtype=np.float64), np.array(mean), np.array(std)
+
+
+def plot_learning_curves(groups: dict[str, list[dict[int, dict]]], path: Path) -> Path:
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for algo, runs in sorted(groups.items()):
+        c = ALGO_COLOURS.get(algo, None)
+        for column, ls, label in (("normalised_return", "-", "normalised return"),
+                                  ("collision_free_share", "--", "collision-free share")):
+            x, m, s = across_runs(runs, column)
+            ax.plot(x, m, ls=ls, color=c, label=f"{algo.upper()} {label} ({len(runs)} run{'s' * (len(runs) > 1)})",
+                    marker="." if len(x) < 20 else None)
+            ax.fill_between(x, m - s, m + s, color=c, alpha=0.2, lw=0)
+    ax.axhline(1.0, color="grey", lw=0.6, ls=":")
+    ax.set_xlabel("training transitions")
+    ax.set_ylabel("normalised return / collision-free share")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_cv_evolution(groups: dict[str, list[dict[int, dict]]], path: Path, c_v_safe: float) -> Path:
+    fig, ax = plt.subplots(figsize=(7, 4))
+    drawn = False
+    for algo, runs in sorted(groups.items()):
+        x, m, _ = across_runs(runs, "cv_mean")
+        if not np.isfinite(m).any():
+            continue                                  # DQN: c_v undefined for K = 1
+        _, sd, _ = across_runs(runs, "cv_std")
+        _, p1, _ = across_runs(runs, "cv_p1")
+        _, p99, _ = across_runs(runs, "cv_p99")
+        c = ALGO_COLOURS.get(algo, None)
+        ax.fill_between(x, p1, p99, color=c, alpha=0.15, lw=0, label=f"{algo.upper()} percentiles 1-99")
+        ax.fill_between(x, m - sd, m + sd, color=c, alpha=0.4, lw=0, label=f"{algo.upper()} mean ± std")
+        ax.plot(x, m, color=c, label=f"{algo.upper()} mean c_v of the chosen action")
+        drawn = True
+    ax.axhline(c_v_safe, color="black", ls="--", lw=0.8, label="$c_v^{safe}$")
+    if not drawn:
+        ax.text(0.5, 0.5, "no ensemble run: c_v undefined", transform=ax.transAxes, ha="center")
+    ax.set_xlabel("training transitions")
+    ax.set_ylabel("$c_v$ of the chosen action")
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def plot_ood_cv(report: dict[str, Any], steps: list[dict[str, Any]], path: Path) -> Path:
+    """c_v of the case's actions over time, the ego's speed (right axis), and c_v_safe."""
+    t = np.array([to_float(s["t"]) for s in steps], dtype=np.float64)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for a in report["plotted_actions"]:
+        ax.plot(t, [to_float(s.get(f"cv_{a}")) for s in steps], label=ACTION_NAMES[a], marker=".", ms=3)
+    ax.axhline(report["c_v_safe"], color="black", ls="--", lw=0.8, label="$c_v^{safe}$")
+    fb = [to_float(s["t"]) for s in steps if int(s["fell_back"])]
+    if fb:
+        ax.plot(fb, [report["c_v_safe"]] * len(fb), "kx", ms=4, label="fallback to a_safe")
+    ax.set_yscale("log", nonpositive="mask")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("$c_v$ per action")
+    ax.set_title(f"{report['case']}: {report['agent']}" + (" (collision)" if report["collision"] else ""), fontsize=9)
+    ax2 = ax.twinx()
+    ax2.plot(t, [to_float(s["ego_speed"]) for s in steps], color="tab:gray", ls="-.", label="$v_{x,0}$")
+    ax2.set_ylabel("ego speed (m/s)")
+    ax.legend(fontsize=6, loc="upper left", ncol=2)
+    ax2.legend(fontsize=6, loc="upper right")
+    return _save(fig, path)
+
+
+def _save(fig: Any, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    plt.close(fig)
+    return path
+
+
+def _frame_title(report: dict[str, Any], i: int) -> str:
+    end = " - collision" if report["collision"] else " - off the road" if report["off_road"] else ""
+    return f"{report['agent']}, t = {i} s" + (end if i == report["steps"] else "")
+
+
+def ood_figures(ood_dir: Path, out_dir: Path, cfg: RunConfig, gif: bool = True) -> list[Path]:
+    """Per case found in ood_dir: the c_v plot of the RPF agent(s), the top-down panels, GIFs."""
+    made: list[Path] = []
+    from rpf.actors.eval_outputs import read_csv
+
+    by_case: dict[str, dict[str, dict]] = defaultdict(dict)
+    for p in sorted(ood_dir.glob("*_*.json")):
+        if p.name == "summary.json":
+            continue
+        report = json.loads(p.read_text())
+        by_case[report["case"]][report["agent"]] = report
+    for case, reports in sorted(by_case.items()):
+        for agent in ("rpf_safe", "rpf_greedy"):
+            if agent in reports:
+                steps = read_csv(ood_dir / f"{case}_{agent}.csv")
+                made.append(plot_ood_cv(reports[agent], steps, out_dir / f"ood_{case}_cv_{agent}.png"))
+        first = next(iter(reports.values()))
+        panels = [(first["frames"][0], "initial state")]
+        for agent in ("dqn", "rpf_greedy", "rpf_safe"):
+            if agent in reports:
+                r = reports[agent]
+                i = min(r["picture_time"], len(r["frames"]) - 1)
+                panels.append((r["frames"][i], _frame_title(r, i)))
+        made.append(render.save_panels(out_dir / f"ood_{case}_topdown.png", panels, first["road"], cfg.env,
+                                       first["view"]))
+        if gif:
+            for agent, r in sorted(reports.items()):
+                titles = [_frame_title(r, i) for i in range(len(r["frames"]))]
+                made.append(render.save_gif(out_dir / f"ood_{case}_{agent}.gif", r["frames"], r["road"], cfg.env,
+                                            r["view"], titles, fps=cfg.eval.gif_fps))
+    return made
+
+
+def episode_figures(run_dirs: list[Path], out_dir: Path, cfg: RunConfig, seed: int = TEST_SEEDS[0],
+                         gif: bool = True) -> list[Path]:
+    """Initial state of a test episode (no SUMO) and, with a checkpoint in the runs, a GIF of
+    the episode driven greedily by the newest one (RPF preferred)."""
+    from rpf.actors.evaluation import NetworkAgent, run_episode
+    from rpf.actors.highway_env import HighwayEnv
+    from rpf.actors.scenario import generate_training_scenario
+    from rpf.actors.trajectory import road_layout, scenario_frame
+
+    road = road_layout(cfg.env, "oneway")
+    sc = generate_training_scenario(seed, cfg.env)
+    frame = scenario_frame(sc, cfg.env)
+    half = cfg.env.start_zone / 2                   # the start zone in two rows, to scale
+    panels = [(frame, f"test episode {seed}, initial state", (0.0, half)), (frame, "", (half, 2 * half))]
+    made = [render.save_panels(out_dir / "test_episode.png", panels, road, cfg.env, view=(0.0, half))]
+    ckpts = [p for d in run_dirs for _, p in list_checkpoints(d)[-1:]]
+    if not gif or not ckpts:
+        return made
+    loaded = [load_policy_checkpoint(p) for p in ckpts]
+    best = max(loaded, key=lambda c: (c.k > 1, c.transitions or 0))
+    env = HighwayEnv(cfg.env)
+    try:
+        res = run_episode(env, NetworkAgent(best.net, "greedy", cfg.agent.c_v_safe), seed=seed, record_frames=True)
+    finally:
+        env.close()
+    titles = [f"{best.algo.upper()} {best.path.name}, test episode {seed}, t = {i} s" for i in range(len(res.frames))]
+    made.append(render.save_gif(out_dir / "test_episode.gif", res.frames, road, cfg.env, (-100.0, 250.0), titles,
+                                fps=cfg.eval.gif_fps))
+    return made
+
+
+def make_figures(run_dirs: list[Path], out_dir: Path, cfg: RunConfig, gif: bool = True) -> list[Path]:
+    """All figures the runs' files allow; returns the paths written.  Opens a HighwayEnv (for
+    the test-episode GIF): call it while no other is open in this process."""
+    missing = [str(d) for d in run_dirs if not Path(d).is_dir()]
+    if missing:
+        raise FileNotFoundError(f"run directory not found: {', '.join(missing)}")
+    groups = collect_histories(run_dirs)
+    made: list[Path] = []
+    if groups:
+        made.append(plot_learning_curves(groups, out_dir / "learning_curves.png"))
+        made.append(plot_cv_evolution(groups, out_dir / "cv_evolution.png", cfg.agent.c_v_safe))
+    else:
+        log.warning("no eval/history.csv rows in %s: no learning curves", [str(d) for d in run_dirs])
+    for d in run_dirs:
+        if (d / "ood").is_dir():
+            made += ood_figures(d / "ood", out_dir, cfg, gif)
+            break
+    made += episode_figures(run_dirs, out_dir, cfg, gif=gif)
+    return made

@@ -1,0 +1,198 @@
+"""Replay service throughput over loopback Zenoh, every party in its own process.
+
+1. ingest: writer processes (spawn) -> `python -m rpf.replay.service`, no rate limit,
+   messages of --msg transitions; transitions/s from the first add to the last ack.
+2. delivery: a learner process (spawn) pulls [K, 32] batches through BatchIterator as fast
+   as it can: batches/s and MB/s, over Zenoh and over the shared-memory slots, same run.
+3. the same learner with a simulated update (a busy wait of --update-ms per batch): the
+   share of its time spent waiting for batches.
+Targets (brief): >= 200,000 transitions/s; >= 2,000 batches/s; wait <= 5% of a 2.5 ms update.
+Usage: python bench/bench_replay.py [--writers 2] [--transitions 300000] [--seconds 5]
+"""
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+
+def overrides(port: int, run_dir: str, prefetch: int) -> list[str]:
+    from rpf.common.transport import free_tcp_port
+    return [f"transport.replay_listen=tcp/127.0.0.1:{port}", f"transport.namespace=bench{port}",
+            f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}",
+            f"run_dir={run_dir}", "replay.samples_per_insert=0", "replay.learning_starts=1000",
+            "replay.snapshot_interval_s=0", "replay.writer_window=8", f"replay.prefetch={prefetch}"]
+
+
+def transitions(n: int, seed: int):
+    from rpf.common.batches import Transitions
+    rng = np.random.default_rng(seed)
+    return Transitions(obs=rng.uniform(-1, 1, (n, 128)).astype(np.float32), action=rng.integers(0, 10, n),
+                       reward=rng.normal(size=n).astype(np.float32),
+                       next_obs=rng.uniform(-1, 1, (n, 128)).astype(np.float32),
+                       terminated=rng.random(n) < 0.01, weight_version=np.zeros(n, np.int64))
+
+
+def writer_main(ov: list[str], idx: int, n_msgs: int, msg: int, start, out) -> None:
+    from rpf.common.config import load_config
+    from rpf.common.transport import Transport
+    from rpf.replay.client import ReplayWriter
+    cfg = load_config(None, ov)
+    with Transport.for_role(cfg.transport, "actor") as t:
+        t.wait_for_peers(1, 20)
+        w = ReplayWriter(t, cfg, actor_id=idx)
+        w.add(transitions(msg, idx))               # warm the path before the clock starts
+        w.flush(20)
+        batch = transitions(msg, idx + 100)
+        start.wait()
+        t0 = time.perf_counter()
+        for _ in range(n_msgs):
+            w.add(batch)
+        w.flush(120)
+        out.put((t0, time.perf_counter(), w.blocked_s, w.resends))
+
+
+def learner_main(ov: list[str], seconds: float, update_ms: float, shm: bool, out) -> None:
+    from rpf.common.config import load_config
+    from rpf.common.transport import Transport
+    from rpf.replay.client import BatchIterator
+    cfg = load_config(None, ov)
+    with Transport.for_role(cfg.transport, "learner") as t:
+        t.wait_for_peers(1, 20)
+        it = BatchIterator(t, cfg, shared_memory=shm)
+        for _ in range(50):                       # warm-up
+            it.next(timeout=20)
+        import torch
+        torch.set_num_threads(cfg.agent.torch_threads)
+        x = torch.randn(256, 256)
+
+        def torch_update(seconds: float) -> None:    # releases the GIL in each op, like a real update
+            end = time.perf_counter() + seconds
+            while time.perf_counter() < end:
+                torch.mm(x, x)
+
+        def python_update(seconds: float) -> None:   # holds the GIL throughout: the worst case
+            end = time.perf_counter() + seconds
+            while time.perf_counter() < end:
+                pass
+        phases = (("free", None), ("torch", torch_update), ("python", python_update))
+        for phase, update in phases:
+            w0, n0, t0, c0 = it.wait_s_total, it.consumed, time.perf_counter(), sum(os.times()[:2])
+            it._waits.clear()
+            nbytes = 0
+            while time.perf_counter() - t0 < seconds:
+                b = it.next(timeout=10)
+                nbytes += b.obs.nbytes + b.next_obs.nbytes + b.action.nbytes * 4 + b.index.nbytes
+                if update:
+                    update(update_ms / 1e3)
+            wall = time.perf_counter() - t0
+            out.put((phase, it.consumed - n0, wall, it.wait_s_total - w0, nbytes,
+                     it.wait_stats()["wait_p99_s"], sum(os.times()[:2]) - c0, dict(it.via)))
+        it.close()
+
+
+def cpu_seconds(pid: int) -> float:
+    """user + system CPU seconds of a process so far (Linux /proc)."""
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def status(ov: list[str]) -> dict:
+    from rpf.common.config import load_config
+    from rpf.common.transport import Transport
+    from rpf.replay.client import replay_status
+    cfg = load_config(None, ov)
+    with Transport.for_role(cfg.transport, "client") as t:
+        t.wait_for_peers(1, 20)
+        for _ in range(100):
+            st = replay_status(t, cfg, timeout=1.0)
+            if st:
+                return st
+            time.sleep(0.1)
+    raise RuntimeError("replay service does not answer")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--writers", type=int, default=2)
+    ap.add_argument("--transitions", type=int, default=300_000, help="per ingest run, all writers")
+    ap.add_argument("--msg", type=int, default=100, help="transitions per message (ActorConfig.send_every)")
+    ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--update-ms", type=float, default=2.5)
+    ap.add_argument("--prefetch", type=int, default=8, help="batches in flight (ReplayConfig.prefetch)")
+    args = ap.parse_args()
+    from rpf.common.transport import free_tcp_port
+    from rpf.replay.buffer import ReplayBuffer
+    port = free_tcp_port()
+    run_dir = tempfile.mkdtemp(prefix="bench_replay_")
+    ov = overrides(port, run_dir, args.prefetch)
+    log = open(os.path.join(run_dir, "service.log"), "w")
+    svc = subprocess.Popen([sys.executable, "-m", "rpf.replay.service", "--no-restore",
+                            *sum((["--set", o] for o in ov), [])], stdout=log, stderr=subprocess.STDOUT)
+    ctx = mp.get_context("spawn")
+    try:
+        status(ov)
+        print(f"cpus: {os.cpu_count()}  bytes/transition in replay: {ReplayBuffer(1, 10).bytes_per_transition}")
+        for n_writers in sorted({1, args.writers}):
+            n_msgs = args.transitions // (n_writers * args.msg)
+            start, out = ctx.Event(), ctx.Queue()
+            procs = [ctx.Process(target=writer_main, args=(ov, i, n_msgs, args.msg, start, out))
+                     for i in range(n_writers)]
+            for p in procs:
+                p.start()
+            time.sleep(3.0)                    # writers connected and warmed up
+            before = status(ov)["inserts"]
+            start.set()
+            res = [out.get(timeout=180) for _ in procs]
+            for p in procs:
+                p.join(30)
+            after = status(ov)["inserts"]
+            wall = max(r[1] for r in res) - min(r[0] for r in res)
+            n = after - before
+            print(f"ingest: {n_writers} writer process(es) x {n_msgs} msgs x {args.msg} transitions: "
+                  f"{n / wall:,.0f} transitions/s ({n} stored in {wall:.2f} s; writer blocked "
+                  f"{sum(r[2] for r in res):.2f} s, resends {sum(r[3] for r in res)})  [target 200,000]")
+        rates = {}
+        for shm in (False, True):
+            path = "shared memory" if shm else "Zenoh"
+            out = ctx.Queue()
+            lp = ctx.Process(target=learner_main, args=(ov, args.seconds, args.update_ms, shm, out))
+            lp.start()
+            for _ in range(3):
+                c0 = cpu_seconds(svc.pid)
+                phase, n, wall, waited, nbytes, p99, lcpu, via = out.get(timeout=120)
+                cpu = (f"CPU: service {(cpu_seconds(svc.pid) - c0) / wall:.0%}, learner "
+                       f"{lcpu / wall:.0%} of a core")
+                if phase == "free":
+                    rates[shm] = n / wall
+                    print(f"delivery via {path}: {n / wall:,.0f} [10,32] batches/s to a learner process "
+                          f"({nbytes / wall / 1e6:,.0f} MB/s of arrays; learner waited {waited / wall:.0%}; "
+                          f"{cpu}; batches by path {via})  [target 2,000]")
+                else:
+                    what = {"torch": "torch ops, GIL released", "python": "pure-Python busy wait, GIL held"}[phase]
+                    print(f"  learner via {path}, {args.update_ms} ms simulated update ({what}): "
+                          f"{n / wall:,.0f} updates/s, wait share {waited / wall:.2%}, mean wait "
+                          f"{waited / n * 1e6:.0f} us, p99 wait {p99 * 1e3:.2f} ms; {cpu}  [target <= 5%]")
+            lp.join(30)
+        print(f"delivery ratio shared memory / Zenoh: {rates[True] / rates[False]:.2f}x")
+        st = status(ov)
+        print(f"service: size {st['size']}, inserts {st['inserts']}, batches sent {st['batches_sent']}, "
+              f"rejected {st['rejected']}")
+    finally:
+        svc.send_signal(signal.SIGTERM)
+        code = svc.wait(60)
+        log.close()
+        print(f"service exit code {code}")
+        shutil.rmtree(run_dir, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,306 @@
+"""Every message on the wire, defined once: msgpack maps with columnar raw arrays.
+
+A message is a msgpack map {"v": SCHEMA_VERSION, "t": <type>, <fields>...}.  An array is
+the triple [dtype string, shape list, raw little-endian bytes], one per field (columnar),
+so a batch of N transitions costs six arrays, not N dicts.  `decode` trusts nothing: size,
+msgpack structure, version, type, every field's presence, type, dtype, shape and value
+range are checked, and any failure raises `WireError` whose `reason` names the category
+(services count rejections by it) and whose message names the bad value.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar
+
+import msgpack
+import numpy as np
+
+from rpf.common.batches import FIELD_DTYPES, BatchError, SampledBatch, Transitions
+from rpf.common.spaces import N_ACTIONS, OBS_DIM
+from rpf.common.wire_fields import (REASONS, WireError, get_field, get_float, get_int, get_typed,
+                                    pack_array, plain_value, read_array, to_python)
+
+__all__ = ["REASONS", "WireError", "SCHEMA_VERSION", "DEFAULT_MAX_BYTES", "encode", "decode", "Message",
+           "MESSAGE_TYPES", "TransitionsMsg", "SampledBatchMsg", "WeightsMsg", "EpisodeStatsMsg",
+           "StatusMsg", "InsertAckMsg", "SampleCreditMsg", "SampledSlotMsg", "ControlMsg"]
+
+SCHEMA_VERSION = 1
+DEFAULT_MAX_BYTES = 64 * 1024 * 1024
+
+
+# ---------------------------------------------------------------- batches
+def _pack_columns(obj: Any, names: tuple[str, ...]) -> dict:
+    return {n: pack_array(getattr(obj, n)) for n in names}
+
+
+def _columns(value: Any, name: str, lead: tuple[int | None, ...], extra: tuple[str, ...] = ()
+             ) -> dict[str, np.ndarray]:
+    if not isinstance(value, dict):
+        raise WireError("malformed", f"field {name!r}: expected a map of arrays")
+    names = tuple(FIELD_DTYPES) + extra
+    unknown = set(value) - set(names)
+    if unknown:
+        raise WireError("unknown_field", f"field {name!r}: unknown columns {sorted(unknown)}")
+    first = read_array(get_field(value, "action"), "action", FIELD_DTYPES["action"], lead, finite=False)
+    lead = tuple(first.shape)
+    out = {"action": first}
+    for n in names:
+        if n != "action":
+            tail = (OBS_DIM,) if n in ("obs", "next_obs") else ()
+            out[n] = read_array(get_field(value, n), n, FIELD_DTYPES.get(n, np.dtype(np.int64)), lead + tail,
+                            finite=False)
+    return out
+
+
+def _validated(batch: Any) -> Any:
+    """Values via the container's own validate(); only on failure, find the reason."""
+    try:
+        return batch.validate()
+    except BatchError as e:
+        if any(a.dtype.kind == "f" and not np.isfinite(a).all() for a in vars(batch).values()):
+            reason = "non_finite"
+        elif batch.action.size and (batch.action.min() < 0 or batch.action.max() >= N_ACTIONS):
+            reason = "action_range"
+        else:
+            reason = "value_range"
+        raise WireError(reason, str(e)) from None
+
+
+# ---------------------------------------------------------------- messages
+class Message:
+    """Base of every wire message: TYPE names it on the wire; fields are the dataclass's."""
+    TYPE: ClassVar[str] = ""
+
+    def _pack(self) -> dict:
+        return {f.name: to_python(getattr(self, f.name)) for f in fields(self)}  # type: ignore[arg-type]
+
+    @classmethod
+    def _unpack(cls, d: dict) -> "Message":
+        raise NotImplementedError
+
+
+@dataclass
+class TransitionsMsg(Message):
+    """An actor's batch.  Each ReplayWriter numbers its messages seq = 1, 2, ...; base_seq is
+    its oldest message not yet acknowledged as stored (all below it are stored), so the
+    service can drop resent duplicates and detect gaps even after either side restarts."""
+    TYPE: ClassVar[str] = "transitions"
+    actor_id: int
+    seq: int
+    transitions: Transitions
+    writer_id: int = 0
+    base_seq: int = 1
+
+    def _pack(self) -> dict:
+        return {"actor_id": self.actor_id, "seq": self.seq, "writer_id": self.writer_id,
+                "base_seq": self.base_seq,
+                "transitions": _pack_columns(self.transitions, tuple(FIELD_DTYPES))}
+
+    @classmethod
+    def _unpack(cls, d: dict) -> "TransitionsMsg":
+        seq = get_int(d, "seq", 1)
+        cols = _columns(get_field(d, "transitions"), "transitions", (None,))
+        return cls(get_int(d, "actor_id"), seq, _validated(Transitions(**cols)),
+                   get_int(d, "writer_id"), get_int(d, "base_seq", 1, seq))
+
+
+@dataclass
+class SampledBatchMsg(Message):
+    """One [K, B] batch for a learner, with the service's counters when it was drawn."""
+    TYPE: ClassVar[str] = "sampled_batch"
+    batch: SampledBatch
+    batch_seq: int
+    inserts: int
+    samples: int
+    size: int
+
+    def _pack(self) -> dict:
+        d = {n: getattr(self, n) for n in ("batch_seq", "inserts", "samples", "size")}
+        d["batch"] = _pack_columns(self.batch, tuple(FIELD_DTYPES) + ("index",))
+        return d
+
+    @classmethod
+    def _unpack(cls, d: dict) -> "SampledBatchMsg":
+        cols = _columns(get_field(d, "batch"), "batch", (None, None), ("index",))
+        return cls(_validated(SampledBatch(**cols)), get_int(d, "batch_seq"), get_int(d, "inserts"),
+                   get_int(d, "samples"), get_int(d, "size"))
+
+
+@dataclass
+class WeightsMsg(Message):
+    """Learner -> actors: every parameter tensor of the K members (and priors), float32.
+    `transitions` is the run's transition count when sent (drives the DQN epsilon schedule)."""
+    TYPE: ClassVar[str] = "weights"
+    version: int
+    algo: str
+    k: int
+    weights: dict[str, np.ndarray]
+    transitions: int = 0
+
+    def _pack(self) -> dict:
+        return {"version": self.version, "algo": self.algo, "k": self.k, "transitions": self.transitions,
+                "weights": {n: pack_array(np.asarray(a, dtype=np.float32)) for n, a in self.weights.items()}}
+
+    @classmethod
+    def _unpack(cls, d: dict) -> "WeightsMsg":
+        algo = get_typed(d, "algo", str)
+        if algo not in ("rpf", "dqn"):
+            raise WireError("value_range", f"field 'algo': {algo!r} is not 'rpf' or 'dqn'")
+        w = get_field(d, "weights")
+        if not isinstance(w, dict) or not all(isinstance(n, str) for n in w):
+            raise WireError("malformed", "field 'weights': expected a map name -> array")
+        arrays = {n: read_array(a, f"weights.{n}", np.dtype(np.float32)) for n, a in w.items()}
+        return cls(get_int(d, "version"), algo, get_int(d, "k", 1, 1024), arrays, get_int(d, "transitions"))
+
+
+@dataclass
+class EpisodeStatsMsg(Message):
+    """Actor -> learner/metrics: one finished training episode."""
+    TYPE: ClassVar[str] = "episode_stats"
+    actor_id: int
+    episode: int
+    seed: int
+    member: int
+    ret: float
+    length: int
+    collision: bool
+    off_road: bool
+    near_collisions: int
+    lane_changes: int
+    cv_mean: float | None       # mean c_v of the chosen actions; None where undefined (K=1)
+    weight_version: int
+    env_steps: int
+
+    @classmethod
+    def _unpack(cls, d: dict) -> "EpisodeStatsMsg":
+        return cls(get_int(d, "actor_id"), get_int(d, "episode"), get_int(d, "seed"), get_int(d, "member"),
+                   get_float(d, "ret"), get_int(d, "length"), get_typed(d, "collision", bool),
+                   get_typed(d, "off_road", bool), get_int(d, "near_collisions"), get_int(d, "lane_changes"),
+                   get_float(d, "cv_mean", optional=True), get_int(d, "weight_version", -1),
+                   get_int(d, "env_steps"))
+
+
+@dataclass
+class StatusMsg(Message):
+    """Any process's counters and gauges (a plain, JSON-like dict)."""
+    TYPE: ClassVar[str] = "status"
+    role: str
+    counters: dict[str, Any]
+
+    @classmethod
+    def _unpack(cls, d: dict) -> "StatusMsg":
+        c = get_field(d, "counters")
+        if not isinstance(c, dict):
+            raise WireError("malformed", "field 'counters': expected a map")
+        return cls(get_typed(d, "role", str), plain_value(c, "counters"))
+
+
+@dataclass
+class InsertAckMsg(Message):
+    """Service -> one writer: all seq <= received_seq are queued, all <= stored_seq stored.
+    service_id changes when the service restarts; nack asks for a resend after received_seq."""
+    TYPE: ClassVar[str] = "insert_ack"
+    writer_id: int
+    service_id: int
+    received_seq: int
+    stored_seq: int
+    nack: bool = False
+
+    @classmethod
+    def _unpack(cls, d: dict) -> "InsertAckMsg":
+        return cls(get_int(d, "writer_id"), get_int(d, "service_id"), get_int(d, "received_seq"),
+                   get_int(d, "stored_seq"), get_typed(d, "nack", bool))
+
+
+@dataclass
+class SampleCreditMsg(Message):
+    """Learner -> service: 'I have consumed `received` batches; keep up to `window` in flight'.
+    A co-located learner also offers shared-memory slots (replay/batch_slots.py)."""
+    TYPE: ClassVar[str] = "sample_credit"
+    learner_id: str
+    received: int
+    window: int
+    host: str = ""
+    shm_name: str = ""
+    shm_token: str = ""
+    n_slots: int = 0
+
+    @classmethod
+    def _unpack(cls, d: dict) -> "SampleCreditMsg":
+        lid = get_typed(d, "learner_id", str)
+        if not 0 < len(lid) <= 64 or not lid.replace("_", "").replace("-", "").isalnum():
+            raise WireError("value_range", f"field 'learner_id': {lid!r} must be 1-64 of [A-Za-z0-9_-]")
+        strs = [get_typed(d, n, str) for n in ("host", "shm_name", "shm_token")]
+        if any(len(x) > 256 for x in strs):
+            raise WireError("value_range", "credit host/shm fields longer than 256 characters")
+        return cls(lid, get_int(d, "received"), get_int(d, "window", 1, 1024), *strs, get_int(d, "n_slots", 0, 1025))
+
+
+@dataclass
+class SampledSlotMsg(Message):
+    """Service -> co-located learner: batch `batch_seq` is ready in shared-memory slot `slot`."""
+    TYPE: ClassVar[str] = "sampled_slot"
+    batch_seq: int
+    slot: int
+
+    @classmethod
+    def _unpack(cls, d: dict) -> "SampledSlotMsg":
+        return cls(get_int(d, "batch_seq"), get_int(d, "slot", 0, 1024))
+
+
+@dataclass
+class ControlMsg(Message):
+    """A command between processes (e.g. 'stop', 'evaluate'); args are plain values."""
+    TYPE: ClassVar[str] = "control"
+    command: str
+    sender: str
+    args: dict[str, Any]
+
+    @classmethod
+    def _unpack(cls, d: dict) -> "ControlMsg":
+        a = get_field(d, "args")
+        if not isinstance(a, dict):
+            raise WireError("malformed", "field 'args': expected a map")
+        return cls(get_typed(d, "command", str), get_typed(d, "sender", str), plain_value(a, "args"))
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (
+    TransitionsMsg, SampledBatchMsg, WeightsMsg, EpisodeStatsMsg, StatusMsg, InsertAckMsg,
+    SampleCreditMsg, SampledSlotMsg, ControlMsg)}
+
+
+def encode(msg: Message) -> bytes:
+    """Message -> msgpack bytes (arrays copied once, as raw little-endian buffers)."""
+    if MESSAGE_TYPES.get(getattr(type(msg), "TYPE", "")) is not type(msg):
+        raise TypeError(f"not a wire message: {type(msg).__name__}")
+    return msgpack.packb({"v": SCHEMA_VERSION, "t": msg.TYPE, **msg._pack()}, use_bin_type=True)
+
+
+def decode(raw: bytes, expect: type[Message] | tuple[type[Message], ...] | None = None,
+           max_bytes: int = DEFAULT_MAX_BYTES) -> Message:
+    """msgpack bytes -> a validated Message, or WireError naming what is wrong.
+
+    Arrays in the result are read-only views of `raw`'s decoded buffers (copy to write).
+    """
+    if len(raw) > max_bytes:
+        raise WireError("oversize", f"{len(raw)} bytes > limit {max_bytes}")
+    try:
+        d = msgpack.unpackb(raw, raw=False, strict_map_key=True, use_list=True)
+    except (ValueError, TypeError, msgpack.UnpackException) as e:
+        raise WireError("malformed", f"not valid msgpack ({type(e).__name__}: {e})") from None
+    if not isinstance(d, dict):
+        raise WireError("malformed", f"top level is {type(d).__name__}, expected a map")
+    version = get_field(d, "v")
+    if version != SCHEMA_VERSION or type(version) is not int:
+        raise WireError("version", f"schema version {version!r}, expected {SCHEMA_VERSION}")
+    kind = get_field(d, "t")
+    cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise WireError("unknown_type", f"message type {kind!r}")
+    if expect is not None and not issubclass(cls, expect):
+        raise WireError("unexpected_type", f"got {kind!r}, expected {expect}")
+    known = {f.name for f in fields(cls)} | {"v", "t"}  # type: ignore[arg-type]
+    unknown = set(d) - known
+    if unknown:
+        raise WireError("unknown_field", f"{kind}: unknown fields {sorted(unknown)}")
+    return cls._unpack(d)

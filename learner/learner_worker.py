@@ -1,0 +1,234 @@
+"""rpf-learner: pulls [K, 32] batches from replay, updates all K members, broadcasts weights.
+
+Role wiring only: the algorithm is EnsembleAgent (learner/agent.py), which sees nothing but
+batches.  Here: the BatchIterator from replay, the weights publisher, the episode-statistics
+sink, checkpoints (every `learner.checkpoint_every` transitions and at shutdown, resumable
+with --resume) and the status the launcher shows (run_dir/status/learner.json, and a
+queryable over Zenoh).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import re
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rpf.common.config import ConfigError, RunConfig, add_config_args, load_config
+from rpf.common.keys import Keys
+from rpf.common.logs import setup_logging
+from rpf.common.shutdown import ShutdownFlag
+from rpf.common.transport import Transport
+from rpf.common.wire import ControlMsg, StatusMsg, WeightsMsg, encode
+from rpf.learner.agent import EnsembleAgent
+from rpf.learner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from rpf.learner.episode_log import EpisodeLog
+from rpf.replay.client import BatchIterator, replay_status
+
+log = logging.getLogger(__name__)
+
+CKPT_RE = re.compile(r"^ckpt_(\d{10})\.pt$")
+REBROADCAST_S = 1.0          # late-joining actors get the current weights within this long
+STATUS_EVERY_S = 1.0
+
+
+def checkpoint_path(run_dir: str | Path, transitions: int) -> Path:
+    return Path(run_dir) / "checkpoints" / f"ckpt_{transitions:010d}.pt"
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    """The checkpoint with the most transitions in run_dir/checkpoints, or None."""
+    d = Path(run_dir) / "checkpoints"
+    found = sorted(p for p in d.glob("ckpt_*.pt") if CKPT_RE.match(p.name)) if d.is_dir() else []
+    return found[-1] if found else None
+
+
+@dataclass
+class LearnerCounters:
+    """Every counter of the learner in one place (status file, queries, later Prometheus)."""
+    updates: int = 0
+    transitions: int = 0           # inserted into replay, as the service last reported
+    weight_version: int = 0
+    broadcasts: int = 0
+    checkpoints: int = 0
+    last_checkpoint: int = 0       # transitions at the newest checkpoint
+    update_s: float = 0.0          # time inside agent.update
+    batch_wait_s: float = 0.0      # time waiting for a batch while learning
+    loss: float | None = None
+    q_mean: float | None = None
+    batch_staleness: float | None = None   # learner version - acting version of sampled data
+
+
+class LearnerWorker:
+    def __init__(self, cfg: RunConfig, shutdown: ShutdownFlag, resume: bool):
+        self.cfg, self.shutdown = cfg, shutdown
+        self.run_dir = Path(cfg.run_dir)
+        for sub in ("checkpoints", "status"):
+            (self.run_dir / sub).mkdir(parents=True, exist_ok=True)
+        self.agent = EnsembleAgent(cfg.agent)
+        self.c = LearnerCounters()
+        if resume:
+            self._resume()
+        self.keys = Keys(cfg.transport.namespace)
+        self.transport = Transport.for_role(cfg.transport, "learner")
+        self.episodes = EpisodeLog(self.run_dir / "episodes.csv")
+        self.episodes.learner_version = self.c.weight_version
+        self._subs = [self.transport.subscribe(self.keys.learner_episodes, self.episodes.on_message),
+                      self.transport.queryable(self.keys.learner_status,
+                                               lambda _r: encode(StatusMsg("learner", self.status())))]
+        self._weights_pub = self.transport.publisher(self.keys.learner_weights)
+        self._control_pub = self.transport.publisher(self.keys.control)
+        self.batches = BatchIterator(self.transport, cfg)
+        self._started = time.monotonic()
+        self._rate = (time.monotonic(), 0, 0)        # (t, updates, transitions) for rates
+        self.rates = {"updates_per_s": 0.0, "transitions_per_s": 0.0}
+
+    def _resume(self) -> None:
+        path = latest_checkpoint(self.run_dir)
+        if path is None:
+            log.info("--resume: no checkpoint in %s; starting fresh", self.run_dir / "checkpoints")
+            return
+        extra = load_checkpoint(path, self.agent)
+        for name in ("updates", "transitions", "weight_version", "checkpoints"):
+            setattr(self.c, name, int(extra.get(name, 0)))
+        self.c.last_checkpoint = self.c.transitions
+        log.info("resumed from %s: %d updates, %d transitions, weights v%d", path,
+                 self.c.updates, self.c.transitions, self.c.weight_version)
+
+    # --- the steps of the loop ------------------------------------------------------
+    def broadcast(self) -> None:
+        self.c.weight_version = self.c.updates       # monotonic, and continues on --resume
+        msg = WeightsMsg(self.c.weight_version, self.cfg.agent.algo, self.agent.k, self.agent.acting_state(),
+                         self.c.transitions)
+        self._weights_pub.put(encode(msg))
+        self.episodes.learner_version = self.c.weight_version
+        self.c.broadcasts += 1
+
+    def checkpoint(self) -> Path:
+        path = checkpoint_path(self.run_dir, self.c.transitions)
+        self.c.checkpoints += 1
+        self.c.last_checkpoint = self.c.transitions
+        extra = {"transitions": self.c.transitions, "updates": self.c.updates, "algo": self.cfg.agent.algo,
+                 "seed": self.cfg.agent.seed, "weight_version": self.c.weight_version,
+                 "checkpoints": self.c.checkpoints, "episodes": self.episodes.episodes}
+        save_checkpoint(path, self.agent, extra)
+        # Ask replay for a snapshot at the same point, so --resume finds both.
+        self._control_pub.put(encode(ControlMsg("snapshot", "learner", {"transitions": self.c.transitions})))
+        log.info("checkpoint %s (%d updates)", path, self.c.updates)
+        return path
+
+    def status(self) -> dict:
+        s = asdict(self.c)
+        s.update(self.rates)
+        s.update(self.episodes.summary())
+        w = self.batches.wait_stats()
+        s.update(batches_ready=w["ready"], batch_wait_mean_ms=1e3 * w["wait_mean_s"],
+                 wait_share=self.c.batch_wait_s / max(1e-9, self.c.batch_wait_s + self.c.update_s),
+                 total_transitions=self.cfg.learner.total_transitions, algo=self.cfg.agent.algo,
+                 uptime_s=time.monotonic() - self._started, pid=os.getpid())
+        return s
+
+    def _write_status(self) -> None:
+        t, u, n = self._rate
+        now = time.monotonic()
+        if now - t > 0:
+            self.rates = {"updates_per_s": (self.c.updates - u) / (now - t),
+                          "transitions_per_s": (self.c.transitions - n) / (now - t)}
+        self._rate = (now, self.c.updates, self.c.transitions)
+        path = self.run_dir / "status" / "learner.json"
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.status()))
+        os.replace(tmp, path)
+        self.episodes.flush()
+
+    def _poll_transitions(self) -> None:
+        """Before learning starts no batches come: ask replay how much it holds."""
+        st = replay_status(self.transport, self.cfg, timeout=1.0)
+        if st is not None:
+            self.c.transitions = max(self.c.transitions, int(st["inserts"]))
+
+    def run(self) -> None:
+        cfg = self.cfg
+        total = cfg.learner.total_transitions
+        next_ckpt = (self.c.transitions // cfg.learner.checkpoint_every + 1) * cfg.learner.checkpoint_every
+        last_broadcast = last_status = 0.0
+        since_broadcast = 0
+        while not self.shutdown and self.c.transitions < total:
+            t0 = time.perf_counter()
+            batch = self.batches.next(timeout=0.2)
+            t1 = time.perf_counter()
+            if batch is not None:
+                stats = self.agent.update(batch)
+                t2 = time.perf_counter()
+                self.c.updates = stats.updates
+                self.c.update_s += t2 - t1
+                if self.c.updates > 1:
+                    self.c.batch_wait_s += t1 - t0
+                self.c.transitions = max(self.c.transitions, self.batches.last.inserts)
+                since_broadcast += 1
+                if since_broadcast >= cfg.learner.broadcast_every:
+                    self.c.loss, self.c.q_mean = float(stats.loss.mean()), float(stats.q_mean.mean())
+                    self.c.batch_staleness = float(self.c.weight_version - batch.weight_version.mean())
+            now = time.monotonic()
+            if batch is None and now - last_status > STATUS_EVERY_S:
+                self._poll_transitions()
+            if since_broadcast >= cfg.learner.broadcast_every or now - last_broadcast > REBROADCAST_S:
+                self.broadcast()
+                since_broadcast, last_broadcast = 0, now
+            if self.c.transitions >= next_ckpt:
+                self.checkpoint()
+                next_ckpt = (self.c.transitions // cfg.learner.checkpoint_every + 1) * cfg.learner.checkpoint_every
+            if now - last_status > STATUS_EVERY_S:
+                self._write_status()
+                last_status = now
+
+    def close(self) -> None:
+        """Final checkpoint and status, then the transport."""
+        if (self.c.updates or self.c.transitions) and not checkpoint_path(self.run_dir, self.c.transitions).exists():
+            self.checkpoint()
+        self._write_status()
+        self.batches.close()
+        for s in self._subs:
+            s.close()
+        self.episodes.close()
+        self._weights_pub.close()
+        self._control_pub.close()
+        self.transport.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="rpf-learner", description=__doc__.splitlines()[0])
+    add_config_args(p)
+    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in run_dir")
+    p.add_argument("--algo", choices=("rpf", "dqn"), help="shorthand for --set agent.algo=...")
+    args = p.parse_args(argv)
+    try:
+        cfg = load_config(args.config, args.overrides + ([f"agent.algo={args.algo}"] if args.algo else []))
+    except ConfigError as e:
+        print(f"rpf-learner: {e}", file=sys.stderr)
+        return 2
+    setup_logging("learner", cfg.log_level)
+    shutdown = ShutdownFlag()
+    try:
+        worker = LearnerWorker(cfg, shutdown, args.resume)
+    except CheckpointError as e:
+        log.error("cannot resume: %s", e)
+        return 2
+    try:
+        worker.run()
+    finally:
+        worker.close()
+    done = worker.c.transitions >= cfg.learner.total_transitions
+    log.info("%s after %d updates, %d transitions", "finished" if done else f"stopped ({shutdown.signal_name})",
+             worker.c.updates, worker.c.transitions)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,122 @@
+"""Shared-memory batch slots: the fast path from the replay service to a co-located learner.
+
+Over Zenoh a [10, 32] batch costs ~337 KB of copies per hop (gather, msgpack, Zenoh
+tx, TCP, Zenoh rx, bytes, decode); on a 2-core machine that CPU, not bandwidth, capped
+delivery below 2,000 batches/s.  When learner and service share a host (same boot id,
+and the segment opens with the right token), the learner creates a ring of S slots, the
+service gathers each batch straight into slot (seq % S) and sends only a small
+SampledSlotMsg over Zenoh.  Credits keep sent - consumed < window <= S - 1, so the service
+never writes a slot the learner has not copied out yet.  Anything else: the wire path.
+"""
+from __future__ import annotations
+
+import secrets
+import socket
+import threading
+from multiprocessing import resource_tracker, shared_memory
+
+import numpy as np
+
+from rpf.common.batches import FIELD_DTYPES, SampledBatch
+from rpf.common.spaces import OBS_DIM
+
+_MAGIC = 0x5250465F534C4F54            # "RPF_SLOT"
+_HEADER = 64                           # magic, k, b, n_slots (int64) + 32-byte token
+_FIELDS = (*FIELD_DTYPES, "index")
+_CREATED: set[str] = set()             # segments made by this process
+
+
+def host_id() -> str:
+    """Same value for processes of one kernel boot on one host (shared /dev/shm is then
+    likely; the token check decides)."""
+    try:
+        with open("/proc/sys/kernel/random/boot_id") as f:
+            boot = f.read().strip()
+    except OSError:
+        boot = "unknown"
+    return f"{socket.gethostname()}/{boot}"
+
+
+def _layout(k: int, b: int) -> tuple[dict[str, tuple[int, np.dtype, tuple[int, ...]]], int]:
+    """Per-slot offsets: counters int64[4] (batch_seq, inserts, samples, size), then arrays."""
+    table, off = {"counters": (0, np.dtype(np.int64), (4,))}, 32
+    for name in _FIELDS:
+        dt = FIELD_DTYPES.get(name, np.dtype(np.int64))
+        shape = (k, b, OBS_DIM) if name in ("obs", "next_obs") else (k, b)
+        table[name] = (off, dt, shape)
+        off += -(-int(np.prod(shape)) * dt.itemsize // 64) * 64      # 64-byte aligned
+    return table, off
+
+
+class BatchSlots:
+    """A ring of n_slots [K, B] batches in one shared-memory segment."""
+
+    def __init__(self, shm: shared_memory.SharedMemory, k: int, b: int, n_slots: int, owner: bool):
+        self._shm, self.k, self.b, self.n_slots, self.owner = shm, k, b, n_slots, owner
+        self.name = shm.name
+        self._table, self._slot_bytes = _layout(k, b)
+        self._views = [self._slot_views(i) for i in range(n_slots)]
+        # numpy keeps no buffer export on the mapping, so unmapping while another thread
+        # copies a slot would crash: read() and close() exclude each other
+        self._lock = threading.Lock()
+
+    @classmethod
+    def create(cls, k: int, b: int, n_slots: int) -> "BatchSlots":
+        _, slot_bytes = _layout(k, b)
+        shm = shared_memory.SharedMemory(create=True, size=_HEADER + n_slots * slot_bytes)
+        _CREATED.add(shm.name)
+        head = np.ndarray((4,), np.int64, shm.buf, 0)
+        head[:] = (_MAGIC, k, b, n_slots)
+        shm.buf[32:64] = secrets.token_bytes(32)
+        return cls(shm, k, b, n_slots, owner=True)
+
+    @property
+    def token(self) -> str:
+        return bytes(self._shm.buf[32:64]).hex()
+
+    @classmethod
+    def attach(cls, name: str, token: str, k: int, b: int, n_slots: int) -> "BatchSlots":
+        """Open a learner's segment; ValueError/OSError if it is not the one described."""
+        shm = shared_memory.SharedMemory(name=name)
+        if name not in _CREATED:
+            # Python 3.11 registers attached segments too; the creator owns the lifetime, so keep
+            # this process's resource tracker from unlinking it at exit
+            resource_tracker.unregister(shm._name, "shared_memory")  # noqa: SLF001
+        try:
+            head = tuple(np.ndarray((4,), np.int64, shm.buf, 0))
+            if head != (_MAGIC, k, b, n_slots) or bytes(shm.buf[32:64]).hex() != token:
+                raise ValueError(f"segment {name!r} header {head} does not match K={k} B={b} slots={n_slots}")
+            if shm.size < _HEADER + n_slots * _layout(k, b)[1]:
+                raise ValueError(f"segment {name!r} is too small ({shm.size} bytes)")
+            return cls(shm, k, b, n_slots, owner=False)
+        except ValueError:
+            shm.close()
+            raise
+
+    def _slot_views(self, i: int) -> dict[str, np.ndarray]:
+        base = _HEADER + i * self._slot_bytes
+        return {n: np.ndarray(shape, dt, self._shm.buf, base + off) for n, (off, dt, shape) in self._table.items()}
+
+    def views(self, slot: int) -> dict[str, np.ndarray]:
+        """Writable arrays of one slot (the service gathers into these)."""
+        return self._views[slot]
+
+    def read(self, slot: int) -> tuple[SampledBatch, tuple[int, int, int, int]]:
+        """A private copy of one slot's batch and its counters (ValueError once closed)."""
+        with self._lock:
+            if not self._views:
+                raise ValueError(f"slots {self.name!r} are closed")
+            v = self._views[slot]
+            batch = SampledBatch(**{n: v[n].copy() for n in _FIELDS})
+            return batch, tuple(int(x) for x in v["counters"])  # type: ignore[return-value]
+
+    def close(self) -> None:
+        """Unmap (and unlink, for the creator).  Callers must hold no views from `views()`."""
+        with self._lock:
+            self._views = []
+            self._shm.close()
+        if self.owner:
+            try:
+                self._shm.unlink()
+            except FileNotFoundError:
+                pass

@@ -1,0 +1,232 @@
+"""Ring buffer of transitions with per-member bootstrap masks (SPEC §3).
+
+Each transition is stored once; with it a K-bit mask drawn at insertion, bit k set with
+probability p_add independently per member (fresh bits when a slot is overwritten).
+Member k trains only on transitions whose bit k is set.
+
+Sampling is rejection sampling over the filled buffer: draw slots uniformly, keep those
+whose bit k is set, take the first B kept per member.  Draws are i.i.d., and which draws
+are kept depends only on the mask, so the kept ones are exactly i.i.d. uniform over
+member k's set (with replacement, like standard DQN replay).  Expected cost is B/q_k draws
+(q_k = member's share, ~p_add = 0.5: ~2B), vectorised over all K members at once, with
+no per-member index bookkeeping to update on insert or overwrite.  Where a member's
+share is tiny (q_k < 1/64) an exact O(size) scan of its bit column is used instead.
+"""
+from __future__ import annotations
+
+import math
+import mmap
+import time
+from typing import Any
+
+import numpy as np
+
+from rpf.common.batches import SampledBatch, Transitions
+from rpf.common.spaces import N_ACTIONS, OBS_DIM
+
+
+class BufferNotReady(RuntimeError):
+    """Sampling asked of a buffer in which some member has no transitions yet."""
+
+
+def mask_dtype(k: int) -> np.dtype:
+    for dt in (np.uint8, np.uint16, np.uint32, np.uint64):
+        if k <= np.dtype(dt).itemsize * 8:
+            return np.dtype(dt)
+    raise ValueError(f"k={k}: at most 64 members fit a mask word")
+
+
+def _zeros(shape: tuple[int, ...], dtype: type) -> np.ndarray:
+    """Zeroed array; large ones on an anonymous mapping advised to use transparent huge
+    pages: first-touch faults were the main cost of filling the buffer (measured ~5x), and
+    fewer TLB misses help the random gathers of sampling."""
+    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    if nbytes < (4 << 20) or not hasattr(mmap, "MADV_HUGEPAGE"):
+        return np.zeros(shape, dtype)
+    region = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    region.madvise(mmap.MADV_HUGEPAGE)
+    return np.frombuffer(region, dtype).reshape(shape)
+
+
+_COLUMNS = ("obs", "action", "reward", "next_obs", "terminated", "weight_version", "mask")
+
+
+class ReplayBuffer:
+    """Not thread-safe: the service serialises add/sample with its own lock."""
+
+    def __init__(self, capacity: int, k: int, p_add: float = 0.5, seed: int = 0):
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        if not 1 <= k <= 64:
+            raise ValueError(f"k must be in 1..64, got {k}")
+        if not 0.0 < p_add <= 1.0:
+            raise ValueError(f"p_add must be in (0, 1], got {p_add}")
+        self.capacity, self.k, self.p_add = int(capacity), int(k), float(p_add)
+        # lazily mapped (untouched capacity costs no memory), huge pages where possible
+        self.obs = _zeros((capacity, OBS_DIM), np.float32)
+        self.next_obs = _zeros((capacity, OBS_DIM), np.float32)
+        self.action = np.zeros(capacity, np.uint8)        # 0..N_ACTIONS-1: exact in one byte
+        self.reward = np.zeros(capacity, np.float32)
+        self.terminated = np.zeros(capacity, np.bool_)
+        self.weight_version = np.zeros(capacity, np.int64)
+        self.mask = np.zeros(capacity, mask_dtype(k))
+        self._shifts = np.arange(k, dtype=self.mask.dtype)
+        self.member_count = np.zeros(k, np.int64)
+        self.cursor = 0
+        self.size = 0
+        self.inserts = 0
+        mask_ss, sample_ss = np.random.SeedSequence(seed).spawn(2)
+        self.mask_rng = np.random.Generator(np.random.PCG64(mask_ss))
+        self.sample_rng = np.random.Generator(np.random.PCG64(sample_ss))
+
+    def prefault(self) -> float:
+        """Touch every page now (seconds taken): first touch of fresh memory is slow (on this
+        VM ~0.4 GB/s), and it is better paid once at start than while actors wait."""
+        t0 = time.perf_counter()
+        for c in _COLUMNS:
+            flat = getattr(self, c).reshape(-1).view(np.uint8)
+            flat[::4096] = flat[::4096].copy()  # a write fault per page; values kept
+        return time.perf_counter() - t0
+
+    @property
+    def bytes_per_transition(self) -> int:
+        """Stored bytes per slot: one copy of the data plus the packed mask word."""
+        return sum(getattr(self, c).itemsize * (OBS_DIM if c in ("obs", "next_obs") else 1)
+                   for c in _COLUMNS)
+
+    def bits(self, slots: np.ndarray) -> np.ndarray:
+        """bool [n, K]: member membership of the given slots."""
+        return ((self.mask[slots][:, None] >> self._shifts) & 1).astype(bool)
+
+    # ------------------------------------------------------------------ insert
+    def add(self, t: Transitions) -> int:
+        """Store validated transitions; returns how many older ones were overwritten."""
+        n, done, overwritten = len(t), 0, 0
+        while done < n:
+            m = min(n - done, self.capacity - self.cursor)
+            overwritten += self._write(t, done, m)
+            done += m
+        return overwritten
+
+    def _write(self, t: Transitions, start: int, m: int) -> int:
+        c, src = self.cursor, slice(start, start + m)
+        dst = slice(c, c + m)
+        old_filled = max(0, min(c + m, self.size) - c)          # rows being overwritten
+        if old_filled:
+            self.member_count -= self.bits(np.arange(c, c + old_filled)).sum(0)
+        new_bits = self.mask_rng.random((m, self.k)) < self.p_add
+        self.mask[dst] = (new_bits.astype(self.mask.dtype) << self._shifts).sum(1, dtype=self.mask.dtype)
+        self.member_count += new_bits.sum(0)
+        self.obs[dst] = t.obs[src]
+        self.next_obs[dst] = t.next_obs[src]
+        self.action[dst] = t.action[src]
+        self.reward[dst] = t.reward[src]
+        self.terminated[dst] = t.terminated[src]
+        self.weight_version[dst] = t.weight_version[src]
+        self.cursor = (c + m) % self.capacity
+        self.size = max(self.size, c + m)        # the ring fills from slot 0, so this is exact
+        self.inserts += m
+        return old_filled
+
+    # ------------------------------------------------------------------ sample
+    def ready(self) -> bool:
+        return self.size > 0 and bool((self.member_count > 0).all())
+
+    def sample_indices(self, batch_size: int) -> np.ndarray:
+        """int64 [K, B]: for each member, B slots drawn uniformly from its set."""
+        if not self.ready():
+            raise BufferNotReady(f"members without transitions: "
+                                 f"{np.flatnonzero(self.member_count == 0).tolist()} (size {self.size})")
+        share = self.member_count / self.size
+        out = np.empty((self.k, batch_size), np.int64)
+        fast = np.flatnonzero(share >= 1 / 64)
+        if fast.size:
+            q = float(share[fast].min())
+            m = math.ceil((batch_size + 4 * math.sqrt(batch_size / q) + 4) / q)
+            cand = self.sample_rng.integers(0, self.size, (fast.size, m))
+            hit = ((self.mask[cand] >> self._shifts[fast][:, None]) & 1).astype(bool)
+            first = hit & (np.cumsum(hit, axis=1) <= batch_size)     # the first B kept per row
+            short = first.sum(1) < batch_size
+            if not short.any():
+                out[fast] = cand[first].reshape(fast.size, batch_size)
+            else:                                                    # rare: draw on
+                for row in range(fast.size):
+                    out[fast[row]] = self._sample_member(int(fast[row]), batch_size, cand[row][first[row]])
+        for k in np.flatnonzero(share < 1 / 64):
+            members = np.flatnonzero((self.mask[:self.size] >> self._shifts[k]) & 1)
+            out[k] = self.sample_rng.choice(members, batch_size)
+        return out
+
+    def _sample_member(self, k: int, batch_size: int, kept: np.ndarray) -> np.ndarray:
+        kept = list(kept)
+        while len(kept) < batch_size:
+            c = self.sample_rng.integers(0, self.size, 4 * batch_size)
+            kept.extend(c[((self.mask[c] >> self._shifts[k]) & 1).astype(bool)])
+        return np.asarray(kept[:batch_size], np.int64)
+
+    def gather(self, idx: np.ndarray, out: dict[str, np.ndarray] | None = None) -> SampledBatch:
+        """The rows at idx [K, B] as a SampledBatch; with `out` (arrays shaped like the batch,
+        e.g. a shared-memory slot) the rows are written there and those arrays returned."""
+        flat = idx.reshape(-1)
+        lead = idx.shape
+        cols: dict[str, np.ndarray] = {}
+        for name in ("obs", "next_obs", "reward", "terminated", "weight_version"):
+            src = getattr(self, name)
+            if out is None:
+                cols[name] = np.take(src, flat, axis=0).reshape(*lead, *src.shape[1:])
+            else:
+                cols[name] = out[name]
+                np.take(src, flat, axis=0, out=out[name].reshape(flat.size, *src.shape[1:]))
+        action = np.take(self.action, flat).reshape(lead)
+        if out is None:
+            cols["action"], cols["index"] = action.astype(np.int64), idx.astype(np.int64)
+        else:
+            out["action"][...] = action
+            out["index"][...] = idx
+            cols["action"], cols["index"] = out["action"], out["index"]
+        return SampledBatch(**cols)
+
+    def sample(self, batch_size: int) -> SampledBatch:
+        return self.gather(self.sample_indices(batch_size))
+
+    # ------------------------------------------------------------------ snapshot state
+    def state_meta(self) -> dict[str, Any]:
+        return {"capacity": self.capacity, "k": self.k, "p_add": self.p_add, "cursor": self.cursor,
+                "size": self.size, "inserts": self.inserts,
+                "mask_rng": self.mask_rng.bit_generator.state,
+                "sample_rng": self.sample_rng.bit_generator.state}
+
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        """Views of the filled rows (no copy)."""
+        return {c: getattr(self, c)[:self.size] for c in _COLUMNS}
+
+    @classmethod
+    def empty_like_meta(cls, meta: dict[str, Any]) -> "ReplayBuffer":
+        """A buffer shaped by snapshot metadata, to be filled by `load_arrays` (then `finish_load`)."""
+        buf = cls(int(meta["capacity"]), int(meta["k"]), float(meta["p_add"]))
+        size, cursor, inserts = int(meta["size"]), int(meta["cursor"]), int(meta["inserts"])
+        if not (0 <= size <= buf.capacity and 0 <= cursor < buf.capacity and inserts >= size
+                and (size == buf.capacity or cursor == size)):
+            raise ValueError(f"inconsistent buffer metadata size={size} cursor={cursor} inserts={inserts}")
+        buf.size, buf.cursor, buf.inserts = size, cursor, inserts
+        buf.mask_rng.bit_generator.state = meta["mask_rng"]
+        buf.sample_rng.bit_generator.state = meta["sample_rng"]
+        return buf
+
+    def array_for(self, name: str, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
+        """Where snapshot array `name` must be read to (checks dtype and shape)."""
+        if name not in _COLUMNS:
+            raise ValueError(f"unknown snapshot array {name!r}")
+        target = getattr(self, name)[:self.size]
+        if np.dtype(dtype) != target.dtype or tuple(shape) != target.shape:
+            raise ValueError(f"snapshot array {name!r}: {dtype} {tuple(shape)}, "
+                             f"expected {target.dtype} {target.shape}")
+        return target
+
+    def finish_load(self) -> None:
+        """Recompute derived counts from the loaded masks (never trust them from disk)."""
+        if self.mask[:self.size].max(initial=0) >> self.k:
+            raise ValueError(f"mask words use bits above k={self.k}")
+        if self.action[:self.size].max(initial=0) >= N_ACTIONS:
+            raise ValueError(f"stored action outside 0..{N_ACTIONS - 1}")
+        self.member_count = self.bits(np.arange(self.size)).sum(0).astype(np.int64)

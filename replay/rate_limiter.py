@@ -1,0 +1,113 @@
+"""Samples-per-insert rate limiting, with the semantics of DeepMind Reverb's SampleToInsertRatio.
+
+Reverb (rate_limiter.cc / rate_limiters.py):
+  stage 1, size < min_size_to_sample: inserts free, samples blocked;
+  stage 2: error = inserts * samples_per_insert - samples must stay inside
+  [min_diff, max_diff] = spi * min_size -/+ error_buffer; an insert that would push it
+  above max_diff blocks (actors too fast), a sample that would push it below min_diff
+  blocks (learner too fast).  error_buffer >= max(1, spi) guarantees that at every
+  moment one of the two can proceed, so actor and learner never deadlock each other.
+Here one sample is one K-member batch.  samples_per_insert <= 0 means "no limit": inserts
+never block and samples only wait for min_size_to_sample.
+"""
+from __future__ import annotations
+
+import math
+import threading
+
+
+class RateLimiter:
+    """Thread-safe counters plus blocking waits; callers record what they actually did."""
+
+    def __init__(self, samples_per_insert: float, min_size_to_sample: int, error_buffer: float):
+        if min_size_to_sample < 1:
+            raise ValueError(f"min_size_to_sample must be >= 1, got {min_size_to_sample}")
+        self.spi = float(samples_per_insert)
+        self.limited = self.spi > 0
+        if self.limited and error_buffer < max(1.0, self.spi):
+            raise ValueError(f"error_buffer {error_buffer} < max(1, samples_per_insert={self.spi}):"
+                             " insert and sample could block each other")
+        self.min_size = int(min_size_to_sample)
+        self.error_buffer = float(error_buffer)
+        offset = self.spi * self.min_size
+        self.min_diff = offset - self.error_buffer
+        self.max_diff = offset + self.error_buffer
+        self.inserts = 0
+        self.deletes = 0
+        self.samples = 0
+        self._cv = threading.Condition()
+        self._cancelled = False
+
+    # ------------------------------------------------------------ pure checks (lock held or not)
+    @property
+    def size(self) -> int:
+        return self.inserts - self.deletes
+
+    def can_sample(self, n: int = 1) -> bool:
+        if self.size < self.min_size:
+            return False
+        return not self.limited or self.inserts * self.spi - self.samples - n >= self.min_diff
+
+    def insertable(self, n: int) -> int:
+        """The largest m <= n such that inserting m now is allowed (both Reverb conditions
+        are of the form m <= bound, so this is exact)."""
+        if not self.limited:
+            return n
+        free_stage1 = self.min_size - self.size
+        by_ratio = math.floor((self.max_diff + self.samples) / self.spi + 1e-9) - self.inserts
+        return max(0, min(n, max(free_stage1, by_ratio)))
+
+    def can_insert(self, n: int = 1) -> bool:
+        return self.insertable(n) == n
+
+    @property
+    def error(self) -> float:
+        return self.inserts * self.spi - self.samples
+
+    # ------------------------------------------------------------ recording
+    def record_insert(self, n: int, deleted: int = 0) -> None:
+        with self._cv:
+            self.inserts += n
+            self.deletes += deleted
+            self._cv.notify_all()
+
+    def record_sample(self, n: int = 1) -> None:
+        with self._cv:
+            self.samples += n
+            self._cv.notify_all()
+
+    # ------------------------------------------------------------ blocking waits
+    def await_insertable(self, n: int, timeout: float | None = None) -> int:
+        """Wait until at least one of n items may be inserted; return how many (0 on
+        timeout or cancel).  The caller inserts that many, then calls record_insert."""
+        with self._cv:
+            self._cv.wait_for(lambda: self._cancelled or self.insertable(n) > 0, timeout)
+            return 0 if self._cancelled else self.insertable(n)
+
+    def await_can_sample(self, timeout: float | None = None) -> bool:
+        with self._cv:
+            ok = self._cv.wait_for(lambda: self._cancelled or self.can_sample(1), timeout)
+            return bool(ok) and not self._cancelled
+
+    def cancel(self) -> None:
+        """Wake every waiter for good (shutdown)."""
+        with self._cv:
+            self._cancelled = True
+            self._cv.notify_all()
+
+    # ------------------------------------------------------------ snapshot
+    def state(self) -> dict[str, int]:
+        return {"inserts": self.inserts, "deletes": self.deletes, "samples": self.samples}
+
+    def load_state(self, state: dict[str, int]) -> None:
+        with self._cv:
+            for key in ("inserts", "deletes", "samples"):
+                value = state[key]
+                if not isinstance(value, int) or value < 0:
+                    raise ValueError(f"rate limiter state {key}={value!r}: expected int >= 0")
+                setattr(self, key, value)
+            self._cv.notify_all()
+
+    def __repr__(self) -> str:
+        return (f"RateLimiter(spi={self.spi}, min_size={self.min_size}, range=[{self.min_diff}, "
+                f"{self.max_diff}], inserts={self.inserts}, samples={self.samples})")

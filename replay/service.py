@@ -1,0 +1,371 @@
+"""rpf-replay: the replay service process (`python -m rpf.replay.service`).
+
+Threads: Zenoh callbacks decode and validate inserts (bad ones are counted by reason and
+dropped, nothing stored changes) and queue them in writer order; one inserter thread
+stores them as the rate limiter allows, then acknowledges (writers block on their ack
+window, so fast actors are held back instead of losing data); one sampler thread draws
+[K, B] batches and pushes them to each learner against its credits (the learner always
+has `prefetch` batches in flight or waiting); the main thread snapshots on an interval and
+on SIGTERM/SIGINT, and sends heartbeat acks.  Protocol details: replay/client.py.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import logging
+import secrets
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from rpf.common.batches import FIELD_DTYPES, Transitions
+from rpf.common.config import ConfigError, RunConfig, add_config_args, load_config
+from rpf.common.keys import Keys
+from rpf.common.logs import RateLimitedLog, setup_logging
+from rpf.common.shutdown import ShutdownFlag
+from rpf.common.transport import Subscription, Transport
+from rpf.common.wire import (ControlMsg, InsertAckMsg, SampleCreditMsg, SampledBatchMsg, SampledSlotMsg,
+                             StatusMsg, TransitionsMsg, WireError, decode, encode)
+from rpf.replay.buffer import ReplayBuffer
+from rpf.replay.learners import LearnerRegistry
+from rpf.replay.rate_limiter import RateLimiter
+from rpf.replay.snapshot import SnapshotError, load_replay_state, save_replay_state
+
+log = logging.getLogger("rpf.replay")
+LEARNER_EXPIRY_S = 10.0
+WRITER_EXPIRY_S = 24 * 3600.0        # a writer idle this long is dropped from the dedupe table
+HEARTBEAT_S = 1.0
+
+
+@dataclass
+class ReplayCounters:
+    """Every counter of the service in one place (status queries, later Prometheus)."""
+    messages_stored: int = 0
+    batches_sent: int = 0
+    duplicates: int = 0          # resent messages already received
+    gaps: int = 0                # messages ahead of the next expected seq (writer resends)
+    skipped_seqs: int = 0        # seqs a writer reported stored that this instance never saw
+    overload: int = 0            # dropped because too many messages were queued (resent later)
+    rejected: dict[str, int] = field(default_factory=dict)   # bad messages by WireError reason
+    insert_wait_s: float = 0.0   # inserter blocked by the rate limiter
+    sample_wait_s: float = 0.0   # credit available but the rate limiter said wait
+    snapshots: int = 0
+    snapshot_bytes: int = 0
+    snapshot_s: float = 0.0
+    restored_inserts: int = 0
+
+
+@dataclass
+class _Writer:
+    received: int = 0
+    stored: int = 0
+    last_seen: float = 0.0
+
+
+def _slice(t: Transitions, a: int, b: int) -> Transitions:
+    return Transitions(**{f: getattr(t, f)[a:b] for f in FIELD_DTYPES})
+
+
+class ReplayService:
+    """The buffer, its rate limiter and the insert/sample protocol; Zenoh optional (tests)."""
+
+    def __init__(self, cfg: RunConfig, restore: bool = True):
+        r = cfg.replay
+        if r.learning_starts > r.capacity:
+            raise ConfigError(f"replay.learning_starts {r.learning_starts} > capacity {r.capacity}")
+        self.cfg, self.k, self.batch_size = cfg, cfg.agent.k, cfg.agent.batch_size
+        self.keys = Keys(cfg.transport.namespace)
+        self.snapshot_path = Path(r.snapshot_path or Path(cfg.run_dir) / "replay" / "snapshot.bin")
+        self.service_id = secrets.randbits(62)
+        self.counters = ReplayCounters()
+        self.limiter = RateLimiter(r.samples_per_insert, max(1, r.learning_starts), r.error_buffer)
+        self.buffer = ReplayBuffer(r.capacity, self.k, r.p_add, r.seed)
+        self._data = threading.Lock()          # buffer + limiter records + counters
+        self._cv = threading.Condition()       # writers, pending queue, learners
+        self._writers: dict[int, _Writer] = {}
+        self._pending: collections.deque[tuple[int, int, Transitions]] = collections.deque()
+        self.learners = LearnerRegistry(None, self.keys, self.k, self.batch_size, LEARNER_EXPIRY_S)
+        self._transport: Transport | None = None
+        self._subs: list[Subscription] = []
+        self._threads: list[threading.Thread] = []
+        self._stop = threading.Event()
+        self._snapshot_requested = threading.Event()
+        self._rlog = RateLimitedLog(log)
+        if restore and self.snapshot_path.exists():
+            self.restore()
+        if r.prefault:
+            log.info("buffer memory touched in %.2f s", self.buffer.prefault())
+
+    # ------------------------------------------------------------------ inserts
+    def handle_insert(self, raw: bytes) -> None:
+        """One insert message (Zenoh callback thread): validate, dedupe, queue."""
+        try:
+            msg = decode(raw, TransitionsMsg, self.cfg.replay.max_message_bytes)
+        except WireError as e:
+            with self._cv:
+                self.counters.rejected[e.reason] = self.counters.rejected.get(e.reason, 0) + 1
+            self._rlog.warning(e.reason, "rejected insert message: %s", e)
+            return
+        nack = False
+        with self._cv:
+            w = self._writers.setdefault(msg.writer_id, _Writer())
+            w.last_seen = time.monotonic()
+            if msg.base_seq - 1 > w.received:            # writer knows these are stored
+                self.counters.skipped_seqs += msg.base_seq - 1 - w.received
+                w.received = w.stored = msg.base_seq - 1
+            if msg.seq <= w.received:
+                self.counters.duplicates += 1
+            elif msg.seq > w.received + 1:
+                self.counters.gaps += 1
+                nack = True
+            elif len(self._pending) >= self.cfg.replay.max_pending:
+                self.counters.overload += 1
+            else:
+                w.received = msg.seq
+                self._pending.append((msg.writer_id, msg.seq, msg.transitions))
+                self._cv.notify_all()
+                return
+            ack = InsertAckMsg(msg.writer_id, self.service_id, w.received, w.stored, nack)
+        self._send_ack(ack)
+
+    def process_one(self, timeout: float = 0.1) -> bool:
+        """Store the oldest queued message (waiting on the rate limiter); False if none."""
+        return self.process_pending(timeout, 1) > 0
+
+    def process_pending(self, timeout: float = 0.1, max_messages: int = 64) -> int:
+        """Store up to max_messages queued messages in order, waiting on the rate limiter;
+        one ack per writer at the end (or before a wait), so a busy queue costs few acks."""
+        with self._cv:
+            if not self._cv.wait_for(lambda: self._pending, timeout):
+                return 0
+            batch = [self._pending.popleft() for _ in range(min(max_messages, len(self._pending)))]
+        acks: dict[int, int] = {}
+        for i, (writer_id, seq, t) in enumerate(batch):
+            if self._stop.is_set():                    # not started: leave them unacknowledged
+                with self._cv:
+                    self._pending.extendleft(reversed(batch[i:]))
+                batch = batch[:i]
+                break
+            done = 0
+            while done < len(t):
+                if acks and self.limiter.insertable(len(t) - done) == 0:
+                    self._ack_stored(acks)             # do not hold earlier acks while blocked
+                t0 = time.monotonic()
+                n = self.limiter.await_insertable(len(t) - done, timeout=0.2)
+                if n == 0 and self._stop.is_set():
+                    n = len(t) - done          # finishing this message beats losing or duplicating it
+                with self._data:
+                    self.counters.insert_wait_s += time.monotonic() - t0
+                    if n:
+                        part = t if (done, n) == (0, len(t)) else _slice(t, done, done + n)
+                        self.limiter.record_insert(n, self.buffer.add(part))
+                done += n
+            with self._data:
+                self.counters.messages_stored += 1
+            acks[writer_id] = seq
+        self._ack_stored(acks)
+        return len(batch)
+
+    def _ack_stored(self, acks: dict[int, int]) -> None:
+        with self._cv:
+            out = []
+            for writer_id, seq in acks.items():
+                w = self._writers[writer_id]
+                w.stored = max(w.stored, seq)
+                out.append(InsertAckMsg(writer_id, self.service_id, w.received, w.stored))
+        acks.clear()
+        for ack in out:
+            self._send_ack(ack)
+
+    def _send_ack(self, ack: InsertAckMsg) -> None:
+        if self._transport is not None:
+            self._transport.put(self.keys.replay_ack(ack.writer_id), encode(ack))
+
+    def _heartbeat(self) -> None:
+        """Tell writers whose messages wait on the rate limiter that they are held, not lost."""
+        with self._cv:
+            acks = [InsertAckMsg(i, self.service_id, w.received, w.stored)
+                    for i, w in self._writers.items() if w.received > w.stored]
+            idle = time.monotonic() - WRITER_EXPIRY_S          # forget long-gone writers
+            for i in [i for i, w in self._writers.items() if w.received == w.stored and w.last_seen < idle]:
+                del self._writers[i]
+        for ack in acks:
+            self._send_ack(ack)
+
+    # ------------------------------------------------------------------ samples
+    def handle_credit(self, raw: bytes) -> None:
+        try:
+            msg = decode(raw, SampleCreditMsg, 4096)
+        except WireError as e:
+            self._rlog.warning("credit-" + e.reason, "rejected credit message: %s", e)
+            return
+        self.learners.on_credit(msg)
+
+    def sample_batch(self, out: dict | None = None) -> SampledBatchMsg | None:
+        """Draw one [K, B] batch if the rate limiter and the buffer allow it now (into `out`,
+        a shared-memory slot, when given: its counters too)."""
+        with self._data:
+            if not (self.limiter.can_sample(1) and self.buffer.ready()):
+                return None
+            batch = self.buffer.gather(self.buffer.sample_indices(self.batch_size), out)
+            self.limiter.record_sample(1)
+            self.counters.batches_sent += 1
+            msg = SampledBatchMsg(batch, self.counters.batches_sent, self.buffer.inserts,
+                                  self.limiter.samples, self.buffer.size)
+        if out is not None:
+            out["counters"][:] = (msg.batch_seq, msg.inserts, msg.samples, msg.size)
+        return msg
+
+    def _sampler_loop(self) -> None:
+        while not self._stop.is_set():
+            ln = self.learners.next_with_credit(0.1)
+            if ln is None:
+                continue
+            t0 = time.monotonic()
+            allowed = self.limiter.await_can_sample(0.1)
+            slot = ln.sent % ln.slots.n_slots if ln.slots is not None else None
+            msg = self.sample_batch(None if slot is None else ln.slots.views(slot)) if allowed else None
+            if msg is None:
+                if allowed:                    # limiter allows but some member is still empty
+                    self._stop.wait(0.01)
+                with self._data:
+                    self.counters.sample_wait_s += time.monotonic() - t0
+                continue
+            ln.publisher.put(encode(msg if slot is None else SampledSlotMsg(msg.batch_seq, slot)))
+            del msg                                   # may hold views of a shared-memory slot
+            self.learners.mark_sent(ln)
+
+    def _inserter_loop(self) -> None:
+        # at stop the message in progress is finished; queued ones stay unacknowledged, so
+        # their writers resend them to the next service instance (no loss, no duplicate)
+        while not self._stop.is_set():
+            self.process_pending(0.1)
+
+    # ------------------------------------------------------------------ status, snapshots
+    def status(self) -> dict:
+        with self._data, self._cv:
+            c = dataclasses.asdict(self.counters)
+            c.update(size=self.buffer.size, capacity=self.buffer.capacity, k=self.k,
+                     p_add=self.buffer.p_add, inserts=self.buffer.inserts,
+                     samples=self.limiter.samples, member_sizes=self.buffer.member_count.tolist(),
+                     bytes_per_transition=self.buffer.bytes_per_transition,
+                     learning_started=self.limiter.can_sample(1) or self.limiter.samples > 0,
+                     ratio_error=self.limiter.error, pending=len(self._pending),
+                     writers=len(self._writers), learners=self.learners.describe(),
+                     service_id=self.service_id, snapshot_path=str(self.snapshot_path))
+        return c
+
+    def snapshot(self) -> int:
+        """Write buffer, masks, counters, RNG and protocol state atomically; returns bytes."""
+        t0 = time.monotonic()
+        with self._data:
+            with self._cv:
+                writers = {i: w.stored for i, w in self._writers.items()}
+                counters = dataclasses.asdict(self.counters)
+            nbytes = save_replay_state(self.snapshot_path, self.buffer, self.limiter.state(), writers, counters)
+            self.counters.snapshots += 1
+            self.counters.snapshot_bytes, self.counters.snapshot_s = nbytes, time.monotonic() - t0
+        log.info("snapshot %s: %d transitions, %.1f MB in %.2f s", self.snapshot_path,
+                 self.buffer.size, nbytes / 1e6, time.monotonic() - t0)
+        return nbytes
+
+    def restore(self) -> None:
+        """Load the snapshot whole, or raise SnapshotError and keep the empty buffer."""
+        r = self.cfg.replay
+        buf, limiter_state, writers, counters = load_replay_state(self.snapshot_path, r.capacity, self.k, r.p_add)
+        limiter = RateLimiter(r.samples_per_insert, max(1, r.learning_starts), r.error_buffer)
+        try:
+            limiter.load_state(limiter_state)
+            restored = ReplayCounters(**counters)
+        except (KeyError, TypeError, ValueError) as e:
+            raise SnapshotError(f"{self.snapshot_path}: snapshot state rejected: {e!r}") from None
+        restored.restored_inserts = buf.inserts
+        self.buffer, self.limiter, self.counters = buf, limiter, restored
+        self._writers = {i: _Writer(s, s, time.monotonic()) for i, s in writers.items()}
+        log.info("restored %s: %d transitions (%d inserted in all)", self.snapshot_path, buf.size, buf.inserts)
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self, transport: Transport) -> None:
+        self._transport = transport
+        self.learners = LearnerRegistry(transport, self.keys, self.k, self.batch_size, LEARNER_EXPIRY_S)
+        self._subs = [transport.subscribe(self.keys.replay_insert, self.handle_insert),
+                      transport.subscribe(self.keys.replay_credit, self.handle_credit),
+                      transport.queryable(self.keys.replay_status,
+                                          lambda _req: encode(StatusMsg("replay", self.status()))),
+                      transport.subscribe(self.keys.control, self.handle_control)]
+        for fn in (self._inserter_loop, self._sampler_loop):
+            th = threading.Thread(target=fn, name=fn.__name__.strip("_"), daemon=True)
+            th.start()
+            self._threads.append(th)
+
+    def handle_control(self, raw: bytes) -> None:
+        """ControlMsg 'snapshot' (the learner sends it with each checkpoint): snapshot soon,
+        on the main loop, not on this Zenoh thread."""
+        try:
+            msg = decode(raw, ControlMsg, 1 << 16)
+        except WireError as e:
+            self._rlog.warning("control", "rejected a control message: %s", e)
+            return
+        if msg.command == "snapshot":
+            self._snapshot_requested.set()
+
+    def run(self, shutdown: ShutdownFlag) -> None:
+        """Main loop until shutdown: heartbeats every second, snapshots every interval and
+        when asked (ControlMsg 'snapshot')."""
+        interval = self.cfg.replay.snapshot_interval_s
+        next_snapshot = time.monotonic() + interval if interval > 0 else float("inf")
+        while not shutdown.wait(HEARTBEAT_S):
+            self._heartbeat()
+            if self._snapshot_requested.is_set() or time.monotonic() >= next_snapshot:
+                self._snapshot_requested.clear()
+                self.snapshot()
+                next_snapshot = time.monotonic() + interval
+
+    def stop(self, snapshot: bool = True) -> None:
+        for sub in self._subs:
+            sub.close()
+        self._subs = []
+        self._stop.set()
+        self.limiter.cancel()
+        for th in self._threads:
+            th.join(timeout=30)
+        self.learners.close()
+        if snapshot:
+            self.snapshot()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="rpf-replay", description=__doc__.splitlines()[0])
+    add_config_args(parser)
+    parser.add_argument("--no-restore", action="store_true", help="ignore an existing snapshot")
+    args = parser.parse_args(argv)
+    try:
+        cfg = load_config(args.config, args.overrides)
+    except ConfigError as e:
+        print(f"rpf-replay: {e}")
+        return 2
+    setup_logging("replay", cfg.log_level)
+    shutdown = ShutdownFlag()
+    try:
+        service = ReplayService(cfg, restore=cfg.replay.restore and not args.no_restore)
+    except (ConfigError, SnapshotError, ValueError) as e:
+        log.error("cannot start: %s", e)
+        return 2
+    transport = Transport.for_role(cfg.transport, "replay")
+    try:
+        service.start(transport)
+        log.info("listening on %s (namespace %r, K=%d, capacity %d, %d B/transition)",
+                 cfg.transport.replay_listen, cfg.transport.namespace, service.k,
+                 cfg.replay.capacity, service.buffer.bytes_per_transition)
+        service.run(shutdown)
+        log.info("%s: stopping", shutdown.signal_name or "shutdown")
+        service.stop(snapshot=True)
+    finally:
+        transport.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

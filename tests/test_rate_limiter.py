@@ -1,0 +1,120 @@
+"""Rate limiter: Reverb SampleToInsertRatio semantics, partial inserts, blocking and release."""
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from rpf.replay.rate_limiter import RateLimiter
+
+
+def test_stage_one_inserts_free_samples_blocked():
+    rl = RateLimiter(1.0, min_size_to_sample=100, error_buffer=10)
+    assert not rl.can_sample()
+    assert rl.insertable(150) == 110          # 100 free in stage 1, then error <= 110
+    rl.record_insert(99)
+    assert not rl.can_sample()
+    rl.record_insert(1)
+    assert rl.can_sample()
+
+
+def test_ratio_is_held_within_the_error_buffer():
+    rl = RateLimiter(2.0, min_size_to_sample=50, error_buffer=20)
+    rng = np.random.default_rng(0)
+    for _ in range(20_000):
+        if rng.random() < 0.5:
+            n = rl.insertable(int(rng.integers(1, 10)))
+            if n:
+                rl.record_insert(n)
+        elif rl.can_sample():
+            rl.record_sample()
+        if rl.inserts >= 50:
+            assert rl.min_diff - 1e-9 <= rl.error <= rl.max_diff + 1e-9
+    assert rl.samples > 0 and rl.inserts > 1000
+    assert abs(rl.samples / max(1, rl.inserts - 50) - 2.0) < 0.1
+
+
+def test_never_both_blocked():
+    for spi, eb in [(1.0, 1.0), (4.0, 4.0), (0.25, 1.0), (1.0, 1000.0)]:
+        rl = RateLimiter(spi, min_size_to_sample=10, error_buffer=eb)
+        rng = np.random.default_rng(1)
+        for _ in range(5000):
+            assert rl.insertable(1) == 1 or rl.can_sample(), rl
+            if rl.insertable(1) and (rng.random() < 0.5 or not rl.can_sample()):
+                rl.record_insert(1)
+            else:
+                rl.record_sample()
+
+
+def test_insertable_is_the_exact_maximum():
+    rl = RateLimiter(1.0, min_size_to_sample=5, error_buffer=3)
+    rl.record_insert(5)
+    rl.record_sample(2)
+    m = rl.insertable(100)
+    assert rl.can_insert(m) and not rl.can_insert(m + 1)
+    assert m == 5   # max_diff = 5 + 3; (5 + m) - 2 <= 8
+    assert (rl.inserts + m) * rl.spi - rl.samples <= rl.max_diff
+
+
+def test_no_limit_mode():
+    rl = RateLimiter(0.0, min_size_to_sample=3, error_buffer=0)
+    assert rl.insertable(10**9) == 10**9
+    rl.record_insert(2)
+    assert not rl.can_sample()
+    rl.record_insert(1)
+    for _ in range(1000):
+        assert rl.can_sample()
+        rl.record_sample()
+
+
+def test_too_small_error_buffer_is_refused():
+    with pytest.raises(ValueError):
+        RateLimiter(2.0, 10, error_buffer=1.5)
+    with pytest.raises(ValueError):
+        RateLimiter(1.0, 0, error_buffer=10)
+
+
+def test_blocked_insert_is_released_by_samples():
+    rl = RateLimiter(1.0, min_size_to_sample=10, error_buffer=2)
+    rl.record_insert(rl.insertable(100))
+    assert rl.insertable(1) == 0
+    got = []
+    th = threading.Thread(target=lambda: got.append(rl.await_insertable(5, timeout=10)))
+    th.start()
+    th.join(0.2)
+    assert th.is_alive() and not got            # still blocked
+    rl.record_sample(3)
+    th.join(5)
+    assert got == [3]
+
+
+def test_blocked_sample_is_released_by_inserts_and_cancel_wakes():
+    rl = RateLimiter(1.0, min_size_to_sample=10, error_buffer=2)
+    got = []
+    th = threading.Thread(target=lambda: got.append(rl.await_can_sample(timeout=10)))
+    th.start()
+    th.join(0.2)
+    assert th.is_alive()
+    rl.record_insert(10)
+    th.join(5)
+    assert got == [True]
+    assert rl.await_can_sample(timeout=0.01) is True
+    while rl.can_sample():
+        rl.record_sample()
+    th = threading.Thread(target=lambda: got.append(rl.await_can_sample(timeout=10)))
+    th.start()
+    rl.cancel()
+    th.join(5)
+    assert got[-1] is False and rl.await_insertable(1, timeout=0.01) == 0
+
+
+def test_state_round_trip_and_bad_state_refused():
+    rl = RateLimiter(1.0, 10, 5)
+    rl.record_insert(12, deleted=2)
+    rl.record_sample(4)
+    rl2 = RateLimiter(1.0, 10, 5)
+    rl2.load_state(rl.state())
+    assert rl2.state() == rl.state() and rl2.size == 10
+    with pytest.raises(ValueError):
+        rl2.load_state({"inserts": -1, "deletes": 0, "samples": 0})

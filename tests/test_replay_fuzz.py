@@ -1,0 +1,230 @@
+"""Fuzz: 10,000+ bad insert messages interleaved with good ones.  Every good one is stored,
+no bad one is, each rejection is counted under the right reason, and the service keeps
+running.  First through the service's handler with real encoded bytes, then over Zenoh."""
+from __future__ import annotations
+
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from rpf.common.batches import Transitions
+from rpf.common.config import load_config
+from rpf.common.transport import Transport, free_tcp_port
+from rpf.common.wire import TransitionsMsg, encode
+from rpf.replay.client import ReplayWriter, replay_status
+from rpf.replay.service import ReplayService
+
+N = 20  # transitions per message
+MAX_BYTES = 64 * 1024
+
+
+def numbered(start: int, n: int = N) -> Transitions:
+    rng = np.random.default_rng(start)
+    return Transitions(obs=rng.uniform(-1, 1, (n, 128)).astype(np.float32),
+                       action=rng.integers(0, 10, n), reward=np.arange(start, start + n, dtype=np.float32),
+                       next_obs=rng.uniform(-1, 1, (n, 128)).astype(np.float32),
+                       terminated=rng.random(n) < 0.1, weight_version=np.zeros(n, np.int64))
+
+
+def _arr(a: np.ndarray) -> list:
+    return [a.dtype.str, list(a.shape), a.tobytes()]
+
+
+def _col(d: dict, rng, name: str, a: np.ndarray) -> dict:
+    d["transitions"][name] = _arr(a)
+    return d
+
+
+def _float_col(rng) -> str:
+    return ["obs", "next_obs", "reward"][rng.integers(3)]
+
+
+def _poison(rng) -> float:
+    return [np.nan, np.inf, -np.inf][rng.integers(3)]
+
+
+def _nonfinite(d, rng):
+    name = _float_col(rng)
+    a = np.frombuffer(d["transitions"][name][2], np.float32).copy()
+    a[rng.integers(a.size)] = _poison(rng)
+    return _col(d, rng, name, a.reshape(d["transitions"][name][1]))
+
+
+def _action(d, rng):
+    a = np.frombuffer(d["transitions"]["action"][2], np.int64).copy()
+    a[rng.integers(a.size)] = rng.choice([-1, 10, 11, 255, -(2**40)])
+    return _col(d, rng, "action", a)
+
+
+def _range(d, rng):
+    name = ["obs", "next_obs"][rng.integers(2)]
+    a = np.frombuffer(d["transitions"][name][2], np.float32).copy()
+    a[rng.integers(a.size)] = rng.choice([1.0001, -1.5, 7.0])
+    return _col(d, rng, name, a.reshape(N, 128))
+
+
+def _dtype(d, rng):
+    name = ["obs", "action", "reward", "terminated", "weight_version", "next_obs"][rng.integers(6)]
+    dt = {"obs": "<f8", "next_obs": ">f4", "action": "<i4", "reward": "<f8",
+          "terminated": "|u1", "weight_version": "<u4"}[name]
+    v = d["transitions"][name]
+    shape = v[1]
+    d["transitions"][name] = [dt, shape, b"\x00" * (int(np.prod(shape)) * np.dtype(dt).itemsize)]
+    return d
+
+
+def _shape(d, rng):
+    name = ["obs", "action", "reward", "next_obs"][rng.integers(4)]
+    dstr, shape, buf = d["transitions"][name]
+    choice = rng.integers(3)
+    if choice == 0:                                   # byte count does not match
+        d["transitions"][name] = [dstr, shape, buf[:-1]]
+    elif choice == 1:                                 # another row count than "action"
+        shape = [shape[0] + 1, *shape[1:]]
+        d["transitions"][name] = [dstr, shape, buf + b"\x00" * (len(buf) // (shape[0] - 1))]
+    else:                                             # another rank
+        d["transitions"][name] = [dstr, [1, *shape], buf]
+    return d
+
+
+def _missing(d, rng):
+    gone = ["seq", "actor_id", "writer_id", "transitions", "t"][rng.integers(5)]
+    return {k: v for k, v in d.items() if k != gone}
+
+
+def _missing_column(d, rng):
+    gone = list(d["transitions"])[rng.integers(6)]
+    return {**d, "transitions": {k: v for k, v in d["transitions"].items() if k != gone}}
+
+
+MUTATORS = {   # name -> (mutate(dict, rng) -> message object, expected reason)
+    "version": (lambda d, rng: {**d, "v": [0, 2, 99, "1", None][rng.integers(5)]}, "version"),
+    "missing": (_missing, "missing_field"),
+    "missing_column": (_missing_column, "missing_field"),
+    "extra": (lambda d, rng: {**d, f"x{rng.integers(9)}": 1}, "unknown_field"),
+    "unknown_type": (lambda d, rng: {**d, "t": ["", "transition", 7][rng.integers(3)]}, "unknown_type"),
+    "other_type": (lambda d, rng: {**d, "t": "weights"}, "unexpected_type"),
+    "int_type": (lambda d, rng: {**d, "seq": [1.5, "3", True, None, [1]][rng.integers(5)]}, "type"),
+    "int_range": (lambda d, rng: {**d, "actor_id": -int(rng.integers(1, 99))}, "value_range"),
+    "dtype": (_dtype, "dtype"),
+    "shape": (_shape, "shape"),
+    "non_finite": (_nonfinite, "non_finite"),
+    "action_range": (_action, "action_range"),
+    "value_range": (_range, "value_range"),
+    "bool_bytes": (lambda d, rng: {**d, "transitions": {**d["transitions"], "terminated": ["|b1", [N], b"\x03" * N]}},
+                   "value_range"),
+    "not_a_map": (lambda d, rng: [d["seq"], "x"], "malformed"),
+    "column_junk": (lambda d, rng: {**d, "transitions": {**d["transitions"], "obs": "junk"}}, "malformed"),
+}
+
+
+def bad_messages(count: int, seed: int):
+    """(bytes, expected reason or None for 'any'), drawn over every mutator and raw junk."""
+    rng = np.random.default_rng(seed)
+    template = msgpack.unpackb(encode(TransitionsMsg(1, 5, numbered(10**6))), raw=False)
+    good_raw = encode(TransitionsMsg(1, 5, numbered(10**6)))
+    oversize = encode(TransitionsMsg(1, 5, numbered(10**6, 80)))
+    kinds = [*MUTATORS, "truncated", "trailing", "random", "oversize"]
+    for i in range(count):
+        kind = kinds[i % len(kinds)]
+        if kind == "truncated":
+            yield good_raw[:int(rng.integers(0, len(good_raw)))], "malformed"
+        elif kind == "trailing":
+            yield good_raw + rng.bytes(int(rng.integers(1, 9))), "malformed"
+        elif kind == "random":
+            yield rng.bytes(int(rng.integers(1, 3000))), None
+        elif kind == "oversize":
+            yield oversize, "oversize"
+        else:
+            d = {**template, "transitions": dict(template["transitions"])}
+            fn, reason = MUTATORS[kind]
+            yield msgpack.packb(fn(d, rng), use_bin_type=True), reason
+
+
+def cfg_for(tmp_path, port=None):
+    port = port or free_tcp_port()
+    return load_config(None, [f"transport.replay_listen=tcp/127.0.0.1:{port}", f"transport.namespace=f{port}",
+                              f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}",
+                              f"run_dir={tmp_path}", "replay.capacity=100000", "replay.learning_starts=100",
+                              "replay.samples_per_insert=0", f"replay.max_message_bytes={MAX_BYTES}"])
+
+
+def test_handler_fuzz_10000_bad_interleaved_with_good(tmp_path):
+    svc = ReplayService(cfg_for(tmp_path), restore=False)
+    rng = np.random.default_rng(7)
+    expected: dict[str, int] = {}
+    n_bad = n_good = n_any = 0
+    for raw, reason in bad_messages(10_500, seed=1):
+        before = (svc.buffer.inserts, len(svc._pending), dict((k, (w.received, w.stored))
+                                                              for k, w in svc._writers.items()))
+        svc.handle_insert(raw)
+        after = (svc.buffer.inserts, len(svc._pending), dict((k, (w.received, w.stored))
+                                                             for k, w in svc._writers.items()))
+        assert after == before, reason            # nothing stored or queued changed
+        n_bad += 1
+        if reason is None:
+            n_any += 1
+        else:
+            expected[reason] = expected.get(reason, 0) + 1
+        if rng.random() < 0.2:                    # a good message every ~5 bad ones
+            n_good += 1
+            svc.handle_insert(encode(TransitionsMsg(3, n_good, numbered(n_good * N), writer_id=77)))
+            assert svc.process_one(0)
+    rejected = svc.counters.rejected
+    assert sum(rejected.values()) == n_bad >= 10_000
+    for reason, count in expected.items():           # random junk may add to any reason
+        assert count <= rejected.get(reason, 0) <= count + n_any, (reason, rejected)
+    assert svc.buffer.inserts == n_good * N and svc.counters.messages_stored == n_good
+    want = np.arange(N, (n_good + 1) * N, dtype=np.float32)
+    assert np.array_equal(np.sort(svc.buffer.reward[:svc.buffer.size]), want)
+    svc.sample_batch().batch.validate()           # still serving
+
+
+def test_zenoh_fuzz_bad_and_good_over_the_wire(tmp_path):
+    cfg = cfg_for(tmp_path)
+    svc = ReplayService(cfg, restore=False)
+    server = Transport.for_role(cfg.transport, "replay")
+    client = Transport.for_role(cfg.transport, "actor")
+    try:
+        svc.start(server)
+        assert client.wait_for_peers(1, 10)
+        probe = ReplayWriter(client, cfg, actor_id=0)  # proves the path end to end first
+        probe.add(numbered(0))
+        assert probe.flush(10)
+        pub = client.publisher(svc.keys.replay_insert)
+        n_bad = n_good = 0
+        for i, (raw, _reason) in enumerate(bad_messages(2000, seed=2)):
+            pub.put(raw)
+            n_bad += 1
+            if i % 10 == 0:
+                n_good += 1
+                pub.put(encode(TransitionsMsg(4, n_good, numbered(n_good * N), writer_id=88)))
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            st = replay_status(client, cfg, timeout=2.0)
+            if st and sum(st["rejected"].values()) == n_bad and st["messages_stored"] == n_good + 1:
+                break
+            time.sleep(0.1)
+        assert sum(st["rejected"].values()) == n_bad, st["rejected"]
+        assert st["messages_stored"] == n_good + 1 and st["inserts"] == (n_good + 1) * N
+        assert st["gaps"] == 0 and st["duplicates"] == 0
+        stored = set(svc.buffer.reward[:svc.buffer.size].astype(int).tolist())
+        assert stored == set(range(0, (n_good + 1) * N))
+    finally:
+        svc.stop(snapshot=False)
+        client.close()
+        server.close()
+
+
+@pytest.mark.parametrize("kind", sorted(MUTATORS))
+def test_each_mutator_is_refused_with_its_reason(kind, tmp_path):
+    svc = ReplayService(cfg_for(tmp_path), restore=False)
+    template = msgpack.unpackb(encode(TransitionsMsg(1, 5, numbered(10**6))), raw=False)
+    fn, reason = MUTATORS[kind]
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        svc.handle_insert(msgpack.packb(fn({**template, "transitions": dict(template["transitions"])}, rng),
+                                        use_bin_type=True))
+    assert svc.counters.rejected == {reason: 20}

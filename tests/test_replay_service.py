@@ -1,0 +1,320 @@
+"""The replay service over real Zenoh on 127.0.0.1: writers, learner, rate limit, snapshots,
+and the `python -m rpf.replay.service` process itself (SIGTERM, restart, restore)."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from rpf.common.batches import Transitions
+from rpf.common.config import load_config
+from rpf.common.transport import Transport, free_tcp_port
+from rpf.common.wire import TransitionsMsg, encode
+from rpf.replay.client import BatchIterator, ReplayWriter, replay_status
+from rpf.replay.service import ReplayService
+from rpf.replay.snapshot import SnapshotError
+
+
+def numbered(start: int, n: int) -> Transitions:
+    rng = np.random.default_rng(start)
+    return Transitions(obs=rng.uniform(-1, 1, (n, 128)).astype(np.float32),
+                       action=rng.integers(0, 10, n), reward=np.arange(start, start + n, dtype=np.float32),
+                       next_obs=rng.uniform(-1, 1, (n, 128)).astype(np.float32),
+                       terminated=rng.random(n) < 0.1, weight_version=np.zeros(n, np.int64))
+
+
+def make_cfg(tmp_path, *extra: str):
+    port = free_tcp_port()
+    return load_config(None, [f"transport.replay_listen=tcp/127.0.0.1:{port}",
+                              f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}",
+                              f"transport.namespace=t{port}", f"run_dir={tmp_path}",
+                              "replay.capacity=20000", "replay.learning_starts=500",
+                              "replay.writer_resend_s=1.0", *extra])
+
+
+@pytest.fixture
+def running(tmp_path):
+    """Start an in-process service on its own session; yields (cfg, service, client_factory)."""
+    made: list[Transport] = []
+
+    def start(*extra: str):
+        cfg = make_cfg(tmp_path, *extra)
+        svc = ReplayService(cfg, restore=False)
+        server = Transport.for_role(cfg.transport, "replay")
+        made.append(server)
+        svc.start(server)
+
+        def client() -> Transport:
+            t = Transport.for_role(cfg.transport, "actor")
+            made.append(t)
+            assert t.wait_for_peers(1, 10)
+            return t
+        started.append(svc)
+        return cfg, svc, client
+
+    started: list[ReplayService] = []
+    yield start
+    for svc in started:
+        svc.stop(snapshot=False)
+    for t in reversed(made):
+        t.close()
+
+
+def test_several_writer_sessions_store_everything_exactly_once(running):
+    cfg, svc, client = running("replay.samples_per_insert=0")
+    errors = []
+
+    def actor(i: int) -> None:
+        try:
+            w = ReplayWriter(client(), cfg, actor_id=i)
+            for j in range(20):
+                w.add(numbered(i * 10_000 + j * 50, 50))
+            assert w.flush(20)
+        except Exception as e:  # surfaced below
+            errors.append(e)
+    threads = [threading.Thread(target=actor, args=(i,)) for i in range(3)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(60)
+    assert not errors
+    st = replay_status(client(), cfg)
+    assert st["size"] == st["inserts"] == 3000 and st["writers"] == 3 and st["rejected"] == {}
+    want = {i * 10_000 + j for i in range(3) for j in range(1000)}
+    assert set(svc.buffer.reward[:3000].astype(int).tolist()) == want
+    assert sum(st["member_sizes"]) == int(svc.buffer.member_count.sum())
+
+
+def test_learner_gets_k_by_32_batches_inside_each_members_mask(running):
+    cfg, svc, client = running("agent.n_members=5")
+    t = client()
+    w = ReplayWriter(t, cfg, actor_id=0)
+    for j in range(12):
+        w.add(numbered(j * 100, 100))
+    assert w.flush(20)
+    it = BatchIterator(t, cfg, prefetch=3)
+    for _ in range(20):
+        b = it.next(timeout=10)
+        assert b is not None
+        assert b.obs.shape == (5, 32, 128) and b.next_obs.shape == (5, 32, 128)
+        assert b.action.shape == (5, 32) and b.action.dtype == np.int64 and b.obs.flags.writeable
+        bits = svc.buffer.bits(b.index.reshape(-1)).reshape(5, 32, 5)
+        assert all(bits[k, :, k].all() for k in range(5))
+        assert np.array_equal(b.reward.reshape(-1), b.index.reshape(-1).astype(np.float32))
+    assert it.wait_stats()["batches"] == 20 and it.last.inserts == 1200
+    it.close()
+
+
+def test_rate_limit_holds_the_writer_back_then_releases_it(running):
+    cfg, svc, client = running("replay.learning_starts=200", "replay.error_buffer=100",
+                               "replay.writer_window=2")
+    t = client()
+    w = ReplayWriter(t, cfg, actor_id=0)
+    sent, rewards = 0, []
+    with pytest.raises(TimeoutError):
+        for j in range(20):
+            w.add(numbered(j * 50, 50), timeout=1.5)
+            sent += 50
+            rewards += range(j * 50, j * 50 + 50)
+    assert w.unstored == 2                                  # the window is full: held back
+    st = replay_status(t, cfg)
+    assert st["inserts"] <= 200 + 100                     # min_size * spi + error_buffer
+    assert st["inserts"] < sent + 50 and st["samples"] == 0
+    it = BatchIterator(t, cfg, prefetch=4)
+    consumer = threading.Thread(target=lambda: [it.next(timeout=5) for _ in range(400)])
+    consumer.start()
+    for j in range(20, 26):
+        w.add(numbered(j * 50, 50), timeout=20)
+        sent += 50
+        rewards += range(j * 50, j * 50 + 50)
+    assert w.flush(20)
+    consumer.join(30)
+    st = replay_status(t, cfg)
+    assert st["inserts"] == sent                            # held back, never dropped
+    assert st["samples"] >= st["inserts"] - 200 - 100       # and the learner kept up the ratio
+    assert w.unstored == 0 and st["rejected"] == {}
+    stored = svc.buffer.reward[:svc.buffer.size].astype(int).tolist()
+    assert sorted(stored) == rewards                        # each exactly once (resends deduped)
+    it.close()
+
+
+def test_snapshot_restore_in_process_and_corrupt_snapshot_refused(tmp_path):
+    cfg = make_cfg(tmp_path)
+    svc = ReplayService(cfg, restore=False)
+    for j in range(7):
+        svc.handle_insert(encode(TransitionsMsg(0, j + 1, numbered(j * 100, 100), 42)))
+        assert svc.process_one(1.0)
+    svc.sample_batch()
+    svc.snapshot()
+    back = ReplayService(cfg, restore=True)
+    assert back.status()["size"] == 700 and back.status()["member_sizes"] == svc.status()["member_sizes"]
+    assert back.limiter.state() == svc.limiter.state() and back._writers[42].stored == 7
+    assert np.array_equal(back.buffer.mask, svc.buffer.mask)
+    assert np.array_equal(back.sample_batch().batch.index, svc.sample_batch().batch.index)
+    data = bytearray(back.snapshot_path.read_bytes())
+    data[-5000] ^= 0xFF
+    back.snapshot_path.write_bytes(bytes(data))
+    with pytest.raises(SnapshotError, match="checksum"):
+        ReplayService(cfg, restore=True)
+    assert ReplayService(cfg, restore=False).status()["size"] == 0
+    wrong_k = load_config(None, [f"run_dir={tmp_path}", "replay.capacity=20000", "replay.learning_starts=500",
+                                 "agent.algo=dqn"])
+    svc.snapshot()
+    with pytest.raises(SnapshotError, match="no-restore"):
+        ReplayService(wrong_k, restore=True)
+
+
+def _start(cfg_args: list[str], *flags: str) -> subprocess.Popen:
+    argv = [sys.executable, "-m", "rpf.replay.service", *flags]
+    for a in cfg_args:
+        argv += ["--set", a]
+    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _stop(proc: subprocess.Popen) -> tuple[int, str]:
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=30)
+    return proc.returncode, out
+
+
+def _wait_status(t: Transport, cfg, timeout: float = 20.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        st = replay_status(t, cfg, timeout=1.0)
+        if st is not None:
+            return st
+        time.sleep(0.1)
+    raise AssertionError("service did not answer status queries")
+
+
+def test_service_process_sigterm_snapshot_restart_restore(tmp_path):
+    port = free_tcp_port()
+    args = [f"transport.replay_listen=tcp/127.0.0.1:{port}", f"transport.namespace=p{port}",
+            f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}",
+            f"run_dir={tmp_path}", "replay.capacity=5000", "replay.learning_starts=100",
+            "replay.writer_resend_s=1.0", "replay.snapshot_interval_s=0"]
+    cfg = load_config(None, args)
+    proc = _start(args)
+    client = Transport.for_role(cfg.transport, "actor")
+    try:
+        assert _wait_status(client, cfg)["size"] == 0
+        w = ReplayWriter(client, cfg, actor_id=1)
+        for j in range(5):
+            w.add(numbered(j * 100, 100))
+        assert w.flush(20)
+        assert replay_status(client, cfg)["size"] == 500
+        code, out = _stop(proc)
+        assert code == 0, out
+        assert (tmp_path / "replay" / "snapshot.bin").is_file() and "snapshot" in out
+        w.add(numbered(500, 100))                  # sent while the service is down
+        proc = _start(args)
+        assert w.flush(30)                         # resent to the new instance
+        st = replay_status(client, cfg)
+        assert st["restored_inserts"] == 500 and st["size"] == 600 and st["duplicates"] >= 0
+        code, out = _stop(proc)
+        assert code == 0, out
+        proc = _start(args, "--no-restore")
+        assert _wait_status(client, cfg)["size"] == 0
+        code, out = _stop(proc)
+        assert code == 0, out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        client.close()
+
+
+def test_service_process_refuses_bad_config_and_corrupt_snapshot(tmp_path):
+    bad = subprocess.run([sys.executable, "-m", "rpf.replay.service", "--set", "replay.bogus=1"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "replay.bogus" in bad.stdout + bad.stderr
+    snap = tmp_path / "replay" / "snapshot.bin"
+    snap.parent.mkdir(parents=True)
+    snap.write_bytes(b"RPFSNAP1" + os.urandom(100))
+    res = subprocess.run([sys.executable, "-m", "rpf.replay.service", "--set", f"run_dir={tmp_path}",
+                          "--set", f"transport.replay_listen=tcp/127.0.0.1:{free_tcp_port()}"],
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "snapshot" in res.stderr
+
+
+@pytest.mark.parametrize("shm", [True, False])
+def test_batches_arrive_by_shared_memory_or_zenoh_identically(running, shm):
+    cfg, svc, client = running("agent.n_members=3")
+    t = client()
+    w = ReplayWriter(t, cfg, actor_id=0)
+    for j in range(8):
+        w.add(numbered(j * 100, 100))
+    assert w.flush(20)
+    it = BatchIterator(t, cfg, prefetch=4, shared_memory=shm)
+    seqs = []
+    for _ in range(30):
+        b = it.next(timeout=10)
+        assert b is not None and b.obs.shape == (3, 32, 128) and b.obs.flags.writeable
+        assert np.array_equal(b.obs.reshape(-1, 128), svc.buffer.obs[b.index.reshape(-1)])
+        assert np.array_equal(b.reward.reshape(-1), b.index.reshape(-1).astype(np.float32))
+        seqs.append(it.last.batch_seq)
+    assert seqs == sorted(seqs) and len(set(seqs)) == 30
+    assert it.via == ({"shm": it.via["shm"], "zenoh": 0} if shm else {"shm": 0, "zenoh": it.via["zenoh"]})
+    assert sum(it.via.values()) >= 30 and it.rejected == 0
+    assert replay_status(t, cfg)["learners"] == {it.learner_id: "shm" if shm else "zenoh"}
+    it.close()
+
+
+def test_shared_memory_slots_refuse_a_wrong_token_and_round_trip():
+    from rpf.replay.batch_slots import BatchSlots
+    slots = BatchSlots.create(2, 4, 3)
+    try:
+        with pytest.raises(ValueError):
+            BatchSlots.attach(slots.name, "00" * 32, 2, 4, 3)
+        with pytest.raises(ValueError):
+            BatchSlots.attach(slots.name, slots.token, 2, 5, 3)
+        other = BatchSlots.attach(slots.name, slots.token, 2, 4, 3)
+        v = other.views(2)
+        v["obs"][...] = 0.25
+        v["action"][...] = 7
+        v["counters"][:] = (11, 1, 2, 3)
+        batch, counters = slots.read(2)
+        assert counters == (11, 1, 2, 3) and (batch.obs == 0.25).all() and (batch.action == 7).all()
+        v["obs"][...] = 0.5                        # the read was a private copy
+        assert (batch.obs == 0.25).all()
+        del v
+        other.close()
+    finally:
+        slots.close()
+
+
+def test_transport_inbox_latest_only_queryable_and_errors():
+    port = free_tcp_port()
+    server = Transport([f"tcp/127.0.0.1:{port}"])
+    client = Transport(connect=[f"tcp/127.0.0.1:{port}"])
+    try:
+        assert client.wait_for_peers(1, 10)
+        fifo, latest = server.inbox("tx/fifo", capacity=100), server.inbox("tx/latest", latest_only=True)
+        server.queryable("tx/echo", lambda req: b"echo:" + (req or b""))
+
+        def fail(_req):
+            raise RuntimeError("nope")
+        server.queryable("tx/fail", fail)
+        time.sleep(0.3)                             # declarations reach the client
+        pub = client.publisher("tx/fifo")
+        for i in range(20):
+            pub.put(b"%d" % i)
+            client.put("tx/latest", b"%d" % i)
+        assert [fifo.recv(5) for _ in range(20)] == [b"%d" % i for i in range(20)]
+        deadline = time.monotonic() + 5
+        while latest.dropped < 19 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert latest.recv(1) == b"19" and latest.recv(0.05) is None and fifo.recv(0.05) is None
+        assert client.get("tx/echo", b"hi", timeout=5) == [b"echo:hi"]
+        assert client.get("tx/fail", timeout=5) == []          # an error reply, logged
+        with pytest.raises(ValueError):
+            server.inbox("tx/x", capacity=0)
+    finally:
+        client.close()
+        server.close()
+        server.close()                               # idempotent
