@@ -24,6 +24,7 @@ from rpf.common.supervisor import ChildSpec, Supervisor
 from rpf.learner.learner_worker import latest_checkpoint
 
 log = logging.getLogger(__name__)
+PROGRESS_LOG_S = 30.0
 
 
 def child_specs(cfg: RunConfig, config_path: Path, n_actors: int, with_eval: bool) -> list[ChildSpec]:
@@ -75,8 +76,10 @@ def supervise(cfg: RunConfig, sup: Supervisor, shutdown: ShutdownFlag, names: li
     """Poll children and status until the learner finishes or a signal; returns exit code."""
     run_dir = Path(cfg.run_dir)
     total = cfg.learner.total_transitions
+    interactive = sys.stderr.isatty()
     bar = tqdm(total=total, unit="tr", dynamic_ncols=True, smoothing=0.1, mininterval=1.0,
-               disable=None, file=sys.stderr)
+               disable=not interactive, file=sys.stderr)
+    last_line = time.monotonic()
     try:
         while not shutdown.wait(1.0):
             sup.poll()
@@ -85,6 +88,10 @@ def supervise(cfg: RunConfig, sup: Supervisor, shutdown: ShutdownFlag, names: li
                 bar.n = min(total, int(st.get("transitions", 0)))
                 bar.set_postfix(progress_fields(st), refresh=False)
                 bar.refresh()
+                if not interactive and time.monotonic() - last_line >= PROGRESS_LOG_S:
+                    last_line = time.monotonic()   # no terminal (a log file, CI): a line now and then
+                    log.info("%d/%d transitions, %s", st.get("transitions", 0), total,
+                             ", ".join(f"{k} {v}" for k, v in progress_fields(st).items()))
             if sup.finished("learner"):
                 log.info("learner finished: %d transitions", bar.n)
                 return 0

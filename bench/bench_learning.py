@@ -1,0 +1,110 @@
+"""Learning, small but real: a short RPF run on the highway task vs a random policy.
+
+Runs rpf-train (replay, learner, 2 actors, periodic evaluator) for --transitions (default
+100,000) with learning starting at --learning-starts (default 10,000, shorter than the paper's
+50,000 so that a short run learns), evaluating every --eval-every transitions on the fixed
+100 test episodes.  Prints the random policy's figures on the same test episodes, the
+evaluation curve (eval/history.csv) and the training-episode curve (episodes.csv) per window.
+
+Usage: python bench/bench_learning.py [--transitions 100000] [--run-dir runs/bench_learning]
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from rpf.actors.evaluation import Decision, run_test_episodes, summarise
+from rpf.actors.eval_outputs import sumo_driver_returns
+from rpf.actors.highway_env import HighwayEnv
+from rpf.common.config import EnvConfig
+from rpf.common.spaces import N_ACTIONS
+from rpf.common.test_episodes import TEST_SEEDS
+from rpf.common.transport import free_tcp_port
+
+
+class RandomAgent:
+    name = "random"
+
+    def __init__(self, seed: int = 0):
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, obs: np.ndarray) -> Decision:
+        return Decision(int(self.rng.integers(N_ACTIONS)))
+
+
+def random_baseline(cache: Path) -> dict:
+    env_cfg = EnvConfig()
+    sumo = sumo_driver_returns(env_cfg, TEST_SEEDS, cache)
+    env = HighwayEnv(env_cfg)
+    try:
+        return summarise(run_test_episodes(env, RandomAgent(), TEST_SEEDS), sumo)
+    finally:
+        env.close()
+
+
+def training_curve(path: Path, window: int) -> list[tuple[int, int, float, float]]:
+    """(transitions so far, episodes, mean return, collision-or-off-road share) per window."""
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    out, steps, bucket = [], 0, []
+    for r in rows:
+        steps += int(r["length"])
+        bucket.append(r)
+        if steps >= (len(out) + 1) * window:
+            out.append((steps, len(bucket), float(np.mean([float(b["ret"]) for b in bucket])),
+                        float(np.mean([b["collision"] == "1" or b["off_road"] == "1" for b in bucket]))))
+            bucket = []
+    return out
+
+
+def main() -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--transitions", type=int, default=100_000)
+    p.add_argument("--learning-starts", type=int, default=10_000)
+    p.add_argument("--eval-every", type=int, default=20_000)
+    p.add_argument("--run-dir", default="runs/bench_learning")
+    p.add_argument("--algo", default="rpf")
+    a = p.parse_args()
+    run_dir = Path(a.run_dir)
+    shutil.rmtree(run_dir, ignore_errors=True)
+    run_dir.mkdir(parents=True)
+    base = random_baseline(run_dir)
+    cmd = [sys.executable, "-m", "rpf.learner.train", "--run-dir", str(run_dir), "--algo", a.algo,
+           "--set", f"transport.replay_listen=tcp/127.0.0.1:{free_tcp_port()}",
+           "--set", f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}",
+           "--set", "transport.namespace=benchlearn",
+           "--set", f"learner.total_transitions={a.transitions}",
+           "--set", f"learner.checkpoint_every={a.eval_every}",
+           "--set", f"replay.learning_starts={a.learning_starts}"]
+    code = subprocess.call(cmd)
+    if code != 0:
+        print(f"rpf-train exited with {code}")
+        return code
+    subprocess.call([sys.executable, "-m", "rpf.actors.eval_main", "--watch", str(run_dir), "--once"],
+                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)   # any checkpoint not yet evaluated
+    print(f"\nrandom policy on the 100 test episodes: collision-free {base['collision_free_share']:.2f}, "
+          f"normalised return {base['normalised_return']:.3f} (SUMO driver mean return {base['sumo_mean_return']:.2f})")
+    print(f"\n{a.algo} evaluation on the 100 test episodes (greedy on the ensemble mean):")
+    print("| transitions | collision-free | normalised return | c_v mean | c_v p99 |")
+    print("| --- | --- | --- | --- | --- |")
+    with open(run_dir / "eval" / "history.csv") as f:
+        hist = sorted(csv.DictReader(f), key=lambda r: int(r["transitions"]))
+    for r in hist:
+        print(f"| {int(r['transitions']):,} | {float(r['collision_free_share']):.2f} | "
+              f"{float(r['normalised_return']):.3f} | {float(r['cv_mean']):.4f} | {float(r['cv_p99']):.4f} |")
+    print(f"\n{a.algo} training episodes (the acting member's greedy policy), per 10,000 transitions:")
+    print("| transitions | episodes | mean return | collision or off-road share |")
+    print("| --- | --- | --- | --- |")
+    for steps, n, ret, col in training_curve(run_dir / "episodes.csv", 10_000):
+        print(f"| {steps:,} | {n} | {ret:.2f} | {col:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,151 @@
+"""Whole-system throughput on this machine, and one actor alone.
+
+1. Actor alone: rpf-replay with no rate limit, this script publishing initial weights as the
+   learner would, one rpf-actor process: env steps/s including policy inference and sending.
+2. Whole system: rpf-train (replay, learner, N actors; no evaluator) at the paper's replay
+   ratio (one K=10 update per inserted transition), measured over a steady-state window after
+   learning starts: transitions/s, updates/s, CPU share per role, projected 5M wall time.
+
+Usage: python bench/bench_system.py [--actor-seconds 30] [--system-seconds 120] [--actors 2]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from rpf.common.config import RunConfig, load_config, save_config
+from rpf.common.keys import Keys
+from rpf.common.transport import Transport, free_tcp_port
+from rpf.common.wire import StatusMsg, WeightsMsg, decode, encode
+from rpf.learner.agent import EnsembleAgent
+
+TICK = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_seconds(pid: int) -> float:
+    """utime + stime of a process and its threads (from /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except FileNotFoundError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / TICK
+
+
+def endpoints(ns: str) -> list[str]:
+    return ["--set", f"transport.replay_listen=tcp/127.0.0.1:{free_tcp_port()}",
+            "--set", f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}",
+            "--set", f"transport.namespace={ns}"]
+
+
+def actor_alone(seconds: float, tmp: Path) -> None:
+    cfg = load_config(None, [a for a in endpoints("bencha")[1::2]] + [
+        f"run_dir={tmp / 'actor'}", "replay.samples_per_insert=0", "replay.prefault=false",
+        "replay.capacity=200000"])
+    conf = tmp / "actor.toml"
+    save_config(cfg, conf)
+    py = sys.executable
+    replay = subprocess.Popen([py, "-m", "rpf.replay.service", "--config", str(conf)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    learner = Transport.for_role(cfg.transport, "learner")
+    keys = Keys(cfg.transport.namespace)
+    weights = encode(WeightsMsg(1, "rpf", cfg.agent.k, EnsembleAgent(cfg.agent).acting_state()))
+    pub = learner.publisher(keys.learner_weights)
+    actor = subprocess.Popen([py, "-m", "rpf.actors.actor_worker", "--config", str(conf), "--actor-id", "0"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t_end = time.monotonic() + 10
+        first = None
+        while time.monotonic() < t_end + seconds:
+            pub.put(weights)
+            time.sleep(0.5)
+            replies = learner.get(keys.actor_status(0), timeout=1.0)
+            if not replies:
+                continue
+            c = decode(replies[0], StatusMsg).counters
+            now = time.monotonic()
+            if first is None and c["env_steps"] > 0:
+                first = (now, c["env_steps"], c["sent"], cpu_seconds(actor.pid))
+                t_end = now
+            last = (now, c["env_steps"], c["sent"], cpu_seconds(actor.pid))
+        dt = last[0] - first[0]
+        steps = last[1] - first[1]
+        print(f"actor alone (K=10 member-greedy acting, columnar sends to rpf-replay, no rate limit): "
+              f"{steps / dt:,.0f} env steps/s over {dt:.0f} s; {(last[2] - first[2]) / dt:,.0f} transitions/s "
+              f"stored; actor CPU {100 * (last[3] - first[3]) / dt:.0f}% of a core  [target >= 3,000]")
+    finally:
+        for p in (actor, replay):
+            p.terminate()
+            p.wait(30)
+        pub.close()
+        learner.close()
+
+
+def read_status(run_dir: Path) -> dict:
+    try:
+        return json.loads((run_dir / "status" / "learner.json").read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return {}
+
+
+def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path, extra: list[str]) -> None:
+    run_dir = tmp / "system"
+    args = [sys.executable, "-m", "rpf.learner.train", "--no-eval", "--actors", str(n_actors),
+            "--run-dir", str(run_dir), *endpoints("benchs"), "--set", f"replay.learning_starts={learning_starts}",
+            "--set", "learner.total_transitions=100000000", "--set", "learner.checkpoint_every=100000000"]
+    for item in extra:
+        args += ["--set", item]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        while read_status(run_dir).get("updates", 0) < 2000:
+            if proc.poll() is not None:
+                raise SystemExit(f"rpf-train exited with {proc.returncode}; see {run_dir}/logs")
+            time.sleep(1)
+        log = (run_dir / "logs" / "train.log").read_text()
+        pids = {name: int(pid) for name, pid in re.findall(r"started (\S+) \(pid (\d+)\)", log)}
+        t0, s0 = time.monotonic(), read_status(run_dir)
+        c0 = {n: cpu_seconds(p) for n, p in pids.items()}
+        time.sleep(seconds)
+        t1, s1 = time.monotonic(), read_status(run_dir)
+        c1 = {n: cpu_seconds(p) for n, p in pids.items()}
+    finally:
+        proc.terminate()
+        proc.wait(120)
+    dt = t1 - t0
+    tps = (s1["transitions"] - s0["transitions"]) / dt
+    ups = (s1["updates"] - s0["updates"]) / dt
+    print(f"whole system, {n_actors} actors, K=10, overrides {extra or 'none'}, paper ratio (1 update per inserted transition), "
+          f"steady state over {dt:.0f} s:")
+    print(f"  {tps:,.0f} transitions/s, {ups:,.0f} updates/s (ratio {ups / max(tps, 1e-9):.2f})  [target >= 400]")
+    print(f"  projected 5M transitions: {5e6 / max(tps, 1e-9) / 3600:.1f} h (paper: 72 h)")
+    wait = s1["batch_wait_s"] - s0["batch_wait_s"]
+    upd = s1["update_s"] - s0["update_s"]
+    print(f"  learner time in update {100 * upd / dt:.0f}%, waiting for batches {100 * wait / dt:.1f}% of wall time")
+    print("  CPU per role (% of one core): " + ", ".join(
+        f"{n} {100 * (c1[n] - c0[n]) / dt:.0f}%" for n in pids))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--actor-seconds", type=float, default=30)
+    p.add_argument("--system-seconds", type=float, default=120)
+    p.add_argument("--actors", type=int, default=2)
+    p.add_argument("--learning-starts", type=int, default=5000)
+    p.add_argument("--set", dest="extra", action="append", default=[], help="config override for the system run")
+    p.add_argument("--skip-actor", action="store_true")
+    a = p.parse_args()
+    print(f"cpus: {os.cpu_count()}")
+    with tempfile.TemporaryDirectory() as d:
+        if not a.skip_actor:
+            actor_alone(a.actor_seconds, Path(d))
+        whole_system(a.system_seconds, a.actors, a.learning_starts, Path(d), a.extra)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,49 @@
+"""The typed config tree: paper defaults, TOML file, CLI overrides, clear errors."""
+from __future__ import annotations
+
+import pytest
+
+from rpf.common.config import ConfigError, load_config, save_config
+
+
+def test_defaults_are_the_papers():
+    c = load_config()
+    assert (c.agent.n_members, c.agent.prior_scale, c.replay.p_add, c.agent.gamma) == (10, 50.0, 0.5, 0.99)
+    assert (c.replay.learning_starts, c.replay.capacity, c.agent.lr, c.agent.batch_size) == (50_000, 500_000, 5e-4, 32)
+    assert (c.agent.target_update_period, c.agent.huber_delta, c.learner.total_transitions) == (20_000, 10.0, 5_000_000)
+    assert c.agent.k == 10 and c.agent.beta == 50.0
+
+
+def test_dqn_means_one_member_no_prior():
+    c = load_config(overrides=["agent.algo=dqn"])
+    assert c.agent.k == 1 and c.agent.beta == 0.0
+
+
+def test_file_then_overrides_and_round_trip(tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text('run_dir = "x"\n[agent]\nlr = 0.001\nn_members = 4\n[transport]\nconnect = ["tcp/127.0.0.1:1"]\n')
+    c = load_config(f, ["agent.n_members=6", "replay.prefault=false"])
+    assert (c.run_dir, c.agent.lr, c.agent.n_members, c.replay.prefault) == ("x", 0.001, 6, False)
+    assert c.transport.connect == ["tcp/127.0.0.1:1"]
+    out = tmp_path / "resolved.toml"
+    save_config(c, out)
+    assert load_config(out) == c
+
+
+@pytest.mark.parametrize("override, needle", [
+    ("agent.lr=fast", "agent.lr"), ("agent.nope=1", "agent.nope"), ("agent.n_members=2.5", "agent.n_members"),
+    ("replay.prefault=maybe", "replay.prefault"), ("agent.algo=ppo", "agent.algo"), ("novalue", "novalue"),
+    ("replay.p_add=0", "replay.p_add"), ("agent=3", "agent"),
+])
+def test_bad_overrides_name_the_key(override, needle):
+    with pytest.raises(ConfigError, match=needle):
+        load_config(overrides=[override])
+
+
+def test_bad_files(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[agent\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(bad)

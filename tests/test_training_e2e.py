@@ -1,0 +1,142 @@
+"""The whole system as real processes: rpf-train with replay, learner, actors and evaluator.
+
+One short RPF run (tiny learning start, a few thousand transitions) in which one actor is
+SIGKILLed mid-run, then a --resume that must continue from the checkpoint's counters; and a
+DQN run stopped by SIGINT, which must stop every child cleanly with a final checkpoint.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from rpf.common.transport import free_tcp_port
+
+pytestmark = pytest.mark.timeout(420)
+
+
+def _overrides(run_dir: Path, total: int) -> list[str]:
+    sets = {"run_dir": str(run_dir), "transport.namespace": f"e2e{os.getpid()}{run_dir.name}",
+            "transport.replay_listen": f"tcp/127.0.0.1:{free_tcp_port()}",
+            "transport.learner_listen": f"tcp/127.0.0.1:{free_tcp_port()}",
+            "replay.learning_starts": "500", "replay.capacity": "20000", "replay.prefault": "false",
+            "learner.total_transitions": str(total), "learner.checkpoint_every": "1000",
+            "learner.broadcast_every": "20", "eval.n_episodes": "5", "agent.target_update_period": "500"}
+    out = []
+    for k, v in sets.items():
+        out += ["--set", f"{k}={v}"]
+    return out
+
+
+def _train(args: list[str]) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "rpf.learner.train", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _status(run_dir: Path) -> dict:
+    try:
+        return json.loads((run_dir / "status" / "learner.json").read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return {}
+
+
+def _wait_for(pred, proc: subprocess.Popen, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if proc.poll() is not None:
+            pytest.fail(f"rpf-train exited ({proc.returncode}) before {what}:\n{proc.stdout.read()[-3000:]}")
+        if time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail(f"timed out waiting for {what}")
+        time.sleep(0.5)
+
+
+def _finish(proc: subprocess.Popen, timeout: float = 240) -> str:
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+        pytest.fail(f"rpf-train did not finish:\n{out[-3000:]}")
+    assert proc.returncode == 0, out[-3000:]
+    return out
+
+
+def _pids(log: str, name: str) -> list[int]:
+    return [int(p) for p in re.findall(rf"started {name} \(pid (\d+)\)", log)]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_rpf_run_survives_actor_sigkill_and_resumes(tmp_path):
+    run_dir = tmp_path / "rpf"
+    proc = _train(["--actors", "2", *_overrides(run_dir, 4000)])
+    _wait_for(lambda: _status(run_dir).get("updates", 0) > 200, proc, 180, "learning to start")
+    first = _status(run_dir)
+    train_log = run_dir / "logs" / "train.log"
+    victim = _pids(train_log.read_text(), "actor-0")[-1]
+    os.kill(victim, signal.SIGKILL)
+    _finish(proc)
+
+    log = train_log.read_text()
+    assert re.search(r"actor-0 died with exit code -9", log), log
+    assert len(_pids(log, "actor-0")) >= 2, "the killed actor was not restarted"
+    st = _status(run_dir)
+    assert st["transitions"] >= 4000 and st["updates"] > first["updates"]     # training went on
+    assert st["weight_version"] > 0 and st["broadcasts"] > 1
+
+    with open(run_dir / "episodes.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) > 10
+    assert {r["actor_id"] for r in rows} == {"0", "1"}
+    assert max(int(r["weight_version"]) for r in rows) > 0, "actors never acted on newer weights"
+    ckpts = sorted((run_dir / "checkpoints").glob("ckpt_*.pt"))
+    assert len(ckpts) >= 3 and ckpts[-1].name == f"ckpt_{st['transitions']:010d}.pt"
+    assert (run_dir / "replay" / "snapshot.bin").stat().st_size > 0
+    assert (run_dir / "config.toml").exists()
+
+    # --resume continues from the newest checkpoint's counters and the replay snapshot.
+    proc = _train(["--resume", "--actors", "1", "--no-eval", *_overrides(run_dir, 5500)])
+    _finish(proc)
+    learner_log = (run_dir / "logs" / "learner.log").read_text()
+    m = re.search(r"resumed from \S+ckpt_(\d+)\.pt: (\d+) updates, (\d+) transitions", learner_log)
+    assert m and int(m.group(2)) == st["updates"] and int(m.group(3)) == st["transitions"], learner_log[-2000:]
+    assert "restored" in (run_dir / "logs" / "replay.log").read_text()
+    st2 = _status(run_dir)
+    assert st2["transitions"] >= 5500 and st2["updates"] > st["updates"]
+    assert st2["weight_version"] > st["weight_version"]
+
+
+def test_dqn_run_stops_cleanly_on_sigint(tmp_path):
+    run_dir = tmp_path / "dqn"
+    proc = _train(["--algo", "dqn", "--actors", "1", "--no-eval", *_overrides(run_dir, 1_000_000)])
+    _wait_for(lambda: _status(run_dir).get("updates", 0) > 100, proc, 180, "DQN learning to start")
+    proc.send_signal(signal.SIGINT)
+    _finish(proc, timeout=120)
+    log = (run_dir / "logs" / "train.log").read_text()
+    pids = [p for name in ("replay", "learner", "actor-0") for p in _pids(log, name)]
+    assert pids and not any(_alive(p) for p in pids), "a child outlived rpf-train"
+    st = _status(run_dir)
+    assert st["algo"] == "dqn" and st["updates"] > 100
+    assert (run_dir / "checkpoints" / f"ckpt_{st['transitions']:010d}.pt").exists()   # final checkpoint
+    assert "stopped (SIGTERM)" in (run_dir / "logs" / "learner.log").read_text()
+
+
+def test_bad_config_is_refused_with_exit_code_2(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "rpf.learner.train", "--set", "agent.lr=fast",
+                          "--set", f"run_dir={tmp_path}"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "agent.lr" in out.stderr
