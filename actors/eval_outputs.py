@@ -18,12 +18,12 @@ import hashlib
 import json
 import logging
 import math
-import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
+from rpf.common.atomic import atomic_write
 from rpf.common.config import AgentConfig, EnvConfig, RunConfig, load_config
 from rpf.learner.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
 
@@ -163,20 +163,17 @@ def json_ready(value: Any) -> Any:
 def write_json(path: Path, data: Any) -> None:
     """Write-then-rename, so a reader never sees half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(json_ready(data), indent=1, allow_nan=False))
-    os.replace(tmp, path)
+    with atomic_write(path, "w", durable=False) as f:
+        f.write(json.dumps(json_ready(data), indent=1, allow_nan=False))
 
 
 def write_csv(path: Path, rows: list[dict[str, Any]], columns: list[str] | None = None) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     columns = columns or (list(rows[0]) if rows else [])
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w", newline="") as f:
+    with atomic_write(path, "w", durable=False, newline="") as f:
         w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
-    os.replace(tmp, path)
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:

@@ -20,7 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from rpf.common.config import RunConfig, load_config, save_config
+from rpf.common.config import load_config, save_config
 from rpf.common.keys import Keys
 from rpf.common.transport import Transport, free_tcp_port
 from rpf.common.wire import StatusMsg, WeightsMsg, decode, encode

@@ -18,8 +18,8 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
 
+from rpf.common.atomic import atomic_write
 from rpf.common.config import ConfigError, RunConfig, add_config_args, load_config
 from rpf.common.keys import Keys
 from rpf.common.logs import setup_logging
@@ -141,10 +141,8 @@ class LearnerWorker:
             self.rates = {"updates_per_s": (self.c.updates - u) / (now - t),
                           "transitions_per_s": (self.c.transitions - n) / (now - t)}
         self._rate = (now, self.c.updates, self.c.transitions)
-        path = self.run_dir / "status" / "learner.json"
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.status()))
-        os.replace(tmp, path)
+        with atomic_write(self.run_dir / "status" / "learner.json", "w", durable=False) as f:
+            f.write(json.dumps(self.status()))
         self.episodes.flush()
 
     def _poll_transitions(self) -> None:

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import struct
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+
+from rpf.common.atomic import atomic_write
 
 from rpf.replay.buffer import ReplayBuffer
 
@@ -40,30 +41,17 @@ def write_snapshot(path: str | Path, arrays: dict[str, np.ndarray], meta: dict[s
         table.append({"name": name, "dtype": a.dtype.str, "shape": list(a.shape), "nbytes": a.nbytes})
     header = json.dumps({"meta": meta, "arrays": table}).encode()
     digest = hashlib.sha256()
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            for chunk in (MAGIC, struct.pack("<Q", len(header)), header):
-                f.write(chunk)
-                digest.update(chunk)
-            for a in arrays.values():
-                view = memoryview(a.reshape(-1).view(np.uint8)) if a.size else memoryview(b"")
-                for i in range(0, len(view), _CHUNK):
-                    part = view[i:i + _CHUNK]
-                    f.write(part)
-                    digest.update(part)
-            f.write(digest.digest())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
+    with atomic_write(path) as f:
+        for chunk in (MAGIC, struct.pack("<Q", len(header)), header):
+            f.write(chunk)
+            digest.update(chunk)
+        for a in arrays.values():
+            view = memoryview(a.reshape(-1).view(np.uint8)) if a.size else memoryview(b"")
+            for i in range(0, len(view), _CHUNK):
+                part = view[i:i + _CHUNK]
+                f.write(part)
+                digest.update(part)
+        f.write(digest.digest())
     return path.stat().st_size
 
 
