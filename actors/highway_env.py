@@ -51,6 +51,7 @@ class HighwayEnv(gymnasium.Env):
             raise ValueError(f"ego_driver must be one of {EGO_DRIVERS}, got {ego_driver!r}")
         self.cfg = env_cfg if env_cfg is not None else EnvConfig()
         self.ego_driver = ego_driver
+        self._ego_ours = ego_driver == "agent"
         self.observation_space = gymnasium.spaces.Box(-1.0, 1.0, (OBS_DIM,), np.float32)
         self.action_space = gymnasium.spaces.Discrete(N_ACTIONS)
         self._lc_steps = int(round(self.cfg.lc_duration / self.cfg.step_length))
@@ -90,7 +91,8 @@ class HighwayEnv(gymnasium.Env):
         self._sim.use_network(sc.network)
         ego_type = "ego" if self.ego_driver == "agent" else "ego_sumo"
         self._ids, self._dir, self._len, self._wid = insert_scenario(
-            self._ls, sc, self.cfg, ego_type, ego_ours=self.ego_driver == "agent")
+            self._ls, sc, self.cfg, ego_type, ego_ours=self._ego_ours, add=self._sim.fast.add)
+        self._all_forward = all(d > 0 for d in self._dir)
         self._read_state()
         want = [sc.ego.position] + [v.position for v in sc.vehicles]
         for vid, x, w in zip(self._ids, self._x, want):
@@ -99,7 +101,7 @@ class HighwayEnv(gymnasium.Env):
 
     # ------------------------------------------------------------------------------ step
     def step(self, action: Any):
-        a = self._check_action(action)
+        a = action if type(action) is int and 0 <= action < N_ACTIONS else self._check_action(action)
         if self._done:
             when = "before the first reset()" if self._ended_at is None else \
                 f"after the episode ended at step {self._ended_at}"
@@ -108,7 +110,7 @@ class HighwayEnv(gymnasium.Env):
         acc, lat = ACTIONS[a]
         lc_started = off_road = False
         try:
-            if self.ego_driver == "agent":
+            if self._ego_ours:
                 v_new = min(max(self._v[0] + acc * cfg.step_length, 0.0), cfg.ego_v_max)
                 ls.vehicle.setSpeed(EGO, v_new)
                 if lat != 0 and self._lc_left == 0:
@@ -120,38 +122,41 @@ class HighwayEnv(gymnasium.Env):
                     else:
                         off_road = True
             ls.simulationStep()
-            if ls.simulation.getArrivedNumber():
-                self._drop_arrived(set(ls.simulation.getArrivedIDList()))
+            sim = ls.simulation
+            if sim.getArrivedNumber():
+                self._drop_arrived(set(sim.getArrivedIDList()))
             px, py, pv, plat = self._x, self._y, self._v, self._lat
             self._read_state(py)
-            sumo_collision = EGO in ls.simulation.getCollidingVehiclesIDList()
+            sumo_collision = EGO in sim.getCollidingVehiclesIDList()
         except self._sumo_errors as e:
             self._done, self._ended_at = True, self._t
             raise SimulationError(f"SUMO failed in the episode with seed={self._seed} at step "
                                   f"{self._t + 1}: {e}") from e
-        self._t += 1
+        self._t = t = self._t + 1
         if self._lc_left > 0:
             self._lc_left -= 1
-        if self.ego_driver == "sumo":
-            lc_started = self._lat[0] != 0.0 and self._lat[0] != plat[0]
-        geom = (self._dir, self._len, self._wid)
-        collision = sumo_collision or ego_overlaps(self._x, self._y, *geom)
-        near = detect_near_collisions(px, py, pv, self._x, self._y, self._v, *geom, cfg)
+        x, y, v, lat_now = self._x, self._y, self._v, self._lat
+        if not self._ego_ours:
+            lc_started = lat_now[0] != 0.0 and lat_now[0] != plat[0]
+        dirs, lengths, widths = self._dir, self._len, self._wid
+        collision = sumo_collision or ego_overlaps(x, y, dirs, lengths, widths)
+        near = detect_near_collisions(px, py, pv, x, y, v, dirs, lengths, widths, cfg)
         terminated = collision or off_road
-        truncated = not terminated and self._t >= cfg.max_steps
-        v0 = self._v[0]
-        terms = {"speed": v0 / cfg.ego_v_max,
-                 "collision": cfg.r_col if terminated else 0.0,
-                 "near_collision": cfg.r_near if near and not terminated else 0.0,
-                 "lane_change": cfg.r_lc if lc_started else 0.0}
+        truncated = not terminated and t >= cfg.max_steps
+        v0 = v[0]
+        speed_term = v0 / cfg.ego_v_max
+        col_term = cfg.r_col if terminated else 0.0
+        near_term = cfg.r_near if near and not terminated else 0.0
+        lc_term = cfg.r_lc if lc_started else 0.0
         if terminated or truncated:
-            self._done, self._ended_at = True, self._t
-        info = {"seed": self._seed, "step": self._t, "ego_speed": v0,
+            self._done, self._ended_at = True, t
+        info = {"seed": self._seed, "step": t, "ego_speed": v0,
                 "collision": collision, "off_road": off_road, "near_collision": near,
-                "lane_change_started": lc_started, "lane_changing": self._lat[0] != 0.0,
-                "reward_terms": terms}
-        reward = terms["speed"] + terms["collision"] + terms["near_collision"] + terms["lane_change"]
-        return self._observe(), reward, terminated, truncated, info
+                "lane_change_started": lc_started, "lane_changing": lat_now[0] != 0.0,
+                "reward_terms": {"speed": speed_term, "collision": col_term,
+                                 "near_collision": near_term, "lane_change": lc_term}}
+        reward = speed_term + col_term + near_term + lc_term
+        return build_observation(x, y, v, lat_now, cfg), reward, terminated, truncated, info
 
     def _check_action(self, action: Any) -> int:
         if type(action) is int and 0 <= action < N_ACTIONS:
@@ -171,16 +176,21 @@ class HighwayEnv(gymnasium.Env):
         SUMO lane change moves a vehicle sideways at a constant rate until it is centred
         (this equals SUMO's sgn(lateral speed), which lingers on the completing step, and
         saves one getter per vehicle)."""
-        veh, lw, y_off = self._ls.vehicle, self.cfg.lane_width, self._sim.lane0_y
-        get_pos, get_speed = veh.getPosition, veh.getSpeed
+        fast, y_off = self._sim.fast, self._sim.lane0_y
         ids = self._ids
-        pos = [get_pos(v) for v in ids]
+        pos = list(map(fast.get_position, ids))
         self._x = [p[0] for p in pos]
         self._y = ys = [p[1] - y_off for p in pos]
-        self._v = [get_speed(v) * d for v, d in zip(ids, self._dir)]
+        if self._all_forward:      # speed * 1.0 is the speed: skip the multiplications
+            self._v = list(map(fast.get_speed, ids))
+        else:
+            self._v = [s * d for s, d in zip(map(fast.get_speed, ids), self._dir)]
         if prev_y is None:
             self._lat = [0.0] * len(ids)
+        elif ys == prev_y:          # nobody moved sideways (the usual step)
+            self._lat = [0.0] * len(ids)
         else:
+            lw = self.cfg.lane_width
             self._lat = [0.0 if y == p or abs(y / lw - round(y / lw)) * lw <= 1e-3 else
                          (1.0 if y > p else -1.0) for y, p in zip(ys, prev_y)]
 
@@ -231,7 +241,8 @@ def detect_near_collisions(px: list, py: list, pv: list, x: list, y: list, v: li
     'time_gap': a vehicle ahead in a lane the ego occupies after the step, bumper gap
     < t_gap * v0 (v0 > 0); 'emergency_brake': in a lane the ego occupied before the step, the
     nearest vehicle behind the ego (whose leader is the ego) slowed by more than a_emergency*dt.
-    A body occupies lane l when it overlaps l's band [l - 1/2, l + 1/2] * lane_width."""
+    A body occupies lane l when it overlaps l's band [l - 1/2, l + 1/2] * lane_width
+    (py_overlaps, inlined: this runs every step)."""
     reasons: list[str] = []
     lw, n, eps = cfg.lane_width, len(x), 1e-6
     x0, v0 = x[0], v[0]
@@ -240,9 +251,10 @@ def detect_near_collisions(px: list, py: list, pv: list, x: list, y: list, v: li
         band_lo, band_hi = (lo0 - 0.5) * lw + eps, (hi0 + 0.5) * lw - eps
         limit = cfg.t_gap * v0
         for i in range(1, n):
-            if dirs[i] > 0 and x[i] > x0 and x[i] - length[i] - x0 < limit:
-                half = 0.5 * width[i]
-                if py_overlaps(y[i], half, band_lo, band_hi):
+            xi = x[i]
+            if dirs[i] > 0 and xi > x0 and xi - length[i] - x0 < limit:
+                half, yi = 0.5 * width[i], y[i]
+                if yi + half > band_lo and yi - half < band_hi:
                     reasons.append("time_gap")
                     break
     plo0, phi0 = lane_span(py[0], width[0], lw)
@@ -251,8 +263,11 @@ def detect_near_collisions(px: list, py: list, pv: list, x: list, y: list, v: li
         band_lo, band_hi = (lane - 0.5) * lw + eps, (lane + 0.5) * lw - eps
         j, xj = -1, -math.inf
         for i in range(1, n):       # the nearest forward vehicle behind the ego in this lane
-            if dirs[i] > 0 and xj < px[i] < px0 and py_overlaps(py[i], 0.5 * width[i], band_lo, band_hi):
-                j, xj = i, px[i]
+            pxi = px[i]
+            if dirs[i] > 0 and xj < pxi < px0:
+                half, yi = 0.5 * width[i], py[i]
+                if yi + half > band_lo and yi - half < band_hi:
+                    j, xj = i, pxi
         if j > 0 and pv[j] - v[j] > brake:
             reasons.append("emergency_brake")
             break
@@ -266,19 +281,30 @@ def py_overlaps(y: float, half_width: float, band_lo: float, band_hi: float) -> 
 
 def build_observation(x: list, y: list, v: list, lat: list, cfg: EnvConfig) -> np.ndarray:
     """SPEC §2's normalised state in common/spaces.py's layout: vehicles within sensor_range
-    (|x_i - x0|), nearest first, at most N_SLOTS; empty slots all 0 with mask 0; clipped."""
+    (|x_i - x0|), nearest first, at most N_SLOTS; empty slots all 0 with mask 0; clipped.
+    (A float64 array assigned into the float32 buffer rounds exactly as the list would, at
+    under half the cost.)"""
     x0, y0, v0 = x[0], y[0], v[0]
     rng, dv = cfg.sensor_range, cfg.v_max - cfg.v_min
     y_max = (cfg.n_lanes - 1) * cfg.lane_width or cfg.lane_width
-    dist = [abs(xi - x0) for xi in x]
-    near = sorted((d, i) for i, d in enumerate(dist) if d <= rng and i > 0)[:N_SLOTS]
+    near = [(d, i) for i, xi in enumerate(x) if (d := abs(xi - x0)) <= rng]
+    near.sort()
+    if near:            # then x0 is finite and near[0] is the ego itself, (0.0, 0)
+        del near[0]
+    del near[N_SLOTS:]
     vals = [2.0 * y0 / y_max - 1.0, 2.0 * v0 / cfg.ego_v_max - 1.0, lat[0]]
     for _, i in near:
         vals += ((x[i] - x0) / rng, (y[i] - y0) / y_max, (v[i] - v0) / dv, lat[i])
     obs = np.zeros(OBS_DIM, np.float32)
-    obs[:len(vals)] = vals
+    obs[:len(vals)] = np.array(vals, np.float64)
     obs[MASK.start:MASK.start + len(near)] = 1.0
-    return np.clip(obs, -1.0, 1.0, out=obs)
+    return _clip_unit(obs)
+
+
+def _clip_unit(obs: np.ndarray) -> np.ndarray:
+    """np.clip(obs, -1, 1, out=obs) by its two ufuncs (clip is max then min; same values,
+    without np.clip's dispatch overhead, a third of this function's cost)."""
+    return np.minimum(np.maximum(obs, -1.0, out=obs), 1.0, out=obs)
 
 
 if ENV_ID not in gymnasium.registry:

@@ -166,64 +166,95 @@ def safe_follow_speed(gap: float, leader_speed: float, decel: float, tau: float,
 def generate_training_scenario(seed: int, cfg: EnvConfig) -> Scenario:
     """SPEC §1: ego at ego_start_speed mid-zone on a random lane; n_vehicles cars spread over
     the start zone on random lanes, bumper gaps >= min_insert_gap in a lane; desired speeds
-    U[v_min, ego_start_speed] ahead of the ego and U[ego_start_speed, v_max] behind it."""
+    U[v_min, ego_start_speed] ahead of the ego and U[ego_start_speed, v_max] behind it.
+    Runs once per training episode: written for speed (tests/test_env.py pins the output)."""
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ScenarioError(f"seed must be a non-negative int, got {seed!r}")
     rng = np.random.default_rng(int(seed))
     ego_x = cfg.start_zone / 2.0
     ego_lane = int(rng.integers(cfg.n_lanes))
-    lanes: dict[int, list[tuple[float, float]]] = {l: [] for l in range(cfg.n_lanes)}
+    n_lanes, n_vehicles = cfg.n_lanes, cfg.n_vehicles
+    lanes: list[list[tuple[float, float]]] = [[] for _ in range(n_lanes)]
     lanes[ego_lane].append((ego_x - cfg.ego_length, ego_x))
     cars: list[tuple[int, float]] = []
     gap, length = cfg.min_insert_gap, cfg.car_length
     # Candidates are drawn in batches (same stream, far fewer numpy calls) and tried in order.
-    batch = 4 * max(cfg.n_vehicles, 1)
-    xs: list[float] = []
-    lane_draws: list[int] = []
+    batch = 4 * max(n_vehicles, 1)
     tries = 0
-    while len(cars) < cfg.n_vehicles:
-        if not xs:
-            if tries >= _MAX_PLACEMENT_TRIES:
-                raise ScenarioError(f"cannot place {cfg.n_vehicles} cars with gaps >= {gap} m in a "
-                                    f"{cfg.start_zone} m start zone (seed {seed})")
-            xs = rng.uniform(length, cfg.start_zone, batch).tolist()[::-1]
-            lane_draws = rng.integers(cfg.n_lanes, size=batch).tolist()[::-1]
-            tries += batch
-        x, lane = xs.pop(), lane_draws.pop()
-        rear = x - length
-        for r, f in lanes[lane]:
-            if rear - f < gap and r - x < gap:
-                break   # closer than `gap` to a vehicle already in this lane: next candidate
-        else:
-            lanes[lane].append((rear, x))
-            cars.append((lane, x))
+    while len(cars) < n_vehicles:
+        if tries >= _MAX_PLACEMENT_TRIES:
+            raise ScenarioError(f"cannot place {n_vehicles} cars with gaps >= {gap} m in a "
+                                f"{cfg.start_zone} m start zone (seed {seed})")
+        xs = rng.uniform(length, cfg.start_zone, batch).tolist()
+        lane_draws = rng.integers(n_lanes, size=batch).tolist()
+        tries += batch
+        for x, lane in zip(xs, lane_draws):
+            rear = x - length
+            occupied = lanes[lane]
+            for r, f in occupied:
+                if rear - f < gap and r - x < gap:
+                    break   # closer than `gap` to a vehicle already in this lane: next candidate
+            else:
+                occupied.append((rear, x))
+                cars.append((lane, x))
+                if len(cars) == n_vehicles:
+                    break
     u = rng.uniform(size=len(cars)).tolist()
-    desired = [cfg.v_min + (cfg.ego_start_speed - cfg.v_min) * ui if x > ego_x
-               else cfg.ego_start_speed + (cfg.v_max - cfg.ego_start_speed) * ui
+    v_min, v_start, v_max = cfg.v_min, cfg.ego_start_speed, cfg.v_max
+    desired = [v_min + (v_start - v_min) * ui if x > ego_x else v_start + (v_max - v_start) * ui
                for (_, x), ui in zip(cars, u)]
     speeds = _capped_start_speeds(cars, desired, ego_lane, ego_x, cfg)
-    vehicles = tuple(VehicleSpec(lane=l, position=x, speed=s, desired_speed=d)
-                     for (l, x), s, d in zip(cars, speeds, desired))
+    vehicles = tuple(_forward_car(l, x, s, d) for (l, x), s, d in zip(cars, speeds, desired))
     return Scenario(ego=EgoSpec(lane=ego_lane, position=ego_x, speed=cfg.ego_start_speed),
                     vehicles=vehicles, network="oneway", seed=int(seed))
 
 
+_VEHICLE_SPEC_NEW = object.__new__
+
+
+def _forward_car(lane: int, position: float, speed: float, desired_speed: float) -> VehicleSpec:
+    """VehicleSpec(lane, position, speed, desired_speed) with the other fields at their
+    defaults, built without the frozen dataclass __init__ (7 object.__setattr__ calls; this
+    is 4x cheaper, and the generator builds 25 per episode).  Same fields, eq, hash, repr."""
+    spec = _VEHICLE_SPEC_NEW(VehicleSpec)
+    spec.__dict__.update(lane=lane, position=position, speed=speed, desired_speed=desired_speed,
+                         direction=FORWARD, length=None, width=None)
+    return spec
+
+
 def _capped_start_speeds(cars: list[tuple[int, float]], desired: list[float], ego_lane: int,
                          ego_x: float, cfg: EnvConfig) -> list[float]:
-    """Front to back per lane: start at min(desired, margin * safe speed behind the leader)."""
+    """Front to back per lane: start at min(desired, margin * safe speed behind the leader)
+    (safe_follow_speed, inlined here with the same arithmetic: it runs 25 times per episode)."""
     speeds = list(desired)
-    for lane in range(cfg.n_lanes):
-        members = [(x, i) for i, (l, x) in enumerate(cars) if l == lane]
-        if lane == ego_lane:
-            members.append((ego_x, -1))
+    by_lane: list[list[tuple[float, int]]] = [[] for _ in range(cfg.n_lanes)]
+    for i, (l, x) in enumerate(cars):
+        by_lane[l].append((x, i))
+    by_lane[ego_lane].append((ego_x, -1))
+    decel, tau, dt, min_gap = cfg.car_decel, cfg.car_tau, cfg.step_length, cfg.min_gap
+    ego_len, car_len, ego_speed = cfg.ego_length, cfg.car_length, cfg.ego_start_speed
+    b = decel * dt
+    dt2, tau2 = dt * dt, tau * tau
+    sqrt, floor = math.sqrt, math.floor
+    for members in by_lane:
         members.sort(reverse=True)
         for (x_lead, i_lead), (x, i) in zip(members, members[1:]):
             if i < 0:
                 continue  # the ego starts at its given speed
-            lead_len = cfg.ego_length if i_lead < 0 else cfg.car_length
-            lead_speed = cfg.ego_start_speed if i_lead < 0 else speeds[i_lead]
-            gap = x_lead - lead_len - x - cfg.min_gap
-            v_safe = safe_follow_speed(gap, lead_speed, cfg.car_decel, cfg.car_tau, cfg.step_length)
+            if i_lead < 0:
+                lead_len, lead_speed = ego_len, ego_speed
+            else:
+                lead_len, lead_speed = car_len, speeds[i_lead]
+            gap = x_lead - lead_len - x - min_gap
+            # == safe_follow_speed(gap, lead_speed, decel, tau, dt)
+            steps = int(lead_speed / b)
+            g = gap + dt * (steps * lead_speed - b * steps * (steps + 1) / 2)
+            if g <= 0.0:
+                v_safe = 0.0
+            else:
+                n = floor(0.5 - (tau + sqrt(dt2 + 4.0 * (dt * (2.0 * g / b - tau) + tau2)) * -0.5) / dt)
+                h = 0.5 * n * (n - 1) * b * dt
+                v_safe = max(0.0, n * b + (g - h) / (n * dt + tau))
             speeds[i] = min(speeds[i], INSERTION_SPEED_MARGIN * v_safe)
     return speeds
 
@@ -231,40 +262,48 @@ def _capped_start_speeds(cars: list[tuple[int, float]], desired: list[float], eg
 EGO_ID = "ego"
 
 
-def insert_scenario(ls: Any, sc: Scenario, cfg: EnvConfig, ego_type: str, ego_ours: bool
-                    ) -> tuple[list[str], list[float], list[float], list[float]]:
+def insert_scenario(ls: Any, sc: Scenario, cfg: EnvConfig, ego_type: str, ego_ours: bool,
+                    add: Any = None) -> tuple[list[str], list[float], list[float], list[float]]:
     """Remove every vehicle from the running libsumo simulation `ls` and insert `sc`, front to
     back, at its exact positions and speeds (one simulation step; SUMO's insertion checks
     are off).  A car's desired speed is its speedFactor times the road's speed limit (a
     per-vehicle value, far cheaper than setMaxSpeed, which copies the vehicle type).
     `ego_ours`: speed mode and lane-change mode 0, so SUMO never acts on the ego.
     Returns ids (ego first, then 'v00'.. in scenario order), direction signs (+1 forward,
-    -1 oncoming), lengths, widths.  Raises ScenarioError if a vehicle is missing afterwards."""
+    -1 oncoming), lengths, widths.  Raises ScenarioError if a vehicle is missing afterwards.
+    `add`: a vehicle.add taking string arguments (sumo_net.FastVehicleCalls.add); default
+    ls.vehicle.add."""
     veh = ls.vehicle
+    remove = veh.remove
     for vid in veh.getIDList():
-        veh.remove(vid)
-    rows = [(EGO_ID, ego_type, FORWARD, sc.ego.lane, sc.ego.position, sc.ego.speed, None,
+        remove(vid)
+    car_length, car_width, road_length = cfg.car_length, cfg.car_width, cfg.road_length
+    ego = sc.ego
+    rows = [(EGO_ID, ego_type, FORWARD, ego.lane, ego.position, ego.speed, None,
              cfg.ego_length, cfg.ego_width)]
     for i, v in enumerate(sc.vehicles):
         rows.append((f"v{i:02d}", "car", v.direction, v.lane, v.position, v.speed, v.desired_speed,
-                     cfg.car_length if v.length is None else v.length,
-                     cfg.car_width if v.width is None else v.width))
-    add, set_factor = veh.add, veh.setSpeedFactor
+                     car_length if v.length is None else v.length,
+                     car_width if v.width is None else v.width))
+    add = veh.add if add is None else add
+    set_factor = veh.setSpeedFactor
     lower_after: list[tuple[str, float]] = []
+    # front to back, forward before oncoming (sorted() is stable: ties keep scenario order)
     for vid, vtype, direction, lane, x, speed, desired, length, width in sorted(
             rows, key=lambda r: (r[2] != FORWARD, -r[4])):
         forward = direction == FORWARD
-        lane_pos = x if forward else cfg.road_length - x
-        # positional: id, route, type, depart, departLane, departPos, departSpeed (libsumo
-        # applies str(), which for a float is its exact repr)
-        add(vid, "fwd" if forward else "onc", vtype, "now", int(lane), float(lane_pos), float(speed))
+        lane_pos = x if forward else road_length - x
+        # positional: id, route, type, depart, departLane, departPos, departSpeed, as the
+        # strings the public vehicle.add makes of them (str(); for a float its exact repr)
+        add(vid, "fwd" if forward else "onc", vtype, "now", str(int(lane)), str(float(lane_pos)),
+            str(float(speed)))
         if desired is not None:   # SUMO refuses a departSpeed above the desired speed: lower it after
             set_factor(vid, max(float(desired), float(speed)) / ROAD_SPEED_LIMIT)
             if desired < speed:
                 lower_after.append((vid, float(desired) / ROAD_SPEED_LIMIT))
-            if length != cfg.car_length:
+            if length != car_length:
                 veh.setLength(vid, float(length))
-            if width != cfg.car_width:
+            if width != car_width:
                 veh.setWidth(vid, float(width))
     if ego_ours:
         veh.setSpeedMode(EGO_ID, 0)

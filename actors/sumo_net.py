@@ -229,6 +229,7 @@ class SumoSimulation:
         self.network = network
         shape = self.ls.lane.getShape(f"{FORWARD_EDGE}_0")
         self.lane0_y = float(shape[0][1])   # world y of the rightmost forward lane's centre
+        self.fast = FastVehicleCalls(self.ls)
 
     def use_network(self, network: str) -> None:
         """Reload SUMO on `network` if it is not the one loaded (a few ms; all vehicles go)."""
@@ -247,6 +248,27 @@ class SumoSimulation:
             finalizer()
         else:
             _close_libsumo(self.ls if hasattr(self, "ls") else None, self._tmp)
+
+
+class FastVehicleCalls:
+    """The per-step/per-reset vehicle calls, bound once.  libsumo.vehicle.getPosition,
+    getSpeed and add are Python wrappers around functions of the compiled `libsumo._libsumo`
+    (add also str()s every argument); with 26 vehicles these wrappers are ~3% of an episode,
+    so the compiled functions are called directly (same results and exceptions: the wrappers
+    only forward).  `add` takes the depart values already as strings, formatted as the public
+    add would (str() of each argument).  Any private name missing (another libsumo build):
+    the public calls, with the same signatures."""
+
+    def __init__(self, ls: Any):
+        private = getattr(ls, "_libsumo", None)
+        names = ("vehicle_getPosition", "vehicle_getSpeed", "vehicle_add")
+        self.private = private is not None and all(hasattr(private, n) for n in names)
+        if self.private:
+            self.get_position = private.vehicle_getPosition
+            self.get_speed = private.vehicle_getSpeed
+            self.add = private.vehicle_add
+        else:
+            self.get_position, self.get_speed, self.add = ls.vehicle.getPosition, ls.vehicle.getSpeed, ls.vehicle.add
 
 
 def _close_libsumo(ls: Any, tmp: tempfile.TemporaryDirectory) -> None:

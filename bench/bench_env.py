@@ -3,8 +3,9 @@
 Prints: env steps/s under a random policy with resets included (target >= 5,000/s), the same
 over full 100-step episodes (SUMO-driver mode) and env.step alone, reset median ms
 (target <= 5 ms), raw libsumo steps/s on the same episodes and the ratios, the state read
-by per-value getters vs subscriptions (3 values per vehicle), and reset by remove/re-add vs
-simulation.load.  Bounded: about 30 s.
+by per-value getters vs subscriptions (3 values per vehicle), the env's state read (2 values
+per vehicle) by the public getters vs the compiled functions it calls (sumo_net.FastVehicleCalls),
+and reset by remove/re-add vs simulation.load.  Bounded: about 30 s.
 
     python bench/bench_env.py [--seconds 4]
 """
@@ -95,6 +96,23 @@ def raw_libsumo(env: HighwayEnv, seconds: float, read: str) -> float:
     return steps / busy
 
 
+def state_read_us(env: HighwayEnv, n: int) -> tuple[float, float]:
+    """The env's per-step read (position and speed of every vehicle) by the public
+    libsumo.vehicle getters vs the FastVehicleCalls the env uses, alternated, in µs per read."""
+    env.reset(seed=0)
+    ids, fast, veh = env._ids, env._sim.fast, libsumo.vehicle
+    pub = priv = 0.0
+    for _ in range(n):
+        t = time.perf_counter()
+        list(map(veh.getPosition, ids))
+        list(map(veh.getSpeed, ids))
+        t1 = time.perf_counter()
+        list(map(fast.get_position, ids))
+        list(map(fast.get_speed, ids))
+        pub, priv = pub + t1 - t, priv + time.perf_counter() - t1
+    return pub / n * 1e6, priv / n * 1e6
+
+
 def load_reset_ms(env: HighwayEnv, cfg: EnvConfig, n: int) -> np.ndarray:
     """The alternative reset: simulation.load of the whole simulation, then insertion."""
     net = network_path("oneway", cfg.n_lanes, cfg.lane_width, cfg.road_length)
@@ -123,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         raw = raw_libsumo(env, args.seconds, "none")
         raw_get = raw_libsumo(env, args.seconds, "getters")
         raw_sub = raw_libsumo(env, args.seconds, "subscriptions")
+        read_pub, read_fast = state_read_us(env, 20000)
         gen_ms = np.median([_timed(generate_training_scenario, s, cfg) for s in range(300)]) * 1e3
         load = load_reset_ms(env, cfg, 100)
     finally:
@@ -145,6 +164,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"raw libsumo step + state read by getters:       {raw_get:8.0f} steps/s")
     print(f"raw libsumo step + state read by subscriptions: {raw_sub:8.0f} steps/s "
           f"(getters/subscriptions {raw_get / raw_sub:.2f}x: the env uses getters)")
+    print(f"env state read (26 x position + speed): public getters {read_pub:.1f} us, "
+          f"{'compiled libsumo._libsumo' if env._sim.fast.private else 'public (fallback)'} "
+          f"calls {read_fast:.1f} us (ratio {read_pub / read_fast:.2f}x)")
     print(f"ratio env (random policy, with resets) / raw libsumo stepping: {sps / raw:.2f}")
     print(f"ratio env (SUMO-driver mode, with resets) / raw libsumo stepping: {full_sps / raw:.2f}")
     return 0

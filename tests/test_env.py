@@ -368,3 +368,44 @@ def test_no_car_has_to_brake_hard_in_the_first_step(env):
         after = [libsumo.vehicle.getSpeed(f"v{i:02d}") for i in range(25)]
         worst = max(worst, max(b - a for b, a in zip(before, after)))
     assert worst <= CFG.a_emergency
+
+
+def test_fast_vehicle_calls_give_what_the_public_api_gives(env):
+    """sumo_net.FastVehicleCalls: the compiled libsumo functions, or the public wrappers."""
+    from types import SimpleNamespace
+    env.reset(seed=4)
+    fast = env._sim.fast
+    assert fast.private          # libsumo 1.28 has them; the fallback is checked below
+    for vid in libsumo.vehicle.getIDList():
+        assert fast.get_position(vid) == libsumo.vehicle.getPosition(vid)
+        assert fast.get_speed(vid) == libsumo.vehicle.getSpeed(vid)
+    with pytest.raises(libsumo.TraCIException, match="nosuchcar"):
+        fast.get_speed("nosuchcar")
+    public = SimpleNamespace(vehicle=libsumo.vehicle)            # no _libsumo attribute
+    fallback = sumo_net.FastVehicleCalls(public)
+    assert not fallback.private and fallback.get_speed == libsumo.vehicle.getSpeed
+
+
+def test_generated_vehicles_are_ordinary_specs():
+    """The generator builds VehicleSpecs without __init__ (speed) and inlines
+    safe_follow_speed: both must give exactly what the plain code gives."""
+    import dataclasses
+    from rpf.actors.scenario import INSERTION_SPEED_MARGIN, safe_follow_speed
+    for seed in range(30):
+        sc = generate_training_scenario(seed, CFG)
+        for v in sc.vehicles:
+            plain = VehicleSpec(v.lane, v.position, v.speed, v.desired_speed)
+            assert v == plain and hash(v) == hash(plain) and repr(v) == repr(plain)
+            assert dataclasses.asdict(v) == dataclasses.asdict(plain)
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            sc.vehicles[0].speed = 1.0
+        for lane in range(CFG.n_lanes):   # front to back: min(desired, margin * safe speed)
+            rows = sorted([(v.position, CFG.car_length, v) for v in sc.vehicles if v.lane == lane]
+                          + ([(sc.ego.position, CFG.ego_length, sc.ego)] if sc.ego.lane == lane else []),
+                          key=lambda r: -r[0])
+            for (x_lead, len_lead, lead), (x, _, car) in zip(rows, rows[1:]):
+                if car is sc.ego:
+                    continue
+                v_safe = safe_follow_speed(x_lead - len_lead - x - CFG.min_gap, lead.speed,
+                                           CFG.car_decel, CFG.car_tau, CFG.step_length)
+                assert car.speed == min(car.desired_speed, INSERTION_SPEED_MARGIN * v_safe)

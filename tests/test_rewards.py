@@ -142,3 +142,40 @@ def test_time_out_is_truncation_not_termination(env):
         assert trunc == (k == 100)
     with pytest.raises(RuntimeError, match="ended at step 100"):
         env.step(KEEP)
+
+
+def episodes_digest(env, seeds, stay_on_road: bool) -> str:
+    """sha256 over every observation, reward, flag and info of seeded episodes under a seeded
+    random policy (`stay_on_road`: a lateral action that would leave the road becomes the
+    same acceleration in lane, so episodes run into traffic, lane changes and time-outs)."""
+    import hashlib
+
+    import numpy as np
+    rng, h = np.random.default_rng(0), hashlib.sha256()
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        h.update(obs.tobytes())
+        done = False
+        while not done:
+            a = int(rng.integers(10))
+            lane = round((float(obs[0]) + 1.0) / 2.0 * (CFG.n_lanes - 1))
+            if stay_on_road and ((a in (4, 5, 6) and lane == CFG.n_lanes - 1) or (a >= 7 and lane == 0)):
+                a = (0, 1, 2)[(a - 4) % 3]
+            obs, r, term, trunc, info = env.step(a)
+            h.update(obs.tobytes())
+            h.update(repr((r, term, trunc, sorted(info.items()))).encode())
+            done = term or trunc
+    return h.hexdigest()[:16]
+
+
+def test_episodes_are_pinned(env):
+    """Pins the env's whole output (observations bit for bit, rewards, infos) on seeded
+    episodes, so a speed-up that changes behaviour fails here.  Recorded with libsumo 1.28.0
+    on the env before its speed-ups (unchanged by them); another SUMO version may move
+    vehicles differently: then re-record, after checking why."""
+    assert episodes_digest(env, range(200), stay_on_road=False) == PINNED_RANDOM_POLICY
+    assert episodes_digest(env, range(20), stay_on_road=True) == PINNED_ON_ROAD_POLICY
+
+
+PINNED_RANDOM_POLICY = "4f135459e1c888d3"
+PINNED_ON_ROAD_POLICY = "c6244eb3006dffcf"
