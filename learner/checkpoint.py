@@ -9,7 +9,6 @@ only tensors and plain values, no arbitrary code.
 """
 from __future__ import annotations
 
-import os
 import pickle
 import zipfile
 from pathlib import Path
@@ -17,6 +16,8 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from rpf.common.atomic import atomic_write
 
 from rpf.learner import network as net
 from rpf.learner.agent import EnsembleAgent
@@ -64,21 +65,8 @@ def save_checkpoint(path: str | Path, agent: EnsembleAgent, extra: dict[str, Any
     path = Path(path)
     payload = {"format": FORMAT, "agent": agent.state_dict(), "extra": extra,
                "rng": {"torch": torch.get_rng_state(), "numpy": _numpy_rng_state()}}
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)               # make the rename itself durable
-    finally:
-        os.close(dir_fd)
+    with atomic_write(path) as f:
+        torch.save(payload, f)
 
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
