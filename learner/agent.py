@@ -70,6 +70,9 @@ class EnsembleAgent:
             raise ValueError(f"agent.torch_threads must be >= 1, got {cfg.torch_threads}")
         torch.set_num_threads(cfg.torch_threads)
         keep_freed_memory()
+        # Process-wide, like the two above: tiny values (Adam moments, near-zero activations)
+        # flush to 0 instead of taking the slow denormal path; ~+10% updates/s in bench_system.
+        torch.set_flush_denormal(True)
         self.cfg = cfg
         self.k = k = cfg.k
         self.beta = float(cfg.beta)
