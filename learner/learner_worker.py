@@ -86,8 +86,8 @@ class LearnerWorker:
         self._control_pub = self.transport.publisher(self.keys.control)
         self.batches = BatchIterator(self.transport, cfg)
         self._started = time.monotonic()
-        self._rate = (time.monotonic(), 0, 0)        # (t, updates, transitions) for rates
-        self.rates = {"updates_per_s": 0.0, "transitions_per_s": 0.0}
+        self._rate = (time.monotonic(), self.c.updates, self.c.transitions, 0)  # (t, updates, transitions, env steps)
+        self.rates = {"updates_per_s": 0.0, "transitions_per_s": 0.0, "env_steps_per_s": 0.0}
 
     def _resume(self) -> None:
         path = latest_checkpoint(self.run_dir)
@@ -135,12 +135,15 @@ class LearnerWorker:
         return s
 
     def _write_status(self) -> None:
-        t, u, n = self._rate
+        t, u, n, e = self._rate
         now = time.monotonic()
+        env_steps = self.episodes.summary()["actor_env_steps"]
         if now - t > 0:
             self.rates = {"updates_per_s": (self.c.updates - u) / (now - t),
-                          "transitions_per_s": (self.c.transitions - n) / (now - t)}
-        self._rate = (now, self.c.updates, self.c.transitions)
+                          "transitions_per_s": (self.c.transitions - n) / (now - t),
+                          # actors report cumulative steps per episode: a restarted actor restarts its count
+                          "env_steps_per_s": max(0, env_steps - e) / (now - t)}
+        self._rate = (now, self.c.updates, self.c.transitions, env_steps)
         with atomic_write(self.run_dir / "status" / "learner.json", "w", durable=False) as f:
             f.write(json.dumps(self.status()))
         self.episodes.flush()

@@ -52,9 +52,11 @@ def _fmt(v: float | None, spec: str) -> str:
 
 
 def progress_fields(st: dict) -> dict[str, str]:
-    """The live line: updates/s, env steps/s, recent return, collision share, mean c_v."""
+    """The live line: updates/s, stored transitions/s, env steps/s (episode-end granularity),
+    recent return, collision share, mean c_v."""
     return {"upd/s": _fmt(st.get("updates_per_s"), ".0f"),
-            "env/s": _fmt(st.get("transitions_per_s"), ".0f"),
+            "tr/s": _fmt(st.get("transitions_per_s"), ".0f"),
+            "env/s": _fmt(st.get("env_steps_per_s"), ".0f"),
             "ret": _fmt(st.get("recent_return"), ".1f"),
             "col": _fmt(st.get("recent_collision_share"), ".2f"),
             "cv": _fmt(st.get("recent_cv_mean"), ".4f"),
