@@ -159,8 +159,15 @@ class WeightsClient:
     def __init__(self, transport: Transport, keys: Keys, actor: Actor):
         self._inbox = transport.inbox(keys.learner_weights, latest_only=True)
         self._actor = actor
+        self.origin: int | None = None      # the learner process the current weights came from
         self.rejected = 0
         self.received = 0
+
+    @staticmethod
+    def is_newer(msg: WeightsMsg, origin: int | None, version: int) -> bool:
+        """Newer within one learner process; anything from another (a restarted or resumed
+        learner, whose versions restart at its checkpoint's) replaces what we have."""
+        return msg.origin != origin or msg.version > version
 
     def poll(self, timeout: float = 0.0) -> bool:
         """Apply the newest weights if a newer version arrived; True if weights changed."""
@@ -169,9 +176,12 @@ class WeightsClient:
             return False
         try:
             msg = decode(raw, WeightsMsg, 64 * 1024 * 1024)
-            if msg.version <= self._actor.version:
+            if not self.is_newer(msg, self.origin, self._actor.version):
                 return False
             self._actor.set_weights(msg.version, msg.weights)
+            if msg.origin != self.origin and self.origin is not None:
+                log.info("weights from a new learner process (version %d)", msg.version)
+            self.origin = msg.origin
             self._actor.global_steps = msg.transitions
         except (WireError, ValueError) as e:
             self.rejected += 1

@@ -129,16 +129,20 @@ class SampledBatchMsg(Message):
 @dataclass
 class WeightsMsg(Message):
     """Learner -> actors: every parameter tensor of the K members (and priors), float32.
-    `transitions` is the run's transition count when sent (drives the DQN epsilon schedule)."""
+    `transitions` is the run's transition count when sent (drives the DQN epsilon schedule).
+    `origin` is random per learner process: versions compare only within one origin, since a
+    learner resumed from a checkpoint counts again from that checkpoint's version."""
     TYPE: ClassVar[str] = "weights"
     version: int
     algo: str
     k: int
     weights: dict[str, np.ndarray]
     transitions: int = 0
+    origin: int = 0
 
     def _pack(self) -> dict:
         return {"version": self.version, "algo": self.algo, "k": self.k, "transitions": self.transitions,
+                "origin": self.origin,
                 "weights": {n: pack_array(np.asarray(a, dtype=np.float32)) for n, a in self.weights.items()}}
 
     @classmethod
@@ -150,7 +154,8 @@ class WeightsMsg(Message):
         if not isinstance(w, dict) or not all(isinstance(n, str) for n in w):
             raise WireError("malformed", "field 'weights': expected a map name -> array")
         arrays = {n: read_array(a, f"weights.{n}", np.dtype(np.float32)) for n, a in w.items()}
-        return cls(get_int(d, "version"), algo, get_int(d, "k", 1, 1024), arrays, get_int(d, "transitions"))
+        return cls(get_int(d, "version"), algo, get_int(d, "k", 1, 1024), arrays, get_int(d, "transitions"),
+                   get_int(d, "origin"))
 
 
 @dataclass

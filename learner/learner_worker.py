@@ -13,6 +13,7 @@ import json
 import logging
 import os
 import re
+import secrets
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -86,6 +87,7 @@ class LearnerWorker:
         self._control_pub = self.transport.publisher(self.keys.control)
         self.batches = BatchIterator(self.transport, cfg)
         self._started = time.monotonic()
+        self._origin = secrets.randbits(62)          # tells actors this learner process apart
         self._rate = (time.monotonic(), self.c.updates, self.c.transitions, 0)  # (t, updates, transitions, env steps)
         self.rates = {"updates_per_s": 0.0, "transitions_per_s": 0.0, "env_steps_per_s": 0.0}
 
@@ -105,7 +107,7 @@ class LearnerWorker:
     def broadcast(self) -> None:
         self.c.weight_version = self.c.updates       # monotonic, and continues on --resume
         msg = WeightsMsg(self.c.weight_version, self.cfg.agent.algo, self.agent.k, self.agent.acting_state(),
-                         self.c.transitions)
+                         self.c.transitions, self._origin)
         self._weights_pub.put(encode(msg))
         self.episodes.learner_version = self.c.weight_version
         self.c.broadcasts += 1

@@ -79,3 +79,16 @@ def test_dqn_actor_explores_with_epsilon_from_the_run_transition_count():
         assert (t.action == greedy).mean() > 0.85
     finally:
         actor.env.close()
+
+
+def test_weights_from_a_restarted_learner_replace_newer_versions():
+    from rpf.actors.actor_worker import WeightsClient
+    from rpf.common.wire import WeightsMsg
+
+    def msg(version, origin):
+        return WeightsMsg(version, "rpf", 1, {}, 0, origin)
+    assert WeightsClient.is_newer(msg(0, 7), None, -1)           # the first weights
+    assert WeightsClient.is_newer(msg(11, 7), 7, 10)
+    assert not WeightsClient.is_newer(msg(10, 7), 7, 10)         # a re-broadcast
+    assert not WeightsClient.is_newer(msg(9, 7), 7, 10)          # late, out of order
+    assert WeightsClient.is_newer(msg(5, 8), 7, 10)              # resumed learner: counts from 5 again

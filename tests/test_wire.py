@@ -52,8 +52,8 @@ def test_sampled_batch_round_trip():
 
 def test_weights_round_trip():
     w = {"member.fc1.weight": np.arange(12, dtype=np.float32).reshape(3, 4), "b": np.zeros(0, np.float32)}
-    m = decode(encode(wire.WeightsMsg(17, "rpf", 10, w, transitions=123)))
-    assert (m.version, m.algo, m.k, m.transitions) == (17, "rpf", 10, 123)
+    m = decode(encode(wire.WeightsMsg(17, "rpf", 10, w, transitions=123, origin=2**62 - 1)))
+    assert (m.version, m.algo, m.k, m.transitions, m.origin) == (17, "rpf", 10, 123, 2**62 - 1)
     assert set(m.weights) == set(w)
     assert all(np.array_equal(m.weights[n], w[n]) and m.weights[n].dtype == np.float32 for n in w)
 
