@@ -140,3 +140,18 @@ def test_bad_config_is_refused_with_exit_code_2(tmp_path):
     out = subprocess.run([sys.executable, "-m", "rpf.learner.train", "--set", "agent.lr=fast",
                           "--set", f"run_dir={tmp_path}"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "agent.lr" in out.stderr
+
+
+def test_learner_sigkill_resumes_from_checkpoint_and_actors_follow(tmp_path):
+    run_dir = tmp_path / "kill_learner"
+    proc = _train(["--actors", "1", "--no-eval", *_overrides(run_dir, 4500)])
+    _wait_for(lambda: _status(run_dir).get("transitions", 0) > 2200, proc, 180, "two checkpoints")
+    train_log = run_dir / "logs" / "train.log"
+    os.kill(_pids(train_log.read_text(), "learner")[-1], signal.SIGKILL)
+    _finish(proc)
+    assert re.search(r"learner died with exit code -9", train_log.read_text())
+    learner_log = (run_dir / "logs" / "learner.log").read_text()
+    assert re.search(r"resumed from \S+ckpt_\d+\.pt", learner_log), learner_log[-2000:]
+    # the actor drops its newer-numbered weights for the resumed learner's
+    assert "weights from a new learner process" in (run_dir / "logs" / "actor-0.log").read_text()
+    assert _status(run_dir)["transitions"] >= 4500
