@@ -90,7 +90,8 @@ def plot_cv_evolution(groups: dict[str, list[dict[int, dict]]], path: Path, c_v_
         _, p99, _ = across_runs(runs, "cv_p99")
         c = ALGO_COLOURS.get(algo, None)
         ax.fill_between(x, p1, p99, color=c, alpha=0.15, lw=0, label=f"{algo.upper()} percentiles 1-99")
-        ax.fill_between(x, m - sd, m + sd, color=c, alpha=0.4, lw=0, label=f"{algo.upper()} mean ± std")
+        low = np.maximum(m - sd, np.minimum(p1, m) * 0.5)     # log axis: keep the band above 0
+        ax.fill_between(x, low, m + sd, color=c, alpha=0.4, lw=0, label=f"{algo.upper()} mean ± std")
         ax.plot(x, m, color=c, label=f"{algo.upper()} mean c_v of the chosen action")
         drawn = True
     ax.axhline(c_v_safe, color="black", ls="--", lw=0.8, label="$c_v^{safe}$")
@@ -98,7 +99,7 @@ def plot_cv_evolution(groups: dict[str, list[dict[int, dict]]], path: Path, c_v_
         ax.text(0.5, 0.5, "no ensemble run: c_v undefined", transform=ax.transAxes, ha="center")
     ax.set_xlabel("training transitions")
     ax.set_ylabel("$c_v$ of the chosen action")
-    ax.set_ylim(bottom=0)
+    ax.set_yscale("log", nonpositive="mask")     # c_v spans 1e-2 (trained) to 1e2 (untrained)
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     return _save(fig, path)
