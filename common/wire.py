@@ -17,8 +17,8 @@ import numpy as np
 
 from rpf.common.batches import FIELD_DTYPES, BatchError, SampledBatch, Transitions
 from rpf.common.spaces import N_ACTIONS, OBS_DIM
-from rpf.common.wire_fields import (REASONS, WireError, get_field, get_float, get_int, get_typed,
-                                    pack_array, plain_value, read_array, to_python)
+from rpf.common.wire_fields import (REASONS, WireError, get_field, get_float, get_int, get_plain_map,
+                                    get_typed, pack_array, read_array, to_python)
 
 __all__ = ["REASONS", "WireError", "SCHEMA_VERSION", "DEFAULT_MAX_BYTES", "encode", "decode", "Message",
            "MESSAGE_TYPES", "TransitionsMsg", "SampledBatchMsg", "WeightsMsg", "EpisodeStatsMsg",
@@ -76,7 +76,7 @@ class Message:
 
     @classmethod
     def _unpack(cls, d: dict) -> "Message":
-        raise NotImplementedError
+        raise TypeError(f"{cls.__name__} is not a concrete wire message")  # every subclass defines it
 
 
 @dataclass
@@ -194,10 +194,7 @@ class StatusMsg(Message):
 
     @classmethod
     def _unpack(cls, d: dict) -> "StatusMsg":
-        c = get_field(d, "counters")
-        if not isinstance(c, dict):
-            raise WireError("malformed", "field 'counters': expected a map")
-        return cls(get_typed(d, "role", str), plain_value(c, "counters"))
+        return cls(get_typed(d, "role", str), get_plain_map(d, "counters"))
 
 
 @dataclass
@@ -263,10 +260,7 @@ class ControlMsg(Message):
 
     @classmethod
     def _unpack(cls, d: dict) -> "ControlMsg":
-        a = get_field(d, "args")
-        if not isinstance(a, dict):
-            raise WireError("malformed", "field 'args': expected a map")
-        return cls(get_typed(d, "command", str), get_typed(d, "sender", str), plain_value(a, "args"))
+        return cls(get_typed(d, "command", str), get_typed(d, "sender", str), get_plain_map(d, "args"))
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {c.TYPE: c for c in (

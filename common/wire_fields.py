@@ -93,6 +93,14 @@ def get_typed(d: dict, name: str, tp: type) -> Any:
     return v
 
 
+def get_plain_map(d: dict, name: str) -> dict:
+    """A str-keyed map of plain values (status counters, control args), validated."""
+    v = get_field(d, name)
+    if not isinstance(v, dict):
+        raise WireError("malformed", f"field {name!r}: expected a map")
+    return plain_value(v, name)
+
+
 def plain_value(v: Any, name: str, depth: int = 0) -> Any:
     """Status/control values: scalars, lists and str-keyed maps of them, finite, shallow."""
     if depth > 4:

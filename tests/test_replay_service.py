@@ -91,13 +91,18 @@ def test_several_writer_sessions_store_everything_exactly_once(running):
     assert sum(st["member_sizes"]) == int(svc.buffer.member_count.sum())
 
 
+def _fill(transport, cfg, n_messages: int) -> None:
+    """Store n_messages x 100 numbered transitions through one writer."""
+    w = ReplayWriter(transport, cfg, actor_id=0)
+    for j in range(n_messages):
+        w.add(numbered(j * 100, 100))
+    assert w.flush(20)
+
+
 def test_learner_gets_k_by_32_batches_inside_each_members_mask(running):
     cfg, svc, client = running("agent.n_members=5")
     t = client()
-    w = ReplayWriter(t, cfg, actor_id=0)
-    for j in range(12):
-        w.add(numbered(j * 100, 100))
-    assert w.flush(20)
+    _fill(t, cfg, 12)
     it = BatchIterator(t, cfg, prefetch=3)
     for _ in range(20):
         b = it.next(timeout=10)
@@ -246,10 +251,7 @@ def test_service_process_refuses_bad_config_and_corrupt_snapshot(tmp_path):
 def test_batches_arrive_by_shared_memory_or_zenoh_identically(running, shm):
     cfg, svc, client = running("agent.n_members=3")
     t = client()
-    w = ReplayWriter(t, cfg, actor_id=0)
-    for j in range(8):
-        w.add(numbered(j * 100, 100))
-    assert w.flush(20)
+    _fill(t, cfg, 8)
     it = BatchIterator(t, cfg, prefetch=4, shared_memory=shm)
     seqs = []
     for _ in range(30):
