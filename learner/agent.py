@@ -9,13 +9,13 @@ Reads like CleanRL's dqn.py, for K members at once.  Per member k, on its own mi
 Summing over members (not averaging) gives every member exactly its own single-network
 gradient.  The DQN baseline is the same code with K=1 and beta=0 (AgentConfig.k / .beta).
 
-Speed (see bench/bench_learner.py): all forwards of an update run as ONE stacked pass over
-the member blocks [target on s' (| prior on s' | prior on s) | online on s' | online on s]
-(network.PackedMembers; online weights copied in each update; online-on-s last, so that its
-activations are the freshest in cache), then the hand-written backward of that block only (tested against autograd) into a flat .grad that one
+Speed (see bench/bench_learner.py): no autograd.  Each block of the update (target on s',
+online on s', online on s, and the prior on s' and s when not cached) is a
+fast_pass.MemberPass over the stacked weights' views: the vehicle branch on the present
+vehicles only, the loss in one compiled kernel (learner/kernels.py), then the hand-written
+backward of the online-on-s block (tested against autograd) into a flat .grad that one
 fused Adam steps.  With cfg.prior_cache (default) the prior's outputs come from a
-learner-side cache keyed by replay slot (learner/prior_cache.py) and the pass has 3 blocks;
-`update_tensors` without prior outputs computes them in the pass.
+learner-side cache keyed by replay slot (learner/prior_cache.py).
 
 Threads: the constructor calls torch.set_num_threads(cfg.torch_threads) (process-wide), so
 the process that builds the agent owns that setting.
@@ -31,7 +31,9 @@ import torch
 
 from rpf.common.batches import BatchError, SampledBatch
 from rpf.common.config import AgentConfig
+from rpf.learner import kernels
 from rpf.learner import network as net
+from rpf.learner.fast_pass import MemberPass
 from rpf.learner.prior_cache import PriorCache
 
 
@@ -88,20 +90,11 @@ class EnsembleAgent:
         self._grads = net.views(self.online.grad, k)
         self.optimizer = torch.optim.Adam([self.online], lr=cfg.lr, fused=True)
         self.updates = 0
-        # Packed copies for the one stacked forward of each update.  Members, in K-blocks:
-        #   [target on s' | prior on s' | prior on s | online on s' | online on s]   (prior in the pass)
-        #   [target on s' | online on s' | online on s]                              (prior cached)
-        self._pack = self._make_pack(with_prior=self.has_prior)
-        self._pack_cached_prior: net.PackedMembers | None = None
+        # One MemberPass per network and state block of the update (learner/fast_pass.py),
+        # made on first use per batch size: their buffers are reused every update.
+        self._passes: dict[int, dict[str, MemberPass]] = {}
         self.prior_cache = PriorCache(self.prior_params(), k) if self.has_prior and cfg.prior_cache else None
-
-    def _make_pack(self, with_prior: bool) -> net.PackedMembers:
-        k = self.k
-        pack = net.PackedMembers((5 if with_prior else 3) * k)
-        pack.load(0, self.target_params())
-        if with_prior:
-            pack.load(k, self.prior_params(), repeat=2)
-        return pack
+        kernels.warm_up()
 
     # --- views on the three networks (name -> [K, ...]) -------------------------------
     def online_params(self) -> dict[str, torch.Tensor]:
@@ -116,9 +109,6 @@ class EnsembleAgent:
     def sync_target(self) -> None:
         """Target <- online (every cfg.target_update_period updates)."""
         self.target.copy_(self.online.detach())
-        for pack in (self._pack, self._pack_cached_prior):
-            if pack is not None:
-                pack.load(0, self.target_params())
 
     # --- the update -----------------------------------------------------------------
     def update(self, batch: SampledBatch) -> UpdateStats:
@@ -140,6 +130,13 @@ class EnsembleAgent:
                                    torch.from_numpy(batch.reward), torch.from_numpy(batch.next_obs),
                                    torch.from_numpy(batch.terminated), prior_outputs=prior)
 
+    def _passes_for(self, b: int) -> dict[str, MemberPass]:
+        passes = self._passes.get(b)
+        if passes is None:
+            roles = ("target_next", "online_next", "online_s") + (("prior_next", "prior_s") if self.has_prior else ())
+            passes = self._passes[b] = {role: MemberPass(self.k, b) for role in roles}
+        return passes
+
     @torch.no_grad()
     def update_tensors(self, obs: torch.Tensor, action: torch.Tensor, reward: torch.Tensor,
                        next_obs: torch.Tensor, terminated: torch.Tensor,
@@ -147,48 +144,36 @@ class EnsembleAgent:
         """`update` on tensors.  `prior_outputs` = (p(s), p(s')) [K, B, 10], this agent's prior
         on the batch (from the PriorCache), saves computing them; None computes them here."""
         k, b = action.shape
-        cfg = self.cfg
-        if prior_outputs is None or not self.has_prior:
-            pack, p_s, p_next = self._pack, None, None
+        cfg, passes, online = self.cfg, self._passes_for(b), self._online_views
+        # Forward: target and online on s', online on s (the block the gradient flows through).
+        o_target_next = passes["target_next"].forward(self.target_params(), next_obs)
+        o_online_next = passes["online_next"].forward(online, next_obs)
+        o_online_s = passes["online_s"].forward(online, obs)
+        # The fixed prior's Q_k: from the cache, computed here, or none (DQN: beta = 0).
+        if not self.has_prior:
+            p_s = p_next = torch.zeros(k, b, net.N_ACTIONS)
+        elif prior_outputs is not None:
+            p_s, p_next = (t.contiguous() for t in prior_outputs)
         else:
-            if self._pack_cached_prior is None:
-                self._pack_cached_prior = self._make_pack(with_prior=False)
-            pack, (p_s, p_next) = self._pack_cached_prior, prior_outputs
-        online_block = pack.m - 2 * k
-        pack.load(online_block, self._online_views, repeat=2)
-        inputs = (next_obs,) + ((next_obs, obs) if pack.m == 5 * k else ()) + (next_obs, obs)
-        o, saved = pack.forward(torch.cat(inputs, out=pack.input_buffer(b)))
-        q = net.dueling(o).split(k)
-        q_target_next, q_online_next, q_s = q[0], q[-2], q[-1]
-        if pack.m == 5 * k:
-            p_next, p_s = q[1], q[2]
-        if p_s is not None:                                     # Q_k = f_k + beta * p_k
-            q_online_next = q_online_next.add(p_next, alpha=self.beta)
-            q_target_next = q_target_next.add(p_next, alpha=self.beta)
-        a_star = q_online_next.argmax(dim=-1, keepdim=True)       # Double DQN: online chooses,
-        q_next = q_target_next.gather(-1, a_star).squeeze(-1)     # target evaluates
-        y = reward + cfg.gamma * (~terminated).to(reward.dtype) * q_next
-
-        a = action.unsqueeze(-1)
-        q_sa = q_s.gather(-1, a).squeeze(-1)
-        if p_s is not None:
-            q_sa = q_sa.add(p_s.gather(-1, a).squeeze(-1), alpha=self.beta)
-        loss = torch.nn.functional.huber_loss(q_sa, y, reduction="none", delta=cfg.huber_delta).mean(dim=1)
-        # dLoss/dQ(s,a) = clamp(err)/B; through the dueling head: dV = g, dA_j = g*(1[j=a] - 1/n).
-        g = (q_sa - y).clamp_(-cfg.huber_delta, cfg.huber_delta).div_(b).unsqueeze(-1)
+            p_next = net.dueling(passes["prior_next"].forward(self.prior_params(), next_obs))
+            p_s = net.dueling(passes["prior_s"].forward(self.prior_params(), obs))
+        # Double-DQN target and Huber loss per member, and dLoss/d(online head output on s).
         g_o = torch.empty(k, b, net.N_HEAD)
-        g_o[..., :1] = g
-        g_o[..., 1:] = -g / net.N_ACTIONS
-        g_o[..., 1:].scatter_add_(-1, a, g)
-        pack.backward(saved, g_o, self._grads, start=pack.m - k)
+        loss, q_mean, y = np.empty(k, np.float32), np.empty(k, np.float32), np.empty((k, b), np.float32)
+        kernels.double_dqn_loss(o_target_next.numpy(), o_online_next.numpy(), o_online_s.numpy(),
+                                p_next.numpy(), p_s.numpy(), np.float32(self.beta),
+                                np.ascontiguousarray(action.numpy()), np.ascontiguousarray(reward.numpy()),
+                                np.ascontiguousarray(terminated.numpy()), np.float32(cfg.gamma),
+                                np.float32(cfg.huber_delta), g_o.numpy(), loss, q_mean, y)
+        # Backward into the flat .grad, one fused Adam step over every member.
+        passes["online_s"].backward(online, g_o, self._grads)
         self.optimizer.step()
 
         self.updates += 1
         synced = self.updates % cfg.target_update_period == 0
         if synced:
             self.sync_target()
-        return UpdateStats(loss=loss.numpy(), q_mean=q_sa.mean(dim=1).numpy(), td_target=y.numpy(),
-                           updates=self.updates, target_synced=synced)
+        return UpdateStats(loss=loss, q_mean=q_mean, td_target=y, updates=self.updates, target_synced=synced)
 
     # --- acting weights --------------------------------------------------------------
     def acting_state(self) -> dict[str, np.ndarray]:
@@ -217,7 +202,5 @@ class EnsembleAgent:
             self.prior.copy_(state["prior"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.updates = int(state["updates"])
-        self._pack = self._make_pack(with_prior=self.has_prior)
-        self._pack_cached_prior = None
         if self.prior_cache is not None:
             self.prior_cache.reload(self.prior_params())

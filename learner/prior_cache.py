@@ -1,19 +1,19 @@
 """Learner-side cache of the fixed prior's outputs p_k(s), p_k(s') per replay slot.
 
 Why: the prior never changes, so recomputing it for every sampled transition is waste —
-measured (bench/bench_learner.py) 2 of the 5 stacked forwards of a K=10 update, ~25% of its
-time at one thread, while filling the cache costs one small forward per newly seen slot.
+measured (bench/bench_learner.py) the prior's two extra network passes cost ~0.5 ms of a
+K=10 update, while filling the cache costs one small forward per newly seen slot.
 Why here and not in the replay: the replay stays ignorant of the prior; the cache keys on
-SampledBatch.index (the replay slot) and checks, per entry, a fingerprint of (s, s') — two
-random projections of each, in float32 — so a slot the ring buffer has overwritten, or an
-index that is not a slot at all, is only a miss, never a wrong value (a false hit would need
-different states whose two projections both round to the same float32 values).
+SampledBatch.index (the replay slot) and checks, per entry, a 64-bit hash of s and one of s'
+over their raw bits — so a slot the ring buffer has overwritten, or an index that is not a
+slot at all, is only a miss, never a wrong value (a false hit needs two 64-bit hash
+collisions at once).
 
-A miss is computed for all K members at once, one transition per call (measured: ~85 us,
-and a fixed shape, so its bits never depend on other transitions: a run resumed from a
-checkpoint, which does not store this cache, repeats the same numbers).  In a long run
-about one transition per update misses (the one just inserted); an empty cache (start,
-resume) costs ~85 us x capacity over the first updates, ~45 s for 500,000 slots.
+Misses are computed for all K members at once by a compiled forward that handles one state
+and member at a time (kernels.member_forward), so a value's bits never depend on the other
+transitions of its batch: a run resumed from a checkpoint, which does not store this cache,
+repeats the same numbers.  In a long run about one transition per update misses (the one
+just inserted); an empty cache (start, resume) costs ~20 us per slot over the first updates.
 Memory: capacity x K x 2 x 10 float32 = 400 MB for 500,000 slots and K=10.
 """
 from __future__ import annotations
@@ -22,9 +22,8 @@ import numpy as np
 import torch
 
 from rpf.common.spaces import N_ACTIONS, OBS_DIM
+from rpf.learner import kernels
 from rpf.learner import network as net
-
-N_PROJ = 2   # random projections per state in the fingerprint
 
 
 class PriorCache:
@@ -32,22 +31,20 @@ class PriorCache:
 
     def __init__(self, prior_params: dict[str, torch.Tensor], k: int):
         self.k = k
-        self._pack = net.PackedMembers(k)
-        self._pack.load(0, prior_params)
-        # torch, not numpy, does the projection: numpy's own BLAS threads, spinning after a
-        # call, were measured to slow the update that follows by more than the lookup costs.
-        self._proj = torch.from_numpy(np.random.default_rng(20200101).standard_normal((OBS_DIM, N_PROJ)).astype(np.float32))
-        self.clear()
+        self.reload(prior_params)
+        rng = np.random.default_rng(20200101)
+        self._mult = rng.integers(0, 2**63, OBS_DIM, dtype=np.uint64) * np.uint64(2) + np.uint64(1)   # random odd
 
     def reload(self, prior_params: dict[str, torch.Tensor]) -> None:
         """New prior weights (a loaded checkpoint): take them and forget every entry."""
-        self._pack.load(0, prior_params)
+        self._prior = [np.ascontiguousarray(prior_params[n].numpy()) for n in net.LAYER_SHAPES]
         self.clear()
 
     def clear(self) -> None:
         """Forget every entry."""
         self._values = np.empty((0, self.k, 2, N_ACTIONS), np.float32)
-        self._keys = np.empty((0, 2 * N_PROJ), np.float32)
+        self._keys = np.empty((0, 2), np.uint64)
+        self._filled = np.empty(0, np.bool_)
         self.hits = self.misses = 0
 
     def __len__(self) -> int:
@@ -56,21 +53,18 @@ class PriorCache:
     def _grow(self, needed: int) -> None:
         n = max(needed, 2 * len(self), 1024)
         values = np.empty((n, self.k, 2, N_ACTIONS), np.float32)
-        keys = np.full((n, 2 * N_PROJ), np.nan, np.float32)     # NaN never equals a fingerprint
-        values[:len(self)], keys[:len(self)] = self._values, self._keys
-        self._values, self._keys = values, keys
+        keys, filled = np.zeros((n, 2), np.uint64), np.zeros(n, np.bool_)
+        values[:len(self)], keys[:len(self)], filled[:len(self)] = self._values, self._keys, self._filled
+        self._values, self._keys, self._filled = values, keys, filled
 
     def compute(self, obs: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
-        """[n, 128] x 2 -> prior outputs of all K members [n, K, 2, 10], one transition per call."""
+        """[n, 128] x 2 -> prior outputs of all K members [n, K, 2, 10]."""
         n = obs.shape[0]
-        out = np.empty((n, self.k, 2, N_ACTIONS), np.float32)
-        pair = torch.empty(2, OBS_DIM)
-        with torch.inference_mode():
-            for i in range(n):
-                pair[0], pair[1] = torch.from_numpy(obs[i]), torch.from_numpy(next_obs[i])
-                o, _ = self._pack.forward(pair.unsqueeze(0).expand(self.k, -1, -1))
-                out[i] = net.dueling(o).numpy()                            # [K, 2, 10]
-        return out
+        states = np.ascontiguousarray(np.stack((obs, next_obs), axis=1).reshape(2 * n, OBS_DIM), np.float32)
+        o = np.empty((2 * n, self.k, net.N_HEAD), np.float32)
+        kernels.member_forward(states, *self._prior, o)
+        q = net.dueling(torch.from_numpy(o)).numpy()                   # [2n, K, 10]
+        return np.ascontiguousarray(q.reshape(n, 2, self.k, N_ACTIONS).transpose(0, 2, 1, 3))
 
     def lookup(self, index: np.ndarray, obs: np.ndarray, next_obs: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """index [K, B] replay slots, obs/next_obs [K, B, 128] -> p(s), p(s') [K, B, 10], member k's
@@ -81,20 +75,21 @@ class PriorCache:
                              f"next_obs {next_obs.shape}")
         if index.size and index.min() < 0:
             raise ValueError(f"replay index must be >= 0, got {int(index.min())}")
-        both = torch.from_numpy(np.stack((obs, next_obs), axis=2)).view(k, b * 2, OBS_DIM)
-        fp = torch.matmul(both, self._proj).view(k, b, 2 * N_PROJ).numpy()        # [K, B, 4] float32
+        obs, next_obs = np.ascontiguousarray(obs, np.float32), np.ascontiguousarray(next_obs, np.float32)
+        index = np.ascontiguousarray(index, np.int64)
+        hashes = np.empty((k, b, 2), np.uint64)
+        kernels.state_hashes(obs, next_obs, self._mult, hashes)
         if index.size and index.max() >= len(self):
             self._grow(int(index.max()) + 1)
-        member = np.arange(k)[:, None]
-        out = self._values[index, member]                                        # [K, B, 2, 10]
-        miss = ~(self._keys[index] == fp).all(axis=-1)
-        n_miss = int(miss.sum())
+        p_s, p_next = np.empty((k, b, N_ACTIONS), np.float32), np.empty((k, b, N_ACTIONS), np.float32)
+        miss = np.empty((k, b), np.bool_)
+        n_miss = kernels.cache_gather(index, self._keys, self._filled, hashes, self._values, p_s, p_next, miss)
         if n_miss:
             mk, mb = np.nonzero(miss)
             vals = self.compute(obs[mk, mb], next_obs[mk, mb])                  # [n, K, 2, 10]
             slots = index[mk, mb]
-            self._values[slots], self._keys[slots] = vals, fp[mk, mb]
-            out[mk, mb] = vals[np.arange(n_miss), mk]
+            self._values[slots], self._keys[slots], self._filled[slots] = vals, hashes[mk, mb], True
+            p_s[mk, mb], p_next[mk, mb] = vals[np.arange(n_miss), mk, 0], vals[np.arange(n_miss), mk, 1]
         self.misses += n_miss
         self.hits += index.size - n_miss
-        return torch.from_numpy(np.ascontiguousarray(out[:, :, 0])), torch.from_numpy(np.ascontiguousarray(out[:, :, 1]))
+        return torch.from_numpy(p_s), torch.from_numpy(p_next)

@@ -214,7 +214,8 @@ def test_watch_picks_up_new_checkpoints_and_restarts_without_duplicates(tmp_path
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, cwd=REPO)
     try:
         _wait_rows(history, 1, proc)
-        (run / "checkpoints" / "ckpt_0000075000.pt").write_bytes(b"not a checkpoint")
+        # The corrupt one is the newest, so the watch (newest first) meets it before the good one.
+        (run / "checkpoints" / "ckpt_0000125000.pt").write_bytes(b"not a checkpoint")
         save_run_checkpoint(run, new_agent("rpf", seed=4), 100_000)
         rows = _wait_rows(history, 2, proc)
     finally:
@@ -224,7 +225,7 @@ def test_watch_picks_up_new_checkpoints_and_restarts_without_duplicates(tmp_path
     assert [r["checkpoint"] for r in rows] == ["ckpt_0000050000.pt", "ckpt_0000100000.pt"]
     assert rows[1]["transitions"] == "100000" and rows[1]["algo"] == "rpf" and rows[1]["n_episodes"] == "2"
     assert float(rows[1]["cv_p1"]) <= float(rows[1]["cv_mean"]) <= float(rows[1]["cv_p99"])
-    assert "skipping ckpt_0000075000.pt" in err
+    assert "skipping ckpt_0000125000.pt" in err
     # restart: nothing new to evaluate (the corrupt one is retried and skipped again)
     again = subprocess.run(cmd + ["--once"], capture_output=True, text=True, timeout=120, cwd=REPO)
     assert again.returncode == 0, again.stderr

@@ -9,6 +9,7 @@ import torch
 
 from rpf.common.spaces import EGO, MASK, N_SLOTS, OBS_DIM, VEHICLES
 from rpf.learner import network as net
+from rpf.learner.fast_pass import MemberPass
 
 K, B = 3, 7
 
@@ -107,9 +108,8 @@ def test_absent_slots_cannot_change_the_output():
     other[..., VEHICLES] = torch.where(absent, noise, other[..., VEHICLES])
     assert not torch.equal(obs, other)
     assert torch.equal(net.forward_members(p, obs), net.forward_members(p, other))
-    pack = net.PackedMembers(K)
-    pack.load(0, p)
-    assert torch.equal(pack.forward(obs)[0].clone(), pack.forward(other)[0].clone())
+    fast = MemberPass(K, B)
+    assert torch.equal(fast.forward(p, obs).clone(), fast.forward(p, other).clone())
 
 
 def test_init_is_nn_linear_default_and_independent_per_member():
@@ -122,34 +122,6 @@ def test_init_is_nn_linear_default_and_independent_per_member():
         assert v.abs().max() > 0.9 * bound                      # uses the whole range
         assert abs(v.std().item() - bound / math.sqrt(3)) < 0.25 * bound   # uniform's std
         assert not torch.equal(v[0], v[1])                      # members differ
-
-
-def test_packed_fast_path_matches_autograd():
-    """PackedMembers.forward/backward (hand-written) against autograd on forward_members,
-    with extra members after the first K (as in the learner's update), ties in the pool
-    (duplicate vehicles) and states with no or all vehicles."""
-    flat = stacked()
-    p = net.views(flat, K)
-    obs = random_obs((K, B), seed=7)
-    obs[0, 2, VEHICLES.start + 4:VEHICLES.start + 8] = obs[0, 2, VEHICLES.start:VEHICLES.start + 4]
-    obs[0, 2, MASK.start:MASK.start + 2] = 1.0
-    g_o = torch.randn(K, B, net.N_HEAD, generator=torch.Generator().manual_seed(8))
-    (net.head_outputs(p, obs) * g_o).sum().backward()
-    ref = net.views(flat.grad, K)
-
-    other = net.views(stacked(seed=9).detach(), K)
-    pack = net.PackedMembers(2 * K)
-    pack.load(0, {n: v.detach() for n, v in p.items()})
-    pack.load(K, other)
-    both = torch.cat((obs, random_obs((K, B), seed=10)))
-    o, saved = pack.forward(both)
-    with torch.no_grad():
-        torch.testing.assert_close(o[:K], net.head_outputs(p, obs), atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(o[K:], net.head_outputs(other, both[K:]), atol=1e-5, rtol=1e-5)
-    grads = net.views(torch.full((net.flat_size(K),), np.nan), K)
-    pack.backward(saved, g_o, grads)
-    for name in net.LAYER_SHAPES:
-        torch.testing.assert_close(grads[name], ref[name], atol=1e-5, rtol=1e-5, msg=name)
 
 
 def test_bad_shapes_are_named():

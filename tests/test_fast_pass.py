@@ -1,0 +1,93 @@
+"""The learner's fast path (fast_pass.MemberPass + the compiled kernels) against autograd on
+network.forward_members: forward outputs and every weight gradient, with ties in the pool,
+states with no vehicle and with all 25, and a member pass reused across batches."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from rpf.common.spaces import MASK, OBS_DIM, VEHICLES
+from rpf.learner import network as net
+from rpf.learner.fast_pass import MemberPass
+from test_network import random_obs, stacked
+
+K, B = 3, 7
+
+
+def reference(flat: torch.Tensor, obs: torch.Tensor, g_o: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    flat = flat.detach().clone().requires_grad_(True)
+    o = net.head_outputs(net.views(flat, K), obs)
+    (o * g_o).sum().backward()
+    return o.detach(), net.views(flat.grad, K)
+
+
+def fast(flat: torch.Tensor, obs: torch.Tensor, g_o: torch.Tensor, mp: MemberPass | None = None):
+    p = net.views(flat.detach(), K)
+    mp = mp or MemberPass(K, obs.shape[1])
+    o = mp.forward(p, obs).clone()
+    grads = net.views(torch.full((net.flat_size(K),), np.nan), K)   # every entry must be written
+    mp.backward(p, g_o, grads)
+    return o, grads
+
+
+@pytest.mark.parametrize("p_present", [0.6, 0.05, 1.0])
+def test_forward_and_gradients_equal_autograd(p_present):
+    flat, obs = stacked(), random_obs((K, B), seed=7, p_present=p_present)
+    g_o = torch.randn(K, B, net.N_HEAD, generator=torch.Generator().manual_seed(8))
+    o_ref, g_ref = reference(flat, obs, g_o)
+    o, g = fast(flat, obs, g_o)
+    torch.testing.assert_close(o, o_ref, atol=1e-5, rtol=1e-5)
+    for name in net.LAYER_SHAPES:
+        torch.testing.assert_close(g[name], g_ref[name], atol=1e-5, rtol=1e-5, msg=name)
+
+
+def test_ties_in_the_pool_split_the_gradient_like_autograd():
+    """Duplicate vehicles tie in every channel; all-dead layer-1 rows tie at the bias."""
+    flat, obs = stacked(), random_obs((K, B), seed=11)
+    obs[0, 2, VEHICLES.start + 4:VEHICLES.start + 8] = obs[0, 2, VEHICLES.start:VEHICLES.start + 4]
+    obs[0, 2, MASK.start:MASK.start + 2] = 1.0
+    obs[1, 3, VEHICLES] = -50.0                      # far outside: layer 1 all ReLU-dead -> ties
+    g_o = torch.randn(K, B, net.N_HEAD, generator=torch.Generator().manual_seed(12))
+    o_ref, g_ref = reference(flat, obs, g_o)
+    o, g = fast(flat, obs, g_o)
+    torch.testing.assert_close(o, o_ref, atol=1e-5, rtol=1e-5)
+    for name in net.LAYER_SHAPES:
+        torch.testing.assert_close(g[name], g_ref[name], atol=1e-5, rtol=1e-5, msg=name)
+
+
+def test_a_reused_pass_forgets_the_previous_batch():
+    """The buffers are reused: a batch with more vehicles, then one with fewer, must give the
+    second batch's own answer (stale rows past its count must not leak in)."""
+    flat = stacked()
+    mp = MemberPass(K, B)
+    g_o = torch.randn(K, B, net.N_HEAD, generator=torch.Generator().manual_seed(13))
+    fast(flat, random_obs((K, B), seed=14, p_present=1.0), g_o, mp)
+    sparse = random_obs((K, B), seed=15, p_present=0.1)
+    o, g = fast(flat, sparse, g_o, mp)
+    o_ref, g_ref = reference(flat, sparse, g_o)
+    torch.testing.assert_close(o, o_ref, atol=1e-5, rtol=1e-5)
+    for name in net.LAYER_SHAPES:
+        torch.testing.assert_close(g[name], g_ref[name], atol=1e-5, rtol=1e-5, msg=name)
+
+
+def test_padded_pass_gives_the_same_bits_whatever_the_other_states():
+    """min_rows = n * 25 fixes every shape: a state's outputs do not depend on its batch."""
+    p = net.views(stacked().detach(), K)
+    a, other = random_obs((K, 2), seed=16), random_obs((K, 2), seed=17, p_present=1.0)
+    mp = MemberPass(K, 2, min_rows=50)
+    first = mp.forward(p, a).clone()
+    mixed = a.clone()
+    mixed[:, 1] = other[:, 1]
+    assert torch.equal(mp.forward(p, mixed)[:, 0], first[:, 0])
+
+
+def test_bad_input_is_named():
+    mp = MemberPass(K, B)
+    p = net.views(stacked().detach(), K)
+    with pytest.raises(ValueError, match="does not fit"):
+        mp.forward(p, torch.zeros(K, B + 1, OBS_DIM))
+    with pytest.raises(ValueError, match="float32"):
+        mp.forward(p, torch.zeros(K, B, OBS_DIM, dtype=torch.float64))
+    with pytest.raises(RuntimeError, match="before forward"):
+        MemberPass(K, B).backward(p, torch.zeros(K, B, net.N_HEAD), p)
