@@ -93,6 +93,7 @@ class EnsembleAgent:
         # One MemberPass per network and state block of the update (learner/fast_pass.py),
         # made on first use per batch size: their buffers are reused every update.
         self._passes: dict[int, dict[str, MemberPass]] = {}
+        self._both: dict[int, torch.Tensor] = {}       # [K, 2B, 128] = [s' | s], per batch size
         self.prior_cache = PriorCache(self.prior_params(), k) if self.has_prior and cfg.prior_cache else None
         kernels.warm_up()
 
@@ -133,8 +134,10 @@ class EnsembleAgent:
     def _passes_for(self, b: int) -> dict[str, MemberPass]:
         passes = self._passes.get(b)
         if passes is None:
-            roles = ("target_next", "online_next", "online_s") + (("prior_next", "prior_s") if self.has_prior else ())
-            passes = self._passes[b] = {role: MemberPass(self.k, b) for role in roles}
+            passes = self._passes[b] = {"target": MemberPass(self.k, b), "online": MemberPass(self.k, 2 * b)}
+            if self.has_prior:
+                passes["prior"] = MemberPass(self.k, 2 * b)
+            self._both[b] = torch.empty(self.k, 2 * b, net.OBS_DIM)
         return passes
 
     @torch.no_grad()
@@ -145,28 +148,27 @@ class EnsembleAgent:
         on the batch (from the PriorCache), saves computing them; None computes them here."""
         k, b = action.shape
         cfg, passes, online = self.cfg, self._passes_for(b), self._online_views
-        # Forward: target and online on s', online on s (the block the gradient flows through).
-        o_target_next = passes["target_next"].forward(self.target_params(), next_obs)
-        o_online_next = passes["online_next"].forward(online, next_obs)
-        o_online_s = passes["online_s"].forward(online, obs)
+        # Forward: target on s'; online on [s' | s] in one pass (the gradient flows through s).
+        both = torch.cat((next_obs, obs), dim=1, out=self._both[b])
+        o_target_next = passes["target"].forward(self.target_params(), next_obs)
+        o_online = passes["online"].forward(online, both)
         # The fixed prior's Q_k: from the cache, computed here, or none (DQN: beta = 0).
         if not self.has_prior:
             p_s = p_next = torch.zeros(k, b, net.N_ACTIONS)
         elif prior_outputs is not None:
             p_s, p_next = (t.contiguous() for t in prior_outputs)
         else:
-            p_next = net.dueling(passes["prior_next"].forward(self.prior_params(), next_obs))
-            p_s = net.dueling(passes["prior_s"].forward(self.prior_params(), obs))
+            p_next, p_s = net.dueling(passes["prior"].forward(self.prior_params(), both)).split(b, dim=1)
+            p_next, p_s = p_next.contiguous(), p_s.contiguous()
         # Double-DQN target and Huber loss per member, and dLoss/d(online head output on s).
         g_o = torch.empty(k, b, net.N_HEAD)
         loss, q_mean, y = np.empty(k, np.float32), np.empty(k, np.float32), np.empty((k, b), np.float32)
-        kernels.double_dqn_loss(o_target_next.numpy(), o_online_next.numpy(), o_online_s.numpy(),
-                                p_next.numpy(), p_s.numpy(), np.float32(self.beta),
-                                np.ascontiguousarray(action.numpy()), np.ascontiguousarray(reward.numpy()),
+        kernels.double_dqn_loss(o_target_next.numpy(), o_online.numpy(), p_next.numpy(), p_s.numpy(),
+                                np.float32(self.beta), np.ascontiguousarray(action.numpy()), np.ascontiguousarray(reward.numpy()),
                                 np.ascontiguousarray(terminated.numpy()), np.float32(cfg.gamma),
                                 np.float32(cfg.huber_delta), g_o.numpy(), loss, q_mean, y)
         # Backward into the flat .grad, one fused Adam step over every member.
-        passes["online_s"].backward(online, g_o, self._grads)
+        passes["online"].backward(online, g_o, self._grads, first=b)
         self.optimizer.step()
 
         self.updates += 1

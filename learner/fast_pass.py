@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from rpf.common.spaces import N_SLOTS, OBS_DIM
+from rpf.common.spaces import N_SLOTS, N_VEHICLE_FEATURES, OBS_DIM
 from rpf.learner import kernels
 from rpf.learner import network as net
 
@@ -30,19 +30,16 @@ HV = net.HIDDEN_VEHICLE
 class MemberPass:
     """One stacked network's pass over states [K, n, 128] (member k on its own n states)."""
 
-    def __init__(self, k: int, n: int, min_rows: int = 1):
-        """min_rows: pad the ragged rows to at least this many per member.  With
-        min_rows = n * 25 every call has the same shapes, so a state's outputs never depend
-        on the other states' vehicle counts (the prior cache needs that)."""
-        self.k, self.n, self.min_rows = k, n, max(1, min(min_rows, n * N_SLOTS))
+    def __init__(self, k: int, n: int):
+        self.k, self.n = k, n
         rows = k * n * N_SLOTS * HV
-        self._h1, self._h2, self._d2, self._dh1 = (torch.empty(rows) for _ in range(4))
+        self._h1, self._h2, self._d2, self._h1c, self._dh1 = (torch.empty(rows) for _ in range(5))
+        self._xc = np.empty(k * n * N_SLOTS * N_VEHICLE_FEATURES, np.float32)
         self.starts = np.empty((k, n + 1), np.int64)
-        self._hit = np.empty(k * n * N_SLOTS, np.bool_)
         self.z = torch.empty(k, n, HV + net.N_EGO_FEATURES)
         self.h3, self.h4 = torch.empty(k, n, net.HIDDEN), torch.empty(k, n, net.HIDDEN)
         self.o = torch.empty(k, n, net.N_HEAD)
-        self.g_z = torch.empty(k, n, HV)
+        self._g_z = torch.empty(k * n * HV)
         self._saved: tuple | None = None
 
     def _rows(self, flat: torch.Tensor, r: int) -> torch.Tensor:
@@ -55,7 +52,7 @@ class MemberPass:
             raise ValueError(f"obs {obs.dtype} {tuple(obs.shape)} does not fit a pass of "
                              f"[{self.k}, {self.n}, {OBS_DIM}] float32")
         x = obs.contiguous().numpy()
-        r = max(kernels.row_starts(x, self.starts), self.min_rows)
+        r = max(kernels.row_starts(x, self.starts), 1)
         h1 = self._rows(self._h1, r)
         kernels.layer1(x, p["w1"].numpy(), p["b1"].numpy(), h1.numpy())
         h2 = torch.baddbmm(p["b2"], h1, p["w2"], out=self._rows(self._h2, r))   # layer-2 pre-activations
@@ -65,27 +62,36 @@ class MemberPass:
         self._saved = (x, h1, h2)
         return torch.baddbmm(p["b5"], h4, p["w5"], out=self.o)
 
-    def backward(self, p: dict[str, torch.Tensor], g_o: torch.Tensor, grads: dict[str, torch.Tensor]) -> None:
-        """Given g_o [K, n, 11] = dLoss/d(last forward's head outputs), WRITE the weight
-        gradients of the members `p` into `grads` (network.views shapes, e.g. of Adam's flat
-        .grad).  ReLU' = sign(h) as h >= 0."""
+    def backward(self, p: dict[str, torch.Tensor], g_o: torch.Tensor, grads: dict[str, torch.Tensor],
+                 first: int = 0) -> None:
+        """Given g_o [K, n - first, 11] = dLoss/d(last forward's head outputs on states first..),
+        WRITE the weight gradients of the members `p` into `grads` (network.views shapes, e.g.
+        of Adam's flat .grad); states before `first` get no gradient (the learner's online
+        pass runs s' and s together and trains on s only).  ReLU' = sign(h) as h >= 0."""
         if self._saved is None:
             raise RuntimeError("backward before forward")
+        if g_o.shape != (self.k, self.n - first, net.N_HEAD):
+            raise ValueError(f"g_o shape {tuple(g_o.shape)}, expected {(self.k, self.n - first, net.N_HEAD)}")
         x, h1, h2 = self._saved
         g = g_o
-        for i, inp in ((5, self.h4), (4, self.h3), (3, self.z)):
+        for i, inp in ((5, self.h4[:, first:]), (4, self.h3[:, first:]), (3, self.z[:, first:])):
             torch.bmm(inp.transpose(1, 2), g, out=grads[f"w{i}"])
             torch.sum(g, dim=1, keepdim=True, out=grads[f"b{i}"])
             if i == 3:
-                g = torch.bmm(g, p["w3"][:, :HV].transpose(1, 2), out=self.g_z)      # dLoss / d pooled
+                g_z = self._g_z[:self.k * (self.n - first) * HV].view(self.k, self.n - first, HV)
+                g = torch.bmm(g, p["w3"][:, :HV].transpose(1, 2), out=g_z)                 # dLoss / d pooled
             else:
                 g = torch.bmm(g, p[f"w{i}"].transpose(1, 2)).mul_(torch.sign(inp))
-        r = h1.shape[1]
-        d2, hit = self._rows(self._d2, r), self._hit[:self.k * r].reshape(self.k, r)
-        kernels.pool_backward(h2.numpy(), self.starts, self.z.numpy(), g.numpy(), d2.numpy(), grads["b2"].numpy(), hit)
-        torch.bmm(h1.transpose(1, 2), d2, out=grads["w2"])
-        dh1 = torch.bmm(d2, p["w2"].transpose(1, 2), out=self._rows(self._dh1, h1.shape[1]))
-        kernels.layer1_backward(x, h1.numpy(), dh1.numpy(), hit, grads["w1"].numpy(), grads["b1"].numpy())
+        # The pool's backward compacts the rows that won a channel (they alone have a gradient).
+        # Buffers sized for every row; member k's compact rows start at k * n * 25.
+        rows = self.n * N_SLOTS
+        d2c, h1c = self._d2.view(self.k, rows, HV), self._h1c.view(self.k, rows, HV)
+        xc = self._xc.reshape(self.k, rows, N_VEHICLE_FEATURES)
+        r = kernels.pool_backward(x, h1.numpy(), h2.numpy(), self.starts, self.z.numpy(), first, g.numpy(),
+                                  grads["b2"].numpy(), d2c.numpy(), h1c.numpy(), xc)
+        torch.bmm(h1c[:, :r].transpose(1, 2), d2c[:, :r], out=grads["w2"])
+        dh1c = torch.bmm(d2c[:, :r], p["w2"].transpose(1, 2), out=self._rows(self._dh1, r))
+        kernels.layer1_backward(xc, h1c.numpy(), dh1c.numpy(), r, grads["w1"].numpy(), grads["b1"].numpy())
 
 
 def self_check() -> None:

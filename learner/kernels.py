@@ -91,20 +91,25 @@ def pool(h2, starts, obs, z):    # pragma: no cover - compiled
 
 
 @numba.jit(**_FAST)
-def pool_backward(h2, starts, z, g_z, d2, g_b2, hit):    # pragma: no cover - compiled
-    """d2 [K, R, 32] <- dLoss/d(layer-2 pre-activation) from g_z = dLoss/dz (its first 32
-    columns), as autograd's amax: a channel's gradient goes to the rows equal to its max,
-    split evenly between ties, and nowhere where the pooled value is 0 (ReLU' = 0).
-    g_b2 [K, 1, 32] <- the sum of d2's rows (the bias gradient); hit [K, R] <- whether a row
-    won any channel (only those rows have a gradient)."""
+def pool_backward(obs, h1, h2, starts, z, first, g_z, g_b2, d2c, h1c, xc):    # pragma: no cover - compiled
+    """The max-pool's backward for states first.. of each member, g_z [K, n - first, 32] =
+    dLoss/d pooled, as autograd's amax: a channel's gradient goes to the rows equal to its
+    max, split evenly between ties, and nowhere where the pooled value is 0 (ReLU' = 0).
+
+    Only rows that won some channel have a gradient (~40% of them): those are COMPACTED,
+    per member, into d2c [K, Rh, 32] (dLoss/d layer-2 pre-activation), h1c (their layer-1
+    output) and xc [K, Rh, 4] (their slot features), zero rows padding every member to the
+    returned Rh.  g_b2 [K, 1, 32] <- the bias gradient (the sum of d2's rows)."""
     hidden = h2.shape[2]
     cnt = np.empty(hidden, np.float32)
     share = np.empty(hidden, np.float32)
-    d2[:] = 0.0
+    d = np.empty(hidden, np.float32)
+    n_hit = np.zeros(obs.shape[0], np.int64)
     g_b2[:] = 0.0
-    hit[:] = False
-    for k in range(starts.shape[0]):
-        for b in range(starts.shape[1] - 1):
+    for k in range(obs.shape[0]):
+        c = 0
+        for b in range(first, obs.shape[1]):
+            gb = b - first
             lo, hi = starts[k, b], starts[k, b + 1]
             for j in range(hidden):
                 cnt[j] = 0.0
@@ -113,43 +118,54 @@ def pool_backward(h2, starts, z, g_z, d2, g_b2, hit):    # pragma: no cover - co
                     cnt[j] += np.float32(1.0) if h2[k, r, j] == z[k, b, j] else np.float32(0.0)
             for j in range(hidden):
                 live = z[k, b, j] > 0.0 and cnt[j] > 0.0
-                share[j] = g_z[k, b, j] / cnt[j] if live else np.float32(0.0)
-                g_b2[k, 0, j] += g_z[k, b, j] if live else np.float32(0.0)
-            for r in range(lo, hi):
-                won = False
-                for j in range(hidden):
-                    d = share[j] if h2[k, r, j] == z[k, b, j] else np.float32(0.0)
-                    d2[k, r, j] = d
-                    won |= d != 0.0
-                hit[k, r] = won
-
-
-@numba.jit(**_FAST)
-def layer1_backward(obs, h1, dh1, hit, g_w1, g_b1):    # pragma: no cover - compiled
-    """g_w1 [K, 4, 32], g_b1 [K, 1, 32] <- layer 1's weight gradients from dh1 = dLoss/dh1
-    (ragged rows as `layer1` wrote them; rows not `hit` are zero and skipped); ReLU' = 1
-    where h1 > 0."""
-    hidden = h1.shape[2]
-    g_w1[:] = 0.0
-    g_b1[:] = 0.0
-    for k in range(obs.shape[0]):
-        r = 0
-        for b in range(obs.shape[1]):
+                share[j] = g_z[k, gb, j] / cnt[j] if live else np.float32(0.0)
+                g_b2[k, 0, j] += g_z[k, gb, j] if live else np.float32(0.0)
+            r = lo
             for v in range(N_SLOTS):
                 if obs[k, b, M0 + v] == 0.0:
                     continue
+                won = False
+                for j in range(hidden):
+                    d[j] = share[j] if h2[k, r, j] == z[k, b, j] else np.float32(0.0)
+                    won |= d[j] != 0.0
+                if won:
+                    for j in range(hidden):
+                        d2c[k, c, j] = d[j]
+                        h1c[k, c, j] = h1[k, r, j]
+                    for f in range(F):
+                        xc[k, c, f] = obs[k, b, V0 + v * F + f]
+                    c += 1
                 r += 1
-                if not hit[k, r - 1]:
-                    continue
-                base = V0 + v * F
-                x0, x1, x2, x3 = obs[k, b, base], obs[k, b, base + 1], obs[k, b, base + 2], obs[k, b, base + 3]
-                for i in range(hidden):
-                    d = dh1[k, r - 1, i] if h1[k, r - 1, i] > 0.0 else np.float32(0.0)
-                    g_b1[k, 0, i] += d
-                    g_w1[k, 0, i] += x0 * d
-                    g_w1[k, 1, i] += x1 * d
-                    g_w1[k, 2, i] += x2 * d
-                    g_w1[k, 3, i] += x3 * d
+        n_hit[k] = c
+    r_hit = max(1, n_hit.max())
+    for k in range(obs.shape[0]):
+        for c in range(n_hit[k], r_hit):
+            for j in range(hidden):
+                d2c[k, c, j] = 0.0
+                h1c[k, c, j] = 0.0
+            for f in range(F):
+                xc[k, c, f] = 0.0
+    return r_hit
+
+
+@numba.jit(**_FAST)
+def layer1_backward(xc, h1c, dh1c, r_hit, g_w1, g_b1):    # pragma: no cover - compiled
+    """g_w1 [K, 4, 32], g_b1 [K, 1, 32] <- layer 1's weight gradients from dh1c [K, r_hit, 32] =
+    dLoss/dh1 on `pool_backward`'s first r_hit compacted rows (xc their inputs, h1c their
+    outputs, both [K, >= r_hit, .]); ReLU' = 1 where h1 > 0; zero padding rows add nothing."""
+    hidden = h1c.shape[2]
+    g_w1[:] = 0.0
+    g_b1[:] = 0.0
+    for k in range(xc.shape[0]):
+        for c in range(r_hit):
+            x0, x1, x2, x3 = xc[k, c, 0], xc[k, c, 1], xc[k, c, 2], xc[k, c, 3]
+            for i in range(hidden):
+                d = dh1c[k, c, i] if h1c[k, c, i] > 0.0 else np.float32(0.0)
+                g_b1[k, 0, i] += d
+                g_w1[k, 0, i] += x0 * d
+                g_w1[k, 1, i] += x1 * d
+                g_w1[k, 2, i] += x2 * d
+                g_w1[k, 3, i] += x3 * d
 
 
 @numba.jit(**_JIT)
@@ -162,7 +178,7 @@ def _dueling(o, k, b, a):    # pragma: no cover - compiled
 
 
 @numba.jit(**_JIT)
-def double_dqn_loss(o_target_next, o_online_next, o_online_s, p_next, p_s, beta, action, reward, terminated,
+def double_dqn_loss(o_target_next, o_online, p_next, p_s, beta, action, reward, terminated,
                     gamma, delta, g_o, loss, q_mean, y):    # pragma: no cover - compiled
     """The per-member Double-DQN Huber loss and its gradient, per member k on its own B rows:
 
@@ -170,8 +186,9 @@ def double_dqn_loss(o_target_next, o_online_next, o_online_s, p_next, p_s, beta,
         y  = r + gamma (1 - terminated) [f_k^-(s', a*) + beta p_k(s', a*)]
         loss_k = mean_b Huber_delta(f_k(s, a) + beta p_k(s, a) - y)
 
-    o_* [K, B, 11]: the head outputs of target on s', online on s', online on s; p_next / p_s
-    [K, B, 10] the prior's Q (ignored when beta == 0).  Scalars as float32.  Writes g_o [K, B, 11] =
+    o_target_next [K, B, 11], o_online [K, 2B, 11]: the head outputs of target on s' and of
+    online on s' (rows :B) then s (rows B:); p_next / p_s [K, B, 10] the prior's Q (ignored
+    when beta == 0).  Scalars as float32.  Writes g_o [K, B, 11] =
     dLoss/d(online head output on s) through the dueling head (dV = g, dA_j = g (1[j=a] - 1/10)),
     loss [K], q_mean [K] (mean Q(s, a)), y [K, B]."""
     k_n, b_n = action.shape
@@ -181,7 +198,7 @@ def double_dqn_loss(o_target_next, o_online_next, o_online_s, p_next, p_s, beta,
         for b in range(b_n):
             best, a_star = np.float32(-np.inf), 0
             for a in range(N_ACTIONS):
-                q = _dueling(o_online_next, k, b, a)
+                q = _dueling(o_online, k, b, a)
                 if beta != 0.0:
                     q += beta * p_next[k, b, a]
                 if q > best or a == 0:
@@ -191,7 +208,7 @@ def double_dqn_loss(o_target_next, o_online_next, o_online_s, p_next, p_s, beta,
                 q_next += beta * p_next[k, b, a_star]
             yb = reward[k, b] + (np.float32(0.0) if terminated[k, b] else gamma * q_next)
             act = action[k, b]
-            q_sa = _dueling(o_online_s, k, b, act)
+            q_sa = _dueling(o_online, k, b_n + b, act)
             if beta != 0.0:
                 q_sa += beta * p_s[k, b, act]
             err = q_sa - yb
@@ -294,7 +311,7 @@ def warm_up() -> None:
     k, b, f32 = 1, 1, np.float32
     o = np.zeros((k, b, 1 + N_ACTIONS), f32)
     p = np.zeros((k, b, N_ACTIONS), f32)
-    double_dqn_loss(o, o, o, p, p, f32(1.0), np.zeros((k, b), np.int64), np.zeros((k, b), f32),
+    double_dqn_loss(o, np.zeros((k, 2 * b, 1 + N_ACTIONS), f32), p, p, f32(1.0), np.zeros((k, b), np.int64), np.zeros((k, b), f32),
                     np.zeros((k, b), np.bool_), f32(0.99), f32(10.0), o.copy(), np.zeros(k, f32),
                     np.zeros(k, f32), np.zeros((k, b), f32))
     obs = np.zeros((k, b, OBS_DIM), f32)

@@ -37,7 +37,7 @@ class PriorCache:
 
     def reload(self, prior_params: dict[str, torch.Tensor]) -> None:
         """New prior weights (a loaded checkpoint): take them and forget every entry."""
-        self._prior = [np.ascontiguousarray(prior_params[n].numpy()) for n in net.LAYER_SHAPES]
+        self._prior = [np.array(prior_params[n].numpy(), np.float32, order="C") for n in net.LAYER_SHAPES]  # a copy
         self.clear()
 
     def clear(self) -> None:

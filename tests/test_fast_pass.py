@@ -71,15 +71,21 @@ def test_a_reused_pass_forgets_the_previous_batch():
         torch.testing.assert_close(g[name], g_ref[name], atol=1e-5, rtol=1e-5, msg=name)
 
 
-def test_padded_pass_gives_the_same_bits_whatever_the_other_states():
-    """min_rows = n * 25 fixes every shape: a state's outputs do not depend on its batch."""
-    p = net.views(stacked().detach(), K)
-    a, other = random_obs((K, 2), seed=16), random_obs((K, 2), seed=17, p_present=1.0)
-    mp = MemberPass(K, 2, min_rows=50)
-    first = mp.forward(p, a).clone()
-    mixed = a.clone()
-    mixed[:, 1] = other[:, 1]
-    assert torch.equal(mp.forward(p, mixed)[:, 0], first[:, 0])
+def test_backward_from_a_later_state_trains_only_on_those_states():
+    """The learner runs online on [s' | s] in one pass and back-propagates from s only."""
+    flat, obs = stacked(), random_obs((K, B), seed=18)
+    g_o = torch.randn(K, B, net.N_HEAD, generator=torch.Generator().manual_seed(19))
+    o_ref, g_ref = reference(flat, obs, g_o)
+    p = net.views(flat.detach(), K)
+    mp = MemberPass(K, 2 * B)
+    o = mp.forward(p, torch.cat((random_obs((K, B), seed=20, p_present=1.0), obs), dim=1))
+    torch.testing.assert_close(o[:, B:], o_ref, atol=1e-5, rtol=1e-5)
+    grads = net.views(torch.full((net.flat_size(K),), np.nan), K)
+    mp.backward(p, g_o, grads, first=B)
+    for name in net.LAYER_SHAPES:
+        torch.testing.assert_close(grads[name], g_ref[name], atol=1e-5, rtol=1e-5, msg=name)
+    with pytest.raises(ValueError, match="g_o shape"):
+        mp.backward(p, g_o, grads)
 
 
 def test_bad_input_is_named():
