@@ -16,6 +16,7 @@ import torch
 
 from rpf.common.batches import SampledBatch
 from rpf.common.config import AgentConfig
+from rpf.learner import kernels
 from rpf.learner import network as net
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.policy import ActingNetwork, ensemble_stats
@@ -210,16 +211,58 @@ def acting_timings(rng: np.random.Generator, rounds: int) -> dict[str, float]:
 
 
 def bf16_kernels(rounds: int) -> dict[str, float]:
-    """The fast path's vehicle layers at its shapes (3K members, batch 32): fp32 vs bf16 (AMX)."""
-    m, n = 30, 32 * 25
+    """The fast path's matmuls at its shapes (the online pass: K=10 on 2 x 32 states, ~1,000
+    ragged vehicle rows per member), fp32 vs bf16 (AMX); bf16 also pays converting its input."""
+    k, rows, n = 10, 1000, 64
     out = {}
     for name, dt in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
-        x, a1, a2 = torch.randn(m, n, 6, dtype=dt), torch.randn(m, 6, 34, dtype=dt), torch.randn(m, 34, 32, dtype=dt)
-        h1, h2 = torch.empty(m, n, 34, dtype=dt), torch.empty(m, n, 32, dtype=dt)
-        t = interleaved({"bmm1": lambda: torch.bmm(x, a1, out=h1), "relu": lambda: h1.relu_(),
-                         "bmm2": lambda: torch.bmm(h1, a2, out=h2), "max": lambda: h2.view(m, 32, 25, 32).amax(2)},
-                        rounds, 10)
-        out.update({f"{k} {name}": v for k, v in t.items()})
+        h1_32 = torch.rand(k, rows, 32)
+        h1, w2, b2 = h1_32.to(dt), torch.randn(k, 32, 32, dtype=dt), torch.randn(k, 1, 32, dtype=dt)
+        h3, w4, b4 = torch.rand(k, n, 64, dtype=dt), torch.randn(k, 64, 64, dtype=dt), torch.randn(k, 1, 64, dtype=dt)
+        h2, h4 = torch.empty(k, rows, 32, dtype=dt), torch.empty(k, n, 64, dtype=dt)
+        t = interleaved({"convert h1": lambda: h1_32.to(dt),
+                         "layer 2 (vehicles)": lambda: torch.baddbmm(b2, h1, w2, out=h2),
+                         "head layer 2": lambda: torch.baddbmm(b4, h3, w4, out=h4)}, rounds, 10)
+        out.update({f"{k_} {name}": v for k_, v in t.items()})
+    return out
+
+
+def time_split(rng: np.random.Generator, n: int = 300) -> dict[str, float]:
+    """Seconds per update in each part of a steady-state K=10 update (1 miss/update), by
+    wrapping the parts with timers; the rest is glue (checks, tensor wrapping, counters)."""
+    agent = EnsembleAgent(AgentConfig(torch_threads=1))
+    run = SteadyStateCache(agent, make_batches(rng, 10, 32, 4))
+    for _ in range(30):
+        run()
+    spent: dict[str, float] = {}
+
+    def timed(name, fn):
+        def wrapper(*a, **kw):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **kw)
+            finally:
+                spent[name] = spent.get(name, 0.0) + time.perf_counter() - t0
+        return wrapper
+
+    passes = agent._passes_for(32)
+    for role, mp in passes.items():
+        mp.forward = timed(f"forward, {role} pass", mp.forward)
+    passes["online"].backward = timed("backward (online pass, s only)", passes["online"].backward)
+    agent.prior_cache.lookup = timed("prior cache lookup (hashes, gather, 1 miss)", agent.prior_cache.lookup)
+    agent.optimizer.step = timed("Adam (fused)", agent.optimizer.step)
+    loss_kernel = kernels.double_dqn_loss
+    kernels.double_dqn_loss = timed("Double-DQN loss kernel", loss_kernel)
+    try:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            run()
+        total = time.perf_counter() - t0
+    finally:
+        kernels.double_dqn_loss = loss_kernel
+    out = {name: v / n for name, v in spent.items()}
+    out["glue"] = total / n - sum(out.values())
+    out["total"] = total / n
     return out
 
 
@@ -277,20 +320,26 @@ def main(argv: list[str] | None = None) -> int:
     print("\n## acting latency (median)")
     for name, t in acting_timings(rng, rounds).items():
         print(f"| {name} | {t * 1e6:.1f} us |")
-    print("\n## bf16 (AMX) vs fp32, the fast path's vehicle layers (30 members x 800 rows), median us")
+    print("\n## where a K=10 update's time goes (1 thread, steady state), us per update")
+    for name, t in time_split(rng).items():
+        print(f"| {name} | {t * 1e6:.0f} |")
+    print("\n## bf16 (AMX) vs fp32, the fast path's matmuls (K=10, ~1,000 vehicle rows, 64 states), median us")
     kern = bf16_kernels(rounds)
-    for op in ("bmm1", "relu", "bmm2", "max"):
+    for op in ("convert h1", "layer 2 (vehicles)", "head layer 2"):
         print(f"| {op} | fp32 {kern[op + ' fp32'] * 1e6:.0f} | bf16 {kern[op + ' bf16'] * 1e6:.0f} |")
     print("\n## bf16 vs fp32 forward, c_v on trained ensemble (K=10, beta=50), 500 realistic states")
     acc = bf16_accuracy(rng, 400 if args.quick else 1000)
     for name, v in acc.items():
         print(f"| {name} | {v:.5f} |")
-    r1 = res[1]
-    k10, dqn = r1["K=10 RPF, fast path, prior cache (1 miss/update)"], r1["K=1 DQN, fast path (same code)"]
-    print(f"\nverdict (1 thread): K=10 update {k10 * 1e3:.2f} ms (target 2.5: {'met' if k10 <= 2.5e-3 else 'NOT met'}), "
-          f"{k10 / dqn:.2f}x the same-code DQN (target 1.5x: {'met' if k10 <= 1.5 * dqn else 'NOT met'}); "
-          f"bf16: {'not used' if acc['max |c_v bf16 - c_v fp32|'] > 0.001 else 'accurate enough'} "
-          f"(max c_v error {acc['max |c_v bf16 - c_v fp32|']:.4f} vs the 0.01 level; slower in every variant above)")
+    for th in (1, 2):
+        r = res[th]
+        k10 = r["K=10 RPF, fast path, prior cache (1 miss/update)"]
+        dqn, plain = r["K=1 DQN, fast path (same code)"], r["K=1 DQN, CleanRL-style nn.Module + autograd"]
+        print(f"\nverdict ({th} thread(s)): K=10 update {k10 * 1e3:.2f} ms (target 2.5: {'met' if k10 <= 2.5e-3 else 'NOT met'}); "
+              f"{k10 / plain:.2f}x a single-network DQN update (CleanRL style; target 1.5x: "
+              f"{'met' if k10 <= 1.5 * plain else 'NOT met'}); {k10 / dqn:.2f}x the K=1 run of the same fast path")
+    print(f"bf16: {'not used' if acc['max |c_v bf16 - c_v fp32|'] > 0.001 else 'accurate enough'} "
+          f"(max c_v error {acc['max |c_v bf16 - c_v fp32|']:.4f} vs the 0.01 level)")
     torch.set_num_threads(threads_before)
     return 0
 

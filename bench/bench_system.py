@@ -120,7 +120,9 @@ def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path,
     dt = t1 - t0
     tps = (s1["transitions"] - s0["transitions"]) / dt
     ups = (s1["updates"] - s0["updates"]) / dt
-    print(f"whole system, {n_actors} actors, K=10, overrides {extra or 'none'}, paper ratio (1 update per inserted transition), "
+    resolved = load_config(run_dir / "config.toml").agent
+    print(f"whole system, {n_actors} actors, {resolved.algo} K={resolved.k}, overrides {extra or 'none'}, "
+          f"paper ratio (1 update per inserted transition), "
           f"steady state over {dt:.0f} s:")
     print(f"  {tps:,.0f} transitions/s, {ups:,.0f} updates/s (ratio {ups / max(tps, 1e-9):.2f})  [target >= 400]")
     print(f"  projected 5M transitions: {5e6 / max(tps, 1e-9) / 3600:.1f} h (paper: 72 h)")

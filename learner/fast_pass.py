@@ -1,9 +1,9 @@
 """The learner's fast path through the SPEC §3 network: K stacked members on their own states,
 forward and (for the trained block) backward, without autograd.
 
-Why: an update runs the network on three state blocks (target on s', online on s', online
-on s) and back-propagates through one.  Done as torch ops over all 25 vehicle slots, most of
-its time went to absent slots and to elementwise passes over MB-sized tensors.  Here the
+Why: an update runs the network on three state blocks (target on s', online on s' and on s)
+and back-propagates through one.  Done as torch ops over all 25 vehicle slots, most of its
+time went to absent slots and to elementwise passes over MB-sized tensors.  Here the
 vehicle branch runs on RAGGED rows, only the present vehicles (learner/kernels.py), so
 layer 2, the one real matmul of the vehicle branch, is a [K, R, 32] x [K, 32, 32] baddbmm
 over R ~ 13 x B rows instead of 25 x B; the head is three baddbmm over [K, B, ...].  The
@@ -11,9 +11,13 @@ weights are read straight from the name-major flat tensors' views (network.views
 is copied per update.  Tested against autograd on network.forward_members
 (tests/test_fast_pass.py).
 
-A `MemberPass` owns the buffers of one block (reused every update: fresh MB-sized tensors
+A `MemberPass` owns the buffers of one pass (reused every update: fresh MB-sized tensors
 cost page faults), so the activations of its last `forward` stay valid for `backward` until
-its next `forward`.
+its next `forward`.  The learner runs two: target on s', and online on [s' | s] (one pass,
+fewer and larger ops), back-propagating from the s half only (`backward(first=B)`).
+
+A slot is present where its mask entry is non-zero (observations hold exactly 0 or 1 there;
+the reference multiplies by the mask, which agrees on those values).
 """
 from __future__ import annotations
 
