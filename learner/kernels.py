@@ -1,11 +1,10 @@
 """Compiled (numba) kernels for the learner's fast path: everything of an update that is not a
-dense matmul.
+dense matmul (the prior cache's kernels: learner/cache_kernels.py).
 
 Why: in the update the matmuls are cheap (MKL runs layer 2 of the vehicle branch at ~140
 GFLOP/s), but everything between them was a chain of torch ops, each a pass over MB-sized
 tensors or a fixed ~5 us dispatch: the slot mask, the max-pool and its backward, layer 1
-(K = 4 inputs: no matmul to speak of), the Double-DQN loss (~30 tiny ops) and the prior
-cache's fancy indexing.  Here each is one loop that skips absent vehicle slots (a highway
+(K = 4 inputs: no matmul to speak of) and the Double-DQN loss (~30 tiny ops).  Here each is one loop that skips absent vehicle slots (a highway
 state holds ~13 of 25) and never materialises what it does not need.
 
 Layout: the vehicle branch works on RAGGED rows: member k's present vehicles, state after
@@ -22,18 +21,18 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from rpf.common.spaces import EGO, MASK, N_ACTIONS, N_SLOTS, N_VEHICLE_FEATURES, OBS_DIM, VEHICLES
+from rpf.common.spaces import EGO, MASK, N_ACTIONS, N_SLOTS, N_VEHICLE_FEATURES, VEHICLES
 
 F = N_VEHICLE_FEATURES
 V0, M0, N_EGO = VEHICLES.start, MASK.start, EGO.stop
 
-_JIT = dict(nopython=True, nogil=True, cache=True, boundscheck=False, error_model="numpy")
+JIT = dict(nopython=True, nogil=True, cache=True, boundscheck=False, error_model="numpy")
 # fastmath (FMA contraction, max without NaN rules) lets the row loops vectorise; results
 # stay deterministic (fixed compiled code) and within 1e-6 of autograd's.
-_FAST = dict(_JIT, fastmath=True)
+JIT_FAST = dict(JIT, fastmath=True)
 
 
-@numba.jit(**_JIT)
+@numba.jit(**JIT)
 def row_starts(obs, starts):    # pragma: no cover - compiled
     """obs [K, B, 128] -> starts [K, B + 1] (each state's first row); returns the largest
     member row count R.  A slot is present where its mask entry is non-zero."""
@@ -50,7 +49,7 @@ def row_starts(obs, starts):    # pragma: no cover - compiled
     return r_max
 
 
-@numba.jit(**_FAST)
+@numba.jit(**JIT_FAST)
 def layer1(obs, w1, b1, h1):    # pragma: no cover - compiled
     """h1 [K, R, 32] <- relu(x @ w1[k] + b1[k]) for every present slot x, ragged; rows past a
     member's count are zeroed (the matmuls that follow read them)."""
@@ -72,7 +71,7 @@ def layer1(obs, w1, b1, h1):    # pragma: no cover - compiled
                 h1[k, rr, j] = 0.0
 
 
-@numba.jit(**_FAST)
+@numba.jit(**JIT_FAST)
 def pool(h2, starts, obs, z):    # pragma: no cover - compiled
     """z[k, b] <- [relu(max of state b's layer-2 rows of h2[k]), ego features of obs[k, b]]:
     0 where a state has no vehicle (ReLU after the max equals ReLU before it)."""
@@ -90,7 +89,7 @@ def pool(h2, starts, obs, z):    # pragma: no cover - compiled
                 z[k, zb, hidden + e] = obs[k, b, e]
 
 
-@numba.jit(**_FAST)
+@numba.jit(**JIT_FAST)
 def pool_backward(obs, h1, h2, starts, z, first, g_z, g_b2, d2c, h1c, xc):    # pragma: no cover - compiled
     """The max-pool's backward for states first.. of each member, g_z [K, n - first, 32] =
     dLoss/d pooled, as autograd's amax: a channel's gradient goes to the rows equal to its
@@ -148,7 +147,7 @@ def pool_backward(obs, h1, h2, starts, z, first, g_z, g_b2, d2c, h1c, xc):    # 
     return r_hit
 
 
-@numba.jit(**_FAST)
+@numba.jit(**JIT_FAST)
 def layer1_backward(xc, h1c, dh1c, r_hit, g_w1, g_b1):    # pragma: no cover - compiled
     """g_w1 [K, 4, 32], g_b1 [K, 1, 32] <- layer 1's weight gradients from dh1c [K, r_hit, 32] =
     dLoss/dh1 on `pool_backward`'s first r_hit compacted rows (xc their inputs, h1c their
@@ -168,7 +167,7 @@ def layer1_backward(xc, h1c, dh1c, r_hit, g_w1, g_b1):    # pragma: no cover - c
                 g_w1[k, 3, i] += x3 * d
 
 
-@numba.jit(**_JIT)
+@numba.jit(**JIT)
 def _dueling(o, k, b, a):    # pragma: no cover - compiled
     """Q(s, a) = V + A_a - mean A of head output row o[k, b] (11 = V, A_0..A_9)."""
     mean = np.float32(0.0)
@@ -177,7 +176,7 @@ def _dueling(o, k, b, a):    # pragma: no cover - compiled
     return o[k, b, 0] + o[k, b, 1 + a] - mean / np.float32(N_ACTIONS)
 
 
-@numba.jit(**_JIT)
+@numba.jit(**JIT)
 def double_dqn_loss(o_target_next, o_online, p_next, p_s, beta, action, reward, terminated,
                     gamma, delta, g_o, loss, q_mean, y):    # pragma: no cover - compiled
     """The per-member Double-DQN Huber loss and its gradient, per member k on its own B rows:
@@ -226,101 +225,15 @@ def double_dqn_loss(o_target_next, o_online, p_next, p_s, beta, action, reward, 
         q_mean[k] /= b_n
 
 
-@numba.jit(**_JIT)
-def state_hashes(obs, next_obs, mult, out):    # pragma: no cover - compiled
-    """out [K, B, 2] <- a 64-bit hash of s and of s': sum_d bits(x_d) * mult[d] (mod 2^64), over
-    the raw float32 bits, mult random odd.  Any change of a state changes its hash except with
-    probability ~2^-64; integer sums are exact, so no order question arises."""
-    bits, next_bits = obs.view(np.uint32), next_obs.view(np.uint32)
-    for k in range(obs.shape[0]):
-        for b in range(obs.shape[1]):
-            h_s, h_n = np.uint64(0), np.uint64(0)
-            for d in range(OBS_DIM):
-                h_s += np.uint64(bits[k, b, d]) * mult[d]
-                h_n += np.uint64(next_bits[k, b, d]) * mult[d]
-            out[k, b, 0], out[k, b, 1] = h_s, h_n
-
-
-@numba.jit(**_JIT)
-def cache_gather(index, keys, filled, hashes, values, p_s, p_next, miss):    # pragma: no cover - compiled
-    """p_s / p_next [K, B, 10] <- values[index[k, b], k] where that slot is filled and its keys
-    equal the transition's hashes (a hit); else miss[k, b] = True.  Returns the number of misses."""
-    n_miss = 0
-    for k in range(index.shape[0]):
-        for b in range(index.shape[1]):
-            slot = index[k, b]
-            hit = filled[slot] and keys[slot, 0] == hashes[k, b, 0] and keys[slot, 1] == hashes[k, b, 1]
-            miss[k, b] = not hit
-            if hit:
-                for a in range(N_ACTIONS):
-                    p_s[k, b, a] = values[slot, k, 0, a]
-                    p_next[k, b, a] = values[slot, k, 1, a]
-            else:
-                n_miss += 1
-    return n_miss
-
-
-@numba.jit(**_FAST)
-def _dense_relu(x, w, bias, out, relu):    # pragma: no cover - compiled
-    """out <- x @ w + bias (1-d x, [in, out] w), ReLU'd if relu."""
-    for j in range(out.shape[0]):
-        out[j] = bias[j]
-    for i in range(x.shape[0]):
-        xi = x[i]
-        for j in range(out.shape[0]):
-            out[j] += xi * w[i, j]
-    if relu:
-        for j in range(out.shape[0]):
-            out[j] = max(out[j], np.float32(0.0))
-
-
-@numba.jit(**_FAST)
-def member_forward(states, w1, b1, w2, b2, w3, b3, w4, b4, w5, b5, out):    # pragma: no cover - compiled
-    """out [n, K, 11] <- head outputs of every member k on every state [n, 128], one state and
-    member at a time: a state's result never depends on the other states (the prior cache
-    relies on it).  Weights as network.views (biases [K, 1, out])."""
-    hv, hidden = w2.shape[2], w4.shape[1]
-    h1, h2 = np.empty(hv, np.float32), np.empty(hv, np.float32)
-    z = np.empty(hv + N_EGO, np.float32)
-    h3, h4 = np.empty(hidden, np.float32), np.empty(hidden, np.float32)
-    x = np.empty(F, np.float32)
-    for n in range(states.shape[0]):
-        for k in range(w1.shape[0]):
-            z[:] = 0.0
-            for v in range(N_SLOTS):
-                if states[n, M0 + v] == 0.0:
-                    continue
-                for f in range(F):
-                    x[f] = states[n, V0 + v * F + f]
-                _dense_relu(x, w1[k], b1[k, 0], h1, True)
-                _dense_relu(h1, w2[k], b2[k, 0], h2, True)
-                for j in range(hv):
-                    z[j] = max(z[j], h2[j])
-            for e in range(N_EGO):
-                z[hv + e] = states[n, e]
-            _dense_relu(z, w3[k], b3[k, 0], h3, True)
-            _dense_relu(h3, w4[k], b4[k, 0], h4, True)
-            _dense_relu(h4, w5[k], b5[k, 0], out[n, k], False)
-
-
 def warm_up() -> None:
-    """Load (or compile) every kernel now, with the argument types the learner uses, so the
-    first update is not the one that pays."""
-    from rpf.learner import fast_pass   # noqa: PLC0415 - the pass exercises every vehicle kernel
+    """Load (or compile) every learner kernel now, with the argument types the learner uses,
+    so the first update is not the one that pays."""
+    from rpf.learner import cache_kernels, fast_pass   # noqa: PLC0415 - they import this module
     fast_pass.self_check()
     k, b, f32 = 1, 1, np.float32
     o = np.zeros((k, b, 1 + N_ACTIONS), f32)
     p = np.zeros((k, b, N_ACTIONS), f32)
-    double_dqn_loss(o, np.zeros((k, 2 * b, 1 + N_ACTIONS), f32), p, p, f32(1.0), np.zeros((k, b), np.int64), np.zeros((k, b), f32),
-                    np.zeros((k, b), np.bool_), f32(0.99), f32(10.0), o.copy(), np.zeros(k, f32),
-                    np.zeros(k, f32), np.zeros((k, b), f32))
-    obs = np.zeros((k, b, OBS_DIM), f32)
-    hashes = np.zeros((k, b, 2), np.uint64)
-    state_hashes(obs, obs, np.ones(OBS_DIM, np.uint64), hashes)
-    cache_gather(np.zeros((k, b), np.int64), np.zeros((1, 2), np.uint64), np.zeros(1, np.bool_), hashes,
-                 np.zeros((1, k, 2, N_ACTIONS), f32), p, p.copy(), np.zeros((k, b), np.bool_))
-    hv, hidden = 32, 64
-    shapes = ((F, hv), (1, hv), (hv, hv), (1, hv), (hv + N_EGO, hidden), (1, hidden), (hidden, hidden),
-              (1, hidden), (hidden, 1 + N_ACTIONS), (1, 1 + N_ACTIONS))
-    member_forward(np.zeros((1, OBS_DIM), f32), *(np.zeros((k, *s), f32) for s in shapes),
-                   np.zeros((1, k, 1 + N_ACTIONS), f32))
+    double_dqn_loss(o, np.zeros((k, 2 * b, 1 + N_ACTIONS), f32), p, p, f32(1.0), np.zeros((k, b), np.int64),
+                    np.zeros((k, b), f32), np.zeros((k, b), np.bool_), f32(0.99), f32(10.0), o.copy(),
+                    np.zeros(k, f32), np.zeros(k, f32), np.zeros((k, b), f32))
+    cache_kernels.warm_up()

@@ -10,7 +10,7 @@ slot at all, is only a miss, never a wrong value (a false hit needs two 64-bit h
 collisions at once).
 
 Misses are computed for all K members at once by a compiled forward that handles one state
-and member at a time (kernels.member_forward), so a value's bits never depend on the other
+and member at a time (cache_kernels.member_forward), so a value's bits never depend on the other
 transitions of its batch: a run resumed from a checkpoint, which does not store this cache,
 repeats the same numbers.  In a long run about one transition per update misses (the one
 just inserted); an empty cache (start, resume) costs ~20 us per slot over the first updates.
@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from rpf.common.spaces import N_ACTIONS, OBS_DIM
-from rpf.learner import kernels
+from rpf.learner import cache_kernels
 from rpf.learner import network as net
 
 
@@ -62,7 +62,7 @@ class PriorCache:
         n = obs.shape[0]
         states = np.ascontiguousarray(np.stack((obs, next_obs), axis=1).reshape(2 * n, OBS_DIM), np.float32)
         o = np.empty((2 * n, self.k, net.N_HEAD), np.float32)
-        kernels.member_forward(states, *self._prior, o)
+        cache_kernels.member_forward(states, *self._prior, o)
         q = net.dueling(torch.from_numpy(o)).numpy()                   # [2n, K, 10]
         return np.ascontiguousarray(q.reshape(n, 2, self.k, N_ACTIONS).transpose(0, 2, 1, 3))
 
@@ -78,12 +78,12 @@ class PriorCache:
         obs, next_obs = np.ascontiguousarray(obs, np.float32), np.ascontiguousarray(next_obs, np.float32)
         index = np.ascontiguousarray(index, np.int64)
         hashes = np.empty((k, b, 2), np.uint64)
-        kernels.state_hashes(obs, next_obs, self._mult, hashes)
+        cache_kernels.state_hashes(obs, next_obs, self._mult, hashes)
         if index.size and index.max() >= len(self):
             self._grow(int(index.max()) + 1)
         p_s, p_next = np.empty((k, b, N_ACTIONS), np.float32), np.empty((k, b, N_ACTIONS), np.float32)
         miss = np.empty((k, b), np.bool_)
-        n_miss = kernels.cache_gather(index, self._keys, self._filled, hashes, self._values, p_s, p_next, miss)
+        n_miss = cache_kernels.cache_gather(index, self._keys, self._filled, hashes, self._values, p_s, p_next, miss)
         if n_miss:
             mk, mb = np.nonzero(miss)
             vals = self.compute(obs[mk, mb], next_obs[mk, mb])                  # [n, K, 2, 10]

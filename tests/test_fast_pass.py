@@ -31,15 +31,19 @@ def fast(flat: torch.Tensor, obs: torch.Tensor, g_o: torch.Tensor, mp: MemberPas
     return o, grads
 
 
+def assert_same(o, g, o_ref, g_ref) -> None:
+    torch.testing.assert_close(o, o_ref, atol=1e-5, rtol=1e-5)
+    for name in net.LAYER_SHAPES:
+        torch.testing.assert_close(g[name], g_ref[name], atol=1e-5, rtol=1e-5, msg=name)
+
+
 @pytest.mark.parametrize("p_present", [0.6, 0.05, 1.0])
 def test_forward_and_gradients_equal_autograd(p_present):
     flat, obs = stacked(), random_obs((K, B), seed=7, p_present=p_present)
     g_o = torch.randn(K, B, net.N_HEAD, generator=torch.Generator().manual_seed(8))
     o_ref, g_ref = reference(flat, obs, g_o)
     o, g = fast(flat, obs, g_o)
-    torch.testing.assert_close(o, o_ref, atol=1e-5, rtol=1e-5)
-    for name in net.LAYER_SHAPES:
-        torch.testing.assert_close(g[name], g_ref[name], atol=1e-5, rtol=1e-5, msg=name)
+    assert_same(o, g, o_ref, g_ref)
 
 
 def test_ties_in_the_pool_split_the_gradient_like_autograd():
@@ -51,9 +55,7 @@ def test_ties_in_the_pool_split_the_gradient_like_autograd():
     g_o = torch.randn(K, B, net.N_HEAD, generator=torch.Generator().manual_seed(12))
     o_ref, g_ref = reference(flat, obs, g_o)
     o, g = fast(flat, obs, g_o)
-    torch.testing.assert_close(o, o_ref, atol=1e-5, rtol=1e-5)
-    for name in net.LAYER_SHAPES:
-        torch.testing.assert_close(g[name], g_ref[name], atol=1e-5, rtol=1e-5, msg=name)
+    assert_same(o, g, o_ref, g_ref)
 
 
 def test_a_reused_pass_forgets_the_previous_batch():
@@ -66,9 +68,7 @@ def test_a_reused_pass_forgets_the_previous_batch():
     sparse = random_obs((K, B), seed=15, p_present=0.1)
     o, g = fast(flat, sparse, g_o, mp)
     o_ref, g_ref = reference(flat, sparse, g_o)
-    torch.testing.assert_close(o, o_ref, atol=1e-5, rtol=1e-5)
-    for name in net.LAYER_SHAPES:
-        torch.testing.assert_close(g[name], g_ref[name], atol=1e-5, rtol=1e-5, msg=name)
+    assert_same(o, g, o_ref, g_ref)
 
 
 def test_backward_from_a_later_state_trains_only_on_those_states():
@@ -79,11 +79,9 @@ def test_backward_from_a_later_state_trains_only_on_those_states():
     p = net.views(flat.detach(), K)
     mp = MemberPass(K, 2 * B)
     o = mp.forward(p, torch.cat((random_obs((K, B), seed=20, p_present=1.0), obs), dim=1))
-    torch.testing.assert_close(o[:, B:], o_ref, atol=1e-5, rtol=1e-5)
     grads = net.views(torch.full((net.flat_size(K),), np.nan), K)
     mp.backward(p, g_o, grads, first=B)
-    for name in net.LAYER_SHAPES:
-        torch.testing.assert_close(grads[name], g_ref[name], atol=1e-5, rtol=1e-5, msg=name)
+    assert_same(o[:, B:], grads, o_ref, g_ref)
     with pytest.raises(ValueError, match="g_o shape"):
         mp.backward(p, g_o, grads)
 
