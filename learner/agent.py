@@ -163,10 +163,11 @@ class EnsembleAgent:
         # Double-DQN target and Huber loss per member, and dLoss/d(online head output on s).
         g_o = torch.empty(k, b, net.N_HEAD)
         loss, q_mean, y = np.empty(k, np.float32), np.empty(k, np.float32), np.empty((k, b), np.float32)
-        kernels.double_dqn_loss(o_target_next.numpy(), o_online.numpy(), p_next.numpy(), p_s.numpy(),
-                                np.float32(self.beta), np.ascontiguousarray(action.numpy()), np.ascontiguousarray(reward.numpy()),
-                                np.ascontiguousarray(terminated.numpy()), np.float32(cfg.gamma),
-                                np.float32(cfg.huber_delta), g_o.numpy(), loss, q_mean, y)
+        if kernels.double_dqn_loss(o_target_next.numpy(), o_online.numpy(), p_next.numpy(), p_s.numpy(),
+                                   np.float32(self.beta), np.ascontiguousarray(action.numpy()),
+                                   np.ascontiguousarray(reward.numpy()), np.ascontiguousarray(terminated.numpy()),
+                                   np.float32(cfg.gamma), np.float32(cfg.huber_delta), g_o.numpy(), loss, q_mean, y) < 0:
+            raise BatchError(f"field 'action': values must be in 0..{net.N_ACTIONS - 1}")
         # Backward into the flat .grad, one fused Adam step over every member.
         passes["online"].backward(online, g_o, self._grads, first=b)
         self.optimizer.step()

@@ -189,8 +189,13 @@ def double_dqn_loss(o_target_next, o_online, p_next, p_s, beta, action, reward, 
     online on s' (rows :B) then s (rows B:); p_next / p_s [K, B, 10] the prior's Q (ignored
     when beta == 0).  Scalars as float32.  Writes g_o [K, B, 11] =
     dLoss/d(online head output on s) through the dueling head (dV = g, dA_j = g (1[j=a] - 1/10)),
-    loss [K], q_mean [K] (mean Q(s, a)), y [K, B]."""
+    loss [K], q_mean [K] (mean Q(s, a)), y [K, B].  Returns -1, writing nothing, if an
+    action is outside 0..9 (the arrays are indexed unchecked), else 0."""
     k_n, b_n = action.shape
+    for k in range(k_n):
+        for b in range(b_n):
+            if action[k, b] < 0 or action[k, b] >= N_ACTIONS:
+                return -1
     for k in range(k_n):
         loss[k] = 0.0
         q_mean[k] = 0.0
@@ -223,11 +228,18 @@ def double_dqn_loss(o_target_next, o_online, p_next, p_s, beta, action, reward, 
             q_mean[k] += q_sa
         loss[k] /= b_n
         q_mean[k] /= b_n
+    return 0
+
+
+_warmed_up = False
 
 
 def warm_up() -> None:
     """Load (or compile) every learner kernel now, with the argument types the learner uses,
-    so the first update is not the one that pays."""
+    so the first update is not the one that pays.  Once per process."""
+    global _warmed_up
+    if _warmed_up:
+        return
     from rpf.learner import cache_kernels, fast_pass   # noqa: PLC0415 - they import this module
     fast_pass.self_check()
     k, b, f32 = 1, 1, np.float32
@@ -237,3 +249,4 @@ def warm_up() -> None:
                     np.zeros((k, b), f32), np.zeros((k, b), np.bool_), f32(0.99), f32(10.0), o.copy(),
                     np.zeros(k, f32), np.zeros(k, f32), np.zeros((k, b), f32))
     cache_kernels.warm_up()
+    _warmed_up = True

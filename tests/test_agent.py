@@ -120,6 +120,13 @@ def test_bad_batches_are_refused_with_the_field_named():
     bad.reward = bad.reward.astype(np.float64)
     with pytest.raises(BatchError, match="reward"):
         agent.update(bad)
+    before = agent.online.detach().clone()
+    for value in (-1, 10):
+        bad = make_batch(2, 4, seed=0)
+        bad.action[1, 2] = value                     # the loss kernel indexes unchecked: refused first
+        with pytest.raises(BatchError, match="action"):
+            agent.update(bad)
+    assert torch.equal(agent.online.detach(), before) and agent.updates == 0
 
 
 def test_threads_follow_the_config():
