@@ -9,12 +9,11 @@ Reads like CleanRL's dqn.py, for K members at once.  Per member k, on its own mi
 Summing over members (not averaging) gives every member exactly its own single-network
 gradient.  The DQN baseline is the same code with K=1 and beta=0 (AgentConfig.k / .beta).
 
-Speed (see bench/bench_learner.py): no autograd.  Each block of the update (target on s',
-online on s', online on s, and the prior on s' and s when not cached) is a
-fast_pass.MemberPass over the stacked weights' views: the vehicle branch on the present
-vehicles only, the loss in one compiled kernel (learner/kernels.py), then the hand-written
-backward of the online-on-s block (tested against autograd) into a flat .grad that one
-fused Adam steps.  With cfg.prior_cache (default) the prior's outputs come from a
+Speed (see bench/bench_learner.py): no autograd.  Two fast_pass.MemberPass run over the
+stacked weights' views, target on s' and online on [s' | s] (and the prior on [s' | s] when
+not cached), the vehicle branch on the present vehicles only; the loss above is one compiled
+kernel (kernels.double_dqn_loss); then the hand-written backward of the online pass's s half
+(tested against autograd) into a flat .grad that one fused Adam steps.  With cfg.prior_cache (default) the prior's outputs come from a
 learner-side cache keyed by replay slot (learner/prior_cache.py).
 
 Threads: the constructor calls torch.set_num_threads(cfg.torch_threads) (process-wide), so

@@ -13,7 +13,8 @@ Misses are computed for all K members at once by a compiled forward that handles
 and member at a time (cache_kernels.member_forward), so a value's bits never depend on the other
 transitions of its batch: a run resumed from a checkpoint, which does not store this cache,
 repeats the same numbers.  In a long run about one transition per update misses (the one
-just inserted); an empty cache (start, resume) costs ~20 us per slot over the first updates.
+just inserted); an empty cache (start, resume) costs ~60 us per slot over the first updates,
+~30 s for 500,000 slots.
 Memory: capacity x K x 2 x 10 float32 = 400 MB for 500,000 slots and K=10.
 """
 from __future__ import annotations
