@@ -32,6 +32,7 @@ from rpf.common.batches import BatchError, SampledBatch
 from rpf.common.config import AgentConfig
 from rpf.learner import kernels
 from rpf.learner import network as net
+from rpf.learner import fast_pass
 from rpf.learner.fast_pass import MemberPass
 from rpf.learner.prior_cache import PriorCache
 
@@ -84,7 +85,10 @@ class EnsembleAgent:
         # The prior has its own init (drawn after the online one) and is never trained:
         # a plain tensor, not a Parameter, not in the optimiser.
         self.prior = net.init_flat(k, gen) if self.has_prior else None
-        self._online_views = net.views(self.online.detach(), k)   # stay valid: Adam steps in place
+        # Views stay valid: Adam steps the online weights in place, and a target sync or a
+        # checkpoint load copies into the target in place.
+        self._online_views = net.views(self.online.detach(), k)
+        self._target_views = net.views(self.target, k)
         self.online.grad = torch.zeros_like(self.online)
         self._grads = net.views(self.online.grad, k)
         self.optimizer = torch.optim.Adam([self.online], lr=cfg.lr, fused=True)
@@ -94,7 +98,7 @@ class EnsembleAgent:
         self._passes: dict[int, dict[str, MemberPass]] = {}
         self._both: dict[int, torch.Tensor] = {}       # [K, 2B, 128] = [s' | s], per batch size
         self.prior_cache = PriorCache(self.prior_params(), k) if self.has_prior and cfg.prior_cache else None
-        kernels.warm_up()
+        fast_pass.warm_up()
 
     # --- views on the three networks (name -> [K, ...]) -------------------------------
     def online_params(self) -> dict[str, torch.Tensor]:
@@ -149,7 +153,7 @@ class EnsembleAgent:
         cfg, passes, online = self.cfg, self._passes_for(b), self._online_views
         # Forward: target on s'; online on [s' | s] in one pass (the gradient flows through s).
         both = torch.cat((next_obs, obs), dim=1, out=self._both[b])
-        o_target_next = passes["target"].forward(self.target_params(), next_obs)
+        o_target_next = passes["target"].forward(self._target_views, next_obs)
         o_online = passes["online"].forward(online, both)
         # The fixed prior's Q_k: from the cache, computed here, or none (DQN: beta = 0).
         if not self.has_prior:

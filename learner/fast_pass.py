@@ -25,10 +25,11 @@ import numpy as np
 import torch
 
 from rpf.common.spaces import N_SLOTS, N_VEHICLE_FEATURES, OBS_DIM
-from rpf.learner import kernels
+from rpf.learner import cache_kernels, kernels
 from rpf.learner import network as net
 
 HV = net.HIDDEN_VEHICLE
+_warmed_up = False
 
 
 class MemberPass:
@@ -107,3 +108,15 @@ def self_check() -> None:
     mp = MemberPass(k, n)
     o = mp.forward(net.views(flat, k), obs)
     mp.backward(net.views(flat, k), torch.ones_like(o), net.views(torch.empty_like(flat), k))
+
+
+def warm_up() -> None:
+    """Load (or compile) every learner kernel now, with the argument types the learner uses,
+    so the first update is not the one that pays (~5 s once per machine, then from numba's
+    disk cache).  Once per process."""
+    global _warmed_up
+    if not _warmed_up:
+        self_check()
+        kernels.warm_up()
+        cache_kernels.warm_up()
+        _warmed_up = True

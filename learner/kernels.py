@@ -13,7 +13,7 @@ member's row array is padded with zero rows to a common R, so the dense layer-2 
 runs over [K, R, 32] (see learner/fast_pass.py).  Arrays are torch tensors' memory, shared
 with numpy, never copied.  Tested against autograd (tests/test_fast_pass.py).
 
-Compiled on first use and cached on disk by numba (per machine, ~10 s once); `warm_up()`
+Compiled on first use and cached on disk by numba (per machine, ~5 s once); `fast_pass.warm_up()`
 loads them eagerly.  Single-threaded, releasing the GIL.
 """
 from __future__ import annotations
@@ -231,22 +231,12 @@ def double_dqn_loss(o_target_next, o_online, p_next, p_s, beta, action, reward, 
     return 0
 
 
-_warmed_up = False
-
-
 def warm_up() -> None:
-    """Load (or compile) every learner kernel now, with the argument types the learner uses,
-    so the first update is not the one that pays.  Once per process."""
-    global _warmed_up
-    if _warmed_up:
-        return
-    from rpf.learner import cache_kernels, fast_pass   # noqa: PLC0415 - they import this module
-    fast_pass.self_check()
+    """Load (or compile) the loss kernel with the argument types the learner uses (the pass
+    kernels are warmed by fast_pass.warm_up, which calls this)."""
     k, b, f32 = 1, 1, np.float32
     o = np.zeros((k, b, 1 + N_ACTIONS), f32)
     p = np.zeros((k, b, N_ACTIONS), f32)
     double_dqn_loss(o, np.zeros((k, 2 * b, 1 + N_ACTIONS), f32), p, p, f32(1.0), np.zeros((k, b), np.int64),
                     np.zeros((k, b), f32), np.zeros((k, b), np.bool_), f32(0.99), f32(10.0), o.copy(),
                     np.zeros(k, f32), np.zeros(k, f32), np.zeros((k, b), f32))
-    cache_kernels.warm_up()
-    _warmed_up = True
