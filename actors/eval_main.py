@@ -19,15 +19,16 @@ import json
 import sys
 from pathlib import Path
 
-from rpf.common.config import ConfigError, add_config_args
+from rpf.common.cli import config_error, config_parser
+from rpf.common.config import POLICY_RULES, ConfigError
 from rpf.common.logs import setup_logging
+from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rpf-eval", description=__doc__.splitlines()[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    add_config_args(p)
+    p = config_parser("rpf-eval", __doc__.splitlines()[0],
+                      formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--watch", metavar="RUN_DIR", help="evaluate every new checkpoint of a training run")
     mode.add_argument("--ood", action="store_true", help="run the out-of-distribution cases")
@@ -37,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dqn-checkpoint", help="with --ood: the DQN checkpoint to compare")
     p.add_argument("--run-dir", help="run directory (config.toml and default outputs)")
     p.add_argument("--out", help="output folder (default: RUN_DIR/eval, RUN_DIR/ood or RUN_DIR/figures)")
-    p.add_argument("--policy", choices=("greedy", "safe"), help="action rule (default eval.policy)")
+    p.add_argument("--policy", choices=POLICY_RULES, help="action rule (default eval.policy)")
     p.add_argument("--c-v-safe", type=float, help="safe-policy threshold (default agent.c_v_safe)")
     p.add_argument("--episodes", type=int, help="first N of the 100 test episodes (default eval.n_episodes)")
     p.add_argument("--cases", help="with --ood: comma-separated subset of standstill,speeding,oncoming")
@@ -66,72 +67,73 @@ def main(argv: list[str] | None = None) -> int:
     if args.c_v_safe is not None and not args.c_v_safe > 0:
         logger.error("--c-v-safe must be positive, got %r", args.c_v_safe)
         return 2
-    # Imported here so --help and usage errors stay fast (torch, SUMO, matplotlib).
+    # Imported here so --help and usage errors stay fast (SUMO, matplotlib).
     from rpf.actors import eval_outputs as io
     from rpf.actors.highway_env import SimulationError
     from rpf.actors.scenario import ScenarioError
-    from rpf.learner.checkpoint import CheckpointError
+    from rpf.common.checkpoint_file import CheckpointError
 
     stop = ShutdownFlag()
     try:
         return _run(args, logger, stop, io)
     except ConfigError as e:
-        logger.error("bad config: %s", e)
-        return 2
+        return config_error(parser, e)
     except (CheckpointError, ScenarioError, SimulationError, FileNotFoundError, ValueError) as e:
         logger.error("%s", e)
         return 1
 
 
 def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
+    from rpf.common.checkpoint_file import read_acting_checkpoint
+
     for flag in ("checkpoint", "dqn_checkpoint"):
         value = getattr(args, flag)
         if value is not None and not Path(value).is_file():
             raise FileNotFoundError(f"--{flag.replace('_', '-')} {value}: no such file")
         if value is not None:
-            io.read_checkpoint(value)            # fail fast on a corrupt file, before any SUMO run
+            read_acting_checkpoint(value)        # fail fast on a corrupt file, before any SUMO run
     if args.figures:
         run_dirs = [Path(d) for d in args.figures]
-        cfg = io.resolve_config(run_dirs[0] if run_dirs[0].is_dir() else None, args.config, args.overrides)
+        cfg = io.resolve_config(RunDir(run_dirs[0]) if run_dirs[0].is_dir() else None, args.config, args.overrides)
         from rpf.actors.figures import make_figures
 
-        made = make_figures(run_dirs, Path(args.out) if args.out else run_dirs[0] / "figures", cfg,
+        made = make_figures(run_dirs, Path(args.out) if args.out else RunDir(run_dirs[0]).figures_dir, cfg,
                             gif=not args.no_gif)
         for p in made:
             print(p)
         return 0
     if args.watch:
-        run_dir = Path(args.watch)
-        if not run_dir.is_dir():
-            raise FileNotFoundError(f"--watch {run_dir}: no such run directory")
+        run_dir = RunDir(args.watch)
+        if not run_dir.root.is_dir():
+            raise FileNotFoundError(f"--watch {run_dir.root}: no such run directory")
         cfg = io.resolve_config(run_dir, args.config, args.overrides)
         from rpf.actors.eval_watch import CheckpointEvaluator, watch
 
         rule = args.policy or cfg.eval.policy
-        evaluator = CheckpointEvaluator(cfg, _cache_dir(cfg, run_dir / "eval"), args.episodes,
+        evaluator = CheckpointEvaluator(cfg, _cache_dir(cfg, run_dir.eval_dir), args.episodes,
                                         progress=False, stop=stop)
         try:
-            n = watch(run_dir, evaluator, stop, args.poll_s if args.poll_s is not None else cfg.eval.poll_s,
+            n = watch(run_dir.root, evaluator, stop, args.poll_s if args.poll_s is not None else cfg.eval.poll_s,
                       once=args.once, rule=rule)
         finally:
             evaluator.close()
         logger.info("watch ends after %d evaluations%s", n, f" ({stop.signal_name})" if stop.signal_name else "")
         return 0
     ckpt = Path(args.checkpoint) if args.checkpoint else None
-    run_dir = Path(args.run_dir) if args.run_dir else (io.run_dir_of_checkpoint(ckpt) if ckpt else None)
+    run_dir = RunDir(args.run_dir) if args.run_dir else (RunDir.of_checkpoint(ckpt) if ckpt else None)
     cfg = io.resolve_config(run_dir, args.config, args.overrides)
-    base = run_dir or (ckpt.resolve().parent if ckpt else Path.cwd())
+    base = run_dir or RunDir(ckpt.resolve().parent if ckpt else Path.cwd())
     if args.ood:
         from rpf.actors.ood_scenarios import run_ood_suite
 
         cases = [c.strip() for c in args.cases.split(",") if c.strip()] if args.cases else None
         out = run_ood_suite(cfg, ckpt, Path(args.dqn_checkpoint) if args.dqn_checkpoint else None,
-                            Path(args.out) if args.out else base / "ood", cases, args.c_v_safe, args.ood_steps)
+                            Path(args.out) if args.out else base.ood_dir, cases, args.c_v_safe, args.ood_steps)
         for row in out:
             keys = ("case", "agent", "collision", "off_road", "steps", "min_gap", "fallbacks")
             print(json.dumps(io.json_ready({k: row[k] for k in keys})))
         return 0
-    out_dir = Path(args.out) if args.out else base / "eval"
+    out_dir = Path(args.out) if args.out else base.eval_dir
     if args.sumo_driver:
         summary = _evaluate_sumo_driver(cfg, out_dir, args, stop, io)
     else:
@@ -156,15 +158,17 @@ def _cache_dir(cfg, default: Path) -> Path:
 
 def _evaluate_sumo_driver(cfg, out_dir: Path, args: argparse.Namespace, stop: ShutdownFlag, io) -> dict | None:
     """SUMO's driver through the agents' code path: its normalised return must be 1.0."""
+    from rpf.actors.environment_loop import run_test_episodes
     from rpf.actors.eval_watch import eval_seeds
-    from rpf.actors.evaluation import SumoDriverAgent, episode_rows, run_test_episodes, summarise
+    from rpf.actors.evaluation import episode_rows, summarise
     from rpf.actors.highway_env import HighwayEnv
+    from rpf.actors.policy_actor import SumoDriverActor
 
     seeds = eval_seeds(args.episodes or cfg.eval.n_episodes)
     returns = io.sumo_driver_returns(cfg.env, seeds, _cache_dir(cfg, out_dir), progress=not args.no_progress)
     env = HighwayEnv(cfg.env, ego_driver="sumo")
     try:
-        results = run_test_episodes(env, SumoDriverAgent(), seeds, progress=not args.no_progress, stop=stop,
+        results = run_test_episodes(env, SumoDriverActor(), seeds, progress=not args.no_progress, stop=stop,
                                     desc="SUMO driver as agent")
     finally:
         env.close()

@@ -1,14 +1,6 @@
-"""Evaluation's inputs and outputs: checkpoints, the run's config, the cached SUMO-driver
-returns, and the CSV/JSON files written into the run directory.
-
-Run directory layout (the training run writes the first two):
-    RUN_DIR/config.toml                     resolved config (common/config.save_config)
-    RUN_DIR/checkpoints/ckpt_<transitions:010d>.pt
-    RUN_DIR/eval/sumo_driver_<digest>.json  SUMO driver's returns, keyed by EnvConfig + seeds + code
-    RUN_DIR/eval/<ckpt stem>/<policy>/{summary.json, episodes.csv, steps.csv}
-    RUN_DIR/eval/history.csv                one row per evaluated checkpoint (--watch)
-    RUN_DIR/ood/<case>_<agent>.{json,csv}   out-of-distribution runs (actors/ood_scenarios.py)
-    RUN_DIR/figures/*.png, *.gif            rpf-eval --figures
+"""Evaluation's inputs and outputs: the run's config, the cached SUMO-driver returns, and the
+CSV/JSON files written into the run directory (whose layout is common/run_dir.py's).
+A checkpoint's acting weights are read by common/checkpoint_file.read_acting_checkpoint.
 """
 from __future__ import annotations
 
@@ -18,88 +10,29 @@ import hashlib
 import json
 import logging
 import math
-import re
-from dataclasses import dataclass
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 from rpf.common.atomic import atomic_write
-from rpf.common.config import AgentConfig, EnvConfig, RunConfig, load_config
-from rpf.learner.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
+from rpf.common.config import EnvConfig, RunConfig, load_config
+from rpf.common.run_dir import RunDir
 
 log = logging.getLogger(__name__)
-CHECKPOINT_RE = re.compile(r"^ckpt_(\d+)\.pt$")
 CACHE_VERSION = 1
 # The modules whose code decides the SUMO driver's returns: a change to any of them
 # invalidates the cache (the digest covers their text).
 _RETURN_SOURCES = ("highway_env.py", "scenario.py", "sumo_net.py", "sumo_driver.py")
 
 
-@dataclass
-class LoadedCheckpoint:
-    path: Path
-    net: Any                       # learner/policy.ActingNetwork
-    algo: str
-    k: int
-    transitions: int | None
-    updates: int
-    seed: int | None
-    extra: dict[str, Any]
-
-
-def transitions_from_name(path: Path) -> int | None:
-    m = CHECKPOINT_RE.match(path.name)
-    return int(m.group(1)) if m else None
-
-
-def load_policy_checkpoint(path: str | Path) -> LoadedCheckpoint:
-    """The acting ensemble of a learner checkpoint (algo and K from the checkpoint itself).
-    CheckpointError names the file when it is missing, corrupt or does not fit."""
-    from rpf.learner.agent import EnsembleAgent
-    from rpf.learner.policy import ActingNetwork
-
-    path = Path(path)
-    data = read_checkpoint(path)
-    state = data.get("agent")
-    if not isinstance(state, dict) or state.get("algo") not in ("rpf", "dqn"):
-        raise CheckpointError(f"checkpoint {path} has no agent state with algo 'rpf' or 'dqn'")
-    k, beta = state.get("k"), state.get("beta")
-    if not isinstance(k, int) or k < 1 or not isinstance(beta, (int, float)):
-        raise CheckpointError(f"checkpoint {path}: bad ensemble size k={k!r} or beta={beta!r}")
-    cfg = AgentConfig(algo=state["algo"], n_members=k, prior_scale=float(beta) if beta else 50.0,
-                      prior_cache=False, torch_threads=1)
-    agent = EnsembleAgent(cfg)
-    extra = load_checkpoint(path, agent, restore_rng=False)
-    net = ActingNetwork(agent.acting_state())
-    transitions = extra.get("transitions", transitions_from_name(path))
-    return LoadedCheckpoint(path=path, net=net, algo=cfg.algo, k=agent.k,
-                            transitions=None if transitions is None else int(transitions),
-                            updates=int(extra.get("updates", agent.updates)),
-                            seed=extra.get("seed"), extra=dict(extra))
-
-
-def run_dir_of_checkpoint(path: str | Path) -> Path | None:
-    """RUN_DIR for RUN_DIR/checkpoints/ckpt_*.pt, else None."""
-    p = Path(path).resolve()
-    return p.parent.parent if p.parent.name == "checkpoints" else None
-
-
-def resolve_config(run_dir: Path | None, config_path: str | None, overrides: list[str]) -> RunConfig:
+def resolve_config(run_dir: RunDir | None, config_path: str | None, overrides: list[str]) -> RunConfig:
     """--config if given, else RUN_DIR/config.toml if present, else defaults; then --set."""
-    if config_path is None and run_dir is not None and (run_dir / "config.toml").exists():
-        config_path = str(run_dir / "config.toml")
+    if config_path is None and run_dir is not None and run_dir.config.exists():
+        config_path = str(run_dir.config)
     elif config_path is None:
-        log.warning("no config.toml in %s and no --config: using the default config", run_dir)
+        log.warning("no config.toml in %s and no --config: using the default config",
+                    run_dir.root if run_dir else None)
     return load_config(config_path, overrides)
-
-
-def list_checkpoints(run_dir: Path) -> list[tuple[int, Path]]:
-    """(transitions, path) of RUN_DIR/checkpoints/ckpt_*.pt, oldest first."""
-    d = run_dir / "checkpoints"
-    if not d.is_dir():
-        return []
-    found = [(transitions_from_name(p), p) for p in d.iterdir()]
-    return sorted((t, p) for t, p in found if t is not None)
 
 
 # ------------------------------------------------------------------ SUMO-driver cache

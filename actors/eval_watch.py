@@ -17,14 +17,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-from rpf.actors.eval_outputs import (list_checkpoints, load_policy_checkpoint, read_csv, sumo_driver_returns,
-                                     write_csv, write_json)
-from rpf.actors.evaluation import NetworkAgent, episode_rows, run_test_episodes, step_rows, summarise
+from rpf.actors.environment_loop import run_test_episodes
+from rpf.actors.eval_outputs import read_csv, sumo_driver_returns, write_csv, write_json
+from rpf.actors.evaluation import episode_rows, step_rows, summarise
 from rpf.actors.highway_env import HighwayEnv
+from rpf.actors.policy_actor import PolicyActor
+from rpf.common.checkpoint_file import CheckpointError, read_acting_checkpoint
 from rpf.common.config import RunConfig
+from rpf.common.episode_seeds import TEST_SEEDS
+from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
-from rpf.common.test_episodes import TEST_SEEDS
-from rpf.learner.checkpoint import CheckpointError
 
 log = logging.getLogger(__name__)
 HISTORY_COLUMNS = ["checkpoint", "transitions", "updates", "algo", "seed", "k", "policy", "c_v_safe",
@@ -57,9 +59,9 @@ class CheckpointEvaluator:
         out_dir/<checkpoint stem>/<rule>/.  None when interrupted by `stop`."""
         c_v_safe = self.cfg.agent.c_v_safe if c_v_safe is None else c_v_safe
         t0 = time.perf_counter()
-        ck = load_policy_checkpoint(path)
-        agent = NetworkAgent(ck.net, rule, c_v_safe, name=f"{ck.algo}_{rule}")
-        results = run_test_episodes(self.env, agent, self.seeds, c_v_min=self.cfg.agent.c_v_min,
+        ck = read_acting_checkpoint(path)
+        actor = PolicyActor(ck.net, rule, self.cfg.agent, c_v_safe=c_v_safe, name=f"{ck.algo}_{rule}")
+        results = run_test_episodes(self.env, actor, self.seeds, c_v_min=self.cfg.agent.c_v_min,
                                     c_v_safe=c_v_safe, progress=self.progress, stop=self.stop,
                                     desc=f"{Path(path).name} {rule}")
         if len(results) < len(self.seeds):
@@ -127,19 +129,20 @@ def _cell(value: Any) -> Any:
     return value
 
 
-def watch(run_dir: Path, evaluator: CheckpointEvaluator, stop: ShutdownFlag, poll_s: float,
+def watch(run_dir: str | Path, evaluator: CheckpointEvaluator, stop: ShutdownFlag, poll_s: float,
           once: bool = False, rule: str = "greedy") -> int:
     """Evaluate every checkpoint of RUN_DIR not yet in history.csv, newest first, appending a
     row each; poll every `poll_s` s until `stop` (or, with `once`, until none is left).
     Returns how many were evaluated."""
-    history = run_dir / "eval" / "history.csv"
+    run_dir = RunDir(run_dir)
+    history = run_dir.eval_history
     done = {(r["checkpoint"], r.get("policy", "greedy")) for r in read_history(history)}
     if done:
         log.info("%d checkpoint evaluations already in %s", len(done), history)
     failed: set[str] = set()
     n_done = 0
     while not stop.requested:
-        pending = [p for _, p in list_checkpoints(run_dir) if (p.name, rule) not in done and p.name not in failed]
+        pending = [p for _, p in run_dir.list_checkpoints() if (p.name, rule) not in done and p.name not in failed]
         if not pending:
             if once:
                 break
@@ -150,7 +153,7 @@ def watch(run_dir: Path, evaluator: CheckpointEvaluator, stop: ShutdownFlag, pol
                      len(pending), pending[-1].name)
         path = pending[-1]
         try:
-            summary = evaluator.evaluate(path, rule=rule, out_dir=run_dir / "eval", write_steps=False)
+            summary = evaluator.evaluate(path, rule=rule, out_dir=run_dir.eval_dir, write_steps=False)
         except CheckpointError as e:
             log.error("skipping %s: %s", path.name, e)
             failed.add(path.name)

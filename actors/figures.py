@@ -23,11 +23,13 @@ from typing import Any
 import numpy as np
 
 from rpf.actors import render
-from rpf.actors.eval_outputs import list_checkpoints, load_policy_checkpoint, to_float
+from rpf.actors.eval_outputs import read_csv, to_float
 from rpf.actors.eval_watch import read_history
+from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import RunConfig
+from rpf.common.episode_seeds import TEST_SEEDS
+from rpf.common.run_dir import RunDir
 from rpf.common.spaces import ACTION_NAMES
-from rpf.common.test_episodes import TEST_SEEDS
 
 plt = render.plt
 log = logging.getLogger(__name__)
@@ -40,7 +42,7 @@ def collect_histories(run_dirs: list[Path], policy: str = "greedy") -> dict[str,
     groups: dict[str, list[dict[int, dict]]] = defaultdict(list)
     for d in run_dirs:
         per_algo: dict[str, dict[int, dict]] = defaultdict(dict)
-        for row in read_history(d / "eval" / "history.csv"):
+        for row in read_history(RunDir(d).eval_history):
             if row.get("policy", "greedy") == policy and row.get("transitions", "") not in ("", "nan"):
                 per_algo[row["algo"]][int(float(row["transitions"]))] = row
         for algo, rows in per_algo.items():
@@ -143,8 +145,6 @@ def _frame_title(report: dict[str, Any], i: int) -> str:
 def ood_figures(ood_dir: Path, out_dir: Path, cfg: RunConfig, gif: bool = True) -> list[Path]:
     """Per case found in ood_dir: the c_v plot of the RPF agent(s), the top-down panels, GIFs."""
     made: list[Path] = []
-    from rpf.actors.eval_outputs import read_csv
-
     by_case: dict[str, dict[str, dict]] = defaultdict(dict)
     for p in sorted(ood_dir.glob("*_*.json")):
         if p.name == "summary.json":
@@ -177,8 +177,9 @@ def episode_figures(run_dirs: list[Path], out_dir: Path, cfg: RunConfig, seed: i
                          gif: bool = True) -> list[Path]:
     """Initial state of a test episode (no SUMO) and, with a checkpoint in the runs, a GIF of
     the episode driven greedily by the newest one (RPF preferred)."""
-    from rpf.actors.evaluation import NetworkAgent, run_episode
+    from rpf.actors.environment_loop import run_episode
     from rpf.actors.highway_env import HighwayEnv
+    from rpf.actors.policy_actor import PolicyActor
     from rpf.actors.scenario import generate_training_scenario
     from rpf.actors.trajectory import road_layout, scenario_frame
 
@@ -188,14 +189,14 @@ def episode_figures(run_dirs: list[Path], out_dir: Path, cfg: RunConfig, seed: i
     half = cfg.env.start_zone / 2                   # the start zone in two rows, to scale
     panels = [(frame, f"test episode {seed}, initial state", (0.0, half)), (frame, "", (half, 2 * half))]
     made = [render.save_panels(out_dir / "test_episode.png", panels, road, cfg.env, view=(0.0, half))]
-    ckpts = [p for d in run_dirs for _, p in list_checkpoints(d)[-1:]]
+    ckpts = [p for d in run_dirs for _, p in RunDir(d).list_checkpoints()[-1:]]
     if not gif or not ckpts:
         return made
-    loaded = [load_policy_checkpoint(p) for p in ckpts]
+    loaded = [read_acting_checkpoint(p) for p in ckpts]
     best = max(loaded, key=lambda c: (c.k > 1, c.transitions or 0))
     env = HighwayEnv(cfg.env)
     try:
-        res = run_episode(env, NetworkAgent(best.net, "greedy", cfg.agent.c_v_safe), seed=seed, record_frames=True)
+        res = run_episode(env, PolicyActor(best.net, "greedy", cfg.agent), seed=seed, record_frames=True)
     finally:
         env.close()
     titles = [f"{best.algo.upper()} {best.path.name}, test episode {seed}, t = {i} s" for i in range(len(res.frames))]
@@ -218,8 +219,8 @@ def make_figures(run_dirs: list[Path], out_dir: Path, cfg: RunConfig, gif: bool 
     else:
         log.warning("no eval/history.csv rows in %s: no learning curves", [str(d) for d in run_dirs])
     for d in run_dirs:
-        if (d / "ood").is_dir():
-            made += ood_figures(d / "ood", out_dir, cfg, gif)
+        if RunDir(d).ood_dir.is_dir():
+            made += ood_figures(RunDir(d).ood_dir, out_dir, cfg, gif)
             break
     made += episode_figures(run_dirs, out_dir, cfg, gif=gif)
     return made

@@ -25,12 +25,12 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from rpf.actors.scenario import (EGO_ID as EGO, Scenario, ScenarioError, generate_training_scenario,
-                                 insert_scenario, validate_scenario)
+from rpf.actors.scenario import EGO_ID as EGO
+from rpf.actors.scenario import Scenario, ScenarioError, generate_training_scenario, insert_scenario, validate_scenario
 from rpf.actors.sumo_net import SumoSimulation
 from rpf.common.config import EnvConfig
+from rpf.common.episode_seeds import TRAINING_SEED_LIMIT
 from rpf.common.spaces import ACTIONS, MASK, N_ACTIONS, N_SLOTS, OBS_DIM
-from rpf.common.test_episodes import TRAINING_SEED_LIMIT
 
 ENV_ID = "rpf/Highway-v0"
 EGO_DRIVERS = ("agent", "sumo")

@@ -21,19 +21,22 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-from rpf.actors.eval_outputs import load_policy_checkpoint, write_csv, write_json
-from rpf.actors.evaluation import EpisodeResult, NetworkAgent, run_episode
+from rpf.actors.environment_loop import EpisodeResult, run_episode
+from rpf.actors.eval_outputs import write_csv, write_json
 from rpf.actors.highway_env import HighwayEnv
+from rpf.actors.policy_actor import PolicyActor
 from rpf.actors.scenario import EgoSpec, Scenario, VehicleSpec, generate_training_scenario
 from rpf.actors.sumo_net import import_libsumo
-from rpf.actors.trajectory import road_layout
+from rpf.actors.trajectory import ego_gaps, road_layout
+from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import EnvConfig, RunConfig
+from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.common.spaces import ACTION_NAMES, N_ACTIONS
-from rpf.common.test_episodes import TEST_SEEDS
 
 log = logging.getLogger(__name__)
 STOPPED_DESIRED_SPEED = 1e-3
@@ -99,7 +102,7 @@ def lane_changes_off(indices: tuple[int, ...]) -> Callable[[], None]:
     return apply
 
 
-def run_case(env: HighwayEnv, case: OODCase, agent: NetworkAgent, cfg: RunConfig,
+def run_case(env: HighwayEnv, case: OODCase, agent: PolicyActor, cfg: RunConfig,
              steps: int | None = None) -> EpisodeResult:
     """One OOD case with one agent, recording Q, c_v and the world state every step."""
     return run_episode(env, agent, scenario=case.build(cfg.env), c_v_min=cfg.agent.c_v_min,
@@ -110,8 +113,6 @@ def run_case(env: HighwayEnv, case: OODCase, agent: NetworkAgent, cfg: RunConfig
 def case_report(case: OODCase, agent_name: str, res: EpisodeResult, cfg: RunConfig,
                 c_v_safe: float) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """(summary incl. frames for pictures, per-step rows for the CSV)."""
-    from rpf.actors.trajectory import ego_gaps
-
     rows = []
     for s in res.steps:
         ahead, behind = ego_gaps(res.frames[s.t], cfg.env)
@@ -131,18 +132,20 @@ def case_report(case: OODCase, agent_name: str, res: EpisodeResult, cfg: RunConf
     return summary, rows
 
 
-def ood_agents(rpf_path: Path, dqn_path: Path | None, c_v_safe: float) -> list[tuple[str, NetworkAgent]]:
+def ood_agents(rpf_path: Path, dqn_path: Path | None, c_v_safe: float,
+               cfg: RunConfig | None = None) -> list[tuple[str, PolicyActor]]:
     """DQN greedy (if given), RPF greedy on the mean, RPF with the safe policy."""
-    rpf = load_policy_checkpoint(rpf_path)
+    rpf = read_acting_checkpoint(rpf_path)
     if rpf.k < 2:
         raise ValueError(f"--checkpoint {rpf_path} holds a K={rpf.k} ({rpf.algo}) network; the OOD runs need "
                          f"the RPF ensemble there (pass a DQN checkpoint as --dqn-checkpoint)")
+    agent_cfg = (cfg or RunConfig()).agent
     agents = []
     if dqn_path is not None:
-        dqn = load_policy_checkpoint(dqn_path)
-        agents.append(("dqn", NetworkAgent(dqn.net, "greedy", c_v_safe, name="dqn")))
-    agents.append(("rpf_greedy", NetworkAgent(rpf.net, "greedy", c_v_safe, name="rpf_greedy")))
-    agents.append(("rpf_safe", NetworkAgent(rpf.net, "safe", c_v_safe, name="rpf_safe")))
+        dqn = read_acting_checkpoint(dqn_path)
+        agents.append(("dqn", PolicyActor(dqn.net, "greedy", agent_cfg, c_v_safe=c_v_safe, name="dqn")))
+    agents.append(("rpf_greedy", PolicyActor(rpf.net, "greedy", agent_cfg, c_v_safe=c_v_safe, name="rpf_greedy")))
+    agents.append(("rpf_safe", PolicyActor(rpf.net, "safe", agent_cfg, c_v_safe=c_v_safe, name="rpf_safe")))
     return agents
 
 
@@ -156,7 +159,7 @@ def run_ood_suite(cfg: RunConfig, rpf_path: Path, dqn_path: Path | None, out_dir
     unknown = [c for c in names if c not in CASES]
     if unknown:
         raise ValueError(f"unknown OOD case(s) {unknown}; known: {sorted(CASES)}")
-    agents = ood_agents(rpf_path, dqn_path, c_v_safe)
+    agents = ood_agents(rpf_path, dqn_path, c_v_safe, cfg)
     env = HighwayEnv(cfg.env)
     out: list[dict[str, Any]] = []
     try:

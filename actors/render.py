@@ -8,8 +8,9 @@ actors/trajectory.py, so pictures need no SUMO.  Matplotlib's Agg backend: no di
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import matplotlib
 
@@ -41,7 +42,7 @@ def vehicle_colour(row: dict[str, Any], cfg: EnvConfig) -> Any:
 def draw_road(ax: Any, road: dict[str, Any], x_lo: float, x_hi: float) -> tuple[float, float]:
     """Road surface and markings over [x_lo, x_hi]; returns the road's (y_lo, y_hi)."""
     lw = road["lane_width"]
-    lanes = sorted(road["lanes"], key=lambda l: l["y"])
+    lanes = sorted(road["lanes"], key=lambda lane: lane["y"])
     y_lo, y_hi = lanes[0]["y"] - lw / 2, lanes[-1]["y"] + lw / 2
     ax.add_patch(Rectangle((x_lo, y_lo), x_hi - x_lo, y_hi - y_lo, facecolor=ROAD_COLOUR, edgecolor="none", zorder=0))
     for a, b in zip(lanes, lanes[1:]):

@@ -204,7 +204,7 @@ def generate_training_scenario(seed: int, cfg: EnvConfig) -> Scenario:
     desired = [v_min + (v_start - v_min) * ui if x > ego_x else v_start + (v_max - v_start) * ui
                for (_, x), ui in zip(cars, u)]
     speeds = _capped_start_speeds(cars, desired, ego_lane, ego_x, cfg)
-    vehicles = tuple(_forward_car(l, x, s, d) for (l, x), s, d in zip(cars, speeds, desired))
+    vehicles = tuple(_forward_car(lane, x, s, d) for (lane, x), s, d in zip(cars, speeds, desired))
     return Scenario(ego=EgoSpec(lane=ego_lane, position=ego_x, speed=cfg.ego_start_speed),
                     vehicles=vehicles, network="oneway", seed=int(seed))
 
@@ -228,8 +228,8 @@ def _capped_start_speeds(cars: list[tuple[int, float]], desired: list[float], eg
     (safe_follow_speed, inlined here with the same arithmetic: it runs 25 times per episode)."""
     speeds = list(desired)
     by_lane: list[list[tuple[float, int]]] = [[] for _ in range(cfg.n_lanes)]
-    for i, (l, x) in enumerate(cars):
-        by_lane[l].append((x, i))
+    for i, (lane, x) in enumerate(cars):
+        by_lane[lane].append((x, i))
     by_lane[ego_lane].append((ego_x, -1))
     decel, tau, dt, min_gap = cfg.car_decel, cfg.car_tau, cfg.step_length, cfg.min_gap
     ego_len, car_len, ego_speed = cfg.ego_length, cfg.car_length, cfg.ego_start_speed

@@ -9,19 +9,19 @@ ignores the action.  Its mean return on the test episodes normalises the agents'
 """
 from __future__ import annotations
 
-import argparse
 import logging
 import sys
-from collections import Counter
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Iterable
 
+from rpf.actors import environment_loop
 from rpf.actors.highway_env import HighwayEnv
-from rpf.common.config import EnvConfig, add_config_args, load_config
+from rpf.actors.policy_actor import SumoDriverActor
+from rpf.common.cli import EXIT_BAD_CONFIG, config_parser, parse_config
+from rpf.common.config import EnvConfig
+from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.common.logs import setup_logging
 from rpf.common.shutdown import ShutdownFlag
-from rpf.common.spaces import SAFE_ACTION
-from rpf.common.test_episodes import TEST_SEEDS
 
 log = logging.getLogger(__name__)
 
@@ -38,25 +38,13 @@ class SumoDriverResult:
 
 
 def run_episode(env: HighwayEnv, seed: int) -> SumoDriverResult:
-    """One episode on an env built with ego_driver='sumo' (the action passed is ignored)."""
+    """One episode on an env built with ego_driver='sumo', through the one episode loop."""
     if env.ego_driver != "sumo":
         raise ValueError(f"run_episode needs HighwayEnv(ego_driver='sumo'), got {env.ego_driver!r}")
-    env.reset(seed=seed)
-    ret, length, collision, events = 0.0, 0, False, Counter()
-    done = False
-    while not done:
-        _, reward, terminated, truncated, info = env.step(SAFE_ACTION)
-        ret += reward
-        length += 1
-        collision |= info["collision"]
-        events["off_road"] += info["off_road"]
-        events["lane_changes"] += info["lane_change_started"]
-        for reason in info["near_collision"]:
-            events[f"near_{reason}"] += 1
-        done = terminated or truncated
-    return SumoDriverResult(seed=int(seed), ret=ret, length=length, collision=bool(collision),
-                            events={k: int(events[k]) for k in
-                                    ("near_time_gap", "near_emergency_brake", "lane_changes", "off_road")})
+    r = environment_loop.run_episode(env, SumoDriverActor(), seed=seed)
+    return SumoDriverResult(seed=int(seed), ret=r.ret, length=r.length, collision=r.collision,
+                            events={"near_time_gap": r.near_time_gap, "near_emergency_brake": r.near_emergency_brake,
+                                    "lane_changes": r.lane_changes, "off_road": int(r.off_road)})
 
 
 def run_sumo_driver_episode(seed: int, env_cfg: EnvConfig | None = None,
@@ -94,12 +82,12 @@ def run_sumo_driver_episodes(seeds: Iterable[int], env_cfg: EnvConfig | None = N
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="SUMO driver baseline on the test episodes")
-    add_config_args(parser)
+    parser = config_parser("rpf-sumo-driver", "SUMO driver baseline on the test episodes")
     parser.add_argument("--episodes", type=int, default=len(TEST_SEEDS),
                         help=f"first N of the {len(TEST_SEEDS)} test episodes (default all)")
-    args = parser.parse_args(argv)
-    cfg = load_config(args.config, args.overrides)
+    args, cfg = parse_config(parser, argv)
+    if cfg is None:
+        return EXIT_BAD_CONFIG
     logger = setup_logging("sumo_driver", cfg.log_level)
     if not 1 <= args.episodes <= len(TEST_SEEDS):
         logger.error("--episodes must be in 1..%d, got %d", len(TEST_SEEDS), args.episodes)

@@ -7,6 +7,7 @@ is the comparable figure).  Prints the figures; bounded well under 2 minutes.
 """
 from __future__ import annotations
 
+import argparse
 import tempfile
 import time
 from pathlib import Path
@@ -14,19 +15,21 @@ from pathlib import Path
 from rpf.actors.eval_outputs import sumo_driver_returns
 from rpf.actors.eval_watch import CheckpointEvaluator
 from rpf.actors.ood_scenarios import run_ood_suite
-from rpf.common.config import AgentConfig, RunConfig
-from rpf.common.test_episodes import TEST_SEEDS
+from rpf.common.config import ALGOS, AgentConfig, RunConfig
+from rpf.common.episode_seeds import TEST_SEEDS
+from rpf.common.run_dir import RunDir
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.checkpoint import save_checkpoint
 
 
 def main() -> None:
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()   # --help without running
     cfg = RunConfig()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         paths = {}
-        for algo in ("rpf", "dqn"):
-            paths[algo] = tmp / algo / "checkpoints" / "ckpt_0000050000.pt"
+        for algo in ALGOS:
+            paths[algo] = RunDir(tmp / algo).checkpoint(50_000)
             paths[algo].parent.mkdir(parents=True)
             agent = EnsembleAgent(AgentConfig(algo=algo, prior_cache=False))
             save_checkpoint(paths[algo], agent, {"transitions": 50_000, "updates": 0, "algo": algo, "seed": 0})

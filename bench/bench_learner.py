@@ -4,7 +4,8 @@ DQN at 1 and 2 threads, the prior cache question, bf16 (speed and c_v accuracy),
     python bench/bench_learner.py [--quick]
 
 Variants are timed interleaved (round robin in blocks), so drifting machine load hits all
-alike; medians are printed.  Bounded: about a minute (--quick: ~20 s).
+alike; medians are printed.  Each thread count runs after process.init_learner_process with
+it, the setup of a learner process.  Bounded: about a minute (--quick: ~20 s).
 """
 from __future__ import annotations
 
@@ -14,12 +15,13 @@ import time
 import numpy as np
 import torch
 
+from rpf.common.acting import ActingNetwork, ensemble_stats
 from rpf.common.batches import SampledBatch
 from rpf.common.config import AgentConfig
 from rpf.learner import kernels
 from rpf.learner import network as net
 from rpf.learner.agent import EnsembleAgent
-from rpf.learner.policy import ActingNetwork, ensemble_stats
+from rpf.learner.process import init_learner_process
 
 
 def realistic_obs(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -43,7 +45,8 @@ def make_batches(rng: np.random.Generator, k: int, b: int, n: int) -> list[Sampl
     out = []
     for _ in range(n):
         obs, nxt = realistic_obs(rng, k * b).reshape(k, b, -1), realistic_obs(rng, k * b).reshape(k, b, -1)
-        out.append(SampledBatch(obs=obs, action=rng.integers(0, 10, (k, b)), reward=rng.uniform(0, 1, (k, b)).astype(np.float32),
+        out.append(SampledBatch(obs=obs, action=rng.integers(0, 10, (k, b)),
+                                reward=rng.uniform(0, 1, (k, b)).astype(np.float32),
                                 next_obs=nxt, terminated=rng.random((k, b)) < 0.02,
                                 weight_version=np.zeros((k, b), np.int64), index=np.zeros((k, b), np.int64)))
     return out
@@ -101,9 +104,9 @@ class SingleQNet(torch.nn.Module):
 
     def __init__(self):
         super().__init__()
-        self.veh = torch.nn.Sequential(torch.nn.Linear(4, 32), torch.nn.ReLU(), torch.nn.Linear(32, 32), torch.nn.ReLU())
-        self.mlp = torch.nn.Sequential(torch.nn.Linear(35, 64), torch.nn.ReLU(), torch.nn.Linear(64, 64), torch.nn.ReLU(),
-                                       torch.nn.Linear(64, 11))
+        nn = torch.nn
+        self.veh = nn.Sequential(nn.Linear(4, 32), nn.ReLU(), nn.Linear(32, 32), nn.ReLU())
+        self.mlp = nn.Sequential(nn.Linear(35, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, 11))
 
     def forward(self, obs):
         h = (self.veh(obs[:, 3:103].reshape(-1, 25, 4)) * obs[:, 103:, None]).amax(1)
@@ -118,7 +121,8 @@ def cleanrl_dqn_update(cfg: AgentConfig):
     def step(t):
         with torch.no_grad():
             a_star = q_net(t["next_obs"]).argmax(1, keepdim=True)
-            y = t["reward"] + cfg.gamma * (~t["terminated"]).float() * target(t["next_obs"]).gather(1, a_star).squeeze(1)
+            q_next = target(t["next_obs"]).gather(1, a_star).squeeze(1)
+            y = t["reward"] + cfg.gamma * (~t["terminated"]).float() * q_next
         q = q_net(t["obs"]).gather(1, t["action"].unsqueeze(1)).squeeze(1)
         loss = torch.nn.functional.huber_loss(q, y, delta=cfg.huber_delta)
         opt.zero_grad()
@@ -151,6 +155,7 @@ class SteadyStateCache:
 
 
 def update_timings(threads: int, rng: np.random.Generator, rounds: int, per: int) -> dict[str, float]:
+    init_learner_process(AgentConfig(torch_threads=threads))     # what a learner process with `threads` runs under
     rpf = EnsembleAgent(AgentConfig(torch_threads=threads))
     no_cache = EnsembleAgent(AgentConfig(torch_threads=threads, prior_cache=False))
     dqn = EnsembleAgent(AgentConfig(algo="dqn", torch_threads=threads))
@@ -167,7 +172,8 @@ def update_timings(threads: int, rng: np.random.Generator, rounds: int, per: int
     return interleaved({
         "K=10 RPF, fast path, prior cache (1 miss/update)": SteadyStateCache(rpf, make_batches(rng, 10, 32, 4)),
         "K=10 RPF, fast path, prior computed in the pass": Cycle(no_cache.update, batches),
-        "K=10 RPF, fast path, prior outputs given (bound)": Cycle(lambda c: rpf.update_tensors(**c[0], prior_outputs=c[1]), given),
+        "K=10 RPF, fast path, prior outputs given (bound)":
+            Cycle(lambda c: rpf.update_tensors(**c[0], prior_outputs=c[1]), given),
         "K=10 RPF, autograd stacked (reference), fp32": Cycle(lambda b: plain(tensors(b)), batches),
         "K=10 RPF, autograd stacked, bf16 autocast": Cycle(lambda b: bf16(tensors(b)), batches),
         "K=1 DQN, fast path (same code)": Cycle(dqn.update, dqn_batches),
@@ -220,9 +226,10 @@ def bf16_kernels(rounds: int) -> dict[str, float]:
         h1, w2, b2 = h1_32.to(dt), torch.randn(k, 32, 32, dtype=dt), torch.randn(k, 1, 32, dtype=dt)
         h3, w4, b4 = torch.rand(k, n, 64, dtype=dt), torch.randn(k, 64, 64, dtype=dt), torch.randn(k, 1, 64, dtype=dt)
         h2, h4 = torch.empty(k, rows, 32, dtype=dt), torch.empty(k, n, 64, dtype=dt)
-        t = interleaved({"convert h1": lambda: h1_32.to(dt),
-                         "layer 2 (vehicles)": lambda: torch.baddbmm(b2, h1, w2, out=h2),
-                         "head layer 2": lambda: torch.baddbmm(b4, h3, w4, out=h4)}, rounds, 10)
+        # the lambdas run inside interleaved() in this iteration: binding the loop's tensors late is meant
+        t = interleaved({"convert h1": lambda: h1_32.to(dt),  # noqa: B023
+                         "layer 2 (vehicles)": lambda: torch.baddbmm(b2, h1, w2, out=h2),  # noqa: B023
+                         "head layer 2": lambda: torch.baddbmm(b4, h3, w4, out=h4)}, rounds, 10)  # noqa: B023
         out.update({f"{k_} {name}": v for k_, v in t.items()})
     return out
 
@@ -294,14 +301,14 @@ def bf16_accuracy(rng: np.random.Generator, n_updates: int) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="fewer rounds (~20 s)")
     args = parser.parse_args(argv)
     rounds, per = (4, 8) if args.quick else (10, 15)
     rng = np.random.default_rng(0)
     threads_before = torch.get_num_threads()
     res = {th: update_timings(th, rng, rounds, per) for th in (1, 2)}
-    torch.set_num_threads(1)
+    init_learner_process(AgentConfig(torch_threads=1))          # the rest: a 1-thread learner process
     print("\n## ms per update (median), batch 32 per member")
     print("| variant | 1 thread | 2 threads |\n| --- | --- | --- |")
     for name in res[1]:
@@ -310,10 +317,12 @@ def main(argv: list[str] | None = None) -> int:
         r = res[th]
         fast = r["K=10 RPF, fast path, prior cache (1 miss/update)"]
         computed = r["K=10 RPF, fast path, prior computed in the pass"]
-        print(f"\n{th} thread(s): K=10 (cache) / K=1 DQN same code = {fast / r['K=1 DQN, fast path (same code)']:.2f}x; "
+        autograd = r["K=10 RPF, autograd stacked (reference), fp32"]
+        same_code = r["K=1 DQN, fast path (same code)"]
+        print(f"\n{th} thread(s): K=10 (cache) / K=1 DQN same code = {fast / same_code:.2f}x; "
               f"K=10 (cache) / CleanRL-style DQN = {fast / r['K=1 DQN, CleanRL-style nn.Module + autograd']:.2f}x; "
-              f"K=10 fast / autograd reference = {computed / r['K=10 RPF, autograd stacked (reference), fp32']:.2f}x; "
-              f"bf16 autocast / fp32 (autograd) = {r['K=10 RPF, autograd stacked, bf16 autocast'] / r['K=10 RPF, autograd stacked (reference), fp32']:.2f}x; "
+              f"K=10 fast / autograd reference = {computed / autograd:.2f}x; "
+              f"bf16 autocast / fp32 (autograd) = {r['K=10 RPF, autograd stacked, bf16 autocast'] / autograd:.2f}x; "
               f"the prior cache saves {(computed - fast) * 1e3:.2f} ms ({(computed - fast) / computed:.0%}) per update")
     print(f"\ncold cache (all 320 transitions miss, e.g. just after start or resume): "
           f"{cold_cache_update(rng) * 1e3:.2f} ms per update, 1 thread")
@@ -335,7 +344,8 @@ def main(argv: list[str] | None = None) -> int:
         r = res[th]
         k10 = r["K=10 RPF, fast path, prior cache (1 miss/update)"]
         dqn, plain = r["K=1 DQN, fast path (same code)"], r["K=1 DQN, CleanRL-style nn.Module + autograd"]
-        print(f"\nverdict ({th} thread(s)): K=10 update {k10 * 1e3:.2f} ms (target 2.5: {'met' if k10 <= 2.5e-3 else 'NOT met'}); "
+        print(f"\nverdict ({th} thread(s)): K=10 update {k10 * 1e3:.2f} ms "
+              f"(target 2.5: {'met' if k10 <= 2.5e-3 else 'NOT met'}); "
               f"{k10 / plain:.2f}x a single-network DQN update (CleanRL style; target 1.5x: "
               f"{'met' if k10 <= 1.5 * plain else 'NOT met'}); {k10 / dqn:.2f}x the K=1 run of the same fast path")
     print(f"bf16: {'not used' if acc['max |c_v bf16 - c_v fp32|'] > 0.001 else 'accurate enough'} "

@@ -19,23 +19,21 @@ from pathlib import Path
 
 import numpy as np
 
-from rpf.actors.evaluation import Decision, run_test_episodes, summarise
+from rpf.actors.environment_loop import run_test_episodes
 from rpf.actors.eval_outputs import sumo_driver_returns
+from rpf.actors.evaluation import summarise
 from rpf.actors.highway_env import HighwayEnv
-from rpf.common.config import EnvConfig
+from rpf.actors.policy_actor import FunctionActor
+from rpf.common.config import ALGOS, EnvConfig
+from rpf.common.episode_seeds import TEST_SEEDS
+from rpf.common.run_dir import RunDir
 from rpf.common.spaces import N_ACTIONS
-from rpf.common.test_episodes import TEST_SEEDS
 from rpf.common.transport import free_tcp_port
 
 
-class RandomAgent:
-    name = "random"
-
-    def __init__(self, seed: int = 0):
-        self.rng = np.random.default_rng(seed)
-
-    def act(self, obs: np.ndarray) -> Decision:
-        return Decision(int(self.rng.integers(N_ACTIONS)))
+def random_actor(seed: int = 0) -> FunctionActor:
+    rng = np.random.default_rng(seed)
+    return FunctionActor(lambda obs: int(rng.integers(N_ACTIONS)), "random")
 
 
 def random_baseline(cache: Path) -> dict:
@@ -43,7 +41,7 @@ def random_baseline(cache: Path) -> dict:
     sumo = sumo_driver_returns(env_cfg, TEST_SEEDS, cache)
     env = HighwayEnv(env_cfg)
     try:
-        return summarise(run_test_episodes(env, RandomAgent(), TEST_SEEDS), sumo)
+        return summarise(run_test_episodes(env, random_actor(), TEST_SEEDS), sumo)
     finally:
         env.close()
 
@@ -64,18 +62,19 @@ def training_curve(path: Path, window: int) -> list[tuple[int, int, float, float
 
 
 def main() -> int:
-    p = argparse.ArgumentParser()
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--transitions", type=int, default=100_000)
     p.add_argument("--learning-starts", type=int, default=10_000)
     p.add_argument("--eval-every", type=int, default=20_000)
     p.add_argument("--run-dir", default="runs/bench_learning")
-    p.add_argument("--algo", default="rpf")
+    p.add_argument("--algo", default="rpf", choices=ALGOS)
     a = p.parse_args()
     run_dir = Path(a.run_dir)
+    layout = RunDir(run_dir)
     shutil.rmtree(run_dir, ignore_errors=True)
     run_dir.mkdir(parents=True)
     base = random_baseline(run_dir)
-    cmd = [sys.executable, "-m", "rpf.learner.train", "--run-dir", str(run_dir), "--algo", a.algo,
+    cmd = [sys.executable, "-m", "rpf.deploy.launcher", "--run-dir", str(run_dir), "--algo", a.algo,
            "--set", f"transport.replay_listen=tcp/127.0.0.1:{free_tcp_port()}",
            "--set", f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}",
            "--set", "transport.namespace=benchlearn",
@@ -93,7 +92,7 @@ def main() -> int:
     print(f"\n{a.algo} evaluation on the 100 test episodes (greedy on the ensemble mean):")
     print("| transitions | collision-free | normalised return | c_v mean | c_v p99 |")
     print("| --- | --- | --- | --- | --- |")
-    with open(run_dir / "eval" / "history.csv") as f:
+    with open(layout.eval_history) as f:
         hist = sorted(csv.DictReader(f), key=lambda r: int(r["transitions"]))
     for r in hist:
         print(f"| {int(r['transitions']):,} | {float(r['collision_free_share']):.2f} | "
@@ -101,7 +100,7 @@ def main() -> int:
     print(f"\n{a.algo} training episodes (the acting member's greedy policy), per 10,000 transitions:")
     print("| transitions | episodes | mean return | collision or off-road share |")
     print("| --- | --- | --- | --- |")
-    for steps, n, ret, col in training_curve(run_dir / "episodes.csv", 10_000):
+    for steps, n, ret, col in training_curve(layout.episodes_csv, 10_000):
         print(f"| {steps:,} | {n} | {ret:.2f} | {col:.2f} |")
     return 0
 

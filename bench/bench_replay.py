@@ -4,10 +4,14 @@
    messages of --msg transitions; transitions/s from the first add to the last ack.
 2. delivery: a learner process (spawn) pulls [K, 32] batches through BatchIterator as fast
    as it can: batches/s and MB/s, over Zenoh and over the shared-memory slots, same run.
+   (On one host "Zenoh" is itself shared memory: Zenoh 1.10's default transport_optimization
+   copies every put over 3 KB into its own SHM pool; bench_shm.py shows it.)
 3. the same learner with a simulated update (a busy wait of --update-ms per batch): the
    share of its time spent waiting for batches.
+4. bench_shm.py: the bespoke slots against Zenoh's SHM (zenoh.shm.ShmProvider) and plain TCP,
+   interleaved rounds, one table (--shm-only: just this; --shm-rounds 0: skip it).
 Targets (brief): >= 200,000 transitions/s; >= 2,000 batches/s; wait <= 5% of a 2.5 ms update.
-Usage: python bench/bench_replay.py [--writers 2] [--transitions 300000] [--seconds 5]
+Usage: python bench/bench_replay.py [--writers 2] [--transitions 300000] [--seconds 5] [--shm-only]
 """
 from __future__ import annotations
 
@@ -121,14 +125,28 @@ def status(ov: list[str]) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--writers", type=int, default=2)
     ap.add_argument("--transitions", type=int, default=300_000, help="per ingest run, all writers")
     ap.add_argument("--msg", type=int, default=100, help="transitions per message (ActorConfig.send_every)")
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--update-ms", type=float, default=2.5)
     ap.add_argument("--prefetch", type=int, default=8, help="batches in flight (ReplayConfig.prefetch)")
+    ap.add_argument("--shm-only", action="store_true", help="run only the shared-memory comparison (4.)")
+    ap.add_argument("--shm-rounds", type=int, default=5, help="interleaved rounds of 4. (0: skip it)")
+    ap.add_argument("--shm-seconds", type=float, default=3.0, help="per variant and round in 4.")
+    ap.add_argument("--shm-fill", type=int, default=500_000, help="transitions in the buffer in 4.")
     args = ap.parse_args()
+    if not args.shm_only:
+        replay_bench(args)
+    if args.shm_rounds > 0:
+        import bench_shm  # a sibling file: bench/ is sys.path[0] when run as a script
+        bench_shm.compare(args.shm_rounds, args.shm_seconds, args.prefetch, args.shm_fill)
+        bench_shm.breakdown(args.shm_fill)
+
+
+def replay_bench(args: argparse.Namespace) -> None:
+    """Sections 1-3 against one `python -m rpf.replay.service` process."""
     from rpf.common.transport import free_tcp_port
     from rpf.replay.buffer import ReplayBuffer
     port = free_tcp_port()

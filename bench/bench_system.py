@@ -22,8 +22,10 @@ from pathlib import Path
 
 from rpf.common.config import load_config, save_config
 from rpf.common.keys import Keys
+from rpf.common.run_dir import RunDir
 from rpf.common.transport import Transport, free_tcp_port
 from rpf.common.wire import StatusMsg, WeightsMsg, decode, encode
+from rpf.deploy.readiness import NotReadyError, wait_ready
 from rpf.learner.agent import EnsembleAgent
 
 TICK = os.sysconf("SC_CLK_TCK")
@@ -53,6 +55,11 @@ def actor_alone(seconds: float, tmp: Path) -> None:
     py = sys.executable
     replay = subprocess.Popen([py, "-m", "rpf.replay.service", "--config", str(conf)],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_ready(RunDir(cfg.run_dir).ready_marker("replay"), replay, timeout_s=120)
+    except NotReadyError:
+        replay.kill()
+        raise
     learner = Transport.for_role(cfg.transport, "learner")
     keys = Keys(cfg.transport.namespace)
     weights = encode(WeightsMsg(1, "rpf", cfg.agent.k, EnsembleAgent(cfg.agent).acting_state()))
@@ -87,17 +94,17 @@ def actor_alone(seconds: float, tmp: Path) -> None:
         learner.close()
 
 
-def read_status(run_dir: Path) -> dict:
+def read_status(run_dir: RunDir) -> dict:
     try:
-        return json.loads((run_dir / "status" / "learner.json").read_text())
+        return json.loads(run_dir.status("learner").read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         return {}
 
 
 def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path, extra: list[str]) -> None:
-    run_dir = tmp / "system"
-    args = [sys.executable, "-m", "rpf.learner.train", "--no-eval", "--actors", str(n_actors),
-            "--run-dir", str(run_dir), *endpoints("benchs"), "--set", f"replay.learning_starts={learning_starts}",
+    run_dir = RunDir(tmp / "system")
+    args = [sys.executable, "-m", "rpf.deploy.launcher", "--no-eval", "--actors", str(n_actors),
+            "--run-dir", str(run_dir.root), *endpoints("benchs"), "--set", f"replay.learning_starts={learning_starts}",
             "--set", "learner.total_transitions=100000000", "--set", "learner.checkpoint_every=100000000"]
     for item in extra:
         args += ["--set", item]
@@ -105,9 +112,9 @@ def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path,
     try:
         while read_status(run_dir).get("updates", 0) < 2000:
             if proc.poll() is not None:
-                raise SystemExit(f"rpf-train exited with {proc.returncode}; see {run_dir}/logs")
+                raise SystemExit(f"rpf-train exited with {proc.returncode}; see {run_dir.logs}")
             time.sleep(1)
-        log = (run_dir / "logs" / "train.log").read_text()
+        log = run_dir.log("train").read_text()
         pids = {name: int(pid) for name, pid in re.findall(r"started (\S+) \(pid (\d+)\)", log)}
         t0, s0 = time.monotonic(), read_status(run_dir)
         c0 = {n: cpu_seconds(p) for n, p in pids.items()}
@@ -120,7 +127,7 @@ def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path,
     dt = t1 - t0
     tps = (s1["transitions"] - s0["transitions"]) / dt
     ups = (s1["updates"] - s0["updates"]) / dt
-    resolved = load_config(run_dir / "config.toml").agent
+    resolved = load_config(run_dir.config).agent
     print(f"whole system, {n_actors} actors, {resolved.algo} K={resolved.k}, overrides {extra or 'none'}, "
           f"paper ratio (1 update per inserted transition), "
           f"steady state over {dt:.0f} s:")
@@ -134,7 +141,7 @@ def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path,
 
 
 def main() -> None:
-    p = argparse.ArgumentParser()
+    p = argparse.ArgumentParser(prog="bench_system", description=__doc__.splitlines()[0])
     p.add_argument("--actor-seconds", type=float, default=30)
     p.add_argument("--system-seconds", type=float, default=120)
     p.add_argument("--actors", type=int, default=2)

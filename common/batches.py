@@ -58,7 +58,7 @@ class Transitions:
     def __len__(self) -> int:
         return int(self.action.shape[0])
 
-    def validate(self) -> "Transitions":
+    def validate(self) -> Transitions:
         if not isinstance(self.action, np.ndarray) or self.action.ndim != 1:
             raise BatchError("field 'action': expected a 1-d numpy array")
         n = (len(self),)
@@ -67,7 +67,7 @@ class Transitions:
         return self
 
     @staticmethod
-    def concat(parts: list["Transitions"]) -> "Transitions":
+    def concat(parts: list[Transitions]) -> Transitions:
         return Transitions(**{f: np.concatenate([getattr(p, f) for p in parts]) for f in FIELD_DTYPES})
 
 
@@ -90,7 +90,7 @@ class SampledBatch:
     def batch_size(self) -> int:
         return int(self.action.shape[1])
 
-    def validate(self) -> "SampledBatch":
+    def validate(self) -> SampledBatch:
         if not isinstance(self.action, np.ndarray) or self.action.ndim != 2:
             raise BatchError("field 'action': expected a 2-d [K, B] numpy array")
         lead = tuple(self.action.shape)

@@ -19,6 +19,10 @@ class ConfigError(ValueError):
     """A config file or override names an unknown key or holds a value of the wrong type."""
 
 
+ALGOS = ("rpf", "dqn")             # agent.algo: ensemble RPF, or the DQN baseline (K=1, no prior)
+POLICY_RULES = ("greedy", "safe")  # eval.policy: argmax of the ensemble mean, or SPEC §3's safe rule
+
+
 @dataclass
 class EnvConfig:
     """SPEC §1-2: the SUMO highway and the MDP."""
@@ -138,9 +142,9 @@ class LearnerConfig:
 
 @dataclass
 class EvalConfig:
+    """rpf-eval.  The test episodes are fixed (common/episode_seeds.py); the periodic evaluator
+    evaluates every checkpoint, so learner.checkpoint_every is the evaluation interval."""
     n_episodes: int = 100
-    test_seed_base: int = 1_000_000         # test seeds never used in training
-    every: int = 50_000                     # transitions between periodic evaluations
     policy: str = "greedy"                  # "greedy" (mean Q) or "safe"
     poll_s: float = 5.0                     # rpf-eval --watch: seconds between looks for checkpoints
     cache_dir: str = ""                     # SUMO-driver return cache; "" -> <run_dir>/eval
@@ -250,16 +254,16 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
 
 def validate(cfg: RunConfig) -> None:
     """Cross-field checks that a type alone cannot express."""
-    if cfg.agent.algo not in ("rpf", "dqn"):
-        raise ConfigError(f"agent.algo: expected 'rpf' or 'dqn', got {cfg.agent.algo!r}")
+    if cfg.agent.algo not in ALGOS:
+        raise ConfigError(f"agent.algo: expected one of {ALGOS}, got {cfg.agent.algo!r}")
     if cfg.agent.n_members < 1:
         raise ConfigError(f"agent.n_members must be >= 1, got {cfg.agent.n_members}")
     if not 0.0 < cfg.replay.p_add <= 1.0:
         raise ConfigError(f"replay.p_add must be in (0, 1], got {cfg.replay.p_add}")
     if cfg.replay.capacity < cfg.agent.batch_size:
         raise ConfigError(f"replay.capacity {cfg.replay.capacity} < batch size {cfg.agent.batch_size}")
-    if cfg.eval.policy not in ("greedy", "safe"):
-        raise ConfigError(f"eval.policy: expected 'greedy' or 'safe', got {cfg.eval.policy!r}")
+    if cfg.eval.policy not in POLICY_RULES:
+        raise ConfigError(f"eval.policy: expected one of {POLICY_RULES}, got {cfg.eval.policy!r}")
 
 
 def to_dict(cfg: RunConfig) -> dict[str, Any]:

@@ -15,6 +15,8 @@ max-pool, so their content can never change its output.  Slots are filled neares
 """
 from __future__ import annotations
 
+import math
+
 N_EGO_FEATURES = 3
 N_SLOTS = 25
 N_VEHICLE_FEATURES = 4
@@ -36,3 +38,24 @@ SAFE_ACTION = 3  # stay in lane, -4 m/s^2
 ACTION_NAMES = tuple(
     f"{acc:+g}/{ {STAY: 'stay', LEFT: 'left', RIGHT: 'right'}[lat] }" for acc, lat in ACTIONS
 )
+
+# --- the Q-network's layer shapes (SPEC §3), shared by the learner and the torch-free acting model.
+# Per member: vehicle slot (4) -> 32 ReLU -> 32 ReLU, max-pool over present slots; concat with ego (3)
+# -> 64 ReLU -> 64 ReLU -> 11 = [V, A_0..A_9].  Weights are [in, out] (x @ W), biases [out].
+HIDDEN_VEHICLE = 32
+HIDDEN = 64
+N_HEAD = 1 + N_ACTIONS  # V and the 10 advantages
+LAYER_SHAPES: dict[str, tuple[int, ...]] = {
+    "w1": (N_VEHICLE_FEATURES, HIDDEN_VEHICLE), "b1": (HIDDEN_VEHICLE,),
+    "w2": (HIDDEN_VEHICLE, HIDDEN_VEHICLE), "b2": (HIDDEN_VEHICLE,),
+    "w3": (HIDDEN_VEHICLE + N_EGO_FEATURES, HIDDEN), "b3": (HIDDEN,),
+    "w4": (HIDDEN, HIDDEN), "b4": (HIDDEN,),
+    "w5": (HIDDEN, N_HEAD), "b5": (N_HEAD,),
+}
+PARAMS_PER_MEMBER = sum(math.prod(s) for s in LAYER_SHAPES.values())
+
+
+def flat_size(k: int) -> int:
+    """Length of the name-major flat parameter vector of K members (every name's [K, ...] block
+    contiguous, in LAYER_SHAPES order): the layout of the learner's tensors and checkpoints."""
+    return k * PARAMS_PER_MEMBER

@@ -16,7 +16,7 @@ import socket
 import threading
 import time
 import weakref
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 import zenoh
 
@@ -89,7 +89,7 @@ class Inbox(Subscription):
     whose full state blocks the Zenoh thread (back-pressure, like Zenoh's FifoChannel).
     """
 
-    def __init__(self, transport: "Transport", key: str, capacity: int, latest_only: bool):
+    def __init__(self, transport: Transport, key: str, capacity: int, latest_only: bool):
         self._q: collections.deque[bytes] = collections.deque(maxlen=1 if latest_only else None)
         self._cap = 1 if latest_only else capacity
         self._cv = threading.Condition()
@@ -146,7 +146,7 @@ class Transport:
         self._finalizer = weakref.finalize(self, self._session.close)
 
     @classmethod
-    def for_role(cls, cfg: TransportConfig, role: str) -> "Transport":
+    def for_role(cls, cfg: TransportConfig, role: str) -> Transport:
         listen, connect = role_endpoints(cfg, role)
         return cls(listen, connect, cfg.multicast_scouting, cfg.block_close_s)
 
@@ -210,7 +210,7 @@ class Transport:
     def close(self) -> None:
         self._finalizer()          # closes the session once; later calls do nothing
 
-    def __enter__(self) -> "Transport":
+    def __enter__(self) -> Transport:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -16,9 +16,20 @@ import msgpack
 import numpy as np
 
 from rpf.common.batches import FIELD_DTYPES, BatchError, SampledBatch, Transitions
+from rpf.common.config import ALGOS
 from rpf.common.spaces import N_ACTIONS, OBS_DIM
-from rpf.common.wire_fields import (REASONS, WireError, get_field, get_float, get_int, get_plain_map,
-                                    get_typed, pack_array, read_array, to_python)
+from rpf.common.wire_fields import (
+    REASONS,
+    WireError,
+    get_field,
+    get_float,
+    get_int,
+    get_plain_map,
+    get_typed,
+    pack_array,
+    read_array,
+    to_python,
+)
 
 __all__ = ["REASONS", "WireError", "SCHEMA_VERSION", "DEFAULT_MAX_BYTES", "encode", "decode", "Message",
            "MESSAGE_TYPES", "TransitionsMsg", "SampledBatchMsg", "WeightsMsg", "EpisodeStatsMsg",
@@ -75,7 +86,7 @@ class Message:
         return {f.name: to_python(getattr(self, f.name)) for f in fields(self)}  # type: ignore[arg-type]
 
     @classmethod
-    def _unpack(cls, d: dict) -> "Message":
+    def _unpack(cls, d: dict) -> Message:
         raise TypeError(f"{cls.__name__} is not a concrete wire message")  # every subclass defines it
 
 
@@ -97,7 +108,7 @@ class TransitionsMsg(Message):
                 "transitions": _pack_columns(self.transitions, tuple(FIELD_DTYPES))}
 
     @classmethod
-    def _unpack(cls, d: dict) -> "TransitionsMsg":
+    def _unpack(cls, d: dict) -> TransitionsMsg:
         seq = get_int(d, "seq", 1)
         cols = _columns(get_field(d, "transitions"), "transitions", (None,))
         return cls(get_int(d, "actor_id"), seq, _validated(Transitions(**cols)),
@@ -120,7 +131,7 @@ class SampledBatchMsg(Message):
         return d
 
     @classmethod
-    def _unpack(cls, d: dict) -> "SampledBatchMsg":
+    def _unpack(cls, d: dict) -> SampledBatchMsg:
         cols = _columns(get_field(d, "batch"), "batch", (None, None), ("index",))
         return cls(_validated(SampledBatch(**cols)), get_int(d, "batch_seq"), get_int(d, "inserts"),
                    get_int(d, "samples"), get_int(d, "size"))
@@ -146,10 +157,10 @@ class WeightsMsg(Message):
                 "weights": {n: pack_array(np.asarray(a, dtype=np.float32)) for n, a in self.weights.items()}}
 
     @classmethod
-    def _unpack(cls, d: dict) -> "WeightsMsg":
+    def _unpack(cls, d: dict) -> WeightsMsg:
         algo = get_typed(d, "algo", str)
-        if algo not in ("rpf", "dqn"):
-            raise WireError("value_range", f"field 'algo': {algo!r} is not 'rpf' or 'dqn'")
+        if algo not in ALGOS:
+            raise WireError("value_range", f"field 'algo': {algo!r} is not one of {ALGOS}")
         w = get_field(d, "weights")
         if not isinstance(w, dict) or not all(isinstance(n, str) for n in w):
             raise WireError("malformed", "field 'weights': expected a map name -> array")
@@ -177,7 +188,7 @@ class EpisodeStatsMsg(Message):
     env_steps: int
 
     @classmethod
-    def _unpack(cls, d: dict) -> "EpisodeStatsMsg":
+    def _unpack(cls, d: dict) -> EpisodeStatsMsg:
         return cls(get_int(d, "actor_id"), get_int(d, "episode"), get_int(d, "seed"), get_int(d, "member"),
                    get_float(d, "ret"), get_int(d, "length"), get_typed(d, "collision", bool),
                    get_typed(d, "off_road", bool), get_int(d, "near_collisions"), get_int(d, "lane_changes"),
@@ -193,7 +204,7 @@ class StatusMsg(Message):
     counters: dict[str, Any]
 
     @classmethod
-    def _unpack(cls, d: dict) -> "StatusMsg":
+    def _unpack(cls, d: dict) -> StatusMsg:
         return cls(get_typed(d, "role", str), get_plain_map(d, "counters"))
 
 
@@ -209,7 +220,7 @@ class InsertAckMsg(Message):
     nack: bool = False
 
     @classmethod
-    def _unpack(cls, d: dict) -> "InsertAckMsg":
+    def _unpack(cls, d: dict) -> InsertAckMsg:
         return cls(get_int(d, "writer_id"), get_int(d, "service_id"), get_int(d, "received_seq"),
                    get_int(d, "stored_seq"), get_typed(d, "nack", bool))
 
@@ -228,7 +239,7 @@ class SampleCreditMsg(Message):
     n_slots: int = 0
 
     @classmethod
-    def _unpack(cls, d: dict) -> "SampleCreditMsg":
+    def _unpack(cls, d: dict) -> SampleCreditMsg:
         lid = get_typed(d, "learner_id", str)
         if not 0 < len(lid) <= 64 or not lid.replace("_", "").replace("-", "").isalnum():
             raise WireError("value_range", f"field 'learner_id': {lid!r} must be 1-64 of [A-Za-z0-9_-]")
@@ -246,7 +257,7 @@ class SampledSlotMsg(Message):
     slot: int
 
     @classmethod
-    def _unpack(cls, d: dict) -> "SampledSlotMsg":
+    def _unpack(cls, d: dict) -> SampledSlotMsg:
         return cls(get_int(d, "batch_seq"), get_int(d, "slot", 0, 1024))
 
 
@@ -259,7 +270,7 @@ class ControlMsg(Message):
     args: dict[str, Any]
 
     @classmethod
-    def _unpack(cls, d: dict) -> "ControlMsg":
+    def _unpack(cls, d: dict) -> ControlMsg:
         return cls(get_typed(d, "command", str), get_typed(d, "sender", str), get_plain_map(d, "args"))
 
 

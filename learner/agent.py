@@ -1,6 +1,8 @@
 """The learner's core: K online networks, their target networks and fixed priors, one Adam, the update.
 
-Reads like CleanRL's dqn.py, for K members at once.  Per member k, on its own minibatch:
+Reads like CleanRL's dqn.py, for K members at once: `update_tensors` is target pass, online
+pass, prior, loss and gradient, backward, Adam step, target sync.  Per member k, on its own
+minibatch (the executable definition: learner/losses.py's double_dqn_loss):
 
     a*   = argmax_a [f_k(s', a) + beta * p_k(s', a)]                    (online + prior choose)
     y    = r + gamma * (1 - terminated) * [f_k^-(s', a*) + beta * p_k(s', a*)]  (target + prior evaluate)
@@ -11,45 +13,29 @@ gradient.  The DQN baseline is the same code with K=1 and beta=0 (AgentConfig.k 
 
 Speed (see bench/bench_learner.py): no autograd.  Two fast_pass.MemberPass run over the
 stacked weights' views, target on s' and online on [s' | s] (and the prior on [s' | s] when
-not cached), the vehicle branch on the present vehicles only; the loss above is one compiled
-kernel (kernels.double_dqn_loss); then the hand-written backward of the online pass's s half
-(tested against autograd) into a flat .grad that one fused Adam steps.  With cfg.prior_cache (default) the prior's outputs come from a
+not cached), the vehicle branch on the present vehicles only; the loss above and its
+gradient are one compiled kernel (losses.double_dqn_loss_and_grad); then the hand-written
+backward of the online pass's s half (tested against autograd) into a flat .grad that one
+fused Adam steps.  With cfg.prior_cache (default) the prior's outputs come from a
 learner-side cache keyed by replay slot (learner/prior_cache.py).
 
-Threads: the constructor calls torch.set_num_threads(cfg.torch_threads) (process-wide), so
-the process that builds the agent owns that setting.
+Process-wide settings (torch threads, glibc's allocator, flush-denormal, loading the
+kernels) are not made here: the process entry calls process.init_learner_process(cfg)
+once, before building an agent.
 """
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from rpf.common.batches import BatchError, SampledBatch
-from rpf.common.config import AgentConfig
-from rpf.learner import kernels
+from rpf.common.config import ALGOS, AgentConfig
+from rpf.learner import losses
 from rpf.learner import network as net
-from rpf.learner import fast_pass
 from rpf.learner.fast_pass import MemberPass
 from rpf.learner.prior_cache import PriorCache
-
-
-def keep_freed_memory() -> bool:
-    """Ask glibc to serve allocations up to 32 MB from its heap and not to return freed
-    memory to the OS.  Why: by default every tensor over 128 KB is a fresh mmap, and the page
-    faults on first touch cost ~1.5 us per 4 KB: measured, 40% of a K=10 update.  Process-wide,
-    like torch.set_num_threads; a no-op returning False where glibc's mallopt is absent."""
-    name = ctypes.util.find_library("c")
-    try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
-    except (OSError, AttributeError, TypeError):
-        return False
-    m_trim_threshold, m_mmap_threshold = -1, -3
-    return bool(mallopt(m_mmap_threshold, 32 * 1024 * 1024)) and bool(mallopt(m_trim_threshold, 1 << 30))
 
 
 @dataclass
@@ -66,15 +52,8 @@ class EnsembleAgent:
     """Online, target and prior stacked networks for cfg.k members, and the Double-DQN update."""
 
     def __init__(self, cfg: AgentConfig):
-        if cfg.algo not in ("rpf", "dqn"):
-            raise ValueError(f"agent.algo must be 'rpf' or 'dqn', got {cfg.algo!r}")
-        if cfg.torch_threads < 1:
-            raise ValueError(f"agent.torch_threads must be >= 1, got {cfg.torch_threads}")
-        torch.set_num_threads(cfg.torch_threads)
-        keep_freed_memory()
-        # Process-wide, like the two above: tiny values (Adam moments, near-zero activations)
-        # flush to 0 instead of taking the slow denormal path; ~+10% updates/s in bench_system.
-        torch.set_flush_denormal(True)
+        if cfg.algo not in ALGOS:
+            raise ValueError(f"agent.algo must be one of {ALGOS}, got {cfg.algo!r}")
         self.cfg = cfg
         self.k = k = cfg.k
         self.beta = float(cfg.beta)
@@ -86,9 +65,10 @@ class EnsembleAgent:
         # a plain tensor, not a Parameter, not in the optimiser.
         self.prior = net.init_flat(k, gen) if self.has_prior else None
         # Views stay valid: Adam steps the online weights in place, and a target sync or a
-        # checkpoint load copies into the target in place.
+        # checkpoint load copies into the target (and the prior) in place.
         self._online_views = net.views(self.online.detach(), k)
         self._target_views = net.views(self.target, k)
+        self._prior_views = net.views(self.prior, k) if self.has_prior else None
         self.online.grad = torch.zeros_like(self.online)
         self._grads = net.views(self.online.grad, k)
         self.optimizer = torch.optim.Adam([self.online], lr=cfg.lr, fused=True)
@@ -98,7 +78,6 @@ class EnsembleAgent:
         self._passes: dict[int, dict[str, MemberPass]] = {}
         self._both: dict[int, torch.Tensor] = {}       # [K, 2B, 128] = [s' | s], per batch size
         self.prior_cache = PriorCache(self.prior_params(), k) if self.has_prior and cfg.prior_cache else None
-        fast_pass.warm_up()
 
     # --- views on the three networks (name -> [K, ...]) -------------------------------
     def online_params(self) -> dict[str, torch.Tensor]:
@@ -143,43 +122,50 @@ class EnsembleAgent:
             self._both[b] = torch.empty(self.k, 2 * b, net.OBS_DIM)
         return passes
 
+    def _prior_q(self, b: int, both: torch.Tensor,
+                 given: tuple[torch.Tensor, torch.Tensor] | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The fixed prior's Q (p(s), p(s')) [K, B, 10], contiguous: `given` (from the cache),
+        computed on `both` = [s' | s], or zeros for the DQN baseline (beta = 0)."""
+        if not self.has_prior:
+            zeros = torch.zeros(self.k, b, net.N_ACTIONS)
+            return zeros, zeros
+        if given is not None:
+            p_s, p_next = given
+            return p_s.contiguous(), p_next.contiguous()
+        p_next, p_s = net.dueling(self._passes[b]["prior"].forward(self._prior_views, both)).split(b, dim=1)
+        return p_s.contiguous(), p_next.contiguous()
+
     @torch.no_grad()
     def update_tensors(self, obs: torch.Tensor, action: torch.Tensor, reward: torch.Tensor,
                        next_obs: torch.Tensor, terminated: torch.Tensor,
                        prior_outputs: tuple[torch.Tensor, torch.Tensor] | None = None) -> UpdateStats:
         """`update` on tensors.  `prior_outputs` = (p(s), p(s')) [K, B, 10], this agent's prior
         on the batch (from the PriorCache), saves computing them; None computes them here."""
-        k, b = action.shape
-        cfg, passes, online = self.cfg, self._passes_for(b), self._online_views
-        # Forward: target on s'; online on [s' | s] in one pass (the gradient flows through s).
+        b = action.shape[1]
+        cfg, passes = self.cfg, self._passes_for(b)
+        # Target network on s'.
+        target_next = passes["target"].forward(self._target_views, next_obs)
+        # Online network on [s' | s] in one pass: s' picks a*, the gradient flows through s.
         both = torch.cat((next_obs, obs), dim=1, out=self._both[b])
-        o_target_next = passes["target"].forward(self._target_views, next_obs)
-        o_online = passes["online"].forward(online, both)
-        # The fixed prior's Q_k: from the cache, computed here, or none (DQN: beta = 0).
-        if not self.has_prior:
-            p_s = p_next = torch.zeros(k, b, net.N_ACTIONS)
-        elif prior_outputs is not None:
-            p_s, p_next = (t.contiguous() for t in prior_outputs)
-        else:
-            p_next, p_s = net.dueling(passes["prior"].forward(self.prior_params(), both)).split(b, dim=1)
-            p_next, p_s = p_next.contiguous(), p_s.contiguous()
-        # Double-DQN target and Huber loss per member, and dLoss/d(online head output on s).
-        g_o = torch.empty(k, b, net.N_HEAD)
-        loss, q_mean, y = np.empty(k, np.float32), np.empty(k, np.float32), np.empty((k, b), np.float32)
-        if kernels.double_dqn_loss(o_target_next.numpy(), o_online.numpy(), p_next.numpy(), p_s.numpy(),
-                                   np.float32(self.beta), np.ascontiguousarray(action.numpy()),
-                                   np.ascontiguousarray(reward.numpy()), np.ascontiguousarray(terminated.numpy()),
-                                   np.float32(cfg.gamma), np.float32(cfg.huber_delta), g_o.numpy(), loss, q_mean, y) < 0:
-            raise BatchError(f"field 'action': values must be in 0..{net.N_ACTIONS - 1}")
-        # Backward into the flat .grad, one fused Adam step over every member.
-        passes["online"].backward(online, g_o, self._grads, first=b)
+        online_out = passes["online"].forward(self._online_views, both)
+        # The fixed prior's Q_k on s and s'.
+        prior_s, prior_next = self._prior_q(b, both, prior_outputs)
+        # Double-DQN target, Huber loss per member, and dLoss/d(online head output on s).
+        res = losses.double_dqn_loss_and_grad(
+            online_out=online_out, target_next=target_next, prior_next=prior_next, prior_s=prior_s,
+            beta=self.beta, action=action, reward=reward, terminated=terminated,
+            gamma=cfg.gamma, delta=cfg.huber_delta)
+        # Backward through the online pass's s half into the flat .grad.
+        passes["online"].backward(self._online_views, res.grad_online, self._grads, first=b)
+        # One fused Adam step over every member.
         self.optimizer.step()
-
+        # Target <- online every cfg.target_update_period updates.
         self.updates += 1
         synced = self.updates % cfg.target_update_period == 0
         if synced:
             self.sync_target()
-        return UpdateStats(loss=loss, q_mean=q_mean, td_target=y, updates=self.updates, target_synced=synced)
+        return UpdateStats(loss=res.loss, q_mean=res.q_mean, td_target=res.td_target, updates=self.updates,
+                           target_synced=synced)
 
     # --- acting weights --------------------------------------------------------------
     def acting_state(self) -> dict[str, np.ndarray]:

@@ -11,7 +11,7 @@ import numba
 import numpy as np
 
 from rpf.common.spaces import N_ACTIONS, N_SLOTS, OBS_DIM
-from rpf.learner.kernels import JIT_FAST, JIT, F, M0, N_EGO, V0
+from rpf.learner.kernels import JIT, JIT_FAST, M0, N_EGO, V0, F
 
 
 @numba.jit(**JIT)

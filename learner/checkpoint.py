@@ -9,8 +9,6 @@ only tensors and plain values, no arbitrary code.
 """
 from __future__ import annotations
 
-import pickle
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -18,16 +16,12 @@ import numpy as np
 import torch
 
 from rpf.common.atomic import atomic_write
-
+from rpf.common.checkpoint_file import FORMAT, CheckpointError, read_checkpoint
 from rpf.learner import network as net
 from rpf.learner.agent import EnsembleAgent
 
-FORMAT = "rpf-highway-learner-checkpoint/1"
+__all__ = ["CheckpointError", "load_checkpoint", "read_checkpoint", "save_checkpoint"]
 _PLAIN = (bool, int, float, str, type(None))
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint is unreadable, or does not fit the agent it is loaded into; says what differs."""
 
 
 def _check_plain(value: Any, where: str) -> None:
@@ -67,22 +61,6 @@ def save_checkpoint(path: str | Path, agent: EnsembleAgent, extra: dict[str, Any
                "rng": {"torch": torch.get_rng_state(), "numpy": _numpy_rng_state()}}
     with atomic_write(path) as f:
         torch.save(payload, f)
-
-
-def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """The raw checkpoint dict, or CheckpointError if the file is missing, corrupt or foreign."""
-    path = Path(path)
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise CheckpointError(f"checkpoint {path} does not exist") from None
-    except (RuntimeError, pickle.UnpicklingError, EOFError, zipfile.BadZipFile, ValueError, OSError) as e:
-        first = (str(e).strip().splitlines() or [""])[0][:200]
-        raise CheckpointError(f"checkpoint {path} is corrupt or not a checkpoint ({type(e).__name__}: {first})") from None
-    if not isinstance(data, dict) or data.get("format") != FORMAT:
-        got = data.get("format") if isinstance(data, dict) else type(data).__name__
-        raise CheckpointError(f"checkpoint {path}: format {got!r}, expected {FORMAT!r}")
-    return data
 
 
 def _check_fits(path: Path, state: dict[str, Any], agent: EnsembleAgent) -> None:

@@ -113,7 +113,7 @@ def self_check() -> None:
 def warm_up() -> None:
     """Load (or compile) every learner kernel now, with the argument types the learner uses,
     so the first update is not the one that pays (~5 s once per machine, then from numba's
-    disk cache).  Once per process."""
+    disk cache).  Once per process: process.init_learner_process calls it at the entry."""
     global _warmed_up
     if not _warmed_up:
         self_check()

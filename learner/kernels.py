@@ -4,8 +4,9 @@ dense matmul (the prior cache's kernels: learner/cache_kernels.py).
 Why: in the update the matmuls are cheap (MKL runs layer 2 of the vehicle branch at ~140
 GFLOP/s), but everything between them was a chain of torch ops, each a pass over MB-sized
 tensors or a fixed ~5 us dispatch: the slot mask, the max-pool and its backward, layer 1
-(K = 4 inputs: no matmul to speak of) and the Double-DQN loss (~30 tiny ops).  Here each is one loop that skips absent vehicle slots (a highway
-state holds ~13 of 25) and never materialises what it does not need.
+(K = 4 inputs: no matmul to speak of) and the Double-DQN loss (~30 tiny ops; its readable
+torch definition is learner/losses.py).  Here each is one loop that skips absent vehicle
+slots (a highway state holds ~13 of 25) and never materialises what it does not need.
 
 Layout: the vehicle branch works on RAGGED rows: member k's present vehicles, state after
 state, slot order kept, `starts[k, b]` .. `starts[k, b + 1]` being state b's rows; every
@@ -14,7 +15,7 @@ runs over [K, R, 32] (see learner/fast_pass.py).  Arrays are torch tensors' memo
 with numpy, never copied.  Tested against autograd (tests/test_fast_pass.py).
 
 Compiled on first use and cached on disk by numba (per machine, ~5 s once); `fast_pass.warm_up()`
-loads them eagerly.  Single-threaded, releasing the GIL.
+(called by process.init_learner_process) loads them eagerly.  Single-threaded, releasing the GIL.
 """
 from __future__ import annotations
 
@@ -179,7 +180,9 @@ def _dueling(o, k, b, a):    # pragma: no cover - compiled
 @numba.jit(**JIT)
 def double_dqn_loss(o_target_next, o_online, p_next, p_s, beta, action, reward, terminated,
                     gamma, delta, g_o, loss, q_mean, y):    # pragma: no cover - compiled
-    """The per-member Double-DQN Huber loss and its gradient, per member k on its own B rows:
+    """The per-member Double-DQN Huber loss and its gradient, per member k on its own B rows
+(the executable definition, in plain torch: learner/losses.py's double_dqn_loss; called
+through losses.double_dqn_loss_and_grad, which names these arguments):
 
         a* = argmax_a [f_k(s', a) + beta p_k(s', a)]      (first maximum, as torch.argmax)
         y  = r + gamma (1 - terminated) [f_k^-(s', a*) + beta p_k(s', a*)]

@@ -4,7 +4,9 @@ Role wiring only: the algorithm is EnsembleAgent (learner/agent.py), which sees 
 batches.  Here: the BatchIterator from replay, the weights publisher, the episode-statistics
 sink, checkpoints (every `learner.checkpoint_every` transitions and at shutdown, resumable
 with --resume) and the status the launcher shows (run_dir/status/learner.json, and a
-queryable over Zenoh).
+queryable over Zenoh).  Once it serves and replay answers it writes its readiness marker
+run_dir/status/learner.ready (pid, endpoints; the contract: deploy/readiness.py), which the
+launcher waits for before starting actors.
 """
 from __future__ import annotations
 
@@ -12,42 +14,32 @@ import argparse
 import json
 import logging
 import os
-import re
 import secrets
 import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-
 from rpf.common.atomic import atomic_write
-from rpf.common.config import ConfigError, RunConfig, add_config_args, load_config
+from rpf.common.cli import EXIT_BAD_CONFIG, config_error, config_parser, parse_config
+from rpf.common.config import ALGOS, ConfigError, RunConfig
 from rpf.common.keys import Keys
 from rpf.common.logs import setup_logging
+from rpf.common.readiness import clear_ready, mark_ready
+from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
 from rpf.common.transport import Transport
 from rpf.common.wire import ControlMsg, StatusMsg, WeightsMsg, encode
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from rpf.learner.episode_log import EpisodeLog
+from rpf.learner.process import init_learner_process
 from rpf.replay.client import BatchIterator, replay_status
 
 log = logging.getLogger(__name__)
 
-CKPT_RE = re.compile(r"^ckpt_(\d{10})\.pt$")
 REBROADCAST_S = 1.0          # late-joining actors get the current weights within this long
 STATUS_EVERY_S = 1.0
-
-
-def checkpoint_path(run_dir: str | Path, transitions: int) -> Path:
-    return Path(run_dir) / "checkpoints" / f"ckpt_{transitions:010d}.pt"
-
-
-def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    """The checkpoint with the most transitions in run_dir/checkpoints, or None."""
-    d = Path(run_dir) / "checkpoints"
-    found = sorted(p for p in d.glob("ckpt_*.pt") if CKPT_RE.match(p.name)) if d.is_dir() else []
-    return found[-1] if found else None
 
 
 @dataclass
@@ -69,16 +61,16 @@ class LearnerCounters:
 class LearnerWorker:
     def __init__(self, cfg: RunConfig, shutdown: ShutdownFlag, resume: bool):
         self.cfg, self.shutdown = cfg, shutdown
-        self.run_dir = Path(cfg.run_dir)
-        for sub in ("checkpoints", "status"):
-            (self.run_dir / sub).mkdir(parents=True, exist_ok=True)
+        self.run_dir = RunDir(cfg.run_dir)
+        for d in (self.run_dir.checkpoints, self.run_dir.status_dir):
+            d.mkdir(parents=True, exist_ok=True)
         self.agent = EnsembleAgent(cfg.agent)
         self.c = LearnerCounters()
         if resume:
             self._resume()
         self.keys = Keys(cfg.transport.namespace)
         self.transport = Transport.for_role(cfg.transport, "learner")
-        self.episodes = EpisodeLog(self.run_dir / "episodes.csv")
+        self.episodes = EpisodeLog(self.run_dir.episodes_csv)
         self.episodes.learner_version = self.c.weight_version
         self._subs = [self.transport.subscribe(self.keys.learner_episodes, self.episodes.on_message),
                       self.transport.queryable(self.keys.learner_status,
@@ -90,11 +82,12 @@ class LearnerWorker:
         self._origin = secrets.randbits(62)          # tells actors this learner process apart
         self._rate = (time.monotonic(), self.c.updates, self.c.transitions, 0)  # (t, updates, transitions, env steps)
         self.rates = {"updates_per_s": 0.0, "transitions_per_s": 0.0, "env_steps_per_s": 0.0}
+        self.ready = False                           # serving, and replay answered (marker written)
 
     def _resume(self) -> None:
-        path = latest_checkpoint(self.run_dir)
+        path = self.run_dir.latest_checkpoint()
         if path is None:
-            log.info("--resume: no checkpoint in %s; starting fresh", self.run_dir / "checkpoints")
+            log.info("--resume: no checkpoint in %s; starting fresh", self.run_dir.checkpoints)
             return
         extra = load_checkpoint(path, self.agent)
         for name in ("updates", "transitions", "weight_version", "checkpoints"):
@@ -113,7 +106,7 @@ class LearnerWorker:
         self.c.broadcasts += 1
 
     def checkpoint(self) -> Path:
-        path = checkpoint_path(self.run_dir, self.c.transitions)
+        path = self.run_dir.checkpoint(self.c.transitions)
         self.c.checkpoints += 1
         self.c.last_checkpoint = self.c.transitions
         extra = {"transitions": self.c.transitions, "updates": self.c.updates, "algo": self.cfg.agent.algo,
@@ -149,15 +142,26 @@ class LearnerWorker:
                           # actors report cumulative steps per episode: a restarted actor restarts its count
                           "env_steps_per_s": max(0, env_steps - e) / (now - t)}
         self._rate = (now, self.c.updates, self.c.transitions, env_steps)
-        with atomic_write(self.run_dir / "status" / "learner.json", "w", durable=False) as f:
+        with atomic_write(self.run_dir.status("learner"), "w", durable=False) as f:
             f.write(json.dumps(self.status()))
         self.episodes.flush()
 
-    def _poll_transitions(self) -> None:
-        """Before learning starts no batches come: ask replay how much it holds."""
+    def _poll_transitions(self) -> bool:
+        """Before learning starts no batches come: ask replay how much it holds; True if it
+        answered."""
         st = replay_status(self.transport, self.cfg, timeout=1.0)
         if st is not None:
             self.c.transitions = max(self.c.transitions, int(st["inserts"]))
+        return st is not None
+
+    def _mark_ready(self) -> None:
+        """Tell the launcher this learner serves: its subscribers, queryable and publishers
+        are declared (in __init__) and replay has answered it, so actors started now find
+        both services.  Not blocking on replay here: the loop keeps broadcasting meanwhile."""
+        self.ready = True
+        t = self.cfg.transport
+        mark_ready(self.run_dir, "learner", {"listen": t.learner_listen, "namespace": t.namespace})
+        log.info("ready: serving, replay answers")
 
     def run(self) -> None:
         cfg = self.cfg
@@ -182,8 +186,11 @@ class LearnerWorker:
                     self.c.loss, self.c.q_mean = float(stats.loss.mean()), float(stats.q_mean.mean())
                     self.c.batch_staleness = float(self.c.weight_version - batch.weight_version.mean())
             now = time.monotonic()
+            replay_answered = batch is not None
             if batch is None and now - last_status > STATUS_EVERY_S:
-                self._poll_transitions()
+                replay_answered = self._poll_transitions()
+            if replay_answered and not self.ready:
+                self._mark_ready()
             if since_broadcast >= cfg.learner.broadcast_every or now - last_broadcast > REBROADCAST_S:
                 self.broadcast()
                 since_broadcast, last_broadcast = 0, now
@@ -195,8 +202,9 @@ class LearnerWorker:
                 last_status = now
 
     def close(self) -> None:
-        """Final checkpoint and status, then the transport."""
-        if (self.c.updates or self.c.transitions) and not checkpoint_path(self.run_dir, self.c.transitions).exists():
+        """No longer ready; final checkpoint and status, then the transport."""
+        clear_ready(self.run_dir, "learner")
+        if (self.c.updates or self.c.transitions) and not self.run_dir.checkpoint(self.c.transitions).exists():
             self.checkpoint()
         self._write_status()
         self.batches.close()
@@ -208,19 +216,24 @@ class LearnerWorker:
         self.transport.close()
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="rpf-learner", description=__doc__.splitlines()[0])
-    add_config_args(p)
+def build_parser() -> argparse.ArgumentParser:
+    p = config_parser("rpf-learner", __doc__.splitlines()[0])
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in run_dir")
-    p.add_argument("--algo", choices=("rpf", "dqn"), help="shorthand for --set agent.algo=...")
-    args = p.parse_args(argv)
-    try:
-        cfg = load_config(args.config, args.overrides + ([f"agent.algo={args.algo}"] if args.algo else []))
-    except ConfigError as e:
-        print(f"rpf-learner: {e}", file=sys.stderr)
-        return 2
+    p.add_argument("--algo", choices=ALGOS, help="shorthand for --set agent.algo=...")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args, cfg = parse_config(parser, argv, lambda a: [f"agent.algo={a.algo}"] if a.algo else [])
+    if cfg is None:
+        return EXIT_BAD_CONFIG
     setup_logging("learner", cfg.log_level)
     shutdown = ShutdownFlag()
+    try:
+        init_learner_process(cfg.agent)       # process-wide: threads, allocator, denormals, kernels
+    except ValueError as e:
+        return config_error(parser, ConfigError(str(e)))
     try:
         worker = LearnerWorker(cfg, shutdown, args.resume)
     except CheckpointError as e:

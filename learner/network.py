@@ -20,29 +20,28 @@ import math
 import numpy as np
 import torch
 
-from rpf.common.spaces import EGO, MASK, N_ACTIONS, N_EGO_FEATURES, N_SLOTS, N_VEHICLE_FEATURES, OBS_DIM, VEHICLES
+from rpf.common.acting import named_arrays as _named_arrays
+from rpf.common.spaces import (  # noqa: F401
+    EGO,
+    HIDDEN,
+    HIDDEN_VEHICLE,
+    LAYER_SHAPES,
+    MASK,
+    N_ACTIONS,
+    N_EGO_FEATURES,
+    N_HEAD,
+    N_SLOTS,
+    N_VEHICLE_FEATURES,
+    OBS_DIM,
+    PARAMS_PER_MEMBER,
+    VEHICLES,
+    flat_size,
+)
 
-HIDDEN_VEHICLE = 32
-HIDDEN = 64
-N_HEAD = 1 + N_ACTIONS  # V and the 10 advantages
-
-# name -> per-member shape; weights are [in, out] (x @ W), biases [out].
-LAYER_SHAPES: dict[str, tuple[int, ...]] = {
-    "w1": (N_VEHICLE_FEATURES, HIDDEN_VEHICLE), "b1": (HIDDEN_VEHICLE,),
-    "w2": (HIDDEN_VEHICLE, HIDDEN_VEHICLE), "b2": (HIDDEN_VEHICLE,),
-    "w3": (HIDDEN_VEHICLE + N_EGO_FEATURES, HIDDEN), "b3": (HIDDEN,),
-    "w4": (HIDDEN, HIDDEN), "b4": (HIDDEN,),
-    "w5": (HIDDEN, N_HEAD), "b5": (N_HEAD,),
-}
 # nn.Linear's default init draws weight and bias from U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
 FAN_IN = {"w1": N_VEHICLE_FEATURES, "w2": HIDDEN_VEHICLE, "w3": HIDDEN_VEHICLE + N_EGO_FEATURES,
           "w4": HIDDEN, "w5": HIDDEN}
 FAN_IN.update({"b" + n[1:]: f for n, f in FAN_IN.items()})
-PARAMS_PER_MEMBER = sum(math.prod(s) for s in LAYER_SHAPES.values())
-
-
-def flat_size(k: int) -> int:
-    return k * PARAMS_PER_MEMBER
 
 
 def views(flat: torch.Tensor, k: int) -> dict[str, torch.Tensor]:
@@ -107,8 +106,5 @@ def forward_shared(p: dict[str, torch.Tensor], obs: torch.Tensor) -> torch.Tenso
 
 
 def named_arrays(flat: torch.Tensor, k: int, prefix: str) -> dict[str, np.ndarray]:
-    """Name-major flat -> {prefix + name: float32 C-contiguous [K, *shape] copy}."""
-    out = {}
-    for name, v in views(flat.detach(), k).items():
-        out[prefix + name] = np.ascontiguousarray(v.reshape(k, *LAYER_SHAPES[name]).numpy(), dtype=np.float32).copy()
-    return out
+    """Name-major flat -> {prefix + name: float32 C-contiguous [K, *shape] copy} (common/acting.py's split)."""
+    return _named_arrays(flat.detach().numpy(), k, prefix)

@@ -1,12 +1,17 @@
 """Shared-memory batch slots: the fast path from the replay service to a co-located learner.
 
 Over Zenoh a [10, 32] batch costs ~337 KB of copies per hop (gather, msgpack, Zenoh
-tx, TCP, Zenoh rx, bytes, decode); on a 2-core machine that CPU, not bandwidth, capped
-delivery below 2,000 batches/s.  When learner and service share a host (same boot id,
-and the segment opens with the right token), the learner creates a ring of S slots, the
-service gathers each batch straight into slot (seq % S) and sends only a small
-SampledSlotMsg over Zenoh.  Credits keep sent - consumed < window <= S - 1, so the service
-never writes a slot the learner has not copied out yet.  Anything else: the wire path.
+tx, Zenoh's own shared-memory pool on one host (TCP elsewhere), Zenoh rx, bytes, decode);
+on a 2-core machine that CPU, not bandwidth, caps delivery.  Why not zenoh.shm's
+ShmProvider instead: in zenoh-python 1.10 its buffers have no buffer protocol, so a batch
+can be neither gathered into one nor read from one in place (encode, copy in, copy out,
+decode remain); bench/bench_shm.py measured it at 0.66-0.71x these slots' batches/s.
+
+When learner and service share a host (same boot id, and the segment opens with the right
+token), the learner creates a ring of S slots, the service gathers each batch straight into
+slot (seq % S) and sends only a small SampledSlotMsg over Zenoh.  Credits keep
+sent - consumed < window <= S - 1, so the service never writes a slot the learner has not
+copied out yet.  Anything else: the wire path.
 """
 from __future__ import annotations
 
@@ -61,7 +66,7 @@ class BatchSlots:
         self._lock = threading.Lock()
 
     @classmethod
-    def create(cls, k: int, b: int, n_slots: int) -> "BatchSlots":
+    def create(cls, k: int, b: int, n_slots: int) -> BatchSlots:
         _, slot_bytes = _layout(k, b)
         shm = shared_memory.SharedMemory(create=True, size=_HEADER + n_slots * slot_bytes)
         _CREATED.add(shm.name)
@@ -75,7 +80,7 @@ class BatchSlots:
         return bytes(self._shm.buf[32:64]).hex()
 
     @classmethod
-    def attach(cls, name: str, token: str, k: int, b: int, n_slots: int) -> "BatchSlots":
+    def attach(cls, name: str, token: str, k: int, b: int, n_slots: int) -> BatchSlots:
         """Open a learner's segment; ValueError/OSError if it is not the one described."""
         shm = shared_memory.SharedMemory(name=name)
         if name not in _CREATED:

@@ -201,7 +201,7 @@ class ReplayBuffer:
         return {c: getattr(self, c)[:self.size] for c in _COLUMNS}
 
     @classmethod
-    def empty_like_meta(cls, meta: dict[str, Any]) -> "ReplayBuffer":
+    def empty_like_meta(cls, meta: dict[str, Any]) -> ReplayBuffer:
         """A buffer shaped by snapshot metadata, to be filled by `load_arrays` (then `finish_load`)."""
         buf = cls(int(meta["capacity"]), int(meta["k"]), float(meta["p_add"]))
         size, cursor, inserts = int(meta["size"]), int(meta["cursor"]), int(meta["inserts"])

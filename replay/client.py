@@ -27,8 +27,17 @@ from rpf.common.batches import FIELD_DTYPES, SampledBatch, Transitions
 from rpf.common.config import RunConfig
 from rpf.common.keys import Keys
 from rpf.common.transport import Transport
-from rpf.common.wire import (InsertAckMsg, SampleCreditMsg, SampledBatchMsg, SampledSlotMsg,
-                             StatusMsg, TransitionsMsg, WireError, decode, encode)
+from rpf.common.wire import (
+    InsertAckMsg,
+    SampleCreditMsg,
+    SampledBatchMsg,
+    SampledSlotMsg,
+    StatusMsg,
+    TransitionsMsg,
+    WireError,
+    decode,
+    encode,
+)
 from rpf.replay.batch_slots import BatchSlots, host_id
 
 log = logging.getLogger(__name__)
@@ -252,7 +261,7 @@ class BatchIterator:
         self.last = msg
         return msg.batch
 
-    def __iter__(self) -> "BatchIterator":
+    def __iter__(self) -> BatchIterator:
         return self
 
     def __next__(self) -> SampledBatch:

@@ -7,6 +7,8 @@ window, so fast actors are held back instead of losing data); one sampler thread
 [K, B] batches and pushes them to each learner against its credits (the learner always
 has `prefetch` batches in flight or waiting); the main thread snapshots on an interval and
 on SIGTERM/SIGINT, and sends heartbeat acks.  Protocol details: replay/client.py.
+Once it serves, the process writes its readiness marker run_dir/status/replay.ready (pid,
+endpoints; the contract: deploy/readiness.py) for the launcher, and removes it when it stops.
 """
 from __future__ import annotations
 
@@ -21,13 +23,26 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from rpf.common.batches import FIELD_DTYPES, Transitions
-from rpf.common.config import ConfigError, RunConfig, add_config_args, load_config
+from rpf.common.cli import EXIT_BAD_CONFIG, config_error, config_parser, parse_config
+from rpf.common.config import ConfigError, RunConfig
 from rpf.common.keys import Keys
 from rpf.common.logs import RateLimitedLog, setup_logging
+from rpf.common.readiness import clear_ready, mark_ready
+from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
 from rpf.common.transport import Subscription, Transport
-from rpf.common.wire import (ControlMsg, InsertAckMsg, SampleCreditMsg, SampledBatchMsg, SampledSlotMsg,
-                             StatusMsg, TransitionsMsg, WireError, decode, encode)
+from rpf.common.wire import (
+    ControlMsg,
+    InsertAckMsg,
+    SampleCreditMsg,
+    SampledBatchMsg,
+    SampledSlotMsg,
+    StatusMsg,
+    TransitionsMsg,
+    WireError,
+    decode,
+    encode,
+)
 from rpf.replay.buffer import ReplayBuffer
 from rpf.replay.learners import LearnerRegistry
 from rpf.replay.rate_limiter import RateLimiter
@@ -77,7 +92,7 @@ class ReplayService:
             raise ConfigError(f"replay.learning_starts {r.learning_starts} > capacity {r.capacity}")
         self.cfg, self.k, self.batch_size = cfg, cfg.agent.k, cfg.agent.batch_size
         self.keys = Keys(cfg.transport.namespace)
-        self.snapshot_path = Path(r.snapshot_path or Path(cfg.run_dir) / "replay" / "snapshot.bin")
+        self.snapshot_path = Path(r.snapshot_path) if r.snapshot_path else RunDir(cfg.run_dir).snapshot
         self.service_id = secrets.randbits(62)
         self.counters = ReplayCounters()
         self.limiter = RateLimiter(r.samples_per_insert, max(1, r.learning_starts), r.error_buffer)
@@ -336,33 +351,41 @@ class ReplayService:
             self.snapshot()
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="rpf-replay", description=__doc__.splitlines()[0])
-    add_config_args(parser)
+def build_parser() -> argparse.ArgumentParser:
+    parser = config_parser("rpf-replay", __doc__.splitlines()[0])
     parser.add_argument("--no-restore", action="store_true", help="ignore an existing snapshot")
-    args = parser.parse_args(argv)
-    try:
-        cfg = load_config(args.config, args.overrides)
-    except ConfigError as e:
-        print(f"rpf-replay: {e}")
-        return 2
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args, cfg = parse_config(parser, argv)
+    if cfg is None:
+        return EXIT_BAD_CONFIG
     setup_logging("replay", cfg.log_level)
     shutdown = ShutdownFlag()
     try:
         service = ReplayService(cfg, restore=cfg.replay.restore and not args.no_restore)
-    except (ConfigError, SnapshotError, ValueError) as e:
+    except ConfigError as e:                     # a cross-field check of the replay section
+        return config_error(parser, e)
+    except (SnapshotError, ValueError) as e:
         log.error("cannot start: %s", e)
         return 2
+    run_dir = RunDir(cfg.run_dir)
     transport = Transport.for_role(cfg.transport, "replay")
     try:
         service.start(transport)
         log.info("listening on %s (namespace %r, K=%d, capacity %d, %d B/transition)",
                  cfg.transport.replay_listen, cfg.transport.namespace, service.k,
                  cfg.replay.capacity, service.buffer.bytes_per_transition)
+        mark_ready(run_dir, "replay", {"listen": cfg.transport.replay_listen, "namespace": cfg.transport.namespace,
+                            "service_id": service.service_id})
         service.run(shutdown)
         log.info("%s: stopping", shutdown.signal_name or "shutdown")
+        clear_ready(run_dir, "replay")                          # no longer serving: the snapshot follows
         service.stop(snapshot=True)
     finally:
+        clear_ready(run_dir, "replay")
         transport.close()
     return 0
 

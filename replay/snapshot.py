@@ -12,13 +12,13 @@ from __future__ import annotations
 import hashlib
 import json
 import struct
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from rpf.common.atomic import atomic_write
-
 from rpf.replay.buffer import ReplayBuffer
 
 MAGIC = b"RPFSNAP1"

@@ -14,6 +14,7 @@ import torch
 
 from rpf.actors.highway_env import HighwayEnv
 from rpf.common.config import AgentConfig, load_config, save_config
+from rpf.common.run_dir import RunDir
 from rpf.common.spaces import N_ACTIONS
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.checkpoint import save_checkpoint
@@ -24,7 +25,7 @@ def new_agent(algo: str = "rpf", seed: int = 0) -> EnsembleAgent:
 
 
 def save_run_checkpoint(run_dir: Path, agent: EnsembleAgent, transitions: int, seed: int = 0) -> Path:
-    path = run_dir / "checkpoints" / f"ckpt_{transitions:010d}.pt"
+    path = RunDir(run_dir).checkpoint(transitions)
     path.parent.mkdir(parents=True, exist_ok=True)
     save_checkpoint(path, agent, {"transitions": transitions, "updates": agent.updates,
                                   "algo": agent.cfg.algo, "seed": seed})

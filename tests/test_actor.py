@@ -1,90 +1,116 @@
-"""The actor's episode loop on a real libsumo env: member per episode, storage rule, weights."""
+"""The training actor in the one episode loop on a real libsumo env: member per episode, the
+adder's storage rule, epsilon from the run's transitions, weights from a restarted learner."""
 from __future__ import annotations
 
 import numpy as np
 
-from rpf.actors.actor_worker import Actor, TransitionAccumulator
+from rpf.actors.actor_worker import WeightsClient, episode_stats, next_training_seed, training_actor
+from rpf.actors.environment_loop import run_episode
+from rpf.actors.highway_env import HighwayEnv
 from rpf.common.config import RunConfig
+from rpf.common.wire import WeightsMsg
 from rpf.learner.agent import EnsembleAgent
+from rpf.replay.adder import TransitionAdder
 
 
-def _actor(algo: str = "rpf", actor_id: int = 0) -> tuple[Actor, RunConfig]:
+def _actor(algo: str = "rpf", actor_id: int = 0, capacity: int = 1000):
     cfg = RunConfig()
     cfg.agent.algo = algo
-    actor = Actor(cfg, actor_id)
+    sent = []
+    adder = TransitionAdder(capacity, sent.append)
+    actor = training_actor(cfg, actor_id, adder)
     actor.set_weights(3, EnsembleAgent(cfg.agent).acting_state())
-    return actor, cfg
+    return actor, adder, sent
+
+
+def _episodes(env, actor, n):
+    """n training episodes: (result, the episode's member, transitions the adder stored in it)."""
+    out = []
+    for _ in range(n):
+        before = actor.adder.stored
+        res = run_episode(env, actor, seed=next_training_seed(actor))
+        out.append((res, actor.member, actor.adder.stored - before))
+    return out
 
 
 def test_episodes_store_all_but_a_timeouts_last_transition():
-    actor, _ = _actor()
+    actor, adder, sent = _actor(capacity=37)
+    env = HighwayEnv(RunConfig().env)
     try:
-        flushed = []
-        acc = TransitionAccumulator(37)
-        kinds = set()
-        members = set()
-        for _ in range(12):
-            s = actor.run_episode(acc, flushed.append, lambda: None)
-            ended = s.collision or s.off_road
-            kinds.add(ended)
-            members.add(s.member)
+        ends, timeouts, members = 0, 0, set()
+        for res, member, stored in _episodes(env, actor, 14):
+            ended = res.collision or res.off_road
+            ends += ended
+            timeouts += not ended
+            members.add(member)
             # a time-out (no collision, 100 steps) is treated as endless: its last step is not stored
-            assert s.stored == (s.length if ended else s.length - 1)
-            assert ended or s.length == 100
-            assert s.weight_version == 3 and s.cv_mean is not None and s.cv_mean >= 0
-        t = flushed + [acc.take()]
-        assert all(len(x) <= 37 for x in t) and all(len(x) == 37 for x in flushed)
-        batch = type(t[0]).concat(t).validate()
-        assert len(batch) == sum(s_ for s_ in [len(x) for x in t])
+            assert stored == (res.length if ended else res.length - 1)
+            assert ended or res.length == 100
+            msg = episode_stats(0, 0, member, res, actor.version, actor.env_steps)
+            assert msg.weight_version == 3 and msg.cv_mean is not None and msg.cv_mean >= 0
+        # an untrained agent both crashes and times out within 14 episodes: both halves of the rule ran
+        assert ends > 0 and timeouts > 0
+        assert adder.n == 0                                  # every episode end hands on what is buffered
+        assert all(len(x) <= 37 for x in sent)
+        batch = type(sent[0]).concat(sent).validate()
+        assert len(batch) == adder.stored
         assert (batch.weight_version == 3).all()
-        assert len(members) > 1        # a member drawn per episode
+        assert len(members) > 1                              # a member drawn per episode
     finally:
-        actor.env.close()
+        env.close()
 
 
 def test_terminated_flags_match_episode_ends_and_next_obs_chains():
-    actor, _ = _actor(actor_id=1)
+    actor, _, sent = _actor(actor_id=1)
+    env = HighwayEnv(RunConfig().env)
     try:
-        acc = TransitionAccumulator(1000)
-        ends = 0
-        for _ in range(5):
-            s = actor.run_episode(acc, lambda t: None, lambda: None)
-            ends += int(s.collision or s.off_road)
-        t = acc.take()
+        ends = sum(int(res.collision or res.off_road) for res, _, _ in _episodes(env, actor, 5))
+        t = type(sent[0]).concat(sent)
         assert int(t.terminated.sum()) == ends
         # within an episode s' of one transition is s of the next
         cont = ~t.terminated[:-1]
         same = np.all(t.next_obs[:-1] == t.obs[1:], axis=1)
         assert same[cont].mean() > 0.9
     finally:
-        actor.env.close()
+        env.close()
 
 
 def test_dqn_actor_explores_with_epsilon_from_the_run_transition_count():
-    actor, _ = _actor("dqn")
+    actor, _, sent = _actor("dqn")
+    env = HighwayEnv(RunConfig().env)
     try:
-        acc = TransitionAccumulator(1000)
         actor.global_steps = 0                       # epsilon 1: uniformly random actions
-        for _ in range(5):
-            actor.run_episode(acc, lambda t: None, lambda: None)
-        r = acc.take()
+        _episodes(env, actor, 5)
+        r = type(sent[0]).concat(sent)
+        sent.clear()
         greedy_r = np.array([np.argmax(actor.net.q_values(o)[0]) for o in r.obs])
         actor.global_steps = 10_000_000              # epsilon 0.05: nearly greedy
-        for _ in range(3):
-            s = actor.run_episode(acc, lambda t: None, lambda: None)
-            assert s.cv_mean is None                 # c_v undefined for K = 1
-        t = acc.take()
+        for res, member, _ in _episodes(env, actor, 3):
+            assert res.cv_mean is None and member == 0   # c_v undefined for K = 1
+        t = type(sent[0]).concat(sent)
         greedy = np.array([np.argmax(actor.net.q_values(o)[0]) for o in t.obs])
         assert len(set(r.action.tolist())) >= 5 and (r.action == greedy_r).mean() < 0.4
         assert (t.action == greedy).mean() > 0.85
     finally:
-        actor.env.close()
+        env.close()
+
+
+def test_adder_applies_the_time_out_rule_and_flushes_at_capacity():
+    sent = []
+    adder = TransitionAdder(2, sent.append)
+    obs = np.zeros(128, np.float32)
+    assert adder.add(obs, 1, 0.5, obs, False, False, 7)
+    assert not adder.add(obs, 2, 0.5, obs, False, True, 7)      # a time-out's last step
+    assert adder.add(obs, 3, -10.0, obs, True, True, 7)        # terminal at the limit is stored
+    assert len(sent) == 1 and sent[0].action.tolist() == [1, 3] and sent[0].terminated.tolist() == [False, True]
+    adder.end_episode()
+    assert len(sent) == 1                                      # nothing buffered, nothing sent
+    assert adder.add(obs, 4, 0.0, obs, False, False, 8)
+    adder.end_episode()
+    assert len(sent) == 2 and sent[1].weight_version.tolist() == [8]
 
 
 def test_weights_from_a_restarted_learner_replace_newer_versions():
-    from rpf.actors.actor_worker import WeightsClient
-    from rpf.common.wire import WeightsMsg
-
     def msg(version, origin):
         return WeightsMsg(version, "rpf", 1, {}, 0, origin)
     assert WeightsClient.is_newer(msg(0, 7), None, -1)           # the first weights

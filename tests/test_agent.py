@@ -7,45 +7,34 @@ import numpy as np
 import pytest
 import torch
 
+from learner_helpers import make_batch
+from rpf.common.acting import ActingNetwork, ensemble_stats
 from rpf.common.batches import BatchError, SampledBatch
 from rpf.common.config import AgentConfig
-from rpf.common.spaces import MASK, N_SLOTS, OBS_DIM
+from rpf.common.spaces import MASK, OBS_DIM
+from rpf.learner import losses
 from rpf.learner import network as net
 from rpf.learner.agent import EnsembleAgent
-from rpf.learner.policy import ActingNetwork, ensemble_stats
 from rpf.learner.prior_cache import PriorCache
-
-
-def make_batch(k: int, b: int, seed: int, p_terminal: float = 0.2) -> SampledBatch:
-    rng = np.random.default_rng(seed)
-
-    def obs() -> np.ndarray:
-        o = rng.uniform(-1, 1, (k, b, OBS_DIM)).astype(np.float32)
-        o[..., MASK] = rng.random((k, b, N_SLOTS)) < 0.6
-        return o
-
-    return SampledBatch(obs=obs(), action=rng.integers(0, 10, (k, b)), reward=rng.uniform(-1, 1, (k, b)).astype(np.float32),
-                        next_obs=obs(), terminated=rng.random((k, b)) < p_terminal,
-                        weight_version=np.zeros((k, b), np.int64), index=np.arange(k * b).reshape(k, b)).validate()
+from rpf.learner.process import init_learner_process
 
 
 def reference_loss(agent: EnsembleAgent, online: torch.Tensor, batch: SampledBatch) -> torch.Tensor:
-    """The SPEC's loss written plainly with autograd (sum over members of mean Huber)."""
+    """The whole update's loss with autograd: network.head_outputs (the reference network)
+    into losses.double_dqn_loss (the reference loss), summed over members."""
     cfg, k = agent.cfg, agent.k
     t = {f: torch.from_numpy(getattr(batch, f)) for f in ("obs", "action", "reward", "next_obs", "terminated")}
-    po = net.views(online, k)
-
-    def q(p, x):
-        return net.forward_members(p, x)
-
     with torch.no_grad():
-        prior_next = agent.beta * q(agent.prior_params(), t["next_obs"]) if agent.has_prior else 0.0
-        a_star = (q(po, t["next_obs"]) + prior_next).argmax(-1, keepdim=True)
-        q_next = (q(agent.target_params(), t["next_obs"]) + prior_next).gather(-1, a_star).squeeze(-1)
-        y = t["reward"] + cfg.gamma * (~t["terminated"]).float() * q_next
-        prior_s = agent.beta * q(agent.prior_params(), t["obs"]) if agent.has_prior else 0.0
-    q_sa = (q(po, t["obs"]) + prior_s).gather(-1, t["action"].unsqueeze(-1)).squeeze(-1)
-    return torch.nn.functional.huber_loss(q_sa, y, reduction="none", delta=cfg.huber_delta).mean(1).sum()
+        target_next = net.head_outputs(agent.target_params(), t["next_obs"])
+        if agent.has_prior:
+            prior_next, prior_s = (net.forward_members(agent.prior_params(), t[f]) for f in ("next_obs", "obs"))
+        else:
+            prior_next = prior_s = torch.zeros(k, batch.batch_size, net.N_ACTIONS)
+    po = net.views(online, k)
+    terms = losses.double_dqn_loss(target_next, net.head_outputs(po, t["next_obs"]), net.head_outputs(po, t["obs"]),
+                                   prior_next, prior_s, agent.beta, t["action"], t["reward"], t["terminated"],
+                                   cfg.gamma, cfg.huber_delta)
+    return terms.loss.sum()
 
 
 @pytest.mark.parametrize("algo,cache", [("rpf", True), ("rpf", False), ("dqn", False)])
@@ -129,15 +118,14 @@ def test_bad_batches_are_refused_with_the_field_named():
     assert torch.equal(agent.online.detach(), before) and agent.updates == 0
 
 
-def test_threads_follow_the_config():
+def test_constructing_an_agent_leaves_process_wide_settings_alone():
+    """Threads and the like are the process entry's (process.init_learner_process), not the agent's."""
     before = torch.get_num_threads()
-    try:
-        EnsembleAgent(AgentConfig(n_members=1, torch_threads=1))
-        assert torch.get_num_threads() == 1
-    finally:
-        torch.set_num_threads(before)
-    with pytest.raises(ValueError, match="torch_threads"):
-        EnsembleAgent(AgentConfig(torch_threads=0))
+    other = 2 if before == 1 else 1
+    EnsembleAgent(AgentConfig(n_members=1, torch_threads=other))
+    assert torch.get_num_threads() == before
+    with pytest.raises(ValueError, match="algo"):
+        EnsembleAgent(AgentConfig(algo="ppo"))
 
 
 def test_prior_cache_serves_each_member_its_own_prior_and_notices_overwritten_slots():
@@ -208,3 +196,19 @@ def test_ensemble_learns_known_values_and_is_uncertain_off_its_data():
     np.testing.assert_allclose(inside.mean(axis=1), np.broadcast_to(5.0 + np.arange(10), (50, 10)), atol=0.3)
     c_in, c_out = ensemble_stats(inside)[2].mean(), ensemble_stats(outside)[2].mean()
     assert c_in < 0.01 and c_out > 5 * c_in, (c_in, c_out)
+
+
+def test_init_learner_process_sets_threads_and_flush_denormal():
+    def flushes() -> bool:
+        return (torch.tensor([1e-30]) * torch.tensor([1e-10])).item() == 0.0    # 1e-40 is a float32 denormal
+
+    threads, flushed = torch.get_num_threads(), flushes()
+    try:
+        torch.set_flush_denormal(False)
+        init_learner_process(AgentConfig(torch_threads=1))
+        assert torch.get_num_threads() == 1 and flushes()
+        with pytest.raises(ValueError, match="torch_threads"):
+            init_learner_process(AgentConfig(torch_threads=0))
+    finally:
+        torch.set_num_threads(threads)
+        torch.set_flush_denormal(flushed)

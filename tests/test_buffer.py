@@ -92,11 +92,21 @@ def test_wrap_around_keeps_the_newest_with_fresh_bits():
 
 
 def test_not_ready_until_every_member_has_data():
-    buf = ReplayBuffer(10, 3, 0.5)
+    buf = ReplayBuffer(50, 3, 0.2)
     with pytest.raises(BufferNotReady):
         buf.sample(4)
-    buf.add(numbered(0, 10))
-    assert buf.ready() == bool((buf.member_count > 0).all())
+    # one transition at a time: ready exactly from the add that gives the last member its first one
+    seen = np.zeros(3, bool)
+    readiness = []
+    for i in range(50):
+        buf.add(numbered(i, 1))
+        seen |= buf.bits(np.array([i]))[0].astype(bool)     # this transition's own mask bits
+        readiness.append((buf.ready(), bool(seen.all())))
+    assert [r for r, _ in readiness] == [s for _, s in readiness]
+    assert readiness[0] == (False, False) and readiness[-1] == (True, True)   # p_add 0.2: not at once
+    with pytest.raises(BufferNotReady):
+        ReplayBuffer(10, 3, 0.2).sample(1)
+    assert buf.sample(4).k == 3
 
 
 def test_bytes_per_transition_is_one_copy_plus_mask_bits():

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from rpf.common.config import AgentConfig
+from learner_helpers import make_batch
+from rpf.common.config import ALGOS, AgentConfig
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint
-from test_agent import make_batch
 
 
 def trained(cfg: AgentConfig, n: int = 3) -> EnsembleAgent:
@@ -20,7 +20,7 @@ def trained(cfg: AgentConfig, n: int = 3) -> EnsembleAgent:
     return agent
 
 
-@pytest.mark.parametrize("algo", ["rpf", "dqn"])
+@pytest.mark.parametrize("algo", ALGOS)
 def test_round_trip_reproduces_the_next_update_bit_for_bit(tmp_path, algo):
     cfg = AgentConfig(algo=algo, n_members=3, target_update_period=4)
     agent = trained(cfg)

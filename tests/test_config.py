@@ -1,9 +1,13 @@
-"""The typed config tree: paper defaults, TOML file, CLI overrides, clear errors."""
+"""The typed config tree: paper defaults, TOML file, CLI overrides, clear errors; the CLI helper
+every process entry uses."""
 from __future__ import annotations
+
+import importlib
 
 import pytest
 
-from rpf.common.config import ConfigError, load_config, save_config
+from rpf.common.cli import EXIT_BAD_CONFIG, config_error, config_parser, parse_config
+from rpf.common.config import ALGOS, ConfigError, load_config, save_config
 
 
 def test_defaults_are_the_papers():
@@ -47,3 +51,25 @@ def test_bad_files(tmp_path):
     bad.write_text("[agent\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_config(bad)
+
+
+def test_cli_helper_shorthands_and_bad_config(capsys):
+    parser = config_parser("rpf-x", "test")
+    parser.add_argument("--algo", choices=ALGOS)
+    args, cfg = parse_config(parser, ["--algo", "dqn", "--set", "agent.algo=rpf"],
+                             lambda a: [f"agent.algo={a.algo}"] if a.algo else [])
+    assert args.algo == "dqn" and cfg.agent.algo == "dqn"               # the shorthand goes last
+    args, cfg = parse_config(parser, ["--set", "agent.lr=fast"])
+    assert cfg is None and "rpf-x: bad config:" in capsys.readouterr().err
+    assert config_error(parser, ConfigError("replay.x is wrong")) == EXIT_BAD_CONFIG == 2
+    assert "rpf-x: bad config: replay.x is wrong" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("module, prog", [("rpf.deploy.launcher", "rpf-train"),
+                                          ("rpf.learner.learner_worker", "rpf-learner"),
+                                          ("rpf.replay.service", "rpf-replay")])
+def test_each_entry_answers_help_without_starting(module, prog, capsys):
+    main = importlib.import_module(module).main
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0 and f"usage: {prog}" in capsys.readouterr().out

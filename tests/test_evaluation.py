@@ -14,14 +14,16 @@ import numpy as np
 import pytest
 
 from eval_helpers import new_agent, save_run_checkpoint, write_run_config
+from rpf.actors.environment_loop import EpisodeResult, run_episode, run_test_episodes
 from rpf.actors.eval_main import main
 from rpf.actors.eval_outputs import read_csv, sumo_driver_returns
 from rpf.actors.eval_watch import CheckpointEvaluator, append_history, read_history
-from rpf.actors.evaluation import NetworkAgent, SumoDriverAgent, cv_stats, run_episode, run_test_episodes, summarise
+from rpf.actors.evaluation import cv_stats, summarise
 from rpf.actors.highway_env import HighwayEnv
+from rpf.actors.policy_actor import PolicyActor, SumoDriverActor
 from rpf.common.config import EnvConfig, load_config
+from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.common.spaces import N_ACTIONS, SAFE_ACTION
-from rpf.common.test_episodes import TEST_SEEDS
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -109,11 +111,11 @@ def test_evaluator_applies_the_safe_rule_and_its_fallback():
     spread_one[2] = 0.01                             # only action 2 is certain
     env = HighwayEnv()
     try:
-        greedy = run_episode(env, NetworkAgent(FakeEnsemble(mean, spread_all), "greedy"), seed=TEST_SEEDS[0],
+        greedy = run_episode(env, PolicyActor(FakeEnsemble(mean, spread_all), "greedy"), seed=TEST_SEEDS[0],
                              max_steps=4)
-        fallback = run_episode(env, NetworkAgent(FakeEnsemble(mean, spread_all), "safe", 0.02),
+        fallback = run_episode(env, PolicyActor(FakeEnsemble(mean, spread_all), "safe", c_v_safe=0.02),
                                seed=TEST_SEEDS[0], max_steps=4)
-        certain = run_episode(env, NetworkAgent(FakeEnsemble(mean, spread_one), "safe", 0.02),
+        certain = run_episode(env, PolicyActor(FakeEnsemble(mean, spread_one), "safe", c_v_safe=0.02),
                               seed=TEST_SEEDS[0], max_steps=4)
     finally:
         env.close()
@@ -129,15 +131,15 @@ def test_evaluator_applies_the_safe_rule_and_its_fallback():
 
 def test_agent_and_inputs_are_checked():
     with pytest.raises(ValueError, match="K=1"):
-        NetworkAgent(type("One", (), {"k": 1, "q_values": None})(), "safe")
+        PolicyActor(type("One", (), {"k": 1, "q_values": None})(), "safe")
     with pytest.raises(ValueError, match="'careful'"):
-        NetworkAgent(FakeEnsemble(np.ones(10), np.ones(10)), "careful")
+        PolicyActor(FakeEnsemble(np.ones(10), np.ones(10)), "careful")
     with pytest.raises(ValueError, match="c_v_safe"):
-        NetworkAgent(FakeEnsemble(np.ones(10), np.ones(10)), "safe", -1.0)
+        PolicyActor(FakeEnsemble(np.ones(10), np.ones(10)), "safe", c_v_safe=-1.0)
     env = HighwayEnv()
     try:
         with pytest.raises(ValueError, match="ego_driver='sumo'"):
-            run_test_episodes(env, SumoDriverAgent(), TEST_SEEDS[:1])
+            run_test_episodes(env, SumoDriverActor(), TEST_SEEDS[:1])
     finally:
         env.close()
     with pytest.raises(ValueError, match="seeds"):
@@ -145,7 +147,6 @@ def test_agent_and_inputs_are_checked():
 
 
 def _fake_result(seed):
-    from rpf.actors.evaluation import EpisodeResult
     return EpisodeResult(seed=seed, ret=1.0, length=1, collision=False, off_road=False, lane_changes=0,
                          near_time_gap=0, near_emergency_brake=0)
 

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
+from learner_helpers import random_obs, stacked
 from rpf.common.spaces import MASK, OBS_DIM, VEHICLES
 from rpf.learner import network as net
 from rpf.learner.fast_pass import MemberPass
-from test_network import random_obs, stacked
 
 K, B = 3, 7
 
@@ -39,7 +39,7 @@ def assert_same(o, g, o_ref, g_ref) -> None:
 
 @pytest.mark.parametrize("p_present", [0.6, 0.05, 1.0])
 def test_forward_and_gradients_equal_autograd(p_present):
-    flat, obs = stacked(), random_obs((K, B), seed=7, p_present=p_present)
+    flat, obs = stacked(K), random_obs((K, B), seed=7, p_present=p_present)
     g_o = torch.randn(K, B, net.N_HEAD, generator=torch.Generator().manual_seed(8))
     o_ref, g_ref = reference(flat, obs, g_o)
     o, g = fast(flat, obs, g_o)
@@ -48,7 +48,7 @@ def test_forward_and_gradients_equal_autograd(p_present):
 
 def test_ties_in_the_pool_split_the_gradient_like_autograd():
     """Duplicate vehicles tie in every channel; all-dead layer-1 rows tie at the bias."""
-    flat, obs = stacked(), random_obs((K, B), seed=11)
+    flat, obs = stacked(K), random_obs((K, B), seed=11)
     obs[0, 2, VEHICLES.start + 4:VEHICLES.start + 8] = obs[0, 2, VEHICLES.start:VEHICLES.start + 4]
     obs[0, 2, MASK.start:MASK.start + 2] = 1.0
     obs[1, 3, VEHICLES] = -50.0                      # far outside: layer 1 all ReLU-dead -> ties
@@ -61,7 +61,7 @@ def test_ties_in_the_pool_split_the_gradient_like_autograd():
 def test_a_reused_pass_forgets_the_previous_batch():
     """The buffers are reused: a batch with more vehicles, then one with fewer, must give the
     second batch's own answer (stale rows past its count must not leak in)."""
-    flat = stacked()
+    flat = stacked(K)
     mp = MemberPass(K, B)
     g_o = torch.randn(K, B, net.N_HEAD, generator=torch.Generator().manual_seed(13))
     fast(flat, random_obs((K, B), seed=14, p_present=1.0), g_o, mp)
@@ -73,7 +73,7 @@ def test_a_reused_pass_forgets_the_previous_batch():
 
 def test_backward_from_a_later_state_trains_only_on_those_states():
     """The learner runs online on [s' | s] in one pass and back-propagates from s only."""
-    flat, obs = stacked(), random_obs((K, B), seed=18)
+    flat, obs = stacked(K), random_obs((K, B), seed=18)
     g_o = torch.randn(K, B, net.N_HEAD, generator=torch.Generator().manual_seed(19))
     o_ref, g_ref = reference(flat, obs, g_o)
     p = net.views(flat.detach(), K)
@@ -88,7 +88,7 @@ def test_backward_from_a_later_state_trains_only_on_those_states():
 
 def test_bad_input_is_named():
     mp = MemberPass(K, B)
-    p = net.views(stacked().detach(), K)
+    p = net.views(stacked(K).detach(), K)
     with pytest.raises(ValueError, match="does not fit"):
         mp.forward(p, torch.zeros(K, B + 1, OBS_DIM))
     with pytest.raises(ValueError, match="float32"):

@@ -6,6 +6,7 @@ import math
 import pytest
 import torch
 
+from learner_helpers import random_obs, stacked
 from rpf.common.spaces import EGO, MASK, N_SLOTS, OBS_DIM, VEHICLES
 from rpf.learner import network as net
 from rpf.learner.fast_pass import MemberPass
@@ -22,7 +23,7 @@ class ReferenceQNet(torch.nn.Module):
         self.l3, self.l4 = torch.nn.Linear(35, 64), torch.nn.Linear(64, 64)
         self.v, self.a = torch.nn.Linear(64, 1), torch.nn.Linear(64, 10)
 
-    def load_member(self, p: dict[str, torch.Tensor], k: int) -> "ReferenceQNet":
+    def load_member(self, p: dict[str, torch.Tensor], k: int) -> ReferenceQNet:
         with torch.no_grad():
             for lin, i in ((self.l1, 1), (self.l2, 2), (self.l3, 3), (self.l4, 4)):
                 lin.weight.copy_(p[f"w{i}"][k].T)
@@ -44,22 +45,8 @@ class ReferenceQNet(torch.nn.Module):
         return self.v(h) + adv - adv.mean(dim=1, keepdim=True)
 
 
-def random_obs(shape: tuple[int, ...], seed: int, p_present: float = 0.6) -> torch.Tensor:
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.rand(*shape, OBS_DIM, generator=g) * 2 - 1
-    obs[..., MASK] = (torch.rand(*shape, N_SLOTS, generator=g) < p_present).float()
-    flat = obs.reshape(-1, OBS_DIM)
-    flat[0, MASK] = 0.0            # one state with no vehicle at all
-    flat[1, MASK] = 1.0            # one with every slot filled
-    return obs
-
-
-def stacked(k: int = K, seed: int = 0) -> torch.Tensor:
-    return net.init_flat(k, torch.Generator().manual_seed(seed)).requires_grad_(True)
-
-
 def test_stacked_equals_independent_modules_forward_and_gradients():
-    flat = stacked()
+    flat = stacked(K)
     p = net.views(flat, K)
     obs = random_obs((K, B), seed=1)
     q = net.forward_members(p, obs)
@@ -79,7 +66,7 @@ def test_stacked_equals_independent_modules_forward_and_gradients():
 
 
 def test_shared_form_runs_every_member_on_the_same_states():
-    p = net.views(stacked().detach(), K)
+    p = net.views(stacked(K).detach(), K)
     obs = random_obs((B,), seed=3)
     q = net.forward_shared(p, obs)
     assert q.shape == (B, K, 10)
@@ -88,7 +75,7 @@ def test_shared_form_runs_every_member_on_the_same_states():
 
 
 def test_dueling_mean_is_per_state_not_per_batch():
-    p = net.views(stacked().detach(), K)
+    p = net.views(stacked(K).detach(), K)
     obs = random_obs((B,), seed=4)
     together = net.forward_shared(p, obs)
     alone = torch.cat([net.forward_shared(p, obs[i:i + 1]) for i in range(B)])
@@ -99,7 +86,7 @@ def test_dueling_mean_is_per_state_not_per_batch():
 
 
 def test_absent_slots_cannot_change_the_output():
-    p = net.views(stacked().detach(), K)
+    p = net.views(stacked(K).detach(), K)
     obs = random_obs((K, B), seed=5)
     other = obs.clone()
     absent = (other[..., MASK] == 0).repeat_interleave(4, dim=-1)
@@ -124,7 +111,7 @@ def test_init_is_nn_linear_default_and_independent_per_member():
 
 
 def test_bad_shapes_are_named():
-    p = net.views(stacked().detach(), K)
+    p = net.views(stacked(K).detach(), K)
     with pytest.raises(ValueError, match="does not fit a K=3"):
         net.forward_members(p, torch.zeros(K + 1, B, OBS_DIM))
     with pytest.raises(ValueError, match="expected"):

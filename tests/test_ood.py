@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from eval_helpers import new_agent, save_run_checkpoint
+from rpf.actors.environment_loop import run_episode
 from rpf.actors.eval_outputs import read_csv
-from rpf.actors.evaluation import Decision, run_episode
 from rpf.actors.highway_env import HighwayEnv
 from rpf.actors.ood_scenarios import CASES, lane_changes_off, run_ood_suite
+from rpf.actors.policy_actor import FunctionActor
 from rpf.actors.scenario import ONCOMING
 from rpf.actors.sumo_net import ROAD_SPEED_LIMIT
 from rpf.actors.trajectory import read_frame, road_layout, sumo_lane_centres
@@ -51,15 +52,12 @@ def test_scenario_places_every_vehicle_exactly(env, name):
     # the road layout used for pictures matches SUMO's lane centres
     centres = sumo_lane_centres()
     layout = road_layout(CFG.env, sc.network)
-    assert sorted(l["y"] for l in layout["lanes"]) == pytest.approx(sorted(centres.values()))
+    assert sorted(lane["y"] for lane in layout["lanes"]) == pytest.approx(sorted(centres.values()))
 
 
-class Keep:
+def Keep() -> FunctionActor:
     """Stay in lane at constant speed (action 0), no Q values."""
-    name = "keep"
-
-    def act(self, obs):
-        return Decision(0)
+    return FunctionActor(lambda obs: 0, "keep")
 
 
 def test_standstill_car_enters_the_sensor_range_at_t4_and_nobody_changes_lanes(env):
@@ -68,7 +66,7 @@ def test_standstill_car_enters_the_sensor_range_at_t4_and_nobody_changes_lanes(e
     obs, _ = env.reset(options={"scenario": sc})
     lane_changes_off(case.lane_changes_off)()
     seen = []
-    for t in range(6):
+    for _ in range(6):
         # the stopped car: same lane (dy = 0), standing (dv = -25/20, clipped to -1), dx > 0
         slots = obs[VEHICLES].reshape(25, 4)[obs[MASK] > 0.5]
         seen.append(bool(((slots[:, 1] == 0) & (slots[:, 2] == -1.0) & (slots[:, 0] > 0)).any()))

@@ -1,7 +1,8 @@
 """The replay service over real Zenoh on 127.0.0.1: writers, learner, rate limit, snapshots,
-and the `python -m rpf.replay.service` process itself (SIGTERM, restart, restore)."""
+and the `python -m rpf.replay.service` process itself (readiness marker, SIGTERM, restart, restore)."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -14,8 +15,11 @@ import pytest
 
 from rpf.common.batches import Transitions
 from rpf.common.config import load_config
+from rpf.common.readiness import clear_ready, mark_ready
+from rpf.common.run_dir import RunDir
 from rpf.common.transport import Transport, free_tcp_port
 from rpf.common.wire import TransitionsMsg, encode
+from rpf.deploy.readiness import wait_ready
 from rpf.replay.client import BatchIterator, ReplayWriter, replay_status
 from rpf.replay.service import ReplayService
 from rpf.replay.snapshot import SnapshotError
@@ -205,9 +209,12 @@ def test_service_process_sigterm_snapshot_restart_restore(tmp_path):
             f"run_dir={tmp_path}", "replay.capacity=5000", "replay.learning_starts=100",
             "replay.writer_resend_s=1.0", "replay.snapshot_interval_s=0"]
     cfg = load_config(None, args)
+    marker = RunDir(tmp_path).ready_marker("replay")
     proc = _start(args)
     client = Transport.for_role(cfg.transport, "actor")
     try:
+        info = wait_ready(marker, proc, timeout_s=60)          # written once it serves
+        assert info["endpoints"]["listen"] == [f"tcp/127.0.0.1:{port}"]
         assert _wait_status(client, cfg)["size"] == 0
         w = ReplayWriter(client, cfg, actor_id=1)
         for j in range(5):
@@ -217,6 +224,7 @@ def test_service_process_sigterm_snapshot_restart_restore(tmp_path):
         code, out = _stop(proc)
         assert code == 0, out
         assert (tmp_path / "replay" / "snapshot.bin").is_file() and "snapshot" in out
+        assert not marker.exists()                             # removed on a clean stop
         w.add(numbered(500, 100))                  # sent while the service is down
         proc = _start(args)
         assert w.flush(30)                         # resent to the new instance
@@ -237,7 +245,7 @@ def test_service_process_sigterm_snapshot_restart_restore(tmp_path):
 def test_service_process_refuses_bad_config_and_corrupt_snapshot(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "rpf.replay.service", "--set", "replay.bogus=1"],
                          capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 2 and "replay.bogus" in bad.stdout + bad.stderr
+    assert bad.returncode == 2 and "rpf-replay: bad config:" in bad.stderr and "replay.bogus" in bad.stderr
     snap = tmp_path / "replay" / "snapshot.bin"
     snap.parent.mkdir(parents=True)
     snap.write_bytes(b"RPFSNAP1" + os.urandom(100))
@@ -320,3 +328,18 @@ def test_transport_inbox_latest_only_queryable_and_errors():
         client.close()
         server.close()
         server.close()                               # idempotent
+
+
+def test_ready_marker_is_removed_only_by_its_writer(tmp_path):
+    run_dir = RunDir(tmp_path)
+    marker = run_dir.ready_marker("replay")
+    marker.parent.mkdir(parents=True)
+    marker.write_text('{"role": "replay", "pid": 1, "endpoints": {}}')     # another instance's
+    clear_ready(run_dir, "replay")
+    assert marker.exists()
+    assert mark_ready(run_dir, "replay", {"listen": ["tcp/127.0.0.1:1"]}) == marker
+    assert json.loads(marker.read_text()) == {"role": "replay", "pid": os.getpid(),
+                                              "endpoints": {"listen": ["tcp/127.0.0.1:1"]}}
+    clear_ready(run_dir, "replay")
+    assert not marker.exists()
+    clear_ready(run_dir, "replay")                                           # nothing there: fine

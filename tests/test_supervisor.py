@@ -1,11 +1,20 @@
-"""Supervisor with real child processes: restart on failure, finished on exit 0, clean stop."""
+"""Supervisor and readiness wait with real child processes: restart on failure, finished on
+exit 0, clean stop; a service's marker counts only with its pid, a child that dies first fails."""
 from __future__ import annotations
 
+import json
+import subprocess
 import sys
+import textwrap
 import time
 
-from rpf.common.supervisor import ChildSpec, Supervisor
-from rpf.learner.train import progress_fields
+import pytest
+
+from rpf.common.run_dir import RunDir
+from rpf.common.shutdown import ShutdownFlag
+from rpf.deploy.launcher import progress_fields
+from rpf.deploy.readiness import NotReadyError, wait_ready
+from rpf.deploy.supervisor import ChildSpec, Supervisor
 
 
 def _poll_until(sup: Supervisor, pred, timeout: float = 20.0) -> None:
@@ -48,3 +57,90 @@ def test_progress_fields_before_and_after_data():
                          "episodes": 7})
     assert f == {"upd/s": "241", "tr/s": "241", "env/s": "250", "ret": "31.2", "col": "0.20",
                  "cv": "0.0123", "ep": "7"}
+
+
+def _service_script(run_dir: RunDir, role: str, delay_s: float = 0.3) -> str:
+    """A child that writes its readiness marker after `delay_s` the way replay and the learner
+    do (deploy/readiness.py's contract), then keeps serving."""
+    marker = run_dir.ready_marker(role)
+    return textwrap.dedent(f"""
+        import json, os, pathlib, time
+        from rpf.common.atomic import atomic_write
+        time.sleep({delay_s})
+        marker = pathlib.Path({str(marker)!r})
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_write(marker, "w", durable=False) as f:
+            f.write(json.dumps({{"role": {role!r}, "pid": os.getpid(), "endpoints": {{"listen": ["x"]}}}}))
+        time.sleep(60)
+        """)
+
+
+def _service(run_dir: RunDir, role: str, delay_s: float = 0.3) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", _service_script(run_dir, role, delay_s)])
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    proc.kill()
+    proc.wait(10)
+
+
+def test_wait_ready_ignores_a_stale_marker_and_returns_on_the_childs(tmp_path):
+    run_dir = RunDir(tmp_path)
+    marker = run_dir.ready_marker("replay")
+    marker.parent.mkdir(parents=True)
+    # left by an earlier, crashed instance: another pid
+    marker.write_text(json.dumps({"role": "replay", "pid": 1, "endpoints": {}}))
+    proc = _service(run_dir, "replay")
+    try:
+        info = wait_ready(marker, proc, timeout_s=60)
+        assert info["pid"] == proc.pid and info["endpoints"] == {"listen": ["x"]}
+        assert proc.poll() is None
+    finally:
+        _stop(proc)
+
+
+def test_wait_ready_raises_when_the_child_exits_first(tmp_path):
+    run_dir = RunDir(tmp_path)
+    proc = subprocess.Popen([sys.executable, "-c", "import sys; sys.exit(3)"])
+    with pytest.raises(NotReadyError, match="code 3") as e:
+        wait_ready(run_dir.ready_marker("learner"), proc, timeout_s=60)
+    assert e.value.exit_code == 3
+
+
+def test_wait_ready_raises_when_a_service_it_needs_exits(tmp_path):
+    run_dir = RunDir(tmp_path)
+    replay = subprocess.Popen([sys.executable, "-c", "import sys; sys.exit(1)"])
+    learner = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        with pytest.raises(NotReadyError, match="replay .* exited with code 1") as e:
+            wait_ready(run_dir.ready_marker("learner"), learner, timeout_s=60, depends_on={"replay": replay})
+        assert e.value.exit_code is None and learner.poll() is None
+    finally:
+        _stop(learner)
+
+
+def test_wait_ready_times_out_and_stops_on_shutdown(tmp_path):
+    run_dir = RunDir(tmp_path)
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        with pytest.raises(NotReadyError, match="not ready") as e:
+            wait_ready(run_dir.ready_marker("learner"), proc, timeout_s=0.3)
+        assert e.value.exit_code is None
+        flag = ShutdownFlag(install=False)
+        flag.set()
+        assert wait_ready(run_dir.ready_marker("learner"), proc, timeout_s=60, shutdown=flag) is None
+    finally:
+        _stop(proc)
+
+
+def test_supervisor_exposes_the_process_to_wait_on(tmp_path):
+    run_dir = RunDir(tmp_path)
+    script = _service_script(run_dir, "replay", delay_s=0.0)
+    sup = Supervisor([ChildSpec("replay", [sys.executable, "-c", script])], run_dir.logs)
+    assert sup.process("replay") is None
+    sup.start("replay")
+    try:
+        assert wait_ready(run_dir.ready_marker("replay"), sup.process("replay"), timeout_s=60)["pid"] \
+            == sup.pid("replay")
+    finally:
+        sup.stop_all(["replay"], timeout_s=10)

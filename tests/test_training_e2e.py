@@ -2,7 +2,9 @@
 
 One short RPF run (tiny learning start, a few thousand transitions) in which one actor is
 SIGKILLed mid-run, then a --resume that must continue from the checkpoint's counters; and a
-DQN run stopped by SIGINT, which must stop every child cleanly with a final checkpoint.
+DQN run stopped by SIGINT, which must stop every child cleanly with a final checkpoint; and
+the start-up readiness check: actors start only once replay and the learner serve, and a
+service that dies or hangs before serving ends rpf-train at once with a clear error.
 """
 from __future__ import annotations
 
@@ -37,7 +39,7 @@ def _overrides(run_dir: Path, total: int) -> list[str]:
 
 
 def _train(args: list[str]) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "rpf.learner.train", *args],
+    return subprocess.Popen([sys.executable, "-m", "rpf.deploy.launcher", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -70,6 +72,17 @@ def _finish(proc: subprocess.Popen, timeout: float = 240) -> str:
     return out
 
 
+def _finish_failed(proc: subprocess.Popen, timeout: float = 120) -> str:
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+        pytest.fail(f"rpf-train did not give up:\n{out[-3000:]}")
+    assert proc.returncode == 1, out[-3000:]
+    return out
+
+
 def _pids(log: str, name: str) -> list[int]:
     return [int(p) for p in re.findall(rf"started {name} \(pid (\d+)\)", log)]
 
@@ -94,6 +107,8 @@ def test_rpf_run_survives_actor_sigkill_and_resumes(tmp_path):
 
     log = train_log.read_text()
     assert re.search(r"actor-0 died with exit code -9", log), log
+    assert log.index("replay ready") < log.index("started learner") < log.index("learner ready") \
+        < log.index("started actor-0")                                    # actors wait for both services
     assert len(_pids(log, "actor-0")) >= 2, "the killed actor was not restarted"
     st = _status(run_dir)
     assert st["transitions"] >= 4000 and st["updates"] > first["updates"]     # training went on
@@ -135,12 +150,37 @@ def test_dqn_run_stops_cleanly_on_sigint(tmp_path):
     assert st["algo"] == "dqn" and st["updates"] > 100
     assert (run_dir / "checkpoints" / f"ckpt_{st['transitions']:010d}.pt").exists()   # final checkpoint
     assert "stopped (SIGTERM)" in (run_dir / "logs" / "learner.log").read_text()
+    assert not list((run_dir / "status").glob("*.ready")), "a service left its readiness marker"
 
 
 def test_bad_config_is_refused_with_exit_code_2(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "rpf.learner.train", "--set", "agent.lr=fast",
+    out = subprocess.run([sys.executable, "-m", "rpf.deploy.launcher", "--set", "agent.lr=fast",
                           "--set", f"run_dir={tmp_path}"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "agent.lr" in out.stderr
+    out = subprocess.run([sys.executable, "-m", "rpf.deploy.launcher", "--ready-timeout", "0",
+                          "--set", f"run_dir={tmp_path}"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "--ready-timeout" in out.stderr
+
+
+def test_service_that_dies_before_serving_fails_the_run_at_once(tmp_path):
+    run_dir = tmp_path / "dies"
+    # the replay service refuses learning_starts > capacity at its start, after the launcher's checks
+    proc = _train(["--actors", "1", "--no-eval", *_overrides(run_dir, 4000),
+                   "--set", "replay.learning_starts=30000"])
+    out = _finish_failed(proc)
+    assert "replay did not become ready" in out and "exited with code 2" in out and "learning_starts" in out, out
+    assert "started learner" not in out and "started actor-0" not in out
+
+
+def test_service_not_ready_within_ready_timeout_fails_the_run(tmp_path):
+    run_dir = tmp_path / "slow"
+    stale = run_dir / "status" / "replay.ready"      # an earlier run's marker must not count
+    stale.parent.mkdir(parents=True)
+    stale.write_text(json.dumps({"role": "replay", "pid": 1, "endpoints": {}}))
+    proc = _train(["--actors", "1", "--no-eval", "--ready-timeout", "0.001", *_overrides(run_dir, 4000)])
+    out = _finish_failed(proc)
+    assert "replay did not become ready" in out and "not ready after 0.001 s" in out, out
+    assert "started actor-0" not in out
 
 
 def test_learner_sigkill_resumes_from_checkpoint_and_actors_follow(tmp_path):

@@ -60,9 +60,9 @@ def test_weights_round_trip():
 
 def test_weights_of_a_real_agent_round_trip_with_0d_beta():
     """The acting state holds beta as a 0-d array; it must come back 0-d and load in an actor."""
+    from rpf.common.acting import ActingNetwork
     from rpf.common.config import AgentConfig
     from rpf.learner.agent import EnsembleAgent
-    from rpf.learner.policy import ActingNetwork
 
     agent = EnsembleAgent(AgentConfig(n_members=3))
     state = agent.acting_state()

@@ -1,22 +1,16 @@
 """The fixed test episodes (SPEC §4) and the rule that keeps training seeds apart from them.
 
 An episode is fully determined by its seed (actors/scenario.generate_training_scenario).
-The 100 test seeds are TEST_SEED_BASE .. TEST_SEED_BASE+99 (EvalConfig.test_seed_base);
+The 100 test seeds are TEST_SEED_BASE .. TEST_SEED_BASE+99;
 training seeds are drawn from [0, TRAINING_SEED_LIMIT) = [0, 1_000_000), so the two sets
 are disjoint: no test episode is ever used in training.
 """
 from __future__ import annotations
 
-from rpf.common.config import EvalConfig
-
 TEST_SEED_BASE: int = 1_000_000
 N_TEST_EPISODES: int = 100
 TEST_SEEDS: tuple[int, ...] = tuple(range(TEST_SEED_BASE, TEST_SEED_BASE + N_TEST_EPISODES))
 TRAINING_SEED_LIMIT: int = TEST_SEED_BASE   # training seeds are in [0, TRAINING_SEED_LIMIT)
-
-if EvalConfig().test_seed_base != TEST_SEED_BASE:   # one definition; fail loudly if they drift
-    raise ImportError(f"EvalConfig.test_seed_base {EvalConfig().test_seed_base} != "
-                      f"TEST_SEED_BASE {TEST_SEED_BASE} in common/test_episodes.py")
 
 
 def is_training_seed(seed: int) -> bool:

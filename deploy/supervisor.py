@@ -61,6 +61,11 @@ class Supervisor:
     def start(self, name: str) -> None:
         self._start(self._children[name])
 
+    def process(self, name: str) -> subprocess.Popen | None:
+        """The child's current process (None before its start or after it was reaped), for
+        a caller that watches it without restarting it (the launcher's readiness wait)."""
+        return self._children[name].proc
+
     def pid(self, name: str) -> int | None:
         proc = self._children[name].proc
         return proc.pid if proc is not None and proc.poll() is None else None

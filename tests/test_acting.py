@@ -1,16 +1,28 @@
-"""Acting helpers: uncertainty math and the safe rule on hand-made Q, epsilon, the numpy acting network."""
+"""The acting model (common/acting.py): uncertainty math and the action rules on hand-made Q,
+epsilon, the numpy acting network against the torch one."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
 
-from rpf.common.config import AgentConfig
+from rpf.common.acting import (
+    ActingNetwork,
+    WeightsError,
+    acting_state,
+    check_rule_fits,
+    choose_action,
+    confidence,
+    ensemble_stats,
+    epsilon,
+    epsilon_greedy,
+    greedy_action,
+    safe_action,
+)
+from rpf.common.config import ALGOS, AgentConfig
 from rpf.common.spaces import MASK, N_SLOTS, OBS_DIM, SAFE_ACTION, VEHICLES
 from rpf.learner import network as net
 from rpf.learner.agent import EnsembleAgent
-from rpf.learner.policy import (ActingNetwork, EnsemblePolicy, WeightsError, confidence, ensemble_stats, epsilon,
-                                epsilon_greedy, greedy_action, safe_action)
 
 
 def q_from(columns: dict[int, list[float]], k: int = 4, base: float = 10.0) -> np.ndarray:
@@ -84,7 +96,7 @@ def _obs(n: int, seed: int) -> np.ndarray:
     return obs
 
 
-@pytest.mark.parametrize("algo", ["rpf", "dqn"])
+@pytest.mark.parametrize("algo", ALGOS)
 def test_acting_network_equals_the_torch_network_with_prior(algo):
     agent = EnsembleAgent(AgentConfig(algo=algo, n_members=4, seed=3))
     acting = ActingNetwork(agent.acting_state())
@@ -114,7 +126,8 @@ def test_acting_state_is_validated_with_the_bad_name():
     assert all(v.dtype == np.float32 and v.flags.c_contiguous for v in state.values())
     for mutate, match in ((lambda s: s.pop("prior.w2"), "missing.*prior.w2"),
                           (lambda s: s.update({"online.b3": np.zeros((3, 65), np.float32)}), "online.b3: shape"),
-                          (lambda s: s.update({"online.w4": s["online.w4"].astype(np.float64)}), "online.w4: expected a float32"),
+                          (lambda s: s.update({"online.w4": s["online.w4"].astype(np.float64)}),
+                           "online.w4: expected a float32"),
                           (lambda s: s.update({"junk": np.zeros(1, np.float32)}), "unexpected.*junk")):
         bad = dict(state)
         mutate(bad)
@@ -127,13 +140,42 @@ def test_acting_state_is_validated_with_the_bad_name():
     np.testing.assert_array_equal(acting.q_values(_obs(2, 0)[1]), before)   # old weights kept
 
 
-def test_policy_rules_on_a_real_network():
+def test_action_rules_on_a_real_network():
     cfg = AgentConfig(n_members=3)
-    policy = EnsemblePolicy(ActingNetwork(EnsembleAgent(cfg).acting_state()), cfg)
+    net_ = ActingNetwork(EnsembleAgent(cfg).acting_state())
     obs = _obs(3, seed=4)[2]
-    q = policy.net.q_values(obs)
-    assert policy.member_greedy(obs, 1) == int(np.argmax(q[1]))
-    assert policy.mean_greedy(obs) == int(np.argmax(q.mean(0)))
-    assert policy.safe(obs) == safe_action(q, cfg.c_v_safe)
+    q = net_.q_values(obs)
+    assert choose_action(q, "member", member=1).action == int(np.argmax(q[1]))
+    assert choose_action(q, "greedy").action == int(np.argmax(q.mean(0)))
+    d = choose_action(q, "safe", c_v_safe=cfg.c_v_safe)
+    assert (d.action, d.fell_back) == safe_action(q, cfg.c_v_safe) and d.q is q
+    assert choose_action(q[:1], "epsilon", eps=0.0, rng=np.random.default_rng(0)).action == int(np.argmax(q[0]))
     with pytest.raises(ValueError, match="member"):
-        policy.member_greedy(obs, 3)
+        choose_action(q, "member", member=3)
+    with pytest.raises(ValueError, match="random generator"):
+        choose_action(q, "epsilon", eps=0.5)
+    with pytest.raises(ValueError, match="action rule"):
+        choose_action(q, "careful")
+
+
+def test_rules_that_a_network_cannot_follow_are_refused_up_front():
+    check_rule_fits("safe", 10, 0.02)
+    with pytest.raises(ValueError, match="K >= 2"):
+        check_rule_fits("safe", 1, 0.02)
+    with pytest.raises(ValueError, match="c_v_safe"):
+        check_rule_fits("greedy", 10, -1.0)
+    with pytest.raises(ValueError, match="action rule"):
+        check_rule_fits("careful", 10, 0.02)
+
+
+def test_acting_state_from_flat_vectors_matches_the_learner_layout():
+    agent = EnsembleAgent(AgentConfig(n_members=3, seed=5))
+    state = acting_state(agent.online.detach().numpy(), agent.prior.numpy(), 3, agent.beta)
+    ref = agent.acting_state()
+    assert sorted(state) == sorted(ref)
+    for name, arr in ref.items():
+        np.testing.assert_array_equal(state[name], arr)
+    with pytest.raises(WeightsError, match="expected"):
+        acting_state(agent.online.detach().numpy()[:-1], None, 3, 0.0)
+    with pytest.raises(WeightsError, match="prior"):
+        acting_state(agent.online.detach().numpy(), None, 3, 50.0)

@@ -1,17 +1,42 @@
-"""Acting: Q of all members, ensemble uncertainty c_v, the safe policy, epsilon-greedy; numpy only.
+"""The acting model: Q of all members, ensemble uncertainty c_v, every action rule; numpy only.
 
-Why numpy: actors evaluate one state per step; at that size a torch call's dispatch costs more
-than the arithmetic (measured in bench/bench_learner.py), and actors then need no torch.
+One module that training actors, evaluation and the learner (its broadcast weights) all use,
+so there is one definition of how an action is chosen from Q.  Why numpy and not torch: actors
+evaluate one state per step, and at that size a torch call's dispatch costs more than the
+arithmetic (measured in bench/bench_learner.py); acting processes then need no torch at all.
+
 The math is pure functions on Q arrays ([K, A] for one state, [N, K, A] for many) so it can be
-tested on hand-made numbers; `ActingNetwork` wraps the weights from EnsembleAgent.acting_state().
+tested on hand-made numbers; `ActingNetwork` holds the weights of an acting state (the dict the
+learner broadcasts and a checkpoint holds, see `acting_state`); `choose_action` applies a rule.
 """
 from __future__ import annotations
+
+import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from rpf.common.config import AgentConfig
-from rpf.common.spaces import EGO, MASK, N_EGO_FEATURES, N_SLOTS, N_VEHICLE_FEATURES, OBS_DIM, SAFE_ACTION, VEHICLES
-from rpf.learner.network import HIDDEN_VEHICLE, LAYER_SHAPES
+from rpf.common.spaces import (
+    EGO,
+    HIDDEN_VEHICLE,
+    LAYER_SHAPES,
+    MASK,
+    N_EGO_FEATURES,
+    N_SLOTS,
+    N_VEHICLE_FEATURES,
+    OBS_DIM,
+    SAFE_ACTION,
+    VEHICLES,
+    flat_size,
+)
+
+# How an actor picks its action from Q [K, A]:
+#   "member"  RPF training: greedy on the episode's member Q_k (SPEC §3)
+#   "epsilon" DQN training: epsilon-greedy on its single network, epsilon from the run's transitions
+#   "greedy"  test time: argmax of the ensemble mean (for K=1 the single network)
+#   "safe"    the deployed policy: argmax of the mean over actions with c_v < c_v_safe, else a_safe
+ACTION_RULES = ("member", "epsilon", "greedy", "safe")
 
 
 class WeightsError(ValueError):
@@ -75,9 +100,71 @@ def confidence(c_v: np.ndarray | float, c_v_min: float, c_v_safe: float) -> np.n
     return 1.0 - (np.asarray(c_v, dtype=np.float64) - c_v_min) / (c_v_safe - c_v_min)
 
 
-# --- the acting network ---------------------------------------------------------------------
+@dataclass
+class Decision:
+    """An action and what it was chosen from."""
+    action: int
+    fell_back: bool = False           # the safe rule found no action with c_v < c_v_safe
+    q: np.ndarray | None = None       # [K, A] of every member; None where no network decided (SUMO driver)
+
+
+def choose_action(q: np.ndarray, rule: str, *, member: int = 0, eps: float = 0.0,
+                  rng: np.random.Generator | None = None, c_v_safe: float = 0.02) -> Decision:
+    """The one place an action is chosen from Q [K, A] (rules: ACTION_RULES)."""
+    if rule == "member":
+        if not 0 <= member < q.shape[0]:
+            raise ValueError(f"member must be in 0..{q.shape[0] - 1}, got {member}")
+        return Decision(greedy_action(q[member]), False, q)
+    if rule == "epsilon":
+        if rng is None:
+            raise ValueError("the epsilon rule needs a random generator")
+        return Decision(epsilon_greedy(q[0], eps, rng), False, q)
+    if rule == "greedy":
+        return Decision(greedy_action(q.mean(axis=0)), False, q)
+    if rule == "safe":
+        action, fell_back = safe_action(q, c_v_safe)
+        return Decision(action, fell_back, q)
+    raise ValueError(f"action rule must be one of {ACTION_RULES}, got {rule!r}")
+
+
+def check_rule_fits(rule: str, k: int, c_v_safe: float) -> None:
+    """Refuse a rule a network cannot follow, before any episode runs."""
+    if rule not in ACTION_RULES:
+        raise ValueError(f"action rule must be one of {ACTION_RULES}, got {rule!r}")
+    if rule == "safe" and k < 2:
+        raise ValueError(f"the safe policy needs an ensemble (K >= 2) for c_v; this network has K={k}")
+    if not (isinstance(c_v_safe, (int, float)) and c_v_safe > 0 and math.isfinite(c_v_safe)):
+        raise ValueError(f"c_v_safe must be a positive finite number, got {c_v_safe!r}")
+
+
+# --- acting states: the weights actors use ---------------------------------------------------
+def named_arrays(flat: np.ndarray, k: int, prefix: str) -> dict[str, np.ndarray]:
+    """Name-major flat float32 vector of K members -> {prefix + name: C-contiguous [K, *shape] copy}."""
+    flat = np.asarray(flat)
+    if flat.shape != (flat_size(k),):
+        raise WeightsError(f"flat weights have shape {flat.shape}, expected ({flat_size(k)},) for K={k}")
+    out, pos = {}, 0
+    for name, shape in LAYER_SHAPES.items():
+        n = k * math.prod(shape)
+        out[prefix + name] = np.array(flat[pos:pos + n].reshape(k, *shape), dtype=np.float32, order="C")
+        pos += n
+    return out
+
+
+def acting_state(online_flat: np.ndarray, prior_flat: np.ndarray | None, k: int, beta: float) -> dict[str, np.ndarray]:
+    """The acting-state dict ("online.w1": [K,4,32], ..., "prior.*" when beta != 0, "beta": 0-d)
+    from the learner's flat weight vectors: what the learner broadcasts and evaluation loads."""
+    if (prior_flat is None) != (beta == 0.0):
+        raise WeightsError(f"beta={beta} needs {'a' if beta else 'no'} prior")
+    out = named_arrays(online_flat, k, "online.")
+    if prior_flat is not None:
+        out.update(named_arrays(prior_flat, k, "prior."))
+    out["beta"] = np.array(beta, dtype=np.float32)
+    return out
+
+
 def expected_shapes(k: int, with_prior: bool) -> dict[str, tuple[int, ...]]:
-    """The names and shapes EnsembleAgent.acting_state() produces for K members."""
+    """The names and shapes of an acting state for K members."""
     out = {f"online.{n}": (k, *s) for n, s in LAYER_SHAPES.items()}
     if with_prior:
         out.update({f"prior.{n}": (k, *s) for n, s in LAYER_SHAPES.items()})
@@ -112,6 +199,7 @@ def validate_acting_state(state: dict[str, np.ndarray]) -> tuple[int, float]:
     return k, beta
 
 
+# --- the acting network ---------------------------------------------------------------------
 class ActingNetwork:
     """All K members (online + beta * prior) for acting, from an acting-state dict.
 
@@ -190,28 +278,3 @@ class ActingNetwork:
         adv = o[..., 1:]
         q = o[..., :1] + adv - adv.mean(axis=-1, keepdims=True)
         return q[:self.k] + q[self.k:] if self._m > self.k else q
-
-
-class EnsemblePolicy:
-    """What an actor or evaluator calls per step: Q of all members for a state, then one of
-    the SPEC's action rules."""
-
-    def __init__(self, net: ActingNetwork, cfg: AgentConfig):
-        self.net, self.cfg = net, cfg
-
-    def member_greedy(self, obs: np.ndarray, member: int) -> int:
-        """RPF training: the episode's member acts greedily on its own Q_k."""
-        if not 0 <= member < self.net.k:
-            raise ValueError(f"member must be in 0..{self.net.k - 1}, got {member}")
-        return greedy_action(self.net.q_values(obs)[member])
-
-    def mean_greedy(self, obs: np.ndarray) -> int:
-        """Test time without the threshold: argmax of the ensemble mean."""
-        return greedy_action(self.net.q_values(obs).mean(axis=0))
-
-    def safe(self, obs: np.ndarray) -> tuple[int, bool]:
-        return safe_action(self.net.q_values(obs), self.cfg.c_v_safe)
-
-    def dqn(self, obs: np.ndarray, step: int, rng: np.random.Generator) -> int:
-        """DQN training: epsilon-greedy with epsilon(step)."""
-        return epsilon_greedy(self.net.q_values(obs)[0], epsilon(step, self.cfg), rng)

@@ -1,0 +1,160 @@
+"""The one episode loop (Acme's EnvironmentLoop): training, test episodes, OOD cases, figures.
+
+Every episode of the system runs here, so the `info` keys of HighwayEnv are tallied in one
+place and every number (training statistics, test results, OOD traces, recorded pictures)
+comes out of the same code path.  The actor (common/core.Actor) chooses; a training actor
+hands each step to its adder in `observe`, an evaluating actor has none.
+
+Per step: actor.update() (new weights, if any), actor.select_action(obs), env.step,
+actor.observe(...), and a StepRecord of the decision: c_v of the chosen action and the
+continuous confidence 1 - (c_v - c_v_min)/(c_v_safe - c_v_min), NaN where undefined (K=1,
+SUMO driver), reported unclipped.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from rpf.actors.highway_env import HighwayEnv
+from rpf.actors.scenario import Scenario
+from rpf.actors.trajectory import ego_gaps, read_frame
+from rpf.common.acting import confidence, ensemble_stats
+from rpf.common.core import Actor
+from rpf.common.shutdown import ShutdownFlag
+
+
+@dataclass(slots=True)
+class StepRecord:
+    """One decision at time t (s) and what the step that followed it gave."""
+    t: int
+    action: int
+    fell_back: bool
+    ego_speed: float                  # at decision time
+    cv_chosen: float                  # NaN where undefined
+    confidence: float                 # NaN where undefined
+    reward: float
+    near: list[str]
+    cv: list[float] | None = None     # c_v of every action (with record_q)
+    q_mean: list[float] | None = None
+
+
+@dataclass
+class EpisodeResult:
+    seed: int | None
+    ret: float
+    length: int
+    collision: bool
+    off_road: bool
+    lane_changes: int
+    near_time_gap: int
+    near_emergency_brake: int
+    steps: list[StepRecord] = field(default_factory=list)
+    frames: list[dict[str, Any]] | None = None   # world states t = 0..length (record_frames)
+    min_gap_ahead: float = math.nan
+    min_gap_behind: float = math.nan
+
+    @property
+    def cv_chosen(self) -> np.ndarray:
+        return np.array([s.cv_chosen for s in self.steps], dtype=np.float64)
+
+    @property
+    def fallbacks(self) -> int:
+        return sum(s.fell_back for s in self.steps)
+
+    @property
+    def near_collisions(self) -> int:
+        """Steps with at least one near collision (r_near is paid at most once per step)."""
+        return sum(bool(s.near) for s in self.steps)
+
+    @property
+    def cv_mean(self) -> float | None:
+        """Mean c_v of the chosen actions; None where undefined (K=1) or not finite."""
+        cv = self.cv_chosen
+        if cv.size == 0 or not np.isfinite(cv).all():
+            return None
+        return float(cv.mean())
+
+
+def _check_env_fits(env: HighwayEnv, actor: Actor) -> None:
+    want = getattr(actor, "ego_driver", "agent")
+    if env.ego_driver != want:
+        raise ValueError(f"actor {actor.name!r} needs HighwayEnv(ego_driver={want!r}), "
+                         f"the env has ego_driver={env.ego_driver!r}")
+
+
+def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scenario: Scenario | None = None,
+                c_v_min: float = 0.01, c_v_safe: float = 0.02, max_steps: int | None = None,
+                record_q: bool = False, record_frames: bool = False,
+                after_reset: Callable[[], None] | None = None) -> EpisodeResult:
+    """One episode: test or training episode `seed`, or `scenario` placed exactly.  `after_reset`
+    runs once after placement (e.g. to switch off lane changes of scenario vehicles in libsumo).
+    `max_steps` ends the episode earlier than the env's own limit.  With `record_frames` (needs
+    libsumo, which the env holds) every world state is kept and the minimum gaps are computed."""
+    _check_env_fits(env, actor)
+    if (seed is None) == (scenario is None):
+        raise ValueError("run_episode needs exactly one of seed= or scenario=")
+    obs, info = env.reset(seed=seed) if scenario is None else env.reset(options={"scenario": scenario})
+    if after_reset is not None:
+        after_reset()
+    actor.observe_first(obs)
+    cfg = env.cfg
+    frames = [read_frame(cfg)] if record_frames else None
+    speed, t, done = float(info["ego_speed"]), 0, False
+    res = EpisodeResult(seed=info["seed"], ret=0.0, length=0, collision=False, off_road=False,
+                        lane_changes=0, near_time_gap=0, near_emergency_brake=0, frames=frames)
+    limit = cfg.max_steps if max_steps is None else max_steps
+    while not done and t < limit:
+        actor.update()
+        d = actor.select_action(obs)
+        cv_all, cv_chosen, conf = None, math.nan, math.nan
+        if d.q is not None and d.q.shape[0] > 1:
+            cv_all = ensemble_stats(d.q)[2]
+            cv_chosen = float(cv_all[d.action])
+            conf = float(confidence(cv_chosen, c_v_min, c_v_safe))
+        next_obs, reward, terminated, truncated, info = env.step(d.action)
+        actor.observe(obs, d, reward, next_obs, terminated, truncated)
+        near = info["near_collision"]
+        rec = StepRecord(t, int(d.action), bool(d.fell_back), speed, cv_chosen, conf, float(reward), list(near))
+        if record_q and d.q is not None:
+            rec.q_mean = d.q.mean(axis=0).astype(float).tolist()
+            rec.cv = cv_all.astype(float).tolist() if cv_all is not None else [math.nan] * d.q.shape[1]
+        res.steps.append(rec)
+        res.ret += float(reward)
+        t += 1
+        speed = float(info["ego_speed"])
+        res.collision |= bool(info["collision"])
+        res.off_road |= bool(info["off_road"])
+        res.lane_changes += bool(info["lane_change_started"])
+        res.near_time_gap += "time_gap" in near
+        res.near_emergency_brake += "emergency_brake" in near
+        if frames is not None:
+            frames.append(read_frame(cfg))
+        obs = next_obs
+        done = terminated or truncated
+    res.length = t
+    if frames is not None:
+        gaps = [ego_gaps(f, cfg) for f in frames]
+        res.min_gap_ahead = min(g[0] for g in gaps)
+        res.min_gap_behind = min(g[1] for g in gaps)
+    return res
+
+
+def run_test_episodes(env: HighwayEnv, actor: Actor, seeds: Iterable[int], *, c_v_min: float = 0.01,
+                      c_v_safe: float = 0.02, progress: bool = False, stop: ShutdownFlag | None = None,
+                      desc: str = "evaluation") -> list[EpisodeResult]:
+    """The episodes of `seeds` in order; `stop` ends early (the caller sees fewer results)."""
+    seeds = list(seeds)
+    it: Iterable[int] = seeds
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(seeds, desc=desc, unit="episode", leave=False)
+    out = []
+    for seed in it:
+        if stop is not None and stop.requested:
+            break
+        out.append(run_episode(env, actor, seed=seed, c_v_min=c_v_min, c_v_safe=c_v_safe))
+    return out

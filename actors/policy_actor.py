@@ -1,0 +1,108 @@
+"""Actors for the episode loop: a Q-ensemble following one action rule, and SUMO's own driver.
+
+`PolicyActor` is the same class for training and evaluation (Acme's shape: select_action /
+observe / update).  Training: rule "member" (RPF: one member drawn uniformly per episode,
+greedy on Q_k) or "epsilon" (DQN: epsilon-greedy with epsilon from the run's transition
+count), with an adder and a variable client.  Evaluation: rule "greedy" (argmax of the
+ensemble mean) or "safe" (SPEC §3's deployed policy), with neither.  How an action follows
+from Q is common/acting.choose_action, the one definition.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from rpf.common.acting import ActingNetwork, Decision, check_rule_fits, choose_action, epsilon
+from rpf.common.config import AgentConfig
+from rpf.common.core import Adder, VariableClient
+from rpf.common.spaces import SAFE_ACTION
+
+
+class PolicyActor:
+    """Chooses with `rule` on the ensemble `net`; stores through `adder` when it has one."""
+
+    def __init__(self, net: ActingNetwork | None, rule: str, cfg: AgentConfig | None = None, *,
+                 rng: np.random.Generator | None = None, adder: Adder | None = None,
+                 variable_client: VariableClient | None = None, c_v_safe: float | None = None, name: str = ""):
+        self.cfg = cfg or AgentConfig()
+        self.rule = rule
+        self.c_v_safe = float(self.cfg.c_v_safe if c_v_safe is None else c_v_safe)
+        if net is not None:
+            check_rule_fits(rule, net.k, self.c_v_safe)
+        if rule in ("member", "epsilon") and rng is None:
+            raise ValueError(f"rule {rule!r} needs a random generator")
+        self.net, self.rng, self.adder, self.variable_client = net, rng, adder, variable_client
+        self.name = name or rule
+        self.version = -1          # version of the weights acted with (set by the variable client)
+        self.member = 0            # the episode's member (rule "member")
+        self.env_steps = 0
+        self.global_steps = 0      # transitions of the whole run, for the DQN epsilon schedule
+
+    @property
+    def k(self) -> int:
+        return 0 if self.net is None else self.net.k
+
+    def set_weights(self, version: int, weights: dict[str, np.ndarray]) -> None:
+        """New acting weights (validated by ActingNetwork; on error the old ones stay)."""
+        if self.net is None:
+            net = ActingNetwork(weights)
+            check_rule_fits(self.rule, net.k, self.c_v_safe)
+            self.net = net
+        else:
+            self.net.load(weights)
+        self.version = version
+
+    # --- common/core.Actor ---------------------------------------------------------------
+    def observe_first(self, obs: np.ndarray) -> None:
+        if self.net is None:
+            raise RuntimeError(f"actor {self.name!r} has no weights yet")
+        if self.rule == "member":
+            self.member = int(self.rng.integers(self.net.k))
+
+    def select_action(self, obs: np.ndarray) -> Decision:
+        q = self.net.q_values(obs)                      # [K, 10]
+        eps = epsilon(max(self.global_steps, self.env_steps), self.cfg) if self.rule == "epsilon" else 0.0
+        return choose_action(q, self.rule, member=self.member, eps=eps, rng=self.rng, c_v_safe=self.c_v_safe)
+
+    def observe(self, obs: np.ndarray, decision: Decision, reward: float, next_obs: np.ndarray,
+                terminated: bool, truncated: bool) -> None:
+        self.env_steps += 1
+        if self.adder is not None:
+            self.adder.add(obs, decision.action, reward, next_obs, terminated, truncated, self.version)
+            if terminated or truncated:
+                self.adder.end_episode()
+
+    def update(self) -> None:
+        if self.variable_client is not None:
+            self.variable_client.update()
+
+
+class FunctionActor:
+    """An actor whose action is a function of the observation: no network, nothing stored
+    (a fixed or random baseline in tests and benchmarks)."""
+    ego_driver = "agent"
+
+    def __init__(self, choose: Callable[[np.ndarray], int], name: str):
+        self._choose, self.name = choose, name
+
+    def observe_first(self, obs: np.ndarray) -> None:
+        pass
+
+    def select_action(self, obs: np.ndarray) -> Decision:
+        return Decision(int(self._choose(obs)))
+
+    def observe(self, obs, decision, reward, next_obs, terminated, truncated) -> None:
+        pass
+
+    def update(self) -> None:
+        pass
+
+
+class SumoDriverActor(FunctionActor):
+    """SUMO drives the ego; the action sent is ignored by HighwayEnv(ego_driver='sumo').
+    Evaluating it through the same loop must give normalised return 1.0."""
+    ego_driver = "sumo"
+
+    def __init__(self):
+        super().__init__(lambda obs: SAFE_ACTION, "sumo_driver")

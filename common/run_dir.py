@@ -1,0 +1,122 @@
+"""Every path under a run directory, in one place.
+
+Why one module: the learner writes checkpoints and status, the replay service its snapshot,
+the evaluator its results, the launcher the logs and the resolved config, and each reads
+some of the others' files.  If each built its own paths (or its own checkpoint-name regex),
+a rename in one would silently break another.  All of them ask `RunDir`.
+
+    RUN_DIR/config.toml                          resolved config (what the run used)
+    RUN_DIR/logs/<process>.log                   one log per process
+    RUN_DIR/checkpoints/ckpt_<transitions:010d>.pt
+    RUN_DIR/replay/snapshot.bin                  the replay service's snapshot
+    RUN_DIR/episodes.csv                         every training episode (the learner writes it)
+    RUN_DIR/status/<role>.json                   live counters (status/learner.json)
+    RUN_DIR/status/<role>.ready                  written by a service once it serves (launcher's readiness check)
+    RUN_DIR/eval/history.csv                     one row per evaluated checkpoint (rpf-eval --watch)
+    RUN_DIR/eval/<checkpoint stem>/<policy>/     summary.json, episodes.csv, steps.csv
+    RUN_DIR/eval/sumo_driver_<digest>.json       the SUMO driver's cached returns
+    RUN_DIR/ood/<case>_<agent>.{json,csv}        out-of-distribution runs
+    RUN_DIR/figures/*.png, *.gif                 rpf-eval --figures
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+CHECKPOINT_RE = re.compile(r"^ckpt_(\d+)\.pt$")
+
+
+def checkpoint_name(transitions: int) -> str:
+    """The file name of the checkpoint taken at `transitions` (zero-padded, so names sort)."""
+    if transitions < 0:
+        raise ValueError(f"transitions must be >= 0, got {transitions}")
+    return f"ckpt_{int(transitions):010d}.pt"
+
+
+def transitions_of_checkpoint(path: str | Path) -> int | None:
+    """The transition count in a checkpoint's file name, or None if it is not one."""
+    m = CHECKPOINT_RE.match(Path(path).name)
+    return int(m.group(1)) if m else None
+
+
+class RunDir:
+    """The layout of one run directory (paths only; nothing is created until asked)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    def __repr__(self) -> str:
+        return f"RunDir({str(self.root)!r})"
+
+    @classmethod
+    def of_checkpoint(cls, path: str | Path) -> RunDir | None:
+        """The run a checkpoint belongs to (RUN_DIR/checkpoints/ckpt_*.pt), else None."""
+        p = Path(path).resolve()
+        return cls(p.parent.parent) if p.parent.name == "checkpoints" else None
+
+    # --- the launcher's -------------------------------------------------------------
+    @property
+    def config(self) -> Path:
+        return self.root / "config.toml"
+
+    @property
+    def logs(self) -> Path:
+        return self.root / "logs"
+
+    def log(self, process: str) -> Path:
+        return self.logs / f"{process}.log"
+
+    # --- the learner's --------------------------------------------------------------
+    @property
+    def checkpoints(self) -> Path:
+        return self.root / "checkpoints"
+
+    def checkpoint(self, transitions: int) -> Path:
+        return self.checkpoints / checkpoint_name(transitions)
+
+    def list_checkpoints(self) -> list[tuple[int, Path]]:
+        """(transitions, path) of every checkpoint, oldest first."""
+        if not self.checkpoints.is_dir():
+            return []
+        found = ((transitions_of_checkpoint(p), p) for p in self.checkpoints.iterdir())
+        return sorted((t, p) for t, p in found if t is not None)
+
+    def latest_checkpoint(self) -> Path | None:
+        found = self.list_checkpoints()
+        return found[-1][1] if found else None
+
+    @property
+    def episodes_csv(self) -> Path:
+        return self.root / "episodes.csv"
+
+    @property
+    def status_dir(self) -> Path:
+        return self.root / "status"
+
+    def status(self, role: str) -> Path:
+        return self.status_dir / f"{role}.json"
+
+    def ready_marker(self, role: str) -> Path:
+        return self.status_dir / f"{role}.ready"
+
+    # --- the replay service's --------------------------------------------------------
+    @property
+    def snapshot(self) -> Path:
+        return self.root / "replay" / "snapshot.bin"
+
+    # --- the evaluator's --------------------------------------------------------------
+    @property
+    def eval_dir(self) -> Path:
+        return self.root / "eval"
+
+    @property
+    def eval_history(self) -> Path:
+        return self.eval_dir / "history.csv"
+
+    @property
+    def ood_dir(self) -> Path:
+        return self.root / "ood"
+
+    @property
+    def figures_dir(self) -> Path:
+        return self.root / "figures"

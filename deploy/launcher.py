@@ -1,0 +1,216 @@
+"""rpf-train: the whole system on this machine, one command.
+
+Starts the replay service, the learner, N actors and the periodic evaluator as separate
+processes talking Zenoh over loopback; restarts any that dies; shows a live progress line;
+on Ctrl-C (or SIGTERM) stops actors first, then the learner (final checkpoint) and replay
+(snapshot).  Everything goes under one run directory (rpf.common.run_dir.RunDir).
+
+Start order: replay, then the learner once replay is ready, then actors and the evaluator
+once the learner is ready.  Ready means the service wrote its marker (rpf.deploy.readiness)
+with the child's pid; a child that dies first, or is not ready within `--ready-timeout`,
+ends the run at once with exit code 1 instead of leaving actors to talk to nobody.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from tqdm import tqdm
+
+from rpf.common.cli import EXIT_BAD_CONFIG, config_error, config_parser, parse_config
+from rpf.common.config import ALGOS, ConfigError, RunConfig, save_config
+from rpf.common.logs import setup_logging
+from rpf.common.run_dir import RunDir
+from rpf.common.shutdown import ShutdownFlag
+from rpf.deploy.readiness import NotReadyError, wait_ready
+from rpf.deploy.supervisor import ChildSpec, Supervisor
+
+log = logging.getLogger(__name__)
+PROGRESS_LOG_S = 30.0
+# Generous: a first start on a machine compiles the learner's kernels, a replay restore
+# reads a snapshot of up to ~0.5 GB, and CI machines are slow.  A child that dies is seen at once.
+READY_TIMEOUT_S = 180.0
+SERVICES = ("replay", "learner")        # started one after the other, each waited for
+
+
+def child_specs(cfg: RunConfig, config_path: Path, n_actors: int, with_eval: bool) -> list[ChildSpec]:
+    """The processes of a local run, in start order."""
+    py, conf = sys.executable, ["--config", str(config_path)]
+    specs = [ChildSpec("replay", [py, "-m", "rpf.replay.service", *conf]),
+             # A restarted learner continues from its newest checkpoint.
+             ChildSpec("learner", [py, "-m", "rpf.learner.learner_worker", *conf, "--resume"])]
+    specs += [ChildSpec(f"actor-{i}", [py, "-m", "rpf.actors.actor_worker", *conf, "--actor-id", str(i)])
+              for i in range(n_actors)]
+    if with_eval:
+        specs.append(ChildSpec("eval", [py, "-m", "rpf.actors.eval_main", *conf, "--watch", cfg.run_dir]))
+    return specs
+
+
+def read_status(run_dir: RunDir) -> dict | None:
+    try:
+        return json.loads(run_dir.status("learner").read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def _fmt(v: float | None, spec: str) -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def progress_fields(st: dict) -> dict[str, str]:
+    """The live line: updates/s, stored transitions/s, env steps/s (episode-end granularity),
+    recent return, collision share, mean c_v."""
+    return {"upd/s": _fmt(st.get("updates_per_s"), ".0f"),
+            "tr/s": _fmt(st.get("transitions_per_s"), ".0f"),
+            "env/s": _fmt(st.get("env_steps_per_s"), ".0f"),
+            "ret": _fmt(st.get("recent_return"), ".1f"),
+            "col": _fmt(st.get("recent_collision_share"), ".2f"),
+            "cv": _fmt(st.get("recent_cv_mean"), ".4f"),
+            "ep": str(st.get("episodes", 0))}
+
+
+def prepare_run_dir(cfg: RunConfig, resume: bool) -> Path:
+    """Refuse to start over an existing run unless resuming; write the resolved config."""
+    run_dir = RunDir(cfg.run_dir)
+    if not resume and run_dir.latest_checkpoint() is not None:
+        raise ConfigError(f"{run_dir.root} already holds a run (checkpoints/); pass --resume to continue it "
+                          f"or --set run_dir=... for a new one")
+    run_dir.logs.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, run_dir.config)
+    return run_dir.config
+
+
+def _log_tail(path: Path, lines: int = 8) -> str:
+    try:
+        return "".join(path.read_text(errors="replace").splitlines(keepends=True)[-lines:]).rstrip()
+    except FileNotFoundError:
+        return ""
+
+
+def start_services(sup: Supervisor, run_dir: RunDir, names: list[str], timeout_s: float,
+                   shutdown: ShutdownFlag) -> str | None:
+    """Start each service and wait for its readiness marker before the next (each later one
+    fails if an earlier one dies meanwhile: the learner needs replay).  Returns None
+    when all serve, else why not to go on (a signal; a service that exited 0 before serving,
+    e.g. a resumed learner with no transitions left).  Raises NotReadyError otherwise."""
+    started: dict[str, subprocess.Popen] = {}
+    for name in names:
+        run_dir.ready_marker(name).unlink(missing_ok=True)     # an earlier run's, now meaningless
+        sup.start(name)
+        try:
+            info = wait_ready(run_dir.ready_marker(name), sup.process(name), timeout_s, shutdown,
+                              depends_on=started)
+        except NotReadyError as e:
+            if e.exit_code == 0:
+                return f"{name} finished before it served (exit code 0)"
+            tail = _log_tail(run_dir.log(name))
+            raise NotReadyError(f"{name} did not become ready: {e}; see {run_dir.log(name)}"
+                                + (f"; its last lines:\n{tail}" if tail else ""), e.exit_code) from None
+        if info is None:
+            return f"{shutdown.signal_name} while starting {name}"
+        log.info("%s ready (pid %d, endpoints %s)", name, info["pid"], info.get("endpoints"))
+        started[name] = sup.process(name)
+    return None
+
+
+def supervise(cfg: RunConfig, sup: Supervisor, shutdown: ShutdownFlag) -> int:
+    """Poll children and status until the learner finishes or a signal; returns exit code."""
+    run_dir = RunDir(cfg.run_dir)
+    total = cfg.learner.total_transitions
+    interactive = sys.stderr.isatty()
+    bar = tqdm(total=total, unit="tr", dynamic_ncols=True, smoothing=0.1, mininterval=1.0,
+               disable=not interactive, file=sys.stderr)
+    last_line = time.monotonic()
+    try:
+        while not shutdown.wait(1.0):
+            sup.poll()
+            st = read_status(run_dir)
+            if st is not None:
+                bar.n = min(total, int(st.get("transitions", 0)))
+                bar.set_postfix(progress_fields(st), refresh=False)
+                bar.refresh()
+                if not interactive and time.monotonic() - last_line >= PROGRESS_LOG_S:
+                    last_line = time.monotonic()   # no terminal (a log file, CI): a line now and then
+                    log.info("%d/%d transitions, %s", st.get("transitions", 0), total,
+                             ", ".join(f"{k} {v}" for k, v in progress_fields(st).items()))
+            if sup.finished("learner"):
+                log.info("learner finished: %d transitions", bar.n)
+                return 0
+            if sup.restarts("learner") > 20 or sup.restarts("replay") > 20:
+                log.error("learner or replay keeps dying; see %s", run_dir.logs)
+                return 1
+    finally:
+        bar.close()
+    log.info("%s: stopping all processes", shutdown.signal_name)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = config_parser("rpf-train", __doc__.splitlines()[0])
+    p.add_argument("--resume", action="store_true", help="continue the run in run_dir")
+    p.add_argument("--algo", choices=ALGOS, help="shorthand for --set agent.algo=...")
+    p.add_argument("--actors", type=int, help="shorthand for --set actor.n_actors=N")
+    p.add_argument("--run-dir", help="shorthand for --set run_dir=DIR")
+    p.add_argument("--no-eval", action="store_true", help="no periodic evaluation process")
+    p.add_argument("--ready-timeout", type=float, default=READY_TIMEOUT_S, metavar="SECONDS",
+                   help=f"how long replay and the learner each may take to serve (default {READY_TIMEOUT_S:g})")
+    return p
+
+
+def shorthand_overrides(args: argparse.Namespace) -> list[str]:
+    """--algo, --actors, --run-dir as `--set`s (they win over the user's `--set`s)."""
+    extra = [f"agent.algo={args.algo}"] if args.algo else []
+    extra += [f"actor.n_actors={args.actors}"] if args.actors is not None else []
+    return extra + ([f"run_dir={args.run_dir}"] if args.run_dir else [])
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args, cfg = parse_config(parser, argv, shorthand_overrides)
+    if cfg is None:
+        return EXIT_BAD_CONFIG
+    try:
+        if cfg.actor.n_actors < 1:
+            raise ConfigError(f"actor.n_actors must be >= 1, got {cfg.actor.n_actors}")
+        if not args.ready_timeout > 0:
+            raise ConfigError(f"--ready-timeout must be > 0, got {args.ready_timeout}")
+        config_path = prepare_run_dir(cfg, args.resume)
+    except ConfigError as e:
+        return config_error(parser, e)
+    run_dir = RunDir(cfg.run_dir)
+    setup_logging("train", cfg.log_level, str(run_dir.log("train")))
+    specs = child_specs(cfg, config_path, cfg.actor.n_actors, not args.no_eval)
+    shutdown = ShutdownFlag()
+    sup = Supervisor(specs, run_dir.logs)
+    log.info("run %s: %s, %d actors, %d transitions; logs in %s", cfg.run_dir, cfg.agent.algo,
+             cfg.actor.n_actors, cfg.learner.total_transitions, run_dir.logs)
+    code = 1
+    try:
+        not_started = start_services(sup, run_dir, list(SERVICES), args.ready_timeout, shutdown)
+        if not_started is None:
+            for spec in specs:
+                if spec.name not in SERVICES:
+                    sup.start(spec.name)
+            code = supervise(cfg, sup, shutdown)
+        else:
+            log.info("%s: stopping", not_started)
+            code = 0
+    except NotReadyError as e:
+        log.error("%s", e)
+    finally:
+        order = [s.name for s in specs if s.name.startswith("actor")] + \
+                [s.name for s in specs if s.name == "eval"] + ["learner", "replay"]
+        codes = sup.stop_all(order, timeout_s=60.0)
+        bad = {n: c for n, c in codes.items() if c not in (None, 0)}
+        if bad:
+            log.warning("children exited non-zero at shutdown: %s", bad)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,57 @@
+"""The adder: what a training actor observes, turned into the columnar messages replay stores.
+
+Part of the replay role's public client (actors import it; it knows nothing of SUMO or the
+network).  It owns SPEC §2's storage rule: a time-out is not terminal, so the last transition
+of an episode that ends by truncation without termination is not stored, and the agent
+treats the episode as endless.  Transitions are buffered column by column and handed to
+`send` (the actor's ReplayWriter hand-off) when `capacity` are buffered and at episode end.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from rpf.common.batches import FIELD_DTYPES, Transitions
+from rpf.common.spaces import OBS_DIM
+
+
+class TransitionAdder:
+    """Columnar buffer of transitions not yet handed to replay, with the time-out rule."""
+
+    def __init__(self, capacity: int, send: Callable[[Transitions], None]):
+        if capacity < 1:
+            raise ValueError(f"adder capacity must be >= 1, got {capacity}")
+        self._cols = {f: np.zeros((capacity, OBS_DIM) if f in ("obs", "next_obs") else capacity, d)
+                      for f, d in FIELD_DTYPES.items()}
+        self._send = send
+        self.n = 0              # buffered now
+        self.stored = 0         # accepted for storage since the start (buffered or sent)
+
+    def add(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray,
+            terminated: bool, truncated: bool, weight_version: int) -> bool:
+        """One step of an episode; False (nothing stored) for a time-out's last step."""
+        if truncated and not terminated:
+            return False
+        i, c = self.n, self._cols
+        c["obs"][i] = obs
+        c["action"][i] = action
+        c["reward"][i] = reward
+        c["next_obs"][i] = next_obs
+        c["terminated"][i] = terminated
+        c["weight_version"][i] = weight_version
+        self.n += 1
+        self.stored += 1
+        if self.n == c["action"].shape[0]:
+            self._send(self.take())
+        return True
+
+    def end_episode(self) -> None:
+        if self.n:
+            self._send(self.take())
+
+    def take(self) -> Transitions:
+        """What is buffered, as one Transitions (copied), and empty the buffer."""
+        t = Transitions(**{f: a[:self.n].copy() for f, a in self._cols.items()})
+        self.n = 0
+        return t

@@ -1,0 +1,96 @@
+"""Rooms are roles: which top-level folder may import which, and acting needs no torch.
+
+    common/   shared definitions (layouts, wire, config, the acting model); imports no role
+    actors/   acting and evaluation: common/ and replay's public client only
+    replay/   the replay service and its clients: common/ only
+    learner/  the update: common/ and replay's public client
+    deploy/   starts the roles together: anything
+Checked on the source (every import statement, also those inside functions) and by
+importing the acting modules in a fresh interpreter.
+"""
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from eval_helpers import new_agent, save_run_checkpoint
+
+REPO = Path(__file__).resolve().parents[1]
+ROOMS = ("common", "actors", "replay", "learner", "deploy")
+ALLOWED = {
+    "common": {"common"},
+    "actors": {"common", "actors", "replay.client", "replay.adder"},
+    "replay": {"common", "replay"},
+    "learner": {"common", "learner", "replay.client"},
+    "deploy": set(ROOMS),
+}
+
+
+def _rpf_imports(path: Path) -> list[tuple[int, str]]:
+    """(line, 'room.module') of every `rpf.*` import in a file."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        names = []
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+        for name in names:
+            if name.startswith("rpf."):
+                out.append((node.lineno, name[4:]))
+    return out
+
+
+def _allowed(target: str, room: str) -> bool:
+    return any(target == a or target.startswith(a + ".") for a in ALLOWED[room])
+
+
+@pytest.mark.parametrize("room", ROOMS)
+def test_each_room_imports_only_what_its_role_may(room):
+    bad = []
+    for path in sorted((REPO / room).rglob("*.py")):
+        seen = {}
+        for line, target in _rpf_imports(path):
+            # `from rpf.replay import client` names rpf.replay and rpf.replay.client: judge the longest
+            seen.setdefault(line, []).append(target)
+        for line, targets in seen.items():
+            if not any(_allowed(t, room) for t in targets):
+                bad.append(f"{path.relative_to(REPO)}:{line} imports rpf.{max(targets, key=len)}")
+    assert not bad, "imports across role boundaries:\n" + "\n".join(bad)
+
+
+def test_the_checker_sees_a_forbidden_import(tmp_path):
+    p = tmp_path / "x.py"
+    p.write_text("def f():\n    from rpf.learner.agent import EnsembleAgent\n")
+    assert _rpf_imports(p) == [(2, "learner.agent"), (2, "learner.agent.EnsembleAgent")]
+    assert not _allowed("learner.agent", "actors") and _allowed("replay.client", "actors")
+
+
+ACTING_MODULES = ["rpf.actors.actor_worker", "rpf.actors.eval_main", "rpf.actors.eval_watch",
+                  "rpf.actors.evaluation", "rpf.actors.eval_outputs", "rpf.actors.ood_scenarios",
+                  "rpf.actors.environment_loop", "rpf.actors.policy_actor", "rpf.common.checkpoint_file"]
+
+
+def _fresh(code: str) -> str:
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    return r.stdout
+
+
+def test_acting_and_evaluation_import_no_torch():
+    out = _fresh(f"import sys\nfor m in {ACTING_MODULES!r}: __import__(m)\n"
+                 "print(sorted(m for m in sys.modules if m == 'torch' or m.startswith('rpf.learner')))")
+    assert out.strip() == "[]"
+
+
+def test_reading_a_checkpoint_builds_no_learner(tmp_path):
+    path = save_run_checkpoint(tmp_path, new_agent("rpf", seed=3), 50_000)
+    out = _fresh("import sys\nfrom rpf.common.checkpoint_file import read_acting_checkpoint\n"
+                 f"ck = read_acting_checkpoint({str(path)!r})\n"
+                 "print(ck.algo, ck.k, ck.beta, ck.transitions, "
+                 "sorted(m for m in sys.modules if m.startswith('rpf.learner') or m == 'numba'))")
+    assert out.split() == ["rpf", "10", "50.0", "50000", "[]"]
