@@ -152,6 +152,14 @@ class EvalConfig:
 
 
 @dataclass
+class MetricsConfig:
+    """Prometheus: every process serves /metrics on host:port (prometheus-client)."""
+    host: str = "127.0.0.1"                 # bind address; 0.0.0.0 only where a scraper on another host needs it
+    port: int = 0                           # this process's port; 0: no endpoint
+    base_port: int = 9400                   # rpf-train: replay base, learner +1, eval +2, launcher +3, actor i +10+i; 0: none
+
+
+@dataclass
 class RunConfig:
     run_dir: str = "runs/default"
     log_level: str = "INFO"
@@ -162,6 +170,7 @@ class RunConfig:
     actor: ActorConfig = field(default_factory=ActorConfig)
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
 
 
 def _coerce(value: Any, tp: Any, key: str) -> Any:
