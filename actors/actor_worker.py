@@ -17,15 +17,17 @@ import time
 
 import numpy as np
 
+from rpf.actors.actor_metrics import ActorMetrics
 from rpf.actors.environment_loop import EpisodeResult, run_episode
 from rpf.actors.highway_env import HighwayEnv
 from rpf.actors.policy_actor import PolicyActor
 from rpf.common.batches import Transitions
 from rpf.common.cli import EXIT_BAD_CONFIG, config_parser, parse_config
-from rpf.common.config import RunConfig
+from rpf.common.config import RunConfig, actor_entropy
 from rpf.common.episode_seeds import TRAINING_SEED_LIMIT
 from rpf.common.keys import Keys
 from rpf.common.logs import setup_logging
+from rpf.common.metrics import MetricsError, ProcessMetrics
 from rpf.common.shutdown import ShutdownFlag
 from rpf.common.transport import Transport
 from rpf.common.wire import EpisodeStatsMsg, StatusMsg, WeightsMsg, WireError, decode, encode
@@ -38,7 +40,7 @@ log = logging.getLogger(__name__)
 def training_actor(cfg: RunConfig, actor_id: int, adder: TransitionAdder | None = None) -> PolicyActor:
     """The training PolicyActor of actor `actor_id`: its own random stream (episode seeds,
     member draws, exploration), rule "member" for RPF and "epsilon" for DQN."""
-    rng = np.random.default_rng([cfg.actor.seed, actor_id, cfg.agent.seed])
+    rng = np.random.default_rng(actor_entropy(cfg.seed, actor_id))
     rule = "epsilon" if cfg.agent.algo == "dqn" else "member"
     return PolicyActor(None, rule, cfg.agent, rng=rng, adder=adder, name=f"actor-{actor_id}")
 
@@ -63,6 +65,7 @@ class WeightsClient:
         self.origin: int | None = None      # the learner process the current weights came from
         self.rejected = 0
         self.received = 0
+        self.received_at: float | None = None   # monotonic time the acting weights arrived
 
     @staticmethod
     def is_newer(msg: WeightsMsg, origin: int | None, version: int) -> bool:
@@ -89,6 +92,7 @@ class WeightsClient:
             log.warning("rejected a weights message: %s", e)
             return False
         self.received += 1
+        self.received_at = time.monotonic()
         return True
 
     def close(self) -> None:
@@ -99,7 +103,7 @@ class ActorWorker:
     """Wires a training PolicyActor to replay (adder -> ReplayWriter), the learner's weights
     and episode statistics, and runs the episode loop."""
 
-    def __init__(self, cfg: RunConfig, actor_id: int, shutdown: ShutdownFlag):
+    def __init__(self, cfg: RunConfig, actor_id: int, shutdown: ShutdownFlag, metrics: ProcessMetrics | None = None):
         self.cfg, self.shutdown, self.actor_id = cfg, shutdown, actor_id
         keys = Keys(cfg.transport.namespace)
         self.transport = Transport.for_role(cfg.transport, "actor")
@@ -114,6 +118,8 @@ class ActorWorker:
         self.episodes = 0
         self.sent = 0
         self.started = time.monotonic()
+        self.metrics = ActorMetrics(metrics or ProcessMetrics("actor", cfg.metrics), actor_id, cfg.agent.k,
+                                    self.counters)
 
     def _on_status(self, _req: bytes | None) -> bytes:
         return encode(StatusMsg(f"actor-{self.actor_id}", self.counters()))
@@ -124,6 +130,8 @@ class ActorWorker:
                 "weight_version": a.version, "weights_received": self.weights.received,
                 "weights_rejected": self.weights.rejected, "writer_blocked_s": self.writer.blocked_s,
                 "writer_resends": self.writer.resends,
+                "weights_age_s": None if self.weights.received_at is None else
+                time.monotonic() - self.weights.received_at,
                 "env_steps_per_s": a.env_steps / max(1e-9, time.monotonic() - self.started)}
 
     def _send(self, t: Transitions) -> None:
@@ -154,6 +162,7 @@ class ActorWorker:
         last_log = time.monotonic()
         while not self.shutdown and (max_episodes is None or self.episodes < max_episodes):
             res = run_episode(self.env, a, seed=next_training_seed(a))
+            self.metrics.on_episode(a.member, res, a.env_steps)
             self._episodes_pub.put(encode(episode_stats(self.actor_id, self.episodes, a.member, res, a.version,
                                                         a.env_steps)))
             self.episodes += 1
@@ -183,7 +192,13 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_CONFIG
     setup_logging(f"actor-{args.actor_id}", cfg.log_level)
     shutdown = ShutdownFlag()
-    worker = ActorWorker(cfg, args.actor_id, shutdown)
+    metrics = ProcessMetrics(f"actor-{args.actor_id}", cfg.metrics)
+    try:
+        metrics.serve()
+    except MetricsError as e:
+        log.error("cannot start: %s", e)
+        return 1
+    worker = ActorWorker(cfg, args.actor_id, shutdown, metrics)
     try:
         worker.run(args.episodes)
     except TimeoutError as e:
@@ -191,6 +206,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     finally:
         worker.close()
+        metrics.close()
     log.info("stopped (%s): %d episodes, %d env steps", shutdown.signal_name or "done",
              worker.episodes, worker.actor.env_steps)
     return 0

@@ -72,13 +72,14 @@ def main(argv: list[str] | None = None) -> int:
     from rpf.actors.highway_env import SimulationError
     from rpf.actors.scenario import ScenarioError
     from rpf.common.checkpoint_file import CheckpointError
+    from rpf.common.metrics import MetricsError
 
     stop = ShutdownFlag()
     try:
         return _run(args, logger, stop, io)
     except ConfigError as e:
         return config_error(parser, e)
-    except (CheckpointError, ScenarioError, SimulationError, FileNotFoundError, ValueError) as e:
+    except (CheckpointError, ScenarioError, SimulationError, FileNotFoundError, ValueError, MetricsError) as e:
         logger.error("%s", e)
         return 1
 
@@ -107,16 +108,19 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
         if not run_dir.root.is_dir():
             raise FileNotFoundError(f"--watch {run_dir.root}: no such run directory")
         cfg = io.resolve_config(run_dir, args.config, args.overrides)
+        from rpf.actors.actor_metrics import serve_eval_metrics
         from rpf.actors.eval_watch import CheckpointEvaluator, watch
 
         rule = args.policy or cfg.eval.policy
+        metrics, ev_metrics = serve_eval_metrics(cfg, run_dir, rule)      # metrics.port: --watch only
         evaluator = CheckpointEvaluator(cfg, _cache_dir(cfg, run_dir.eval_dir), args.episodes,
                                         progress=False, stop=stop)
         try:
             n = watch(run_dir.root, evaluator, stop, args.poll_s if args.poll_s is not None else cfg.eval.poll_s,
-                      once=args.once, rule=rule)
+                      once=args.once, rule=rule, on_summary=ev_metrics.on_summary)
         finally:
             evaluator.close()
+            metrics.close()
         logger.info("watch ends after %d evaluations%s", n, f" ({stop.signal_name})" if stop.signal_name else "")
         return 0
     ckpt = Path(args.checkpoint) if args.checkpoint else None

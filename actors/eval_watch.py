@@ -14,6 +14,7 @@ import csv
 import logging
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -25,11 +26,12 @@ from rpf.actors.policy_actor import PolicyActor
 from rpf.common.checkpoint_file import CheckpointError, read_acting_checkpoint
 from rpf.common.config import RunConfig
 from rpf.common.episode_seeds import TEST_SEEDS
-from rpf.common.run_dir import RunDir
+from rpf.common.run_dir import RunDir, nominal_transitions
 from rpf.common.shutdown import ShutdownFlag
 
 log = logging.getLogger(__name__)
-HISTORY_COLUMNS = ["checkpoint", "transitions", "updates", "algo", "seed", "k", "policy", "c_v_safe",
+HISTORY_COLUMNS = ["checkpoint", "transitions", "nominal_transitions", "updates", "algo", "seed", "k", "policy",
+                   "c_v_safe",
                    "n_episodes", "collision_free_share", "normalised_return", "mean_return",
                    "sumo_mean_return", "cv_mean", "cv_std", "cv_p1", "cv_p99", "cv_max", "cv_nonfinite",
                    "fallback_share", "collisions", "off_road", "near_time_gap", "near_emergency_brake",
@@ -68,6 +70,8 @@ class CheckpointEvaluator:
             return None
         summary: dict[str, Any] = {"checkpoint": Path(path).name, "path": str(path),
                                    "transitions": ck.transitions, "updates": ck.updates, "algo": ck.algo,
+                                   "nominal_transitions": None if ck.transitions is None else
+                                   nominal_transitions(ck.transitions, self.cfg.learner.checkpoint_every),
                                    "seed": ck.seed, "k": ck.k, "policy": rule, "c_v_safe": c_v_safe,
                                    "c_v_min": self.cfg.agent.c_v_min, "seeds": self.seeds}
         summary.update(summarise(results, self.sumo_returns))
@@ -130,10 +134,11 @@ def _cell(value: Any) -> Any:
 
 
 def watch(run_dir: str | Path, evaluator: CheckpointEvaluator, stop: ShutdownFlag, poll_s: float,
-          once: bool = False, rule: str = "greedy") -> int:
+          once: bool = False, rule: str = "greedy",
+          on_summary: Callable[[dict[str, Any]], None] | None = None) -> int:
     """Evaluate every checkpoint of RUN_DIR not yet in history.csv, newest first, appending a
-    row each; poll every `poll_s` s until `stop` (or, with `once`, until none is left).
-    Returns how many were evaluated."""
+    row each (and handing its summary to `on_summary`: the Prometheus gauges); poll every
+    `poll_s` s until `stop` (or, with `once`, until none is left).  Returns how many were evaluated."""
     run_dir = RunDir(run_dir)
     history = run_dir.eval_history
     done = {(r["checkpoint"], r.get("policy", "greedy")) for r in read_history(history)}
@@ -161,6 +166,8 @@ def watch(run_dir: str | Path, evaluator: CheckpointEvaluator, stop: ShutdownFla
         if summary is None:
             break                                   # interrupted: this one is not recorded
         append_history(history, summary)
+        if on_summary is not None:
+            on_summary(summary)
         done.add((path.name, rule))
         n_done += 1
         log.info("%s: collision-free %.2f, normalised return %.3f, c_v mean %.4f (%.1f s)",

@@ -26,9 +26,9 @@ from rpf.actors import render
 from rpf.actors.eval_outputs import read_csv, to_float
 from rpf.actors.eval_watch import read_history
 from rpf.common.checkpoint_file import read_acting_checkpoint
-from rpf.common.config import RunConfig
+from rpf.common.config import LearnerConfig, RunConfig, load_config
 from rpf.common.episode_seeds import TEST_SEEDS
-from rpf.common.run_dir import RunDir
+from rpf.common.run_dir import RunDir, nominal_transitions
 from rpf.common.spaces import ACTION_NAMES
 
 plt = render.plt
@@ -38,13 +38,20 @@ ALGO_COLOURS = {"rpf": "tab:blue", "dqn": "tab:orange"}
 
 
 def collect_histories(run_dirs: list[Path], policy: str = "greedy") -> dict[str, list[dict[int, dict]]]:
-    """algo -> one {transitions: row} per run (rows of `policy` only)."""
+    """algo -> one {nominal transitions: row} per run (rows of `policy` only).  Keyed by the
+    evaluation point (common/run_dir.nominal_transitions of the run's own interval), not the
+    exact count, so that runs of different seeds line up; of two rows of one run at one point
+    (a final checkpoint at shutdown) the earlier is kept."""
     groups: dict[str, list[dict[int, dict]]] = defaultdict(list)
     for d in run_dirs:
+        layout = RunDir(d)
+        interval = load_config(layout.config).learner.checkpoint_every if layout.config.exists() else \
+            LearnerConfig().checkpoint_every
         per_algo: dict[str, dict[int, dict]] = defaultdict(dict)
-        for row in read_history(RunDir(d).eval_history):
+        for row in sorted(read_history(layout.eval_history), key=lambda r: to_float(r.get("transitions"))):
             if row.get("policy", "greedy") == policy and row.get("transitions", "") not in ("", "nan"):
-                per_algo[row["algo"]][int(float(row["transitions"]))] = row
+                point = nominal_transitions(int(float(row["transitions"])), interval)
+                per_algo[row["algo"]].setdefault(point, row)
         for algo, rows in per_algo.items():
             groups[algo].append(rows)
     return dict(groups)

@@ -13,9 +13,12 @@ Two networks, both a straight road along +x starting at x = 0:
 Lane 0 is the rightmost lane of each edge.  Run `python -m rpf.actors.sumo_net` to
 regenerate the shipped files.
 
-`SumoSimulation` starts libsumo with every option of SPEC §1.  libsumo is one simulation
-per process (a C++ singleton), so only one SumoSimulation may be open at a time: a second
-raises SimulationBusyError instead of silently sharing or corrupting the first.
+`SumoSimulation` starts SUMO with every option of SPEC §1, on one of two backends that give
+the same numbers: libsumo (SUMO in this process, a C++ singleton: one simulation per process)
+or TraCI (the eclipse-sumo wheel's `sumo` program as a child process, actors/sumo_traci.py).
+By default the first simulation of a process takes libsumo and every further one TraCI; asking
+for libsumo while another simulation holds it raises SimulationBusyError instead of silently
+sharing or corrupting the first.
 """
 from __future__ import annotations
 
@@ -141,14 +144,15 @@ def _checked(path: Path) -> Path:
 
 
 class SumoStartError(RuntimeError):
-    """libsumo is missing or SUMO refused to start."""
+    """libsumo or the `sumo` program is missing, or SUMO refused to start."""
 
 
 class SimulationBusyError(RuntimeError):
-    """A second simulation was requested while one is open in this process."""
+    """libsumo was asked for while another simulation holds it in this process."""
 
 
-_active: weakref.ref | None = None   # the open SumoSimulation, if any
+_active: weakref.ref | None = None   # the SumoSimulation holding libsumo, if any
+BACKENDS = ("auto", "libsumo", "traci")
 
 
 def import_libsumo() -> Any:
@@ -162,9 +166,12 @@ def import_libsumo() -> Any:
 def vtypes_xml(cfg: Any) -> str:
     """The vehicle types: 'car' (surrounding traffic), 'ego' (agent-driven: SUMO never acts
     on it, speed/lane-change modes 0) and 'ego_sumo' (the SUMO driver baseline: same truck,
-    tau = t_gap).  Krauss sigma 0, LC2013 with strategic changes off and no cooperation."""
+    tau = t_gap).  Krauss sigma 0, LC2013 with strategic changes off and no cooperation; as in
+    the authors' code (SPEC §5) no pull to the right (lcKeepRight 0) and the same wish to
+    overtake on either side (lcSpeedGainRight 1, SUMO's default being 0.1)."""
     common = ('sigma="0" speedFactor="1" speedDev="0" carFollowModel="Krauss" '
-              'laneChangeModel="LC2013" lcStrategic="-1" lcCooperative="0"')
+              'laneChangeModel="LC2013" lcStrategic="-1" lcCooperative="0" '
+              'lcKeepRight="0" lcSpeedGainRight="1.0"')
     car = (f'<vType id="car" vClass="passenger" length="{cfg.car_length}" width="{cfg.car_width}" '
            f'minGap="{cfg.min_gap}" accel="{cfg.car_accel}" decel="{cfg.car_decel}" '
            f'emergencyDecel="{cfg.car_emergency_decel}" tau="{cfg.car_tau}" '
@@ -189,28 +196,47 @@ def sumo_options(cfg: Any, net_file: Path, additional_file: Path) -> list[str]:
 
 
 class SumoSimulation:
-    """The process's libsumo simulation on one of NETWORKS, with routes 'fwd' and 'onc'."""
+    """One SUMO simulation on one of NETWORKS, with routes 'fwd' and 'onc', on a backend:
+    "libsumo" (SUMO in this process: fastest, but one per process), "traci" (the eclipse-sumo
+    `sumo` program as a child process on a free loopback port: any number, actors/sumo_traci.py)
+    or "auto" (libsumo while no other simulation holds it in this process, else TraCI).
+    `ls` is the backend's API (the libsumo module or a traci Connection; the same calls),
+    `errors` its exception types, `fast` its per-step calls."""
 
-    def __init__(self, cfg: Any, network: str = "oneway"):
+    def __init__(self, cfg: Any, network: str = "oneway", backend: str = "auto"):
         global _active
-        if _active is not None and _active() is not None:
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        busy = _active is not None and _active() is not None
+        if backend == "auto":
+            backend = "traci" if busy else "libsumo"
+        elif backend == "libsumo" and busy:
             raise SimulationBusyError(
-                "a SUMO simulation is already open in this process (libsumo runs one per process); "
-                "close() the other HighwayEnv first, or run this one in another process")
-        self.ls = import_libsumo()
+                "a libsumo simulation is already open in this process (libsumo runs one per process); "
+                "close() the other HighwayEnv first, or make this one with backend='traci' (or 'auto')")
+        self.backend = backend
         self.cfg = cfg
         self._tmp = tempfile.TemporaryDirectory(prefix="rpf-sumo-")
         self._types = Path(self._tmp.name, "vtypes.add.xml")
         self._types.write_text(vtypes_xml(cfg))
         self.network = ""
         self._closed = False
-        _active = weakref.ref(self)
+        self._server: Any = None
         try:
+            if backend == "libsumo":
+                self.ls = import_libsumo()
+                self.errors = (self.ls.TraCIException, self.ls.FatalTraCIError)
+                _active = weakref.ref(self)
+            else:
+                sumo_traci = import_traci_backend()
+                self._server = sumo_traci.TraciServer(Path(self._tmp.name, "sumo.log"))
+                self.errors = sumo_traci.ERRORS
             self._start(network)
         except BaseException:
             self.close()
             raise
-        self._finalizer = weakref.finalize(self, _close_libsumo, self.ls, self._tmp)
+        self._finalizer = weakref.finalize(self, _release, getattr(self, "ls", None), self._server, self._tmp,
+                                           os.getpid())
 
     def _start(self, network: str) -> None:
         net = network_path(network, self.cfg.n_lanes, self.cfg.lane_width, self.cfg.road_length)
@@ -218,18 +244,23 @@ class SumoSimulation:
         try:
             if self.network:
                 self.ls.load(opts)
-            else:
+            elif self._server is None:
                 self.ls.start(["sumo", *opts])
-        except (self.ls.TraCIException, self.ls.FatalTraCIError) as e:
-            raise SumoStartError(f"SUMO failed to start on {net.name}: {e}. If SUMO is missing or "
-                                 f"broken, install it with: {INSTALL_HINT}") from e
+            else:
+                self.ls = self._server.start(opts)
+        except self.errors as e:
+            raise SumoStartError(f"SUMO ({self.backend}) failed to start on {net.name}: {e}. If SUMO is "
+                                 f"missing or broken, install it with: {INSTALL_HINT}") from e
         self.ls.route.add("fwd", [FORWARD_EDGE])
         if network == "twoway":
             self.ls.route.add("onc", [ONCOMING_EDGE])
         self.network = network
         shape = self.ls.lane.getShape(f"{FORWARD_EDGE}_0")
         self.lane0_y = float(shape[0][1])   # world y of the rightmost forward lane's centre
-        self.fast = FastVehicleCalls(self.ls)
+        if self._server is None:
+            self.fast = FastVehicleCalls(self.ls)
+        else:
+            self.fast = import_traci_backend().TraciVehicleCalls(self.ls)
 
     def use_network(self, network: str) -> None:
         """Reload SUMO on `network` if it is not the one loaded (a few ms; all vehicles go)."""
@@ -247,7 +278,7 @@ class SumoSimulation:
         if finalizer is not None:
             finalizer()
         else:
-            _close_libsumo(self.ls if hasattr(self, "ls") else None, self._tmp)
+            _release(getattr(self, "ls", None), self._server, self._tmp, os.getpid())
 
 
 class FastVehicleCalls:
@@ -269,10 +300,36 @@ class FastVehicleCalls:
             self.add = private.vehicle_add
         else:
             self.get_position, self.get_speed, self.add = ls.vehicle.getPosition, ls.vehicle.getSpeed, ls.vehicle.add
+        sim = ls.simulation
+        self.arrived_number, self.arrived_ids = sim.getArrivedNumber, sim.getArrivedIDList
+        self.colliding_ids = sim.getCollidingVehiclesIDList
+        self.track = self.untrack = _no_subscriptions   # per-value getters (the TraCI backend subscribes)
 
 
-def _close_libsumo(ls: Any, tmp: tempfile.TemporaryDirectory) -> None:
-    if ls is not None:
+def _no_subscriptions(*_: Any) -> None:
+    return None
+
+
+def import_traci_backend() -> Any:
+    """actors/sumo_traci.py, imported on first use: it imports traci and sumolib (~0.15 s),
+    which a process on libsumo alone (a training actor) never needs."""
+    try:
+        from rpf.actors import sumo_traci
+    except ImportError as e:
+        raise SumoStartError(f"the TraCI backend cannot be loaded ({e}); install SUMO's Python "
+                             f"packages with: {INSTALL_HINT}") from e
+    return sumo_traci
+
+
+def _release(ls: Any, server: Any, tmp: tempfile.TemporaryDirectory, owner_pid: int) -> None:
+    """Close the simulation and delete its files, in the process that made it only: a forked
+    child (AsyncVectorEnv's default on Linux) inherits copies of its parent's envs, and must not
+    end the parent's SUMO or delete its files."""
+    if os.getpid() != owner_pid:
+        return
+    if server is not None:
+        server.close()
+    elif ls is not None:
         try:
             ls.close()
         except (ls.TraCIException, ls.FatalTraCIError):

@@ -79,7 +79,6 @@ class AgentConfig:
     c_v_safe: float = 0.02
     c_v_min: float = 0.01
     torch_threads: int = 1
-    seed: int = 0
     prior_cache: bool = True               # learner-side cache of prior outputs per replay slot (RPF)
 
     @property
@@ -109,14 +108,13 @@ class TransportConfig:
 class ReplayConfig:
     """Replay service: ring buffer with per-member Bernoulli(p_add) masks."""
     capacity: int = 500_000
-    p_add: float = 0.5
+    p_add: float = 0.5                     # RPF's bootstrap; the DQN baseline stores every transition (membership_p)
     learning_starts: int = 50_000
     samples_per_insert: float = 1.0        # K-member updates per inserted transition; <=0: no limit
     error_buffer: float = 1000.0           # Reverb-style slack around the ratio
     prefetch: int = 8                      # batches in flight or ready for the learner
     max_message_bytes: int = 16 * 1024 * 1024
     snapshot_interval_s: float = 600.0
-    seed: int = 0
     snapshot_path: str = ""                # "" -> <run_dir>/replay/snapshot.bin
     restore: bool = True                   # load the snapshot at start if there is one
     writer_window: int = 4                 # unacknowledged messages a ReplayWriter may have
@@ -129,7 +127,6 @@ class ReplayConfig:
 class ActorConfig:
     n_actors: int = 2
     send_every: int = 100                   # flush a batch at episode end or every N steps
-    seed: int = 0
     weights_timeout_s: float = 120.0        # give up (exit 1) when no weights arrive by then
 
 
@@ -156,12 +153,17 @@ class MetricsConfig:
     """Prometheus: every process serves /metrics on host:port (prometheus-client)."""
     host: str = "127.0.0.1"                 # bind address; 0.0.0.0 only where a scraper on another host needs it
     port: int = 0                           # this process's port; 0: no endpoint
-    base_port: int = 9400                   # rpf-train: replay base, learner +1, eval +2, launcher +3, actor i +10+i; 0: none
+    base_port: int = 9400                   # rpf-train: replay base, learner +1, eval +2, launcher +3,
+                                            # actor i +10+i; 0: none
 
 
 @dataclass
 class RunConfig:
     run_dir: str = "runs/default"
+    # The run seed (SPEC §5): it alone sets every random stream of a run: the networks' and
+    # priors' initialisation, each actor's episode seeds and member draws, the replay's masks
+    # and sampling.  Runs with different seeds differ in all of them (agent_seed, actor_entropy, replay_entropy).
+    seed: int = 0
     log_level: str = "INFO"
     env: EnvConfig = field(default_factory=EnvConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
@@ -261,10 +263,37 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     return cfg
 
 
+# Where each random stream of a run comes from: numpy SeedSequence entropy (or torch's seed).
+ACTOR_STREAM, REPLAY_STREAM = 0, 2   # actors keep stream 0: the seed-0 episodes stay as they were
+
+
+def agent_seed(run_seed: int) -> int:
+    """torch.Generator seed of the networks' and priors' initialisation."""
+    return int(run_seed)
+
+
+def actor_entropy(run_seed: int, actor_id: int) -> list[int]:
+    """numpy SeedSequence entropy of actor `actor_id` (its episode seeds, member draws, exploration)."""
+    return [ACTOR_STREAM, int(actor_id), int(run_seed)]
+
+
+def replay_entropy(run_seed: int) -> list[int]:
+    """numpy SeedSequence entropy of the replay service (membership masks and sampling)."""
+    return [REPLAY_STREAM, int(run_seed)]
+
+
+def membership_p(cfg: RunConfig) -> float:
+    """The probability that a transition joins each member's data: replay.p_add for RPF's
+    bootstrap; 1 for the DQN baseline, whose plain replay memory holds every transition (SPEC §5)."""
+    return 1.0 if cfg.agent.algo == "dqn" else cfg.replay.p_add
+
+
 def validate(cfg: RunConfig) -> None:
     """Cross-field checks that a type alone cannot express."""
     if cfg.agent.algo not in ALGOS:
         raise ConfigError(f"agent.algo: expected one of {ALGOS}, got {cfg.agent.algo!r}")
+    if cfg.seed < 0:
+        raise ConfigError(f"seed must be >= 0, got {cfg.seed}")
     if cfg.agent.n_members < 1:
         raise ConfigError(f"agent.n_members must be >= 1, got {cfg.agent.n_members}")
     if not 0.0 < cfg.replay.p_add <= 1.0:
@@ -291,3 +320,13 @@ def add_config_args(parser: Any) -> None:
     parser.add_argument("--config", help="TOML file (sections as in RunConfig)")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="KEY=VALUE", help="override, e.g. --set agent.lr=1e-4 (repeatable)")
+
+
+def env_config(options: dict[str, Any], base: EnvConfig | None = None) -> EnvConfig:
+    """An EnvConfig from keyword options (gym.make("rpf/Highway-v0", n_vehicles=10, ...)) on top
+    of `base` (default: the paper's), read exactly as a TOML [env] table: an unknown key or a
+    value of the wrong type raises the same ConfigError, naming env.<key>.  `base` is not changed."""
+    run = RunConfig(env=dataclasses.replace(base) if base is not None else EnvConfig())
+    _apply(run, {"env": dict(options)}, "")
+    validate(run)
+    return run.env

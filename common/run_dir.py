@@ -39,6 +39,15 @@ def transitions_of_checkpoint(path: str | Path) -> int | None:
     return int(m.group(1)) if m else None
 
 
+def nominal_transitions(transitions: int, interval: int) -> int:
+    """The evaluation point a checkpoint belongs to: the multiple of the checkpoint/evaluation
+    interval at or below its exact count (SPEC §5), so runs of different seeds, whose
+    checkpoints fall a few transitions apart, line up point by point."""
+    if interval <= 0:
+        raise ValueError(f"the evaluation interval must be positive, got {interval}")
+    return int(transitions) // int(interval) * int(interval)
+
+
 class RunDir:
     """The layout of one run directory (paths only; nothing is created until asked)."""
 

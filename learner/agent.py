@@ -51,14 +51,15 @@ class UpdateStats:
 class EnsembleAgent:
     """Online, target and prior stacked networks for cfg.k members, and the Double-DQN update."""
 
-    def __init__(self, cfg: AgentConfig):
+    def __init__(self, cfg: AgentConfig, seed: int = 0):
+        """`seed`: the initialisation's torch seed (common/config.agent_seed of the run seed)."""
         if cfg.algo not in ALGOS:
             raise ValueError(f"agent.algo must be one of {ALGOS}, got {cfg.algo!r}")
         self.cfg = cfg
         self.k = k = cfg.k
         self.beta = float(cfg.beta)
         self.has_prior = self.beta != 0.0
-        gen = torch.Generator().manual_seed(cfg.seed)
+        gen = torch.Generator().manual_seed(int(seed))
         self.online = torch.nn.Parameter(net.init_flat(k, gen))
         self.target = self.online.detach().clone()
         # The prior has its own init (drawn after the online one) and is never trained:

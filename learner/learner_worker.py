@@ -22,9 +22,11 @@ from pathlib import Path
 
 from rpf.common.atomic import atomic_write
 from rpf.common.cli import EXIT_BAD_CONFIG, config_error, config_parser, parse_config
-from rpf.common.config import ALGOS, ConfigError, RunConfig
+from rpf.common.config import ALGOS, ConfigError, RunConfig, agent_seed
 from rpf.common.keys import Keys
 from rpf.common.logs import setup_logging
+from rpf.common.metric_names import LEARNER, UPDATE_BUCKETS
+from rpf.common.metrics import BulkHistogram, MetricsError, ProcessMetrics
 from rpf.common.readiness import clear_ready, mark_ready
 from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
@@ -56,15 +58,18 @@ class LearnerCounters:
     loss: float | None = None
     q_mean: float | None = None
     batch_staleness: float | None = None   # learner version - acting version of sampled data
+    member_loss: list[float] | None = None     # per member k, sampled with loss
+    member_q_mean: list[float] | None = None
+    last_checkpoint_time: float | None = None  # wall time of the newest checkpoint written or resumed from
 
 
 class LearnerWorker:
-    def __init__(self, cfg: RunConfig, shutdown: ShutdownFlag, resume: bool):
+    def __init__(self, cfg: RunConfig, shutdown: ShutdownFlag, resume: bool, metrics: ProcessMetrics | None = None):
         self.cfg, self.shutdown = cfg, shutdown
         self.run_dir = RunDir(cfg.run_dir)
         for d in (self.run_dir.checkpoints, self.run_dir.status_dir):
             d.mkdir(parents=True, exist_ok=True)
-        self.agent = EnsembleAgent(cfg.agent)
+        self.agent = EnsembleAgent(cfg.agent, seed=agent_seed(cfg.seed))
         self.c = LearnerCounters()
         if resume:
             self._resume()
@@ -83,6 +88,10 @@ class LearnerWorker:
         self._rate = (time.monotonic(), self.c.updates, self.c.transitions, 0)  # (t, updates, transitions, env steps)
         self.rates = {"updates_per_s": 0.0, "transitions_per_s": 0.0, "env_steps_per_s": 0.0}
         self.ready = False                           # serving, and replay answered (marker written)
+        self.update_seconds = BulkHistogram(UPDATE_BUCKETS)
+        self.update_seconds.touch()
+        (metrics or ProcessMetrics("learner", cfg.metrics)).add(
+            lambda: {**self.status(), "update_seconds": self.update_seconds}, LEARNER)
 
     def _resume(self) -> None:
         path = self.run_dir.latest_checkpoint()
@@ -93,6 +102,7 @@ class LearnerWorker:
         for name in ("updates", "transitions", "weight_version", "checkpoints"):
             setattr(self.c, name, int(extra.get(name, 0)))
         self.c.last_checkpoint = self.c.transitions
+        self.c.last_checkpoint_time = path.stat().st_mtime
         log.info("resumed from %s: %d updates, %d transitions, weights v%d", path,
                  self.c.updates, self.c.transitions, self.c.weight_version)
 
@@ -110,9 +120,10 @@ class LearnerWorker:
         self.c.checkpoints += 1
         self.c.last_checkpoint = self.c.transitions
         extra = {"transitions": self.c.transitions, "updates": self.c.updates, "algo": self.cfg.agent.algo,
-                 "seed": self.cfg.agent.seed, "weight_version": self.c.weight_version,
+                 "seed": self.cfg.seed, "weight_version": self.c.weight_version,
                  "checkpoints": self.c.checkpoints, "episodes": self.episodes.episodes}
         save_checkpoint(path, self.agent, extra)
+        self.c.last_checkpoint_time = time.time()
         # Ask replay for a snapshot at the same point, so --resume finds both.
         self._control_pub.put(encode(ControlMsg("snapshot", "learner", {"transitions": self.c.transitions})))
         log.info("checkpoint %s (%d updates)", path, self.c.updates)
@@ -178,6 +189,7 @@ class LearnerWorker:
                 t2 = time.perf_counter()
                 self.c.updates = stats.updates
                 self.c.update_s += t2 - t1
+                self.update_seconds.observe(t2 - t1)
                 if self.c.updates > 1:
                     self.c.batch_wait_s += t1 - t0
                 self.c.transitions = max(self.c.transitions, self.batches.last.inserts)
@@ -185,6 +197,7 @@ class LearnerWorker:
                 if since_broadcast >= cfg.learner.broadcast_every:
                     self.c.loss, self.c.q_mean = float(stats.loss.mean()), float(stats.q_mean.mean())
                     self.c.batch_staleness = float(self.c.weight_version - batch.weight_version.mean())
+                    self.c.member_loss, self.c.member_q_mean = stats.loss.tolist(), stats.q_mean.tolist()
             now = time.monotonic()
             replay_answered = batch is not None
             if batch is None and now - last_status > STATUS_EVERY_S:
@@ -230,12 +243,18 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_CONFIG
     setup_logging("learner", cfg.log_level)
     shutdown = ShutdownFlag()
+    metrics = ProcessMetrics("learner", cfg.metrics)
+    try:
+        metrics.serve()
+    except MetricsError as e:
+        log.error("cannot start: %s", e)
+        return 1
     try:
         init_learner_process(cfg.agent)       # process-wide: threads, allocator, denormals, kernels
     except ValueError as e:
         return config_error(parser, ConfigError(str(e)))
     try:
-        worker = LearnerWorker(cfg, shutdown, args.resume)
+        worker = LearnerWorker(cfg, shutdown, args.resume, metrics)
     except CheckpointError as e:
         log.error("cannot resume: %s", e)
         return 2
@@ -243,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
         worker.run()
     finally:
         worker.close()
+        metrics.close()
     done = worker.c.transitions >= cfg.learner.total_transitions
     log.info("%s after %d updates, %d transitions", "finished" if done else f"stopped ({shutdown.signal_name})",
              worker.c.updates, worker.c.transitions)

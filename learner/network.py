@@ -38,10 +38,20 @@ from rpf.common.spaces import (  # noqa: F401
     flat_size,
 )
 
-# nn.Linear's default init draws weight and bias from U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
-FAN_IN = {"w1": N_VEHICLE_FEATURES, "w2": HIDDEN_VEHICLE, "w3": HIDDEN_VEHICLE + N_EGO_FEATURES,
-          "w4": HIDDEN, "w5": HIDDEN}
-FAN_IN.update({"b" + n[1:]: f for n, f in FAN_IN.items()})
+# SPEC §5: the authors' Keras initialisation, for the trained networks and the priors alike.
+# Glorot-normal (Keras: a normal truncated at 2 std, rescaled so its std is sqrt(2/(fan_in+fan_out)))
+# for the per-vehicle and hidden layers, Glorot-uniform U(+-sqrt(6/(fan_in+fan_out))) for the head's
+# output layer, biases zero.  Fans are the [in, out] of each layer's weight as in LAYER_SHAPES.  It sets
+# the prior's scale under beta = 50, and so the scale of c_v that c_v_safe = 0.02 was chosen on
+# (measured in tests/test_network.py: ~2x the spread of PyTorch's nn.Linear default).
+GLOROT_UNIFORM = ("w5",)
+_TRUNCATED_STD = 0.87962566103423978      # std of a unit normal truncated to [-2, 2]
+
+
+def glorot_std(name: str) -> float:
+    """The standard deviation of weight `name`'s initial values."""
+    fan_in, fan_out = LAYER_SHAPES[name]
+    return math.sqrt(2.0 / (fan_in + fan_out))
 
 
 def views(flat: torch.Tensor, k: int) -> dict[str, torch.Tensor]:
@@ -58,12 +68,20 @@ def views(flat: torch.Tensor, k: int) -> dict[str, torch.Tensor]:
 
 
 def init_flat(k: int, generator: torch.Generator) -> torch.Tensor:
-    """K independent nn.Linear-default initialisations, name-major flat float32."""
+    """K independent Keras-style initialisations (see GLOROT_UNIFORM above), name-major flat float32."""
     parts = []
     for name, shape in LAYER_SHAPES.items():
-        bound = 1.0 / math.sqrt(FAN_IN[name])
-        u = torch.rand((k, *shape), generator=generator, dtype=torch.float32)
-        parts.append((u * 2.0 - 1.0).mul_(bound).reshape(-1))
+        if name.startswith("b"):
+            parts.append(torch.zeros(k * math.prod(shape)))
+            continue
+        std = glorot_std(name)
+        if name in GLOROT_UNIFORM:
+            limit = math.sqrt(3.0) * std                            # = sqrt(6 / (fan_in + fan_out))
+            w = (torch.rand((k, *shape), generator=generator) * 2.0 - 1.0).mul_(limit)
+        else:
+            s = std / _TRUNCATED_STD
+            w = torch.nn.init.trunc_normal_(torch.empty(k, *shape), 0.0, s, -2.0 * s, 2.0 * s, generator=generator)
+        parts.append(w.reshape(-1))
     return torch.cat(parts)
 
 

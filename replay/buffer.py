@@ -54,7 +54,7 @@ _COLUMNS = ("obs", "action", "reward", "next_obs", "terminated", "weight_version
 class ReplayBuffer:
     """Not thread-safe: the service serialises add/sample with its own lock."""
 
-    def __init__(self, capacity: int, k: int, p_add: float = 0.5, seed: int = 0):
+    def __init__(self, capacity: int, k: int, p_add: float = 0.5, seed: int | list[int] = 0):
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
         if not 1 <= k <= 64:

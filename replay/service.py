@@ -24,9 +24,11 @@ from pathlib import Path
 
 from rpf.common.batches import FIELD_DTYPES, Transitions
 from rpf.common.cli import EXIT_BAD_CONFIG, config_error, config_parser, parse_config
-from rpf.common.config import ConfigError, RunConfig
+from rpf.common.config import ConfigError, RunConfig, membership_p, replay_entropy
 from rpf.common.keys import Keys
 from rpf.common.logs import RateLimitedLog, setup_logging
+from rpf.common.metric_names import REPLAY
+from rpf.common.metrics import MetricsError, ProcessMetrics
 from rpf.common.readiness import clear_ready, mark_ready
 from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
@@ -96,7 +98,7 @@ class ReplayService:
         self.service_id = secrets.randbits(62)
         self.counters = ReplayCounters()
         self.limiter = RateLimiter(r.samples_per_insert, max(1, r.learning_starts), r.error_buffer)
-        self.buffer = ReplayBuffer(r.capacity, self.k, r.p_add, r.seed)
+        self.buffer = ReplayBuffer(r.capacity, self.k, membership_p(cfg), replay_entropy(cfg.seed))
         self._data = threading.Lock()          # buffer + limiter records + counters
         self._cv = threading.Condition()       # writers, pending queue, learners
         self._writers: dict[int, _Writer] = {}
@@ -364,13 +366,19 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_CONFIG
     setup_logging("replay", cfg.log_level)
     shutdown = ShutdownFlag()
+    metrics = ProcessMetrics("replay", cfg.metrics)
     try:
+        metrics.serve()                          # first: a taken port fails before a long restore
         service = ReplayService(cfg, restore=cfg.replay.restore and not args.no_restore)
     except ConfigError as e:                     # a cross-field check of the replay section
         return config_error(parser, e)
     except (SnapshotError, ValueError) as e:
         log.error("cannot start: %s", e)
         return 2
+    except MetricsError as e:
+        log.error("cannot start: %s", e)
+        return 1
+    metrics.add(service.status, REPLAY)
     run_dir = RunDir(cfg.run_dir)
     transport = Transport.for_role(cfg.transport, "replay")
     try:
@@ -387,6 +395,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         clear_ready(run_dir, "replay")
         transport.close()
+        metrics.close()
     return 0
 
 

@@ -21,7 +21,7 @@ from rpf.learner.checkpoint import save_checkpoint
 
 
 def new_agent(algo: str = "rpf", seed: int = 0) -> EnsembleAgent:
-    return EnsembleAgent(AgentConfig(algo=algo, seed=seed, prior_cache=False))
+    return EnsembleAgent(AgentConfig(algo=algo, prior_cache=False), seed=seed)
 
 
 def save_run_checkpoint(run_dir: Path, agent: EnsembleAgent, transitions: int, seed: int = 0) -> Path:
@@ -70,13 +70,14 @@ def train(agent: EnsembleAgent, data: dict[str, np.ndarray], updates: int, rng: 
 
 def short_real_run(run_dir: Path, algo: str, data: dict[str, np.ndarray], n_checkpoints: int = 3,
                    updates_per_checkpoint: int = 100, seed: int = 0, overrides: list[str] = ()) -> list[Path]:
-    """A run directory with config.toml and `n_checkpoints` checkpoints 50k transitions apart,
-    `updates_per_checkpoint` real updates between them."""
-    write_run_config(run_dir, [f"agent.algo={algo}", f"agent.seed={seed}", *overrides])
-    agent = EnsembleAgent(AgentConfig(algo=algo, seed=seed, prior_cache=False, target_update_period=50))
+    """A run directory with config.toml and `n_checkpoints` checkpoints about 50k transitions
+    apart, `updates_per_checkpoint` real updates between them.  Like a real run's, the exact
+    counts overshoot the multiples of the interval by a few transitions, differently per seed."""
+    write_run_config(run_dir, [f"agent.algo={algo}", f"seed={seed}", *overrides])
+    agent = EnsembleAgent(AgentConfig(algo=algo, prior_cache=False, target_update_period=50), seed=seed)
     rng = np.random.default_rng(seed)
     paths = []
     for i in range(1, n_checkpoints + 1):
         train(agent, data, updates_per_checkpoint, rng)
-        paths.append(save_run_checkpoint(run_dir, agent, 50_000 * i, seed))
+        paths.append(save_run_checkpoint(run_dir, agent, 50_000 * i + 7 + 13 * seed + i, seed))
     return paths

@@ -98,7 +98,7 @@ def _obs(n: int, seed: int) -> np.ndarray:
 
 @pytest.mark.parametrize("algo", ALGOS)
 def test_acting_network_equals_the_torch_network_with_prior(algo):
-    agent = EnsembleAgent(AgentConfig(algo=algo, n_members=4, seed=3))
+    agent = EnsembleAgent(AgentConfig(algo=algo, n_members=4), seed=3)
     acting = ActingNetwork(agent.acting_state())
     obs = _obs(12, seed=1)
     with torch.no_grad():
@@ -169,7 +169,7 @@ def test_rules_that_a_network_cannot_follow_are_refused_up_front():
 
 
 def test_acting_state_from_flat_vectors_matches_the_learner_layout():
-    agent = EnsembleAgent(AgentConfig(n_members=3, seed=5))
+    agent = EnsembleAgent(AgentConfig(n_members=3), seed=5)
     state = acting_state(agent.online.detach().numpy(), agent.prior.numpy(), 3, agent.beta)
     ref = agent.acting_state()
     assert sorted(state) == sorted(ref)

@@ -35,20 +35,22 @@ def _episodes(env, actor, n):
 
 def test_episodes_store_all_but_a_timeouts_last_transition():
     actor, adder, sent = _actor(capacity=37)
-    env = HighwayEnv(RunConfig().env)
+    env_cfg = RunConfig().env
+    env_cfg.max_steps = 6          # short episodes: an untrained agent both crashes and times out
+    env = HighwayEnv(env_cfg)
     try:
         ends, timeouts, members = 0, 0, set()
-        for res, member, stored in _episodes(env, actor, 14):
+        for res, member, stored in _episodes(env, actor, 20):
             ended = res.collision or res.off_road
             ends += ended
             timeouts += not ended
             members.add(member)
-            # a time-out (no collision, 100 steps) is treated as endless: its last step is not stored
+            # a time-out (no collision, max_steps steps) is treated as endless: its last step is not stored
             assert stored == (res.length if ended else res.length - 1)
-            assert ended or res.length == 100
+            assert ended or res.length == env_cfg.max_steps
             msg = episode_stats(0, 0, member, res, actor.version, actor.env_steps)
             assert msg.weight_version == 3 and msg.cv_mean is not None and msg.cv_mean >= 0
-        # an untrained agent both crashes and times out within 14 episodes: both halves of the rule ran
+        # both halves of the rule ran
         assert ends > 0 and timeouts > 0
         assert adder.n == 0                                  # every episode end hands on what is buffered
         assert all(len(x) <= 37 for x in sent)

@@ -39,8 +39,8 @@ def reference_loss(agent: EnsembleAgent, online: torch.Tensor, batch: SampledBat
 
 @pytest.mark.parametrize("algo,cache", [("rpf", True), ("rpf", False), ("dqn", False)])
 def test_update_gradient_and_step_equal_autograd_and_adam(algo, cache):
-    cfg = AgentConfig(algo=algo, n_members=3, seed=1, prior_cache=cache)
-    agent = EnsembleAgent(cfg)
+    cfg = AgentConfig(algo=algo, n_members=3, prior_cache=cache)
+    agent = EnsembleAgent(cfg, seed=1)
     agent.target.add_(0.01)                       # target != online, to see who evaluates
     agent.load_state_dict(agent.state_dict())
     batch = make_batch(agent.k, 16, seed=2)
@@ -179,11 +179,11 @@ def test_ensemble_learns_known_values_and_is_uncertain_off_its_data():
     Each member trains on its own disjoint set of states from one cluster; afterwards Q fits
     on held-out states of that cluster and c_v is larger on a far-away cluster."""
     k, b, n_per_member = 5, 32, 64
-    cfg = AgentConfig(n_members=k, prior_scale=3.0, lr=3e-3, seed=0)
+    cfg = AgentConfig(n_members=k, prior_scale=3.0, lr=3e-3)
     agent = EnsembleAgent(cfg)
     rng = np.random.default_rng(0)
     data = _cluster(rng, k * n_per_member, -0.3).reshape(k, n_per_member, OBS_DIM)
-    for _ in range(1200):
+    for _ in range(2500):
         idx = rng.integers(0, n_per_member, (k, b))
         obs = np.take_along_axis(data, idx[..., None], axis=1)
         action = rng.integers(0, 10, (k, b))

@@ -4,18 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rpf.common.batches import Transitions
+from replay_helpers import numbered
 from rpf.replay.buffer import BufferNotReady, ReplayBuffer
 from rpf.replay.snapshot import SnapshotError, read_snapshot, write_snapshot
-
-
-def numbered(start: int, n: int) -> Transitions:
-    """Transitions whose reward is their global index (identifies them after storage)."""
-    rng = np.random.default_rng(start)
-    return Transitions(obs=rng.uniform(-1, 1, (n, 128)).astype(np.float32),
-                       action=rng.integers(0, 10, n), reward=np.arange(start, start + n, dtype=np.float32),
-                       next_obs=rng.uniform(-1, 1, (n, 128)).astype(np.float32),
-                       terminated=rng.random(n) < 0.1, weight_version=np.full(n, start, np.int64))
 
 
 def filled(capacity: int, n: int, k: int = 10, p_add: float = 0.5, chunk: int = 1000, seed: int = 0) -> ReplayBuffer:

@@ -1,8 +1,6 @@
 """Checkpoints: an exact resume, atomic writes, clear errors for corrupt or mismatched files."""
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 import torch
@@ -35,7 +33,7 @@ def test_round_trip_reproduces_the_next_update_bit_for_bit(tmp_path, algo):
 
     torch.manual_seed(0)
     np.random.seed(0)
-    resumed = EnsembleAgent(dataclasses.replace(cfg, seed=99))   # other init: all of it must be loaded
+    resumed = EnsembleAgent(cfg, seed=99)                        # other init: all of it must be loaded
     extra = load_checkpoint(path, resumed)
     assert extra == {"transitions": 1234, "by_actor": {"a0": [1, 2]}}
     assert torch.equal(torch.rand(3), expected_draws[0]) and np.array_equal(np.random.rand(3), expected_draws[1])

@@ -10,7 +10,7 @@ from eval_helpers import collect_random_transitions, short_real_run
 from rpf.actors import render
 from rpf.actors.eval_main import main
 from rpf.actors.eval_watch import CheckpointEvaluator, read_history, watch
-from rpf.actors.figures import across_runs
+from rpf.actors.figures import across_runs, collect_histories
 from rpf.actors.ood_scenarios import run_ood_suite
 from rpf.common.config import EnvConfig, load_config
 from rpf.common.shutdown import ShutdownFlag
@@ -35,7 +35,13 @@ def test_figures_from_a_short_real_run(tmp_path):
     for name, ckpts in runs.items():
         assert _evaluate_run(tmp_path / name, tmp_path / "cache") == len(ckpts)
         rows = read_history(tmp_path / name / "eval" / "history.csv")
-        assert sorted(int(r["transitions"]) for r in rows) == [50_000 * (i + 1) for i in range(len(ckpts))]
+        assert sorted(int(r["nominal_transitions"]) for r in rows) == [50_000 * (i + 1) for i in range(len(ckpts))]
+        assert all(int(r["transitions"]) % 50_000 for r in rows)          # exact counts are not the multiples
+    groups = collect_histories([tmp_path / n for n in runs])
+    assert sorted(groups) == ["dqn", "rpf"] and len(groups["rpf"]) == 2
+    points, _, band = across_runs(groups["rpf"], "normalised_return")
+    assert points.tolist() == [50_000, 100_000, 150_000]
+    assert band[0] > 0 and band[1] > 0 and band[2] == 0               # two seeds line up at 50k and 100k
     cfg = load_config(tmp_path / "rpf0" / "config.toml")
     run_ood_suite(cfg, runs["rpf0"][-1], runs["dqn0"][-1], tmp_path / "rpf0" / "ood", cases=["standstill"], steps=13)
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -98,16 +99,45 @@ def test_absent_slots_cannot_change_the_output():
     assert torch.equal(fast.forward(p, obs).clone(), fast.forward(p, other).clone())
 
 
-def test_init_is_nn_linear_default_and_independent_per_member():
+def test_init_is_the_authors_keras_glorot_and_independent_per_member():
     k = 10
     p = net.views(net.init_flat(k, torch.Generator().manual_seed(0)), k)
-    for name, fan_in in net.FAN_IN.items():
-        bound = 1 / math.sqrt(fan_in)
+    for name, shape in net.LAYER_SHAPES.items():
         v = p[name]
-        assert v.abs().max() <= bound
-        assert v.abs().max() > 0.9 * bound                      # uses the whole range
-        assert abs(v.std().item() - bound / math.sqrt(3)) < 0.25 * bound   # uniform's std
+        if name.startswith("b"):
+            assert torch.count_nonzero(v) == 0                  # biases zero
+            continue
+        fan_in, fan_out = shape
+        std = math.sqrt(2 / (fan_in + fan_out))
+        assert abs(v.std().item() - std) < 0.1 * std            # Glorot's variance
+        if name == "w5":                                        # the output layer: Glorot-uniform
+            limit = math.sqrt(6 / (fan_in + fan_out))
+            assert v.abs().max() <= limit and v.abs().max() > 0.95 * limit
+        else:                                                   # Keras's truncated normal: within 2 of its sigmas
+            assert v.abs().max() <= 2 * std / 0.87962566103423978
         assert not torch.equal(v[0], v[1])                      # members differ
+
+
+def test_glorot_priors_spread_about_twice_as_wide_as_pytorch_default():
+    """SPEC §5: the init sets the prior's scale, and so what c_v means (the SPEC measured ~2.3x)."""
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-1, 1, (2000, OBS_DIM)).astype(np.float32)
+    obs[:, MASK] = rng.random((2000, N_SLOTS)) < 0.5
+    t, k, gen = torch.from_numpy(obs), 10, torch.Generator().manual_seed(1)
+
+    def spread(flat):
+        return net.forward_shared(net.views(flat, k), t).std(dim=1).mean().item()
+
+    def linear_default():
+        parts = []
+        for name, shape in net.LAYER_SHAPES.items():
+            bound = 1 / math.sqrt(net.LAYER_SHAPES["w" + name[1:]][0])
+            parts.append(((torch.rand((k, *shape), generator=gen) * 2 - 1) * bound).reshape(-1))
+        return torch.cat(parts)
+
+    ratio = np.mean([spread(net.init_flat(k, gen)) for _ in range(4)]) / np.mean([spread(linear_default())
+                                                                                 for _ in range(4)])
+    assert 1.8 < ratio < 2.6
 
 
 def test_bad_shapes_are_named():

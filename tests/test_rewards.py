@@ -171,11 +171,29 @@ def episodes_digest(env, seeds, stay_on_road: bool) -> str:
 def test_episodes_are_pinned(env):
     """Pins the env's whole output (observations bit for bit, rewards, infos) on seeded
     episodes, so a speed-up that changes behaviour fails here.  Recorded with libsumo 1.28.0
-    on the env before its speed-ups (unchanged by them); another SUMO version may move
-    vehicles differently: then re-record, after checking why."""
+    on the env before its speed-ups (unchanged by them); re-recorded when the surrounding cars
+    took the authors' LC2013 parameters (SPEC §5: lcKeepRight 0, lcSpeedGainRight 1).  Another
+    SUMO version may move vehicles differently: then re-record, after checking why."""
     assert episodes_digest(env, range(200), stay_on_road=False) == PINNED_RANDOM_POLICY
     assert episodes_digest(env, range(20), stay_on_road=True) == PINNED_ON_ROAD_POLICY
 
 
-PINNED_RANDOM_POLICY = "4f135459e1c888d3"
-PINNED_ON_ROAD_POLICY = "c6244eb3006dffcf"
+PINNED_RANDOM_POLICY = "760a3d31b0366aac"
+PINNED_ON_ROAD_POLICY = "49aa4670ba5c6d52"
+
+
+def test_other_drivers_use_the_authors_lane_change_parameters(env):
+    """SPEC §5: no pull to the right and the same wish to overtake on either side, for the
+    surrounding cars and the SUMO-driver ego alike (SUMO's defaults are 1 and 0.1)."""
+    env.reset(seed=1)
+    for vehicle in ("v00", "v24"):
+        assert libsumo.vehicle.getParameter(vehicle, "laneChangeModel.lcKeepRight") == "0.00"
+        assert libsumo.vehicle.getParameter(vehicle, "laneChangeModel.lcSpeedGainRight") == "1.00"
+    env.close()
+    sumo_ego = HighwayEnv(CFG, ego_driver="sumo")
+    try:
+        sumo_ego.reset(seed=1)
+        assert libsumo.vehicle.getParameter("ego", "laneChangeModel.lcKeepRight") == "0.00"
+        assert libsumo.vehicle.getParameter("ego", "laneChangeModel.lcSpeedGainRight") == "1.00"
+    finally:
+        sumo_ego.close()

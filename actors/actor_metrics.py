@@ -1,0 +1,153 @@
+"""What a training actor and the periodic evaluator export to Prometheus (names and meaning:
+common/metric_names.py ACTOR and EVAL).
+
+Why per episode: the actor runs ~4,000 env steps/s, so nothing here runs per step.  At each
+episode end `ActorMetrics.on_episode` adds the EpisodeResult's tallies to plain lists indexed
+by the member acted on and puts the episode's per-step c_v of the chosen action into a
+histogram in one numpy call; the rest (env steps, weight version, writer counters) is read
+from the worker's counters() when Prometheus scrapes.
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from rpf.actors.environment_loop import EpisodeResult
+from rpf.actors.eval_watch import read_history
+from rpf.common.config import RunConfig
+from rpf.common.metric_names import ACTOR, EVAL, NEAR_REASONS, Metric
+from rpf.common.metrics import BulkHistogram, ProcessMetrics
+from rpf.common.run_dir import RunDir
+
+log = logging.getLogger(__name__)
+RATE_WINDOW_S = 10.0
+_BY_NAME = {m.name: m for m in ACTOR}
+
+
+def _histogram(name: str) -> BulkHistogram:
+    m: Metric = _BY_NAME[name]
+    return BulkHistogram(m.buckets)
+
+
+class ActorMetrics:
+    """Per-episode tallies of one actor by member k (k < K, so the label set is bounded), its
+    histograms, and the counters() of the worker, exported under the label actor=<id>."""
+
+    def __init__(self, metrics: ProcessMetrics, actor_id: int, k: int, counters: Callable[[], dict]):
+        self._counters = counters
+        self._lock = threading.Lock()
+        self.tally: dict[str, list[int]] = {name: [0] * k for name in
+                                            ("episodes", "collisions", "off_road", "failed", "lane_changes")}
+        self.near = {(m, r): 0 for m in range(k) for r in NEAR_REASONS}
+        self.returns = _histogram("rpf_actor_episode_return")
+        self.lengths = _histogram("rpf_actor_episode_length_steps")
+        self.cv = _histogram("rpf_actor_chosen_action_cv")
+        for h in (self.returns, self.lengths, self.cv):
+            h.touch()
+        self.cv_nonfinite = 0
+        self._ends: collections.deque[tuple[float, int]] = collections.deque()
+        metrics.add(self.read, ACTOR, {"actor": actor_id})
+
+    def on_episode(self, member: int, res: EpisodeResult, env_steps: int) -> None:
+        """One finished episode acted on member `member`; `env_steps`: the actor's total now."""
+        t = self.tally
+        failed = res.collision or res.off_road
+        cv = res.cv_chosen
+        finite = cv[np.isfinite(cv)]
+        with self._lock:
+            t["episodes"][member] += 1
+            t["collisions"][member] += res.collision
+            t["off_road"][member] += res.off_road
+            t["failed"][member] += failed
+            t["lane_changes"][member] += res.lane_changes
+            self.near[(member, "time_gap")] += res.near_time_gap
+            self.near[(member, "emergency_brake")] += res.near_emergency_brake
+            self.cv_nonfinite += int(np.isinf(cv).sum())       # NaN: c_v undefined (K=1), not counted
+            now = time.monotonic()
+            self._ends.append((now, env_steps))
+            while len(self._ends) > 2 and now - self._ends[1][0] >= RATE_WINDOW_S:
+                self._ends.popleft()
+        self.returns.observe(res.ret)
+        self.lengths.observe(res.length)
+        if finite.size:
+            self.cv.observe_many(finite)
+
+    def recent_steps_per_s(self) -> float | None:
+        with self._lock:
+            if len(self._ends) < 2:
+                return None
+            (t0, s0), (t1, s1) = self._ends[0], self._ends[-1]
+        return (s1 - s0) / (t1 - t0) if t1 > t0 else None
+
+    def read(self) -> dict[str, Any]:
+        c = dict(self._counters())
+        with self._lock:
+            c.update({name: list(v) for name, v in self.tally.items()})
+            c.update(near=dict(self.near), cv_nonfinite=self.cv_nonfinite)
+        c.update(returns=self.returns, lengths=self.lengths, cv=self.cv,
+                 recent_steps_per_s=self.recent_steps_per_s())
+        return c
+
+
+EVAL_FIELDS = ("collision_free_share", "normalised_return", "cv_mean", "cv_p1", "cv_p99", "fallback_share",
+               "transitions", "wall_s")
+
+
+class EvalMetrics:
+    """The figures of the newest evaluation per policy rule ("greedy", "safe": bounded), from
+    the summaries CheckpointEvaluator returns or, after a restart, history.csv's last row."""
+
+    def __init__(self, metrics: ProcessMetrics, rules: tuple[str, ...] = ("greedy",)):
+        self._lock = threading.Lock()
+        self.last: dict[str, dict[str, float]] = {}
+        self.evaluations = {r: 0 for r in rules}
+        metrics.add(self.read, EVAL)
+
+    def on_summary(self, summary: dict[str, Any]) -> None:
+        """A finished evaluation (CheckpointEvaluator.evaluate's summary)."""
+        self._set(summary)
+        with self._lock:
+            self.evaluations[summary["policy"]] = self.evaluations.get(summary["policy"], 0) + 1
+
+    def on_history_row(self, row: dict[str, str]) -> None:
+        """A row of eval/history.csv (strings): what a restarted evaluator showed last."""
+        self._set({"policy": row["policy"], **{f: row.get(f, "") for f in EVAL_FIELDS}})
+
+    def _set(self, summary: dict[str, Any]) -> None:
+        values = {f: _number(summary.get(f)) for f in EVAL_FIELDS}
+        with self._lock:
+            self.last[str(summary["policy"])] = values
+
+    def read(self) -> dict[str, Any]:
+        with self._lock:
+            out: dict[str, Any] = {f: {p: v[f] for p, v in self.last.items()} for f in EVAL_FIELDS}
+            out["evaluations"] = dict(self.evaluations)
+        return out
+
+
+def serve_eval_metrics(cfg: RunConfig, run_dir: RunDir, rule: str) -> tuple[ProcessMetrics, EvalMetrics]:
+    """rpf-eval --watch's endpoint (metrics.port; 0: none), showing history.csv's newest row
+    for `rule` until the first evaluation of this process.  Raises MetricsError."""
+    metrics = ProcessMetrics("eval", cfg.metrics)
+    ev = EvalMetrics(metrics, (rule,))
+    rows = [r for r in read_history(run_dir.eval_history) if r.get("policy") == rule]
+    if rows:
+        try:
+            ev.on_history_row(rows[-1])
+        except ValueError as e:                 # shown from the next evaluation on instead
+            log.warning("%s: newest %s row not shown as metrics: %s", run_dir.eval_history, rule, e)
+    metrics.serve()
+    return metrics, ev
+
+
+def _number(v: Any) -> float | None:
+    """A summary or CSV value as a float (NaN stays NaN: c_v of a K=1 checkpoint); None if absent."""
+    if v is None or v == "":
+        return None
+    return float(v)

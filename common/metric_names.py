@@ -1,0 +1,191 @@
+"""Every Prometheus metric the system exports, per role: name, type, help, labels, source.
+
+Why one table and no prometheus_client here: the names are an interface (deploy/rules.yml,
+the compose stack's Prometheus, dashboards, README's "Metrics" section) and must stay stable,
+so they are listed in one place that tests read; common/metrics.py turns a table plus a
+role's `read()` dict into exposition at scrape time, so nothing runs per step or per update
+unless a role observes a histogram.
+
+`value` is a key of the role's read() dict or a function of it (which also holds `now`:
+wall-clock seconds, `started`: when the process's metrics began).  What it gives: a number (one
+sample), None (no sample yet), a list (sample i gets the last label = i), a dict (keys are
+label values, tuples for two labels) or, for a histogram, a common.metrics.BulkHistogram.
+Labels given to `ProcessMetrics.add(const_labels=...)` come first and are fixed per process.
+Every label has a bounded set of values: actor id, member k < K, a reason or side from a
+fixed list, a child of rpf-train, a policy rule.
+"""
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from rpf.common.wire_fields import REASONS
+
+COUNTER, GAUGE, HISTOGRAM = "counter", "gauge", "histogram"
+
+# 1-2-5 per decade from 1e-3 to 1e2 (log-spaced): c_v_min 0.01 and c_v_safe 0.02 are bucket
+# edges, so the share of chosen actions the safe policy would not trust is read off exactly.
+CV_BUCKETS = tuple(m * 10.0 ** e for e in range(-3, 2) for m in (1, 2, 5)) + (100.0,)
+RETURN_BUCKETS = (-100, -50, -20, -10, 0, 10, 20, 30, 40, 50, 60, 70, 80, 90, 95, 100)
+LENGTH_BUCKETS = (1, 2, 5, 10, 20, 30, 40, 50, 60, 70, 80, 90, 99, 100)     # 100: time-out (SPEC §2)
+UPDATE_BUCKETS = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.02, 0.05, 0.1, 0.25, 1.0)
+NEAR_REASONS = ("time_gap", "emergency_brake")      # HighwayEnv's info["near_collision"] values
+
+
+@dataclass(frozen=True)
+class Metric:
+    name: str
+    kind: str
+    help: str
+    value: str | Callable[[dict], Any]
+    labels: tuple[str, ...] = ()
+    buckets: tuple[float, ...] = ()
+
+
+def _age(path_key: str) -> Callable[[dict], float]:
+    """Seconds since the file named by s[path_key] was written; since the process started when
+    there is none yet (that much work would be lost now)."""
+    def age(s: dict) -> float:
+        try:
+            return s["now"] - os.stat(s[path_key]).st_mtime
+        except (FileNotFoundError, TypeError):
+            return s["now"] - s["started"]
+    return age
+
+
+def _since(time_key: str) -> Callable[[dict], float]:
+    return lambda s: s["now"] - (s.get(time_key) or s["started"])
+
+
+M = Metric
+REPLAY = (
+    M("rpf_replay_size_transitions", GAUGE, "Transitions stored now.", "size"),
+    M("rpf_replay_capacity_transitions", GAUGE, "Ring buffer capacity.", "capacity"),
+    M("rpf_replay_inserted_transitions_total", COUNTER, "Transitions ever inserted (restored ones included).",
+      "inserts"),
+    M("rpf_replay_sampled_batches_total", COUNTER, "[K, B] batches drawn (the rate limiter's samples).", "samples"),
+    M("rpf_replay_member_size_transitions", GAUGE, "Transitions in member k's set (its mask bit is on).",
+      "member_sizes", ("member",)),
+    M("rpf_replay_rate_limiter_wait_seconds_total", COUNTER,
+      "Time the rate limiter held back the inserter (side=insert) or the sampler (side=sample).",
+      lambda s: {"insert": s["insert_wait_s"], "sample": s["sample_wait_s"]}, ("side",)),
+    M("rpf_replay_rejected_messages_total", COUNTER, "Insert messages refused as invalid, by decode reason.",
+      lambda s: {r: s["rejected"].get(r, 0) for r in sorted({*REASONS, *s["rejected"]})}, ("reason",)),
+    M("rpf_replay_overload_messages_total", COUNTER, "Insert messages dropped because too many were queued "
+      "(their writers resend them).", "overload"),
+    M("rpf_replay_duplicate_messages_total", COUNTER, "Resent insert messages that had already arrived.",
+      "duplicates"),
+    M("rpf_replay_out_of_order_messages_total", COUNTER, "Insert messages ahead of the next expected sequence "
+      "number (answered with a resend request).", "gaps"),
+    M("rpf_replay_stored_messages_total", COUNTER, "Insert messages stored and acknowledged.", "messages_stored"),
+    M("rpf_replay_pending_messages", GAUGE, "Received insert messages waiting for the rate limiter.", "pending"),
+    M("rpf_replay_learning_started", GAUGE, "1 once replay holds replay.learning_starts transitions.",
+      lambda s: int(bool(s["learning_started"]))),
+    M("rpf_replay_writers", GAUGE, "Writers (actors) the service knows.", "writers"),
+    M("rpf_replay_learners", GAUGE, "Learners with a sample stream.", lambda s: len(s["learners"])),
+    M("rpf_replay_stored_bytes", GAUGE, "Bytes of the transitions held now (size x bytes per transition).",
+      lambda s: s["size"] * s["bytes_per_transition"]),
+    M("rpf_replay_allocated_bytes", GAUGE, "Bytes the buffer allocates (capacity x bytes per transition).",
+      lambda s: s["capacity"] * s["bytes_per_transition"]),
+    M("rpf_replay_snapshot_age_seconds", GAUGE, "Seconds since the snapshot on disk was written (since the "
+      "process started when there is none).", _age("snapshot_path")),
+    M("rpf_replay_snapshots_total", COUNTER, "Snapshots written.", "snapshots"),
+    M("rpf_replay_snapshot_size_bytes", GAUGE, "Size of the newest snapshot written.", "snapshot_bytes"),
+    M("rpf_replay_snapshot_duration_seconds", GAUGE, "Time the newest snapshot took to write.", "snapshot_s"),
+)
+
+LEARNER = (
+    M("rpf_learner_updates_total", COUNTER, "K-member updates done (continues on --resume).", "updates"),
+    M("rpf_learner_transitions_total", COUNTER, "Transitions inserted into replay, as replay last reported.",
+      "transitions"),
+    M("rpf_learner_target_transitions", GAUGE, "learner.total_transitions: where the run ends.",
+      "total_transitions"),
+    M("rpf_learner_td_loss", GAUGE, "Mean Huber TD loss of member k's minibatch (sampled every "
+      "learner.broadcast_every updates).", "member_loss", ("member",)),
+    M("rpf_learner_q_mean", GAUGE, "Mean Q_k(s, a) of member k's minibatch (same sampling).",
+      "member_q_mean", ("member",)),
+    M("rpf_learner_update_duration_seconds", HISTOGRAM, "Time of one K-member update (agent.update).",
+      "update_seconds", buckets=UPDATE_BUCKETS),
+    M("rpf_learner_batch_wait_seconds_total", COUNTER, "Time spent waiting for a batch once learning runs.",
+      "batch_wait_s"),
+    M("rpf_learner_weight_version", GAUGE, "Version of the newest broadcast weights (= updates then).",
+      "weight_version"),
+    M("rpf_learner_weight_broadcasts_total", COUNTER, "Weight broadcasts sent.", "broadcasts"),
+    M("rpf_learner_sampled_data_staleness_updates", GAUGE, "Learner version minus the mean acting version of "
+      "a sampled batch (same sampling as the loss).", "batch_staleness"),
+    M("rpf_learner_checkpoint_age_seconds", GAUGE, "Seconds since the newest checkpoint was written or resumed "
+      "from (since the process started when there is none).", _since("last_checkpoint_time")),
+    M("rpf_learner_checkpoints_total", COUNTER, "Checkpoints written (continues on --resume).", "checkpoints"),
+    M("rpf_learner_last_checkpoint_transitions", GAUGE, "Transitions at the newest checkpoint.",
+      "last_checkpoint"),
+    M("rpf_learner_episodes_total", COUNTER, "Episode statistics received from actors.", "episodes"),
+    M("rpf_learner_prior_cache_hits_total", COUNTER, "Prior outputs read from the cache (RPF).",
+      "prior_cache_hits"),
+    M("rpf_learner_prior_cache_misses_total", COUNTER, "Prior outputs computed and cached (RPF).",
+      "prior_cache_misses"),
+)
+
+_BY_MEMBER = ("actor", "member")
+ACTOR = (
+    M("rpf_actor_episodes_total", COUNTER, "Training episodes, by the member k acted on (DQN: 0).",
+      "episodes", _BY_MEMBER),
+    M("rpf_actor_collisions_total", COUNTER, "Episodes ended by a collision.", "collisions", _BY_MEMBER),
+    M("rpf_actor_off_road_total", COUNTER, "Episodes ended by leaving the road.", "off_road", _BY_MEMBER),
+    M("rpf_actor_failed_episodes_total", COUNTER, "Episodes ended by a collision or leaving the road (both "
+      "can happen in one step; this counts the episode once).", "failed", _BY_MEMBER),
+    M("rpf_actor_near_collisions_total", COUNTER, "Steps with a near collision of this reason.", "near",
+      (*_BY_MEMBER, "reason")),
+    M("rpf_actor_lane_changes_total", COUNTER, "Lane changes started.", "lane_changes", _BY_MEMBER),
+    M("rpf_actor_episode_return", HISTOGRAM, "Return of a training episode.", "returns", ("actor",),
+      RETURN_BUCKETS),
+    M("rpf_actor_episode_length_steps", HISTOGRAM, "Steps of a training episode (100: time-out).", "lengths",
+      ("actor",), LENGTH_BUCKETS),
+    M("rpf_actor_chosen_action_cv", HISTOGRAM, "c_v of the chosen action, per step (RPF only).", "cv",
+      ("actor",), CV_BUCKETS),
+    M("rpf_actor_chosen_action_cv_nonfinite_total", COUNTER, "Steps whose c_v was infinite (ensemble mean of "
+      "exactly 0), left out of the histogram.", "cv_nonfinite", ("actor",)),
+    M("rpf_actor_env_steps_total", COUNTER, "Environment steps.", "env_steps", ("actor",)),
+    M("rpf_actor_env_steps_per_second", GAUGE, "Environment steps per second over the last ~10 s of episodes.",
+      "recent_steps_per_s", ("actor",)),
+    M("rpf_actor_weight_version", GAUGE, "Version of the weights acted with (-1: none yet).", "weight_version",
+      ("actor",)),
+    M("rpf_actor_weights_age_seconds", GAUGE, "Seconds since the weights acted with arrived (the learner "
+      "broadcasts every learner.broadcast_every updates and each second).", "weights_age_s", ("actor",)),
+    M("rpf_actor_weights_received_total", COUNTER, "Weight messages applied.", "weights_received", ("actor",)),
+    M("rpf_actor_weights_rejected_total", COUNTER, "Weight messages refused as invalid.", "weights_rejected",
+      ("actor",)),
+    M("rpf_actor_sent_transitions_total", COUNTER, "Transitions handed to replay.", "sent", ("actor",)),
+    M("rpf_actor_replay_blocked_seconds_total", COUNTER, "Time replay held this actor back (backpressure).",
+      "writer_blocked_s", ("actor",)),
+    M("rpf_actor_replay_resends_total", COUNTER, "Insert messages resent to replay.", "writer_resends",
+      ("actor",)),
+)
+
+_BY_POLICY = ("policy",)
+EVAL = (
+    M("rpf_eval_collision_free_ratio", GAUGE, "Share of the test episodes with neither a collision nor leaving "
+      "the road, last evaluation.", "collision_free_share", _BY_POLICY),
+    M("rpf_eval_normalised_return", GAUGE, "Mean test return / the SUMO driver's on the same episodes.",
+      "normalised_return", _BY_POLICY),
+    M("rpf_eval_chosen_action_cv_mean", GAUGE, "Mean c_v of the chosen actions over all test steps.",
+      "cv_mean", _BY_POLICY),
+    M("rpf_eval_chosen_action_cv_p1", GAUGE, "1st percentile of that c_v.", "cv_p1", _BY_POLICY),
+    M("rpf_eval_chosen_action_cv_p99", GAUGE, "99th percentile of that c_v.", "cv_p99", _BY_POLICY),
+    M("rpf_eval_fallback_ratio", GAUGE, "Share of test steps where the safe policy fell back to the safe action "
+      "(0 for greedy).", "fallback_share", _BY_POLICY),
+    M("rpf_eval_transitions", GAUGE, "Training transitions of the checkpoint evaluated last.", "transitions",
+      _BY_POLICY),
+    M("rpf_eval_duration_seconds", GAUGE, "Wall time of the last evaluation.", "wall_s", _BY_POLICY),
+    M("rpf_eval_evaluations_total", COUNTER, "Checkpoint evaluations done by this process.", "evaluations",
+      _BY_POLICY),
+)
+
+SUPERVISOR = (
+    M("rpf_supervisor_restarts_total", COUNTER, "Restarts of a child of rpf-train after it died.", "restarts",
+      ("child",)),
+    M("rpf_supervisor_child_up", GAUGE, "1 while the child runs.", "up", ("child",)),
+)
+
+ROLES = {"replay": REPLAY, "learner": LEARNER, "actor": ACTOR, "eval": EVAL, "train": SUPERVISOR}
