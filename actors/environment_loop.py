@@ -70,13 +70,17 @@ class EpisodeResult:
         """Steps with at least one near collision (r_near is paid at most once per step)."""
         return sum(bool(s.near) for s in self.steps)
 
-    @property
-    def cv_mean(self) -> float | None:
-        """Mean c_v of the chosen actions; None where undefined (K=1) or not finite."""
+    def cv_summary(self, c_v_safe: float) -> tuple[float | None, float | None, int]:
+        """c_v of the chosen actions: (median of the finite values, share of steps at or above
+        c_v_safe, how many were not finite); (None, None, 0) where undefined (K=1, no network).
+        An infinite c_v (ensemble mean exactly 0) counts as above the threshold."""
         cv = self.cv_chosen
-        if cv.size == 0 or not np.isfinite(cv).all():
-            return None
-        return float(cv.mean())
+        defined = cv[~np.isnan(cv)]
+        if defined.size == 0:
+            return None, None, 0
+        finite = defined[np.isfinite(defined)]
+        median = float(np.median(finite)) if finite.size else None
+        return median, float(np.mean(~(defined < c_v_safe))), int(defined.size - finite.size)
 
 
 def _check_env_fits(env: HighwayEnv, actor: Actor) -> None:
@@ -92,8 +96,8 @@ def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scena
                 after_reset: Callable[[], None] | None = None) -> EpisodeResult:
     """One episode: test or training episode `seed`, or `scenario` placed exactly.  `after_reset`
     runs once after placement (e.g. to switch off lane changes of scenario vehicles in libsumo).
-    `max_steps` ends the episode earlier than the env's own limit.  With `record_frames` (needs
-    libsumo, which the env holds) every world state is kept and the minimum gaps are computed."""
+    `max_steps` ends the episode earlier than the env's own limit.  With `record_frames` every
+    world state is kept (read from the env's SUMO) and the minimum gaps are computed."""
     _check_env_fits(env, actor)
     if (seed is None) == (scenario is None):
         raise ValueError("run_episode needs exactly one of seed= or scenario=")
@@ -102,7 +106,7 @@ def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scena
         after_reset()
     actor.observe_first(obs)
     cfg = env.cfg
-    frames = [read_frame(cfg)] if record_frames else None
+    frames = [read_frame(cfg, env.sumo)] if record_frames else None
     speed, t, done = float(info["ego_speed"]), 0, False
     res = EpisodeResult(seed=info["seed"], ret=0.0, length=0, collision=False, off_road=False,
                         lane_changes=0, near_time_gap=0, near_emergency_brake=0, frames=frames)
@@ -132,7 +136,7 @@ def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scena
         res.near_time_gap += "time_gap" in near
         res.near_emergency_brake += "emergency_brake" in near
         if frames is not None:
-            frames.append(read_frame(cfg))
+            frames.append(read_frame(cfg, env.sumo))
         obs = next_obs
         done = terminated or truncated
     res.length = t

@@ -38,7 +38,15 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise CheckpointError(f"checkpoint {path} does not exist") from None
-    except (RuntimeError, pickle.UnpicklingError, EOFError, zipfile.BadZipFile, ValueError, OSError) as e:
+    except pickle.UnpicklingError:
+        # torch's own message suggests loading with weights_only=False, which would run the
+        # file's code: never repeat that.  Nothing in the file was executed.
+        raise CheckpointError(f"checkpoint {path} is refused: it holds objects other than tensors and plain "
+                              f"values (a checkpoint never does; nothing in it was run)") from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError, KeyError, IndexError, TypeError,
+            AttributeError, UnicodeDecodeError, MemoryError) as e:
+        # The unpickler meets a file that is not a checkpoint in many ways (a text file makes it
+        # look up a random memo key): every one is "not a checkpoint", named with the file.
         first = (str(e).strip().splitlines() or [""])[0][:200]
         raise CheckpointError(f"checkpoint {path} is corrupt or not a checkpoint "
                               f"({type(e).__name__}: {first})") from None

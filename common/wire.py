@@ -183,7 +183,14 @@ class EpisodeStatsMsg(Message):
     off_road: bool
     near_collisions: int
     lane_changes: int
-    cv_mean: float | None       # mean c_v of the chosen actions; None where undefined (K=1)
+    # c_v of the chosen actions over the episode's steps: median of the finite values (None
+    # where undefined: K=1, or none finite), share of steps at or above c_v_safe (None for
+    # K=1; a non-finite c_v counts as above), and how many were not finite (ensemble mean 0).
+    # Why not the mean: c_v = std/|mean| explodes where a Q mean is near 0, and a mean of
+    # such values says nothing about the ensemble's typical certainty.
+    cv_median: float | None
+    cv_above_safe: float | None
+    cv_nonfinite: int
     weight_version: int
     env_steps: int
 
@@ -192,8 +199,8 @@ class EpisodeStatsMsg(Message):
         return cls(get_int(d, "actor_id"), get_int(d, "episode"), get_int(d, "seed"), get_int(d, "member"),
                    get_float(d, "ret"), get_int(d, "length"), get_typed(d, "collision", bool),
                    get_typed(d, "off_road", bool), get_int(d, "near_collisions"), get_int(d, "lane_changes"),
-                   get_float(d, "cv_mean", optional=True), get_int(d, "weight_version", -1),
-                   get_int(d, "env_steps"))
+                   get_float(d, "cv_median", optional=True), get_float(d, "cv_above_safe", optional=True),
+                   get_int(d, "cv_nonfinite"), get_int(d, "weight_version", -1), get_int(d, "env_steps"))
 
 
 @dataclass

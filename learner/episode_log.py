@@ -19,8 +19,13 @@ from rpf.common.wire import EpisodeStatsMsg, WireError, decode
 log = logging.getLogger(__name__)
 
 COLUMNS = ("actor_id", "episode", "seed", "member", "ret", "length", "collision", "off_road",
-           "near_collisions", "lane_changes", "cv_mean", "weight_version", "env_steps",
+           "near_collisions", "lane_changes", "cv_median", "cv_above_safe", "cv_nonfinite", "weight_version",
+           "env_steps",
            "learner_version", "staleness")
+
+
+def _cell(value: float | None) -> str:
+    return "" if value is None else f"{value:.6f}"
 
 
 class EpisodeLog:
@@ -58,7 +63,7 @@ class EpisodeLog:
             staleness = self.learner_version - m.weight_version
             self._csv.writerow((m.actor_id, m.episode, m.seed, m.member, f"{m.ret:.4f}", m.length,
                                 int(m.collision), int(m.off_road), m.near_collisions, m.lane_changes,
-                                "" if m.cv_mean is None else f"{m.cv_mean:.6f}", m.weight_version,
+                                _cell(m.cv_median), _cell(m.cv_above_safe), m.cv_nonfinite, m.weight_version,
                                 m.env_steps, self.learner_version, staleness))
             self._recent.append(m)
             self._staleness.append(staleness)
@@ -70,20 +75,27 @@ class EpisodeLog:
             self._file.flush()
 
     def summary(self) -> dict:
-        """Means over the recent window (None where there are no episodes yet)."""
+        """The recent window (None where there are no episodes yet): means of return,
+        collision share and length; for c_v of the chosen actions the median of the episodes'
+        medians, the share of steps at or above c_v_safe and the count of non-finite values."""
         with self._lock:
             recent = list(self._recent)
             stale = list(self._staleness)
             steps = sum(self._env_steps.values())
         out = {"episodes": self.episodes, "rejected_episode_msgs": self.rejected,
                "actor_env_steps": steps, "recent_return": None, "recent_collision_share": None,
-               "recent_cv_mean": None, "recent_length": None, "staleness_mean": None}
+               "recent_cv_median": None, "recent_cv_above_safe": None, "recent_cv_nonfinite": 0,
+               "recent_length": None, "staleness_mean": None}
         if recent:
-            cvs = [m.cv_mean for m in recent if m.cv_mean is not None]
+            medians = [m.cv_median for m in recent if m.cv_median is not None]
+            above = [(m.cv_above_safe, m.length) for m in recent if m.cv_above_safe is not None]
             out.update(recent_return=float(np.mean([m.ret for m in recent])),
                        recent_collision_share=float(np.mean([m.collision or m.off_road for m in recent])),
                        recent_length=float(np.mean([m.length for m in recent])),
-                       recent_cv_mean=float(np.mean(cvs)) if cvs else None,
+                       recent_cv_median=float(np.median(medians)) if medians else None,
+                       recent_cv_above_safe=(float(np.average([a for a, _ in above], weights=[n for _, n in above]))
+                                             if above and sum(n for _, n in above) else None),
+                       recent_cv_nonfinite=int(sum(m.cv_nonfinite for m in recent)),
                        staleness_mean=float(np.mean(stale)))
         return out
 

@@ -3,6 +3,7 @@ adder's storage rule, epsilon from the run's transitions, weights from a restart
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from rpf.actors.actor_worker import WeightsClient, episode_stats, next_training_seed, training_actor
 from rpf.actors.environment_loop import run_episode
@@ -48,8 +49,9 @@ def test_episodes_store_all_but_a_timeouts_last_transition():
             # a time-out (no collision, max_steps steps) is treated as endless: its last step is not stored
             assert stored == (res.length if ended else res.length - 1)
             assert ended or res.length == env_cfg.max_steps
-            msg = episode_stats(0, 0, member, res, actor.version, actor.env_steps)
-            assert msg.weight_version == 3 and msg.cv_mean is not None and msg.cv_mean >= 0
+            msg = episode_stats(0, 0, member, res, actor.version, actor.env_steps, 0.02)
+            assert msg.weight_version == 3 and msg.cv_median is not None and msg.cv_median >= 0
+            assert 0 <= msg.cv_above_safe <= 1 and msg.cv_nonfinite >= 0
         # both halves of the rule ran
         assert ends > 0 and timeouts > 0
         assert adder.n == 0                                  # every episode end hands on what is buffered
@@ -88,7 +90,7 @@ def test_dqn_actor_explores_with_epsilon_from_the_run_transition_count():
         greedy_r = np.array([np.argmax(actor.net.q_values(o)[0]) for o in r.obs])
         actor.global_steps = 10_000_000              # epsilon 0.05: nearly greedy
         for res, member, _ in _episodes(env, actor, 3):
-            assert res.cv_mean is None and member == 0   # c_v undefined for K = 1
+            assert res.cv_summary(0.02) == (None, None, 0) and member == 0   # c_v undefined for K = 1
         t = type(sent[0]).concat(sent)
         greedy = np.array([np.argmax(actor.net.q_values(o)[0]) for o in t.obs])
         assert len(set(r.action.tolist())) >= 5 and (r.action == greedy_r).mean() < 0.4
@@ -120,3 +122,18 @@ def test_weights_from_a_restarted_learner_replace_newer_versions():
     assert not WeightsClient.is_newer(msg(10, 7), 7, 10)         # a re-broadcast
     assert not WeightsClient.is_newer(msg(9, 7), 7, 10)          # late, out of order
     assert WeightsClient.is_newer(msg(5, 8), 7, 10)              # resumed learner: counts from 5 again
+
+
+def test_training_cv_is_summarised_by_median_share_above_threshold_and_nonfinite_count():
+    from rpf.actors.environment_loop import EpisodeResult, StepRecord
+
+    def result(cvs):
+        r = EpisodeResult(seed=1, ret=0.0, length=len(cvs), collision=False, off_road=False, lane_changes=0,
+                          near_time_gap=0, near_emergency_brake=0)
+        r.steps = [StepRecord(t, 0, False, 25.0, cv, 0.0, 1.0, []) for t, cv in enumerate(cvs)]
+        return r
+    # one Q mean near 0 dominates a mean (21.2 was shown while the threshold is 0.02), not the median
+    median, above, nonfinite = result([0.01, 0.012, 0.03, 95.0, float("inf")]).cv_summary(0.02)
+    assert median == pytest.approx(0.021) and above == 0.6 and nonfinite == 1
+    assert result([float("nan")] * 3).cv_summary(0.02) == (None, None, 0)           # K = 1
+    assert result([float("inf")]).cv_summary(0.02) == (None, 1.0, 1)

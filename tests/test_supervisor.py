@@ -53,10 +53,10 @@ def test_stop_all_terminates_children(tmp_path):
 def test_progress_fields_before_and_after_data():
     assert progress_fields({})["ret"] == "-"
     f = progress_fields({"updates_per_s": 241.4, "transitions_per_s": 240.6, "env_steps_per_s": 250.2,
-                         "recent_return": 31.25, "recent_collision_share": 0.2, "recent_cv_mean": 0.01234,
-                         "episodes": 7})
+                         "recent_return": 31.25, "recent_collision_share": 0.2, "recent_cv_median": 0.01234,
+                         "recent_cv_above_safe": 0.25, "episodes": 7})
     assert f == {"upd/s": "241", "tr/s": "241", "env/s": "250", "ret": "31.2", "col": "0.20",
-                 "cv": "0.0123", "ep": "7"}
+                 "cv": "0.0123", "cv>safe": "0.25", "ep": "7"}
 
 
 def _service_script(run_dir: RunDir, role: str, delay_s: float = 0.3) -> str:

@@ -74,8 +74,8 @@ def test_weights_of_a_real_agent_round_trip_with_0d_beta():
 
 def test_scalar_messages_round_trip():
     msgs = [
-        wire.EpisodeStatsMsg(1, 2, 3, 4, np.float32(55.5), 100, False, True, 2, 3, 0.012, 8, 5000),
-        wire.EpisodeStatsMsg(1, 2, 3, 0, -10.0, 7, True, False, 0, 0, None, -1, 7),
+        wire.EpisodeStatsMsg(1, 2, 3, 4, np.float32(55.5), 100, False, True, 2, 3, 0.012, 0.25, 1, 8, 5000),
+        wire.EpisodeStatsMsg(1, 2, 3, 0, -10.0, 7, True, False, 0, 0, None, None, 0, -1, 7),
         wire.StatusMsg("replay", {"size": np.int64(5), "rejected": {"dtype": 2}, "members": [1, 2], "x": 0.5}),
         wire.InsertAckMsg(7, 8, 9, 6, True),
         wire.SampleCreditMsg("learner-ab12", 40, 4),
@@ -86,7 +86,8 @@ def test_scalar_messages_round_trip():
         assert type(back) is type(msg)
         assert back == decode(encode(back))
     ep = decode(encode(msgs[0]))
-    assert ep.ret == pytest.approx(55.5) and ep.off_road is True and ep.cv_mean == pytest.approx(0.012)
+    assert ep.ret == pytest.approx(55.5) and ep.off_road is True
+    assert ep.cv_median == pytest.approx(0.012) and ep.cv_above_safe == 0.25 and ep.cv_nonfinite == 1
     assert decode(encode(msgs[2])).counters == {"size": 5, "rejected": {"dtype": 2}, "members": [1, 2], "x": 0.5}
 
 
@@ -195,9 +196,9 @@ def test_other_messages_validate_their_fields():
          {"w": arr(np.ones(2, np.float64))}, "dtype"),
         (raw_dict(wire.WeightsMsg(1, "rpf", 2, {"w": np.ones(2, np.float32)})), "weights",
          {"w": arr(np.array([1, np.nan], np.float32))}, "non_finite"),
-        (raw_dict(wire.EpisodeStatsMsg(1, 2, 3, 4, 5.0, 6, False, False, 0, 0, 0.1, 1, 2)), "ret",
+        (raw_dict(wire.EpisodeStatsMsg(1, 2, 3, 4, 5.0, 6, False, False, 0, 0, 0.1, 0.5, 0, 1, 2)), "ret",
          float("nan"), "non_finite"),
-        (raw_dict(wire.EpisodeStatsMsg(1, 2, 3, 4, 5.0, 6, False, False, 0, 0, 0.1, 1, 2)), "collision",
+        (raw_dict(wire.EpisodeStatsMsg(1, 2, 3, 4, 5.0, 6, False, False, 0, 0, 0.1, 0.5, 0, 1, 2)), "collision",
          1, "type"),
         (raw_dict(wire.StatusMsg("r", {})), "counters", {"x": float("inf")}, "non_finite"),
         (raw_dict(wire.StatusMsg("r", {})), "counters", {"x": b"bytes"}, "type"),
