@@ -302,6 +302,10 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(f"replay.capacity {cfg.replay.capacity} < batch size {cfg.agent.batch_size}")
     if cfg.eval.policy not in POLICY_RULES:
         raise ConfigError(f"eval.policy: expected one of {POLICY_RULES}, got {cfg.eval.policy!r}")
+    for key in ("port", "base_port"):
+        if not 0 <= getattr(cfg.metrics, key) <= 65535:
+            raise ConfigError(f"metrics.{key} must be a TCP port in 1..65535 or 0 (none), "
+                              f"got {getattr(cfg.metrics, key)}")
 
 
 def to_dict(cfg: RunConfig) -> dict[str, Any]:

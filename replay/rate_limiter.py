@@ -7,6 +7,9 @@ Reverb (rate_limiter.cc / rate_limiters.py):
   above max_diff blocks (actors too fast), a sample that would push it below min_diff
   blocks (learner too fast).  error_buffer >= max(1, spi) guarantees that at every
   moment one of the two can proceed, so actor and learner never deadlock each other.
+  One change from Reverb: min_diff is at least 0, so the learner never draws more than spi
+  samples per inserted item, not even in the burst when sampling first opens with an
+  error_buffer larger than spi * min_size (the upper slack, for inserts, is unchanged).
 Here one sample is one K-member batch.  samples_per_insert <= 0 means "no limit": inserts
 never block and samples only wait for min_size_to_sample.
 """
@@ -30,7 +33,9 @@ class RateLimiter:
         self.min_size = int(min_size_to_sample)
         self.error_buffer = float(error_buffer)
         offset = self.spi * self.min_size
-        self.min_diff = offset - self.error_buffer
+        # Not below 0: never more samples than spi x inserts, even in the burst when sampling first
+        # opens (Reverb's offset - error_buffer goes negative when error_buffer > spi x min_size).
+        self.min_diff = max(0.0, offset - self.error_buffer)
         self.max_diff = offset + self.error_buffer
         self.inserts = 0
         self.deletes = 0

@@ -38,6 +38,7 @@ def test_file_then_overrides_and_round_trip(tmp_path):
     ("agent.lr=fast", "agent.lr"), ("agent.nope=1", "agent.nope"), ("agent.n_members=2.5", "agent.n_members"),
     ("replay.prefault=maybe", "replay.prefault"), ("agent.algo=ppo", "agent.algo"), ("novalue", "novalue"),
     ("replay.p_add=0", "replay.p_add"), ("agent=3", "agent"),
+    ("seed=-1", "seed must be"),
 ])
 def test_bad_overrides_name_the_key(override, needle):
     with pytest.raises(ConfigError, match=needle):

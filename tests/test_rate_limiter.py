@@ -68,6 +68,19 @@ def test_no_limit_mode():
         rl.record_sample()
 
 
+def test_a_large_error_buffer_never_allows_more_samples_than_inserts():
+    """error_buffer 1000 > spi x min_size = 500: Reverb's lower bound would let the learner draw
+    1,000 batches from the first 500 transitions; here at most 500 (the insert slack stays)."""
+    rl = RateLimiter(1.0, 500, error_buffer=1000)
+    rl.record_insert(500)
+    assert rl.can_sample(500) and not rl.can_sample(501)
+    assert rl.insertable(2000) == 1000                          # inserts may still run 1,000 ahead
+    for _ in range(500):
+        rl.record_sample()
+    rl.record_insert(1)
+    assert rl.can_sample(1) and not rl.can_sample(2)
+
+
 def test_too_small_error_buffer_is_refused():
     with pytest.raises(ValueError):
         RateLimiter(2.0, 10, error_buffer=1.5)
