@@ -51,9 +51,10 @@ def next_training_seed(actor: PolicyActor) -> int:
 
 
 def episode_stats(actor_id: int, episode: int, member: int, res: EpisodeResult, version: int,
-                  env_steps: int) -> EpisodeStatsMsg:
+                  env_steps: int, c_v_safe: float) -> EpisodeStatsMsg:
+    median, above, nonfinite = res.cv_summary(c_v_safe)
     return EpisodeStatsMsg(actor_id, episode, res.seed, member, res.ret, res.length, res.collision, res.off_road,
-                           res.near_collisions, res.lane_changes, res.cv_mean, version, env_steps)
+                           res.near_collisions, res.lane_changes, median, above, nonfinite, version, env_steps)
 
 
 class WeightsClient:
@@ -164,7 +165,7 @@ class ActorWorker:
             res = run_episode(self.env, a, seed=next_training_seed(a))
             self.metrics.on_episode(a.member, res, a.env_steps)
             self._episodes_pub.put(encode(episode_stats(self.actor_id, self.episodes, a.member, res, a.version,
-                                                        a.env_steps)))
+                                                        a.env_steps, self.cfg.agent.c_v_safe)))
             self.episodes += 1
             if time.monotonic() - last_log > 30:
                 last_log = time.monotonic()

@@ -26,6 +26,7 @@ from rpf.actors.highway_env import HighwayEnv
 from rpf.actors.policy_actor import FunctionActor
 from rpf.common.config import ALGOS, EnvConfig
 from rpf.common.episode_seeds import TEST_SEEDS
+from rpf.common.metrics import free_base_port
 from rpf.common.run_dir import RunDir
 from rpf.common.spaces import N_ACTIONS
 from rpf.common.transport import free_tcp_port
@@ -78,6 +79,7 @@ def main() -> int:
            "--set", f"transport.replay_listen=tcp/127.0.0.1:{free_tcp_port()}",
            "--set", f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}",
            "--set", "transport.namespace=benchlearn",
+           "--set", f"metrics.base_port={free_base_port([0, 1, 2, 3, 10, 11])}",   # as a real run, off 9400
            "--set", f"learner.total_transitions={a.transitions}",
            "--set", f"learner.checkpoint_every={a.eval_every}",
            "--set", f"replay.learning_starts={a.learning_starts}"]

@@ -22,6 +22,7 @@ from pathlib import Path
 
 from rpf.common.config import load_config, save_config
 from rpf.common.keys import Keys
+from rpf.common.metrics import free_base_port
 from rpf.common.run_dir import RunDir
 from rpf.common.transport import Transport, free_tcp_port
 from rpf.common.wire import StatusMsg, WeightsMsg, decode, encode
@@ -41,9 +42,11 @@ def cpu_seconds(pid: int) -> float:
 
 
 def endpoints(ns: str) -> list[str]:
+    """Free Zenoh ports and a free /metrics block (as in a real run, but never meeting another run on 9400)."""
     return ["--set", f"transport.replay_listen=tcp/127.0.0.1:{free_tcp_port()}",
             "--set", f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}",
-            "--set", f"transport.namespace={ns}"]
+            "--set", f"transport.namespace={ns}",
+            "--set", f"metrics.base_port={free_base_port([0, 1, 2, 3, *range(10, 26)])}"]
 
 
 def actor_alone(seconds: float, tmp: Path) -> None:

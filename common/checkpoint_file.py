@@ -9,6 +9,7 @@ weights are handed on as numpy.  learner/checkpoint.py writes the format defined
 from __future__ import annotations
 
 import pickle
+import re
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,11 +39,15 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise CheckpointError(f"checkpoint {path} does not exist") from None
-    except pickle.UnpicklingError:
-        # torch's own message suggests loading with weights_only=False, which would run the
-        # file's code: never repeat that.  Nothing in the file was executed.
-        raise CheckpointError(f"checkpoint {path} is refused: it holds objects other than tensors and plain "
-                              f"values (a checkpoint never does; nothing in it was run)") from None
+    except pickle.UnpicklingError as e:
+        # torch's message suggests loading with weights_only=False, which would run the file's
+        # code: never repeat it.  A refused GLOBAL names the code it would have called.
+        found = re.search(r"GLOBAL ([\w.]+)", str(e))
+        if found:
+            raise CheckpointError(f"checkpoint {path} is refused: it asks to call {found.group(1)}, and a "
+                                  f"checkpoint holds only tensors and plain values (nothing was run)") from None
+        detail = [ln.strip() for ln in str(e).splitlines() if ln.strip()][-2:-1] or ["unreadable pickle"]
+        raise CheckpointError(f"checkpoint {path} is corrupt or not a checkpoint ({detail[0][:120]})") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError, KeyError, IndexError, TypeError,
             AttributeError, UnicodeDecodeError, MemoryError) as e:
         # The unpickler meets a file that is not a checkpoint in many ways (a text file makes it

@@ -27,7 +27,7 @@ COUNTER, GAUGE, HISTOGRAM = "counter", "gauge", "histogram"
 
 # 1-2-5 per decade from 1e-3 to 1e2 (log-spaced): c_v_min 0.01 and c_v_safe 0.02 are bucket
 # edges, so the share of chosen actions the safe policy would not trust is read off exactly.
-CV_BUCKETS = tuple(m * 10.0 ** e for e in range(-3, 2) for m in (1, 2, 5)) + (100.0,)
+CV_BUCKETS = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0)
 RETURN_BUCKETS = (-100, -50, -20, -10, 0, 10, 20, 30, 40, 50, 60, 70, 80, 90, 95, 100)
 LENGTH_BUCKETS = (1, 2, 5, 10, 20, 30, 40, 50, 60, 70, 80, 90, 99, 100)     # 100: time-out (SPEC §2)
 UPDATE_BUCKETS = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.02, 0.05, 0.1, 0.25, 1.0)
@@ -138,7 +138,8 @@ ACTOR = (
     M("rpf_actor_near_collisions_total", COUNTER, "Steps with a near collision of this reason.", "near",
       (*_BY_MEMBER, "reason")),
     M("rpf_actor_lane_changes_total", COUNTER, "Lane changes started.", "lane_changes", _BY_MEMBER),
-    M("rpf_actor_episode_return", HISTOGRAM, "Return of a training episode.", "returns", ("actor",),
+    M("rpf_actor_episode_return", HISTOGRAM, "Return of a training episode (no _sum: returns can be negative).",
+      "returns", ("actor",),
       RETURN_BUCKETS),
     M("rpf_actor_episode_length_steps", HISTOGRAM, "Steps of a training episode (100: time-out).", "lengths",
       ("actor",), LENGTH_BUCKETS),

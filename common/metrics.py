@@ -6,8 +6,9 @@ counters(), the supervisor), so a role hands `ProcessMetrics.add` a `read()` fun
 table of common/metric_names.py, and the numbers are read only when Prometheus asks (every
 few seconds), never per step.  What must be observed as it happens (per-episode returns,
 c_v of every chosen action, update times) goes into a `BulkHistogram`: numpy bucket counts,
-one call per episode for a whole episode's values (~7 µs for 100 steps, 15x cheaper than
-100 prometheus_client Histogram.observe calls).
+one call per episode for a whole episode's values.  Measured side by side (2-core machine): an
+actor's whole per-episode update costs 40-55 µs, ~0.15% of a 100-step episode (~31 ms), where
+one prometheus_client Histogram.observe per step costs 120-215 µs for the c_v alone.
 
 One registry per process (not prometheus_client's global one), so tests can hold several
 roles' metrics in one interpreter.  `serve()` starts the /metrics HTTP server on

@@ -25,8 +25,11 @@ from tqdm import tqdm
 from rpf.common.cli import EXIT_BAD_CONFIG, config_error, config_parser, parse_config
 from rpf.common.config import ALGOS, ConfigError, RunConfig, save_config
 from rpf.common.logs import setup_logging
+from rpf.common.metric_names import SUPERVISOR
+from rpf.common.metrics import MetricsError, ProcessMetrics
 from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
+from rpf.deploy.metrics_ports import check_free, describe, metrics_ports
 from rpf.deploy.readiness import NotReadyError, wait_ready
 from rpf.deploy.supervisor import ChildSpec, Supervisor
 
@@ -38,8 +41,9 @@ READY_TIMEOUT_S = 180.0
 SERVICES = ("replay", "learner")        # started one after the other, each waited for
 
 
-def child_specs(cfg: RunConfig, config_path: Path, n_actors: int, with_eval: bool) -> list[ChildSpec]:
-    """The processes of a local run, in start order."""
+def child_specs(cfg: RunConfig, config_path: Path, n_actors: int, with_eval: bool,
+                ports: dict[str, int] | None = None) -> list[ChildSpec]:
+    """The processes of a local run, in start order; each with its /metrics port from `ports`."""
     py, conf = sys.executable, ["--config", str(config_path)]
     specs = [ChildSpec("replay", [py, "-m", "rpf.replay.service", *conf]),
              # A restarted learner continues from its newest checkpoint.
@@ -48,6 +52,9 @@ def child_specs(cfg: RunConfig, config_path: Path, n_actors: int, with_eval: boo
               for i in range(n_actors)]
     if with_eval:
         specs.append(ChildSpec("eval", [py, "-m", "rpf.actors.eval_main", *conf, "--watch", cfg.run_dir]))
+    for s in specs:
+        if s.name in (ports or {}):
+            s.argv += ["--set", f"metrics.port={ports[s.name]}"]
     return specs
 
 
@@ -70,7 +77,8 @@ def progress_fields(st: dict) -> dict[str, str]:
             "env/s": _fmt(st.get("env_steps_per_s"), ".0f"),
             "ret": _fmt(st.get("recent_return"), ".1f"),
             "col": _fmt(st.get("recent_collision_share"), ".2f"),
-            "cv": _fmt(st.get("recent_cv_mean"), ".4f"),
+            "cv": _fmt(st.get("recent_cv_median"), ".4f"),
+            "cv>safe": _fmt(st.get("recent_cv_above_safe"), ".2f"),
             "ep": str(st.get("episodes", 0))}
 
 
@@ -179,16 +187,27 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"actor.n_actors must be >= 1, got {cfg.actor.n_actors}")
         if not args.ready_timeout > 0:
             raise ConfigError(f"--ready-timeout must be > 0, got {args.ready_timeout}")
+        names = [*SERVICES, *(f"actor-{i}" for i in range(cfg.actor.n_actors)), *([] if args.no_eval else ["eval"])]
+        ports = metrics_ports(cfg, names)
+        check_free(cfg, ports)
         config_path = prepare_run_dir(cfg, args.resume)
     except ConfigError as e:
         return config_error(parser, e)
     run_dir = RunDir(cfg.run_dir)
     setup_logging("train", cfg.log_level, str(run_dir.log("train")))
-    specs = child_specs(cfg, config_path, cfg.actor.n_actors, not args.no_eval)
+    specs = child_specs(cfg, config_path, cfg.actor.n_actors, not args.no_eval, ports)
     shutdown = ShutdownFlag()
     sup = Supervisor(specs, run_dir.logs)
+    metrics = ProcessMetrics("train", cfg.metrics, port=ports.get("train", 0))
+    metrics.add(sup.metrics_state, SUPERVISOR)
+    try:
+        metrics.serve()
+    except MetricsError as e:
+        log.error("%s", e)
+        return 1
     log.info("run %s: %s, %d actors, %d transitions; logs in %s", cfg.run_dir, cfg.agent.algo,
              cfg.actor.n_actors, cfg.learner.total_transitions, run_dir.logs)
+    log.info("%s", describe(cfg, ports))
     code = 1
     try:
         not_started = start_services(sup, run_dir, list(SERVICES), args.ready_timeout, shutdown)
@@ -209,6 +228,7 @@ def main(argv: list[str] | None = None) -> int:
         bad = {n: c for n, c in codes.items() if c not in (None, 0)}
         if bad:
             log.warning("children exited non-zero at shutdown: %s", bad)
+        metrics.close()
     return code
 
 

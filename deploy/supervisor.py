@@ -73,6 +73,13 @@ class Supervisor:
     def restarts(self, name: str) -> int:
         return self._children[name].restarts
 
+    def metrics_state(self) -> dict[str, dict[str, int]]:
+        """Restarts and liveness per child for rpf-train's /metrics.  Read on the scrape thread,
+        so it only looks (returncode as the last poll() saw it) and never reaps a child."""
+        children = list(self._children.items())
+        return {"restarts": {n: c.restarts for n, c in children},
+                "up": {n: int(c.proc is not None and c.proc.returncode is None) for n, c in children}}
+
     def poll(self) -> list[str]:
         """Restart dead children whose back-off has passed; returns names that died now."""
         died = []

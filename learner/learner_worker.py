@@ -53,6 +53,7 @@ class LearnerCounters:
     broadcasts: int = 0
     checkpoints: int = 0
     last_checkpoint: int = 0       # transitions at the newest checkpoint
+    last_checkpoint_updates: int = 0   # updates at the newest checkpoint (written or resumed from)
     update_s: float = 0.0          # time inside agent.update
     batch_wait_s: float = 0.0      # time waiting for a batch while learning
     loss: float | None = None
@@ -102,6 +103,7 @@ class LearnerWorker:
         for name in ("updates", "transitions", "weight_version", "checkpoints"):
             setattr(self.c, name, int(extra.get(name, 0)))
         self.c.last_checkpoint = self.c.transitions
+        self.c.last_checkpoint_updates = self.c.updates
         self.c.last_checkpoint_time = path.stat().st_mtime
         log.info("resumed from %s: %d updates, %d transitions, weights v%d", path,
                  self.c.updates, self.c.transitions, self.c.weight_version)
@@ -119,6 +121,7 @@ class LearnerWorker:
         path = self.run_dir.checkpoint(self.c.transitions)
         self.c.checkpoints += 1
         self.c.last_checkpoint = self.c.transitions
+        self.c.last_checkpoint_updates = self.c.updates
         extra = {"transitions": self.c.transitions, "updates": self.c.updates, "algo": self.cfg.agent.algo,
                  "seed": self.cfg.seed, "weight_version": self.c.weight_version,
                  "checkpoints": self.c.checkpoints, "episodes": self.episodes.episodes}
@@ -214,10 +217,17 @@ class LearnerWorker:
                 self._write_status()
                 last_status = now
 
+    def unsaved(self) -> bool:
+        """True if anything happened since the newest checkpoint (written or resumed from).
+        Judged by the counters, not by a file's existence: after a resume the transition count
+        can stay at the checkpoint's while updates go on, and the same name is then rewritten."""
+        return (self.c.updates, self.c.transitions) != (self.c.last_checkpoint_updates, self.c.last_checkpoint) \
+            and bool(self.c.updates or self.c.transitions)
+
     def close(self) -> None:
         """No longer ready; final checkpoint and status, then the transport."""
         clear_ready(self.run_dir, "learner")
-        if (self.c.updates or self.c.transitions) and not self.run_dir.checkpoint(self.c.transitions).exists():
+        if self.unsaved():
             self.checkpoint()
         self._write_status()
         self.batches.close()

@@ -64,6 +64,8 @@ def test_bad_checkpoint_files_are_refused_by_name_and_nothing_runs(tmp_path, goo
             assert str(path) in msg, (name, msg)
             assert "weights_only" not in msg and "Re-running" not in msg, (name, msg)
     assert not (tmp_path / "PWNED").exists()
+    with pytest.raises(CheckpointError, match="refused: it asks to call posix.system"):
+        read_checkpoint(tmp_path / "code.pt")
 
 
 def test_rpf_eval_refuses_a_junk_checkpoint_with_exit_1(tmp_path, capsys):
