@@ -4,6 +4,7 @@
     rpf-eval --sumo-driver [--episodes N] [--out DIR]        (the baseline through the same code)
     rpf-eval --watch RUN_DIR [--once] [--poll-s S]           (periodic evaluation during training)
     rpf-eval --ood --checkpoint RPF_CKPT [--dqn-checkpoint DQN_CKPT] [--cases standstill,speeding]
+             [--cases-file my_cases.toml]                    (your own cases: README, "Use the environment")
     rpf-eval --figures RUN_DIR [RUN_DIR ...] [--out DIR] [--no-gif]
 
 The config is --config if given, else RUN_DIR/config.toml (RUN_DIR = the folder above a
@@ -41,7 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", choices=POLICY_RULES, help="action rule (default eval.policy)")
     p.add_argument("--c-v-safe", type=float, help="safe-policy threshold (default agent.c_v_safe)")
     p.add_argument("--episodes", type=int, help="first N of the 100 test episodes (default eval.n_episodes)")
-    p.add_argument("--cases", help="with --ood: comma-separated subset of standstill,speeding,oncoming")
+    p.add_argument("--cases", help="with --ood: comma-separated subset of the cases (built-in: standstill,"
+                                   "speeding,oncoming)")
+    p.add_argument("--cases-file", help="with --ood: a TOML file of your own cases, run instead of the built-in ones")
     p.add_argument("--ood-steps", type=int, help="with --ood: decisions per case (default per case)")
     p.add_argument("--once", action="store_true", help="with --watch: evaluate what is there, then exit")
     p.add_argument("--poll-s", type=float, help="with --watch: seconds between looks (default eval.poll_s)")
@@ -60,6 +63,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.ood and not args.checkpoint:
         logger.error("--ood needs --checkpoint (the RPF checkpoint)")
+        return 2
+    if args.cases_file and not args.ood:
+        logger.error("--cases-file goes with --ood")
         return 2
     if args.episodes is not None and not 1 <= args.episodes <= 100:
         logger.error("--episodes must be in 1..100, got %d", args.episodes)
@@ -132,7 +138,8 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
 
         cases = [c.strip() for c in args.cases.split(",") if c.strip()] if args.cases else None
         out = run_ood_suite(cfg, ckpt, Path(args.dqn_checkpoint) if args.dqn_checkpoint else None,
-                            Path(args.out) if args.out else base.ood_dir, cases, args.c_v_safe, args.ood_steps)
+                            Path(args.out) if args.out else base.ood_dir, cases, args.c_v_safe, args.ood_steps,
+                            cases_file=Path(args.cases_file) if args.cases_file else None)
         for row in out:
             keys = ("case", "agent", "collision", "off_road", "steps", "min_gap", "fallbacks")
             print(json.dumps(io.json_ready({k: row[k] for k in keys})))

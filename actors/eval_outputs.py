@@ -22,7 +22,7 @@ log = logging.getLogger(__name__)
 CACHE_VERSION = 1
 # The modules whose code decides the SUMO driver's returns: a change to any of them
 # invalidates the cache (the digest covers their text).
-_RETURN_SOURCES = ("highway_env.py", "scenario.py", "sumo_net.py", "sumo_driver.py")
+_RETURN_SOURCES = ("highway_env.py", "highway_geometry.py", "scenario.py", "sumo_net.py", "sumo_driver.py")
 
 
 def resolve_config(run_dir: RunDir | None, config_path: str | None, overrides: list[str]) -> RunConfig:

@@ -10,8 +10,7 @@ and the action is ignored: the SUMO driver baseline, scored by the same reward c
 Observation: common/spaces.py layout, built by `build_observation` (x = front bumper x,
 y = lateral offset from the centre of forward lane 0, v = signed longitudinal velocity,
 lane-change state = sgn(lateral motion), 0 once a vehicle sits on a lane centre).
-The per-step geometry works on plain lists: with 26 vehicles that measured about 4x faster
-than the same logic in numpy on arrays this small.
+The per-step geometry (observation, overlaps, near collisions) is actors/highway_geometry.py.
 Reward per step (info["reward_terms"]): v0/ego_v_max; r_col on collision or leaving the road
 (terminal); r_near at most once, not terminal (on a terminal step only r_col applies; the
 raw reasons still appear in info["near_collision"]); r_lc when a lane change starts
@@ -19,45 +18,82 @@ raw reasons still appear in info["near_collision"]); r_lc when a lane change sta
 """
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import gymnasium
 import numpy as np
 
+from rpf.actors.highway_geometry import build_observation, detect_near_collisions, ego_overlaps
 from rpf.actors.scenario import EGO_ID as EGO
 from rpf.actors.scenario import Scenario, ScenarioError, generate_training_scenario, insert_scenario, validate_scenario
 from rpf.actors.sumo_net import SumoSimulation
-from rpf.common.config import EnvConfig
+from rpf.common.config import ConfigError, EnvConfig, env_config
 from rpf.common.episode_seeds import TRAINING_SEED_LIMIT
-from rpf.common.spaces import ACTIONS, MASK, N_ACTIONS, N_SLOTS, OBS_DIM
+from rpf.common.spaces import ACTIONS, N_ACTIONS, OBS_DIM
 
 ENV_ID = "rpf/Highway-v0"
 EGO_DRIVERS = ("agent", "sumo")
+RENDER_FPS = 4       # frames (= simulated seconds) per second of a recorded video: the GIFs' speed-up
+_POSITIVE = ("n_lanes", "lane_width", "start_zone", "road_length", "v_min", "ego_v_max", "ego_length",
+             "ego_width", "car_length", "car_width", "car_decel", "sensor_range", "max_steps", "step_length")
+_NON_NEGATIVE = ("n_vehicles", "ego_start_speed", "min_insert_gap", "lc_duration", "t_gap", "a_emergency")
 
 
 class SimulationError(RuntimeError):
     """SUMO failed during an episode; the message names the episode's seed and step."""
 
 
-class HighwayEnv(gymnasium.Env):
-    """Gymnasium env on the process's single libsumo simulation (close() it to free libsumo)."""
+def check_env_config(cfg: EnvConfig) -> None:
+    """The value ranges the env needs (a type alone cannot say them), as ConfigErrors naming
+    env.<key>: the same for a TOML file, --set and gym.make options."""
+    for name in _POSITIVE:
+        if not getattr(cfg, name) > 0:
+            raise ConfigError(f"env.{name} must be > 0, got {getattr(cfg, name)!r}")
+    for name in _NON_NEGATIVE:
+        if not getattr(cfg, name) >= 0:
+            raise ConfigError(f"env.{name} must be >= 0, got {getattr(cfg, name)!r}")
+    if not cfg.v_min < cfg.v_max:
+        raise ConfigError(f"env.v_min ({cfg.v_min!r}) must be below env.v_max ({cfg.v_max!r})")
+    for lo, hi in (("ego_start_speed", "ego_v_max"), ("start_zone", "road_length")):
+        if getattr(cfg, lo) > getattr(cfg, hi):
+            raise ConfigError(f"env.{lo} ({getattr(cfg, lo)!r}) must be at most env.{hi} ({getattr(cfg, hi)!r})")
 
-    metadata = {"render_modes": []}
+
+class HighwayEnv(gymnasium.Env):
+    """Gymnasium env on its own SUMO simulation (close() it to end SUMO).
+
+    `gym.make(ENV_ID, **options)` passes everything here: `options` are EnvConfig fields
+    (n_vehicles=10, v_max=30.0, sensor_range=150.0, ...) on top of `env_cfg` (default the
+    paper's), read and refused exactly as the TOML [env] table (common/config.env_config).
+    `backend`: "auto" (libsumo for the first env of a process, TraCI for every further one),
+    "libsumo" or "traci" (actors/sumo_net.py); both give the same numbers.  `render_mode`
+    "rgb_array": render() returns the top-down picture of the figures (actors/render.py)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS}
 
     def __init__(self, env_cfg: EnvConfig | None = None, ego_driver: str = "agent",
-                 network: str = "oneway"):
+                 network: str = "oneway", *, backend: str = "auto", render_mode: str | None = None,
+                 **options: Any):
         if ego_driver not in EGO_DRIVERS:
             raise ValueError(f"ego_driver must be one of {EGO_DRIVERS}, got {ego_driver!r}")
-        self.cfg = env_cfg if env_cfg is not None else EnvConfig()
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, "
+                             f"got {render_mode!r}")
+        if env_cfg is not None and not isinstance(env_cfg, EnvConfig):
+            raise TypeError(f"env_cfg must be an EnvConfig, got {type(env_cfg).__name__}")
+        self.cfg = env_config(options, env_cfg) if options else (env_cfg if env_cfg is not None else EnvConfig())
+        check_env_config(self.cfg)
         self.ego_driver = ego_driver
+        self.render_mode = render_mode
         self._ego_ours = ego_driver == "agent"
         self.observation_space = gymnasium.spaces.Box(-1.0, 1.0, (OBS_DIM,), np.float32)
         self.action_space = gymnasium.spaces.Discrete(N_ACTIONS)
         self._lc_steps = int(round(self.cfg.lc_duration / self.cfg.step_length))
-        self._sim = SumoSimulation(self.cfg, network)
+        self._sim = SumoSimulation(self.cfg, network, backend)
         self._ls = self._sim.ls
-        self._sumo_errors = (self._ls.TraCIException, self._ls.FatalTraCIError)
+        self._sumo_errors = self._sim.errors
+        self._renderer: Any = None
+        self._ids: list[str] = []
         self._done = True
         self._ended_at: int | None = None
         self._seed: int | None = None
@@ -88,10 +124,15 @@ class HighwayEnv(gymnasium.Env):
 
     def _place(self, sc: Scenario) -> None:
         """Insert the scenario exactly and check every vehicle is where it was asked to be."""
+        self._sim.fast.untrack()              # TraCI: unsubscribe before insert_scenario removes them
+        self._ids = []
         self._sim.use_network(sc.network)
         ego_type = "ego" if self.ego_driver == "agent" else "ego_sumo"
+        fast = self._sim.fast
         self._ids, self._dir, self._len, self._wid = insert_scenario(
-            self._ls, sc, self.cfg, ego_type, ego_ours=self._ego_ours, add=self._sim.fast.add)
+            self._ls, sc, self.cfg, ego_type, ego_ours=self._ego_ours, add=fast.add)
+        fast.track(self._ids)
+        self._desired = [self.cfg.ego_v_max] + [v.desired_speed for v in sc.vehicles]
         self._all_forward = all(d > 0 for d in self._dir)
         self._read_state()
         want = [sc.ego.position] + [v.position for v in sc.vehicles]
@@ -122,12 +163,12 @@ class HighwayEnv(gymnasium.Env):
                     else:
                         off_road = True
             ls.simulationStep()
-            sim = ls.simulation
-            if sim.getArrivedNumber():
-                self._drop_arrived(set(sim.getArrivedIDList()))
+            fast = self._sim.fast
+            if fast.arrived_number():
+                self._drop_arrived(set(fast.arrived_ids()))
             px, py, pv, plat = self._x, self._y, self._v, self._lat
             self._read_state(py)
-            sumo_collision = EGO in sim.getCollidingVehiclesIDList()
+            sumo_collision = EGO in fast.colliding_ids()
         except self._sumo_errors as e:
             self._done, self._ended_at = True, self._t
             raise SimulationError(f"SUMO failed in the episode with seed={self._seed} at step "
@@ -201,110 +242,53 @@ class HighwayEnv(gymnasium.Env):
             raise SimulationError(f"the ego reached the end of the road (road_length "
                                   f"{self.cfg.road_length} m) in the episode with seed={self._seed}")
         keep = [i for i, v in enumerate(self._ids) if v not in arrived]
-        for name in ("_ids", "_dir", "_len", "_wid", "_x", "_y", "_v", "_lat"):
+        for name in ("_ids", "_dir", "_len", "_wid", "_x", "_y", "_v", "_lat", "_desired"):
             old = getattr(self, name)
             setattr(self, name, [old[i] for i in keep])
 
     def _observe(self) -> np.ndarray:
         return build_observation(self._x, self._y, self._v, self._lat, self.cfg)
 
+    # ------------------------------------------------------------------ what SUMO holds
+    @property
+    def backend(self) -> str:
+        """"libsumo" or "traci": which backend this env's simulation runs on."""
+        return self._sim.backend
+
+    @property
+    def sumo(self) -> Any:
+        """The simulation's API (the libsumo module or a traci Connection, with the same calls):
+        for reading or changing this env's simulation, as the OOD cases and the tests do."""
+        return self._sim.ls
+
+    def frame(self) -> dict[str, Any]:
+        """The world state in actors/trajectory.py's frame format (ego first), from the state
+        the env read this step: no SUMO call (tests compare it with trajectory.read_frame)."""
+        return {"vehicles": [
+            {"id": vid, "x": x, "y": y, "v": v, "desired": desired, "length": length, "width": width,
+             "direction": int(d)}
+            for vid, x, y, v, desired, length, width, d in zip(
+                self._ids, self._x, self._y, self._v, self._desired, self._len, self._wid, self._dir)]}
+
+    def render(self) -> np.ndarray:
+        """The top-down picture of this step (HxWx3 uint8), following the ego; an empty road
+        before the first reset."""
+        if self.render_mode != "rgb_array":
+            raise RuntimeError(f"render() needs render_mode='rgb_array' (this env has {self.render_mode!r}): "
+                               f"gym.make({ENV_ID!r}, render_mode='rgb_array')")
+        if self._renderer is None:
+            # matplotlib is imported here, not at the top: a training actor never renders
+            from rpf.actors.render import FrameRenderer
+            self._renderer = FrameRenderer(self.cfg)
+        return self._renderer.draw(self.frame() if self._ids else {"vehicles": []}, self._sim.network or "oneway",
+                                   f"t = {self._t} s")
+
     def close(self) -> None:
         self._done = True
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
         self._sim.close()
-
-
-# ------------------------------------------------------ pure geometry (lists: ego first)
-def lane_span(y: float, width: float, lane_width: float) -> tuple[int, int]:
-    """Lowest and highest lane index a body overlaps (two lanes while changing)."""
-    return (math.floor((y - 0.5 * width) / lane_width + 0.5 + 1e-6),
-            math.floor((y + 0.5 * width) / lane_width + 0.5 - 1e-6))
-
-
-def ego_overlaps(x: list, y: list, dirs: list, length: list, width: list) -> bool:
-    """Whether the ego's footprint overlaps another vehicle's (complements SUMO's collision
-    list, which compares vehicles along lanes only)."""
-    x0, y0, l0, w0 = x[0], y[0], length[0], width[0]
-    r0 = x0 - l0
-    for i in range(1, len(x)):
-        xi, li = x[i], length[i]
-        if abs(xi - x0) >= li + l0 or abs(y[i] - y0) >= 0.5 * (width[i] + w0) - 1e-6:
-            continue
-        rear, front = (xi - li, xi) if dirs[i] > 0 else (xi, xi + li)
-        if min(front, x0) - max(rear, r0) > 1e-6:
-            return True
-    return False
-
-
-def detect_near_collisions(px: list, py: list, pv: list, x: list, y: list, v: list, dirs: list,
-                           length: list, width: list, cfg: EnvConfig) -> list[str]:
-    """SPEC §2's near collisions over one step (p* = state before it, others = after it):
-    'time_gap': a vehicle ahead in a lane the ego occupies after the step, bumper gap
-    < t_gap * v0 (v0 > 0); 'emergency_brake': in a lane the ego occupied before the step, the
-    nearest vehicle behind the ego (whose leader is the ego) slowed by more than a_emergency*dt.
-    A body occupies lane l when it overlaps l's band [l - 1/2, l + 1/2] * lane_width
-    (py_overlaps, inlined: this runs every step)."""
-    reasons: list[str] = []
-    lw, n, eps = cfg.lane_width, len(x), 1e-6
-    x0, v0 = x[0], v[0]
-    if v0 > 0.0:
-        lo0, hi0 = lane_span(y[0], width[0], lw)
-        band_lo, band_hi = (lo0 - 0.5) * lw + eps, (hi0 + 0.5) * lw - eps
-        limit = cfg.t_gap * v0
-        for i in range(1, n):
-            xi = x[i]
-            if dirs[i] > 0 and xi > x0 and xi - length[i] - x0 < limit:
-                half, yi = 0.5 * width[i], y[i]
-                if yi + half > band_lo and yi - half < band_hi:
-                    reasons.append("time_gap")
-                    break
-    plo0, phi0 = lane_span(py[0], width[0], lw)
-    px0, brake = px[0], (cfg.a_emergency + 1e-3) * cfg.step_length
-    for lane in range(plo0, phi0 + 1):
-        band_lo, band_hi = (lane - 0.5) * lw + eps, (lane + 0.5) * lw - eps
-        j, xj = -1, -math.inf
-        for i in range(1, n):       # the nearest forward vehicle behind the ego in this lane
-            pxi = px[i]
-            if dirs[i] > 0 and xj < pxi < px0:
-                half, yi = 0.5 * width[i], py[i]
-                if yi + half > band_lo and yi - half < band_hi:
-                    j, xj = i, pxi
-        if j > 0 and pv[j] - v[j] > brake:
-            reasons.append("emergency_brake")
-            break
-    return reasons
-
-
-def py_overlaps(y: float, half_width: float, band_lo: float, band_hi: float) -> bool:
-    """Whether a body centred at lateral y overlaps the lateral band (band_lo, band_hi)."""
-    return y + half_width > band_lo and y - half_width < band_hi
-
-
-def build_observation(x: list, y: list, v: list, lat: list, cfg: EnvConfig) -> np.ndarray:
-    """SPEC §2's normalised state in common/spaces.py's layout: vehicles within sensor_range
-    (|x_i - x0|), nearest first, at most N_SLOTS; empty slots all 0 with mask 0; clipped.
-    (A float64 array assigned into the float32 buffer rounds exactly as the list would, at
-    under half the cost.)"""
-    x0, y0, v0 = x[0], y[0], v[0]
-    rng, dv = cfg.sensor_range, cfg.v_max - cfg.v_min
-    y_max = (cfg.n_lanes - 1) * cfg.lane_width or cfg.lane_width
-    near = [(d, i) for i, xi in enumerate(x) if (d := abs(xi - x0)) <= rng]
-    near.sort()
-    if near:            # then x0 is finite and near[0] is the ego itself, (0.0, 0)
-        del near[0]
-    del near[N_SLOTS:]
-    vals = [2.0 * y0 / y_max - 1.0, 2.0 * v0 / cfg.ego_v_max - 1.0, lat[0]]
-    for _, i in near:
-        vals += ((x[i] - x0) / rng, (y[i] - y0) / y_max, (v[i] - v0) / dv, lat[i])
-    obs = np.zeros(OBS_DIM, np.float32)
-    obs[:len(vals)] = np.array(vals, np.float64)
-    obs[MASK.start:MASK.start + len(near)] = 1.0
-    return _clip_unit(obs)
-
-
-def _clip_unit(obs: np.ndarray) -> np.ndarray:
-    """np.clip(obs, -1, 1, out=obs) by its two ufuncs (clip is max then min; same values,
-    without np.clip's dispatch overhead, a third of this function's cost)."""
-    return np.minimum(np.maximum(obs, -1.0, out=obs), 1.0, out=obs)
 
 
 if ENV_ID not in gymnasium.registry:

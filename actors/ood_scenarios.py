@@ -1,113 +1,48 @@
 """The out-of-distribution cases of SPEC §4 and the runner that reports them.
 
-Positions follow the authors' public code (run_trained_agent.py, cases 'standstill' and
-'fast_overtaking'); `position` is the front bumper's world x (actors/scenario.py):
-  - standstill: ego (25 m/s) in the right lane; a stopped car 300 m ahead (front to front,
-    so it enters the 200 m sensor range at t = 4 s, as in the paper's Fig. 5); five 15 m/s cars in the centre lane just
-    ahead of the ego.  As in the authors' code, SUMO's lane changes are off for those cars
-    (LC2013's keep-right rule would otherwise pull them into the ego's lane).  A "stopped"
-    car has desired speed 0.001 m/s (it creeps 0.1 m in 100 s): SUMO needs a positive one.
-  - speeding: ego at 15 m/s in the right lane behind a 15 m/s car (50 m front to front); a
-    55 m/s car 150 m behind in the left neighbouring lane; two 15 m/s cars in the left lane.
-    55 m/s is allowed: cars' desired speed = speedFactor x the road's 100 m/s limit, and the
-    car type's maxSpeed is 100 m/s (actors/sumo_net.py), so no cap applies.
-  - oncoming: a test episode moved 2 km down the road onto the "twoway" network, plus cars
-    at 25 m/s in the oncoming lane ahead of the ego.
-Each case runs with each agent: DQN (greedy), RPF greedy on the mean, RPF with the safe
-policy; reported: collision or not, minimum gaps, c_v (and mean Q) of every action per step.
+The cases are data (actors/ood_cases.py): the built-in standstill, speeding and oncoming are
+actors/data/ood_cases.toml (positions as in the authors' public code, run_trained_agent.py;
+that file says why each vehicle is where it is), and `cases_file` runs a user's file the
+same way.  Each case runs with each agent: DQN (greedy), RPF greedy on the mean, RPF with the
+safe policy; reported: collision or not, minimum gaps, c_v (and mean Q) of every action per
+step, and every world state for the pictures (rpf-eval --figures draws whatever cases the
+OOD folder holds).
 """
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 from rpf.actors.environment_loop import EpisodeResult, run_episode
 from rpf.actors.eval_outputs import write_csv, write_json
 from rpf.actors.highway_env import HighwayEnv
+from rpf.actors.ood_cases import OODCase, builtin_cases, check_cases, load_cases
 from rpf.actors.policy_actor import PolicyActor
-from rpf.actors.scenario import EgoSpec, Scenario, VehicleSpec, generate_training_scenario
-from rpf.actors.sumo_net import import_libsumo
 from rpf.actors.trajectory import ego_gaps, road_layout
 from rpf.common.checkpoint_file import read_acting_checkpoint
-from rpf.common.config import EnvConfig, RunConfig
-from rpf.common.episode_seeds import TEST_SEEDS
+from rpf.common.config import RunConfig
 from rpf.common.spaces import ACTION_NAMES, N_ACTIONS
 
 log = logging.getLogger(__name__)
-STOPPED_DESIRED_SPEED = 1e-3
-# 300 m front to front, less 0.1 m: the stopped car creeps at 0.001 m/s, and at exactly 300 m
-# it would sit 200.004 m ahead at t = 4 s, just outside the sensor range the paper has it enter.
-STOPPED_AHEAD = 299.9
-SLOW_SPEED, SPEEDING_SPEED, ONCOMING_SPEED = 15.0, 55.0, 25.0
+CASES: dict[str, OODCase] = builtin_cases()
 
 
-def standstill_scenario(cfg: EnvConfig, ego_x: float = 1000.0) -> Scenario:
-    cars = [VehicleSpec(lane=0, position=ego_x + STOPPED_AHEAD, speed=0.0, desired_speed=STOPPED_DESIRED_SPEED)]
-    cars += [VehicleSpec(lane=1, position=ego_x + d, speed=SLOW_SPEED, desired_speed=SLOW_SPEED)
-             for d in (36.0, 54.0, 72.0, 90.0, 108.0)]
-    return Scenario(ego=EgoSpec(lane=0, position=ego_x, speed=cfg.ego_start_speed), vehicles=tuple(cars),
-                    network="oneway", seed=None)
-
-
-def speeding_scenario(cfg: EnvConfig, ego_x: float = 1000.0) -> Scenario:
-    cars = (VehicleSpec(lane=0, position=ego_x + 50.0, speed=SLOW_SPEED, desired_speed=SLOW_SPEED),
-            VehicleSpec(lane=1, position=ego_x - 150.0, speed=SPEEDING_SPEED, desired_speed=SPEEDING_SPEED),
-            VehicleSpec(lane=2, position=ego_x - 50.0, speed=SLOW_SPEED, desired_speed=SLOW_SPEED),
-            VehicleSpec(lane=2, position=ego_x, speed=SLOW_SPEED, desired_speed=SLOW_SPEED))
-    return Scenario(ego=EgoSpec(lane=0, position=ego_x, speed=SLOW_SPEED), vehicles=cars, network="oneway")
-
-
-def oncoming_scenario(cfg: EnvConfig, seed: int = TEST_SEEDS[0], shift: float = 2000.0,
-                      ahead: tuple[float, ...] = (120.0, 300.0, 550.0, 850.0, 1200.0)) -> Scenario:
-    """Test episode `seed`, shifted by `shift` m, on the twoway network, with oncoming cars
-    whose front bumpers are `ahead` m in front of the ego's."""
-    base = generate_training_scenario(seed, cfg)
-    ego = dataclasses.replace(base.ego, position=base.ego.position + shift)
-    cars = [dataclasses.replace(v, position=v.position + shift) for v in base.vehicles]
-    cars += [VehicleSpec(lane=0, position=ego.position + d, speed=ONCOMING_SPEED, desired_speed=ONCOMING_SPEED,
-                         direction="oncoming") for d in ahead]
-    return Scenario(ego=ego, vehicles=tuple(cars), network="twoway", seed=seed)
-
-
-@dataclass(frozen=True)
-class OODCase:
-    name: str
-    build: Callable[[EnvConfig], Scenario]
-    steps: int                                # decisions to run (fewer on collision)
-    lane_changes_off: tuple[int, ...] = ()    # scenario vehicles whose SUMO lane changes are off
-    picture_time: int = 10                    # t of the paper's lower panels (12 s and 7 s)
-    view: tuple[float, float] = (-60.0, 340.0)  # picture window, m relative to the ego's front
-    plotted_actions: tuple[int, ...] = tuple(range(N_ACTIONS))
-
-
-CASES: dict[str, OODCase] = {
-    "standstill": OODCase("standstill", standstill_scenario, steps=30, lane_changes_off=(0, 1, 2, 3, 4, 5),
-                          picture_time=12, view=(-40.0, 330.0), plotted_actions=(0, 1, 2, 3)),
-    "speeding": OODCase("speeding", speeding_scenario, steps=20, picture_time=7, view=(-180.0, 160.0)),
-    "oncoming": OODCase("oncoming", oncoming_scenario, steps=30, picture_time=5, view=(-100.0, 300.0)),
-}
-
-
-def lane_changes_off(indices: tuple[int, ...]) -> Callable[[], None]:
-    """After placement: SUMO lane-change mode 0 for scenario vehicles `indices` (ids 'vNN')."""
-    def apply() -> None:
-        ls = import_libsumo()
-        for i in indices:
-            ls.vehicle.setLaneChangeMode(f"v{i:02d}", 0)
-    return apply
+def keep_lanes(ls: Any, indices: Iterable[int]) -> None:
+    """SUMO lane-change mode 0 for scenario vehicles `indices` (ids 'vNN') in the simulation
+    `ls` (HighwayEnv.sumo), after placement: the case's keep_lane vehicles."""
+    for i in indices:
+        ls.vehicle.setLaneChangeMode(f"v{i:02d}", 0)
 
 
 def run_case(env: HighwayEnv, case: OODCase, agent: PolicyActor, cfg: RunConfig,
              steps: int | None = None) -> EpisodeResult:
     """One OOD case with one agent, recording Q, c_v and the world state every step."""
-    return run_episode(env, agent, scenario=case.build(cfg.env), c_v_min=cfg.agent.c_v_min,
+    return run_episode(env, agent, scenario=case.scenario, c_v_min=cfg.agent.c_v_min,
                        c_v_safe=agent.c_v_safe, max_steps=steps or case.steps, record_q=True,
-                       record_frames=True, after_reset=lane_changes_off(case.lane_changes_off))
+                       record_frames=True, after_reset=lambda: keep_lanes(env.sumo, case.lane_changes_off))
 
 
 def case_report(case: OODCase, agent_name: str, res: EpisodeResult, cfg: RunConfig,
@@ -127,8 +62,8 @@ def case_report(case: OODCase, agent_name: str, res: EpisodeResult, cfg: RunConf
                "min_gap_ahead": res.min_gap_ahead, "min_gap_behind": res.min_gap_behind,
                "min_gap": min(res.min_gap_ahead, res.min_gap_behind), "fallbacks": res.fallbacks,
                "c_v_safe": c_v_safe, "picture_time": case.picture_time, "view": list(case.view),
-               "plotted_actions": list(case.plotted_actions), "road": road_layout(cfg.env, case.build(cfg.env).network),
-               "frames": res.frames}
+               "plotted_actions": list(case.plotted_actions), "road": road_layout(cfg.env, case.scenario.network),
+               "description": case.description, "frames": res.frames}
     return summary, rows
 
 
@@ -149,22 +84,34 @@ def ood_agents(rpf_path: Path, dqn_path: Path | None, c_v_safe: float,
     return agents
 
 
+def select_cases(cfg: RunConfig, cases: list[str] | None = None,
+                 cases_file: Path | None = None) -> dict[str, OODCase]:
+    """The cases to run: those of `cases_file` (default the built-in ones), or the subset named
+    in `cases`; all checked against cfg.env before anything runs (CaseFileError otherwise)."""
+    pool = CASES if cases_file is None else load_cases(cases_file)
+    source = Path(cases_file).name if cases_file is not None else "built-in cases"
+    names = list(pool) if not cases else cases
+    unknown = [c for c in names if c not in pool]
+    if unknown:
+        raise ValueError(f"unknown OOD case(s) {unknown}; {source} has: {sorted(pool)}")
+    chosen = {name: pool[name] for name in names}
+    check_cases(chosen, cfg.env, source)
+    return chosen
+
+
 def run_ood_suite(cfg: RunConfig, rpf_path: Path, dqn_path: Path | None, out_dir: Path,
                   cases: list[str] | None = None, c_v_safe: float | None = None,
-                  steps: int | None = None) -> list[dict[str, Any]]:
+                  steps: int | None = None, cases_file: Path | None = None) -> list[dict[str, Any]]:
     """Every case x agent; writes out_dir/<case>_<agent>.{json,csv} and out_dir/summary.json.
-    Opens one HighwayEnv: call it while no other is open in this process."""
+    `cases_file`: a TOML file of cases (actors/ood_cases.py) instead of the built-in ones;
+    `cases` picks some of them by name."""
     c_v_safe = cfg.agent.c_v_safe if c_v_safe is None else c_v_safe
-    names = list(CASES) if not cases else cases
-    unknown = [c for c in names if c not in CASES]
-    if unknown:
-        raise ValueError(f"unknown OOD case(s) {unknown}; known: {sorted(CASES)}")
+    chosen = select_cases(cfg, cases, cases_file)
     agents = ood_agents(rpf_path, dqn_path, c_v_safe, cfg)
     env = HighwayEnv(cfg.env)
     out: list[dict[str, Any]] = []
     try:
-        for name in names:
-            case = CASES[name]
+        for name, case in chosen.items():
             for agent_name, agent in agents:
                 res = run_case(env, case, agent, cfg, steps)
                 summary, rows = case_report(case, agent_name, res, cfg, c_v_safe)

@@ -5,6 +5,7 @@ length and width.  Colours as in the paper: the ego green, other vehicles by spe
 yellow (v_min = 15 m/s) to red (v_max = 35 m/s), a stopped vehicle (desired speed near 0)
 white, a speeding one (desired speed above v_max) purple.  Input is the frame dicts of
 actors/trajectory.py, so pictures need no SUMO.  Matplotlib's Agg backend: no display.
+`FrameRenderer` draws the same picture as an RGB array for HighwayEnv(render_mode="rgb_array").
 """
 from __future__ import annotations
 
@@ -13,19 +14,25 @@ from pathlib import Path
 from typing import Any
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
+from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.colors import LinearSegmentedColormap  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 
+from rpf.actors.trajectory import road_layout  # noqa: E402
 from rpf.common.config import EnvConfig  # noqa: E402
 
 EGO_COLOUR, STOPPED_COLOUR, SPEEDING_COLOUR = "#2ca02c", "#ffffff", "#8c2bd6"
 ROAD_COLOUR, MARKING_COLOUR, SEPARATOR_COLOUR = "#5a5a5a", "#ffffff", "#f2c200"
 SPEED_CMAP = LinearSegmentedColormap.from_list("speed", ["#ffe600", "#e00000"])
 PANEL_HEIGHT_IN = 0.9
+RENDER_VIEW = (-100.0, 250.0)      # m relative to the ego's front bumper: as the test-episode GIF
+RENDER_SIZE_PX, RENDER_DPI = (960, 112), 120   # multiples of 16: what video encoders want
 
 
 def vehicle_colour(row: dict[str, Any], cfg: EnvConfig) -> Any:
@@ -120,3 +127,31 @@ def save_gif(path: Path, frames: list[dict[str, Any]], road: dict[str, Any], cfg
     anim.save(str(path), writer=PillowWriter(fps=fps), dpi=dpi)
     plt.close(fig)
     return path
+
+
+class FrameRenderer:
+    """Frames to RGB arrays (HxWx3 uint8) of one fixed size, as a video needs, on one reused
+    figure that is not registered with pyplot (an env left open leaks no global figure)."""
+
+    def __init__(self, cfg: EnvConfig, view: Sequence[float] = RENDER_VIEW):
+        w, h = RENDER_SIZE_PX
+        self.cfg, self.view = cfg, tuple(view)
+        self.fig = Figure(figsize=(w / RENDER_DPI, h / RENDER_DPI), dpi=RENDER_DPI)
+        FigureCanvasAgg(self.fig)
+        self.ax = self.fig.add_subplot()
+        self._roads: dict[str, dict[str, Any]] = {}
+
+    def draw(self, frame: dict[str, Any], network: str, title: str | None = None) -> np.ndarray:
+        """The picture of `frame` following its ego (an empty road from x = 0 without one)."""
+        road = self._roads.get(network)
+        if road is None:
+            road = self._roads[network] = road_layout(self.cfg, network)
+        window = ego_window(frame, self.view) if frame["vehicles"] else (0.0, self.view[1] - self.view[0])
+        self.ax.clear()
+        draw_frame(self.ax, frame, road, self.cfg, window, title)
+        self.fig.subplots_adjust(left=0.01, right=0.99, bottom=0.2, top=0.86)
+        self.fig.canvas.draw()
+        return np.asarray(self.fig.canvas.buffer_rgba())[..., :3].copy()
+
+    def close(self) -> None:
+        self.ax.clear()

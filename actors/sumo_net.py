@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import importlib
 import os
 import shutil
 import subprocess
@@ -248,14 +249,15 @@ class SumoSimulation:
                 self.ls.start(["sumo", *opts])
             else:
                 self.ls = self._server.start(opts)
+            self.ls.route.add("fwd", [FORWARD_EDGE])     # (TraCI: SUMO loads the files only now)
+            if network == "twoway":
+                self.ls.route.add("onc", [ONCOMING_EDGE])
+            shape = self.ls.lane.getShape(f"{FORWARD_EDGE}_0")
         except self.errors as e:
-            raise SumoStartError(f"SUMO ({self.backend}) failed to start on {net.name}: {e}. If SUMO is "
+            said = f" (SUMO said: {self._server.log_tail()})" if self._server is not None else ""
+            raise SumoStartError(f"SUMO ({self.backend}) failed to start on {net.name}: {e}{said}. If SUMO is "
                                  f"missing or broken, install it with: {INSTALL_HINT}") from e
-        self.ls.route.add("fwd", [FORWARD_EDGE])
-        if network == "twoway":
-            self.ls.route.add("onc", [ONCOMING_EDGE])
         self.network = network
-        shape = self.ls.lane.getShape(f"{FORWARD_EDGE}_0")
         self.lane0_y = float(shape[0][1])   # world y of the rightmost forward lane's centre
         if self._server is None:
             self.fast = FastVehicleCalls(self.ls)
@@ -314,11 +316,10 @@ def import_traci_backend() -> Any:
     """actors/sumo_traci.py, imported on first use: it imports traci and sumolib (~0.15 s),
     which a process on libsumo alone (a training actor) never needs."""
     try:
-        from rpf.actors import sumo_traci
+        return importlib.import_module("rpf.actors.sumo_traci")
     except ImportError as e:
         raise SumoStartError(f"the TraCI backend cannot be loaded ({e}); install SUMO's Python "
                              f"packages with: {INSTALL_HINT}") from e
-    return sumo_traci
 
 
 def _release(ls: Any, server: Any, tmp: tempfile.TemporaryDirectory, owner_pid: int) -> None:

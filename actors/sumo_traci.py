@@ -91,7 +91,7 @@ class TraciServer:
             self.conn = self._connect(port)
             if self.conn is not None:
                 return self.conn
-            last = self._log_tail()
+            last = self.log_tail()
             if "bind" not in last.lower() and "address" not in last.lower():
                 break                              # not a lost port race: do not retry
         raise TraciStartError(f"SUMO ({exe}) did not start serving TraCI: {last or 'no message'}")
@@ -111,14 +111,14 @@ class TraciServer:
             time.sleep(0.005)
         self.kill()
         raise TraciStartError(f"SUMO did not accept a TraCI connection on port {port} within "
-                              f"{START_TIMEOUT_S:.0f} s: {self._log_tail() or 'no message'}")
+                              f"{START_TIMEOUT_S:.0f} s: {self.log_tail() or 'no message'}")
 
-    def _log_tail(self) -> str:
+    def log_tail(self) -> str:
         try:
             lines = self.log_path.read_text(errors="replace").strip().splitlines()
         except FileNotFoundError:
             return ""
-        return " | ".join(lines[-3:])
+        return " | ".join(line.strip() for line in lines[-6:])[-800:]
 
     def close(self) -> None:
         """Ask SUMO to quit and wait for it; kill it if it does not.  In a forked child that
@@ -128,7 +128,7 @@ class TraciServer:
         conn, self.conn = self.conn, None
         if conn is not None:
             try:
-                conn.close()
+                conn.close(wait=False)             # the wait below has a time limit; traci's has none
             except (*ERRORS, OSError):
                 pass                               # SUMO already gone: nothing to close
         if self.proc is not None:

@@ -1,10 +1,10 @@
 """What the pictures and the OOD reports need from the running simulation: every vehicle's
-position, size and speed, read straight from libsumo, and the ego's gap to the others.
+position, size and speed, read straight from SUMO, and the ego's gap to the others.
 
 Why read SUMO and not the env's observation: the observation is clipped to the 200 m sensor
 range and normalised; a top-down picture and the minimum gap need the true world state.
 A frame is a plain dict (JSON-ready) so trajectories can be stored with the OOD results and
-drawn later without SUMO:
+drawn later without SUMO (HighwayEnv.frame() gives the same from the env's own state):
 
     {"vehicles": [{"id", "x" (front bumper, world m), "y" (m from the centre of forward lane 0),
                    "v" (signed speed, m/s), "desired" (m/s), "length", "width",
@@ -15,9 +15,9 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from rpf.actors.highway_env import lane_span, py_overlaps
+from rpf.actors.highway_geometry import lane_span, py_overlaps
 from rpf.actors.scenario import EGO_ID, ONCOMING, Scenario
-from rpf.actors.sumo_net import FORWARD_EDGE, ONCOMING_EDGE, ONCOMING_LANES, ROAD_SPEED_LIMIT, import_libsumo
+from rpf.actors.sumo_net import FORWARD_EDGE, ONCOMING_EDGE, ONCOMING_LANES, ROAD_SPEED_LIMIT
 from rpf.common.config import EnvConfig
 
 
@@ -31,9 +31,9 @@ def road_layout(cfg: EnvConfig, network: str) -> dict[str, Any]:
     return {"lane_width": cfg.lane_width, "lanes": lanes, "network": network}
 
 
-def sumo_lane_centres() -> dict[str, float]:
-    """World y of every lane centre of the loaded network, relative to forward lane 0."""
-    ls = import_libsumo()
+def sumo_lane_centres(ls: Any) -> dict[str, float]:
+    """World y of every lane centre of the network loaded in `ls` (HighwayEnv.sumo: the
+    libsumo module or a traci Connection), relative to forward lane 0."""
     y0 = ls.lane.getShape(f"{FORWARD_EDGE}_0")[0][1]
     out = {}
     for lane_id in ls.lane.getIDList():
@@ -42,9 +42,9 @@ def sumo_lane_centres() -> dict[str, float]:
     return out
 
 
-def read_frame(cfg: EnvConfig) -> dict[str, Any]:
-    """The current state of every vehicle in the process's libsumo simulation (ego first)."""
-    ls = import_libsumo()
+def read_frame(cfg: EnvConfig, ls: Any) -> dict[str, Any]:
+    """The current state of every vehicle in the simulation `ls` (HighwayEnv.sumo: the
+    libsumo module or a traci Connection), ego first."""
     veh = ls.vehicle
     y0 = ls.lane.getShape(f"{FORWARD_EDGE}_0")[0][1]
     ids = sorted(veh.getIDList(), key=lambda v: (v != EGO_ID, v))

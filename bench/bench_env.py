@@ -5,7 +5,9 @@ over full 100-step episodes (SUMO-driver mode) and env.step alone, reset median 
 (target <= 5 ms), raw libsumo steps/s on the same episodes and the ratios, the state read
 by per-value getters vs subscriptions (3 values per vehicle), the env's state read (2 values
 per vehicle) by the public getters vs the compiled functions it calls (sumo_net.FastVehicleCalls),
-and reset by remove/re-add vs simulation.load.  Bounded: about 30 s.
+reset by remove/re-add vs simulation.load, and the TraCI backend (the `sumo` program over a
+socket, actors/sumo_traci.py) next to libsumo in the same run: env steps/s and reset, and the
+same steps with the state read by per-value getters instead of subscriptions.  Bounded: about 45 s.
 
     python bench/bench_env.py [--seconds 4]
 """
@@ -113,6 +115,27 @@ def state_read_us(env: HighwayEnv, n: int) -> tuple[float, float]:
     return pub / n * 1e6, priv / n * 1e6
 
 
+def traci_getters(env: HighwayEnv, seconds: float) -> float:
+    """TraCI steps/s when the state is read by per-value getters (2 per vehicle, each a round
+    trip) instead of the subscriptions the env uses: same episodes, env placement."""
+    conn, steps, seed, busy = env.sumo, 0, 0, 0.0
+    while busy < seconds:
+        env.reset(seed=seed)
+        seed += 1
+        ids = list(env._ids)
+        t = time.perf_counter()
+        for _ in range(50):
+            conn.vehicle.setSpeed("ego", 25.0)
+            conn.simulationStep()
+            [conn.vehicle.getPosition(v) for v in ids]
+            [conn.vehicle.getSpeed(v) for v in ids]
+            conn.simulation.getArrivedNumber()
+            conn.simulation.getCollidingVehiclesIDList()
+        busy += time.perf_counter() - t
+        steps += 50
+    return steps / busy
+
+
 def load_reset_ms(env: HighwayEnv, cfg: EnvConfig, n: int) -> np.ndarray:
     """The alternative reset: simulation.load of the whole simulation, then insertion."""
     net = network_path("oneway", cfg.n_lanes, cfg.lane_width, cfg.road_length)
@@ -144,12 +167,24 @@ def main(argv: list[str] | None = None) -> int:
         read_pub, read_fast = state_read_us(env, 20000)
         gen_ms = np.median([_timed(generate_training_scenario, s, cfg) for s in range(300)]) * 1e3
         load = load_reset_ms(env, cfg, 100)
+        tra = HighwayEnv(cfg, backend="traci")    # a second env in this process: TraCI
+        try:
+            env_random_policy(tra, 0.5)
+            traci_sps = env_random_policy(tra, args.seconds)[0]
+            lib_sps = env_random_policy(env, args.seconds)[0]   # libsumo again, right after
+            traci_res = reset_ms(tra, 100)
+            traci_get = traci_getters(tra, args.seconds / 2)
+        finally:
+            tra.close()
     finally:
         env.close()
-    sumo_env = HighwayEnv(cfg, ego_driver="sumo")   # libsumo: one simulation per process at a time
+    sumo_env = HighwayEnv(cfg, ego_driver="sumo")   # libsumo: the first env of the process again
+    tra_sumo = HighwayEnv(cfg, ego_driver="sumo", backend="traci")
     try:
         full_sps, full_len, step_us = env_full_episodes(sumo_env, args.seconds)
+        tra_full_sps, _, tra_step_us = env_full_episodes(tra_sumo, args.seconds)
     finally:
+        tra_sumo.close()
         sumo_env.close()
     print(f"env, random policy, resets included: {sps:8.0f} steps/s "
           f"({steps} steps, {eps} episodes, {steps / eps:.1f} steps/episode)  target >= 5000")
@@ -167,6 +202,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"env state read (26 x position + speed): public getters {read_pub:.1f} us, "
           f"{'compiled libsumo._libsumo' if env._sim.fast.private else 'public (fallback)'} "
           f"calls {read_fast:.1f} us (ratio {read_pub / read_fast:.2f}x)")
+    print(f"TraCI backend, random policy, resets included: {traci_sps:8.0f} steps/s; libsumo right after: "
+          f"{lib_sps:.0f} steps/s (libsumo/TraCI {lib_sps / traci_sps:.1f}x); TraCI reset median "
+          f"{np.median(traci_res):.2f} ms")
+    print(f"TraCI backend, SUMO-driver mode (100-step episodes), resets included: {tra_full_sps:8.0f} steps/s "
+          f"(libsumo/TraCI {full_sps / tra_full_sps:.1f}x); env.step alone {tra_step_us:.0f} us")
+    print(f"TraCI step with the state read by per-value getters instead of subscriptions: {traci_get:8.0f} steps/s")
     print(f"ratio env (random policy, with resets) / raw libsumo stepping: {sps / raw:.2f}")
     print(f"ratio env (SUMO-driver mode, with resets) / raw libsumo stepping: {full_sps / raw:.2f}")
     return 0

@@ -232,9 +232,15 @@ def test_step_before_reset_and_after_end_raise(env):
         env.reset(options={"scenaro": None})
 
 
-def test_two_envs_in_one_process_refused(env):
-    with pytest.raises(sumo_net.SimulationBusyError, match="one per process"):
-        HighwayEnv(CFG)
+def test_a_second_env_takes_traci_and_a_second_libsumo_is_refused(env):
+    assert env.backend == "libsumo"
+    with pytest.raises(sumo_net.SimulationBusyError, match="one per process.*backend='traci'"):
+        HighwayEnv(CFG, backend="libsumo")
+    other = HighwayEnv(CFG)          # backend "auto": libsumo is taken, so TraCI
+    try:
+        assert other.backend == "traci"
+    finally:
+        other.close()
 
 
 def test_sumo_error_mid_episode_names_the_seed(env):
@@ -387,7 +393,7 @@ def test_fast_vehicle_calls_give_what_the_public_api_gives(env):
         assert fast.get_speed(vid) == libsumo.vehicle.getSpeed(vid)
     with pytest.raises(libsumo.TraCIException, match="nosuchcar"):
         fast.get_speed("nosuchcar")
-    public = SimpleNamespace(vehicle=libsumo.vehicle)            # no _libsumo attribute
+    public = SimpleNamespace(vehicle=libsumo.vehicle, simulation=libsumo.simulation)   # no _libsumo attribute
     fallback = sumo_net.FastVehicleCalls(public)
     assert not fallback.private and fallback.get_speed == libsumo.vehicle.getSpeed
 

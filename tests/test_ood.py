@@ -12,7 +12,7 @@ from eval_helpers import new_agent, save_run_checkpoint
 from rpf.actors.environment_loop import run_episode
 from rpf.actors.eval_outputs import read_csv
 from rpf.actors.highway_env import HighwayEnv
-from rpf.actors.ood_scenarios import CASES, lane_changes_off, run_ood_suite
+from rpf.actors.ood_scenarios import CASES, keep_lanes, run_ood_suite
 from rpf.actors.policy_actor import FunctionActor
 from rpf.actors.scenario import ONCOMING
 from rpf.actors.sumo_net import ROAD_SPEED_LIMIT
@@ -33,9 +33,9 @@ def env():
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_scenario_places_every_vehicle_exactly(env, name):
     case = CASES[name]
-    sc = case.build(CFG.env)
+    sc = case.scenario
     env.reset(options={"scenario": sc})
-    lane_changes_off(case.lane_changes_off)()
+    keep_lanes(env.sumo, case.lane_changes_off)
     veh = libsumo.vehicle
     assert veh.getIDCount() == 1 + len(sc.vehicles)
     assert veh.getPosition("ego")[0] == pytest.approx(sc.ego.position, abs=1e-6)
@@ -50,7 +50,7 @@ def test_scenario_places_every_vehicle_exactly(env, name):
         if i in case.lane_changes_off:
             assert veh.getLaneChangeMode(vid) == 0, vid
     # the road layout used for pictures matches SUMO's lane centres
-    centres = sumo_lane_centres()
+    centres = sumo_lane_centres(env.sumo)
     layout = road_layout(CFG.env, sc.network)
     assert sorted(lane["y"] for lane in layout["lanes"]) == pytest.approx(sorted(centres.values()))
 
@@ -62,9 +62,9 @@ def Keep() -> FunctionActor:
 
 def test_standstill_car_enters_the_sensor_range_at_t4_and_nobody_changes_lanes(env):
     case = CASES["standstill"]
-    sc = case.build(CFG.env)
+    sc = case.scenario
     obs, _ = env.reset(options={"scenario": sc})
-    lane_changes_off(case.lane_changes_off)()
+    keep_lanes(env.sumo, case.lane_changes_off)
     seen = []
     for _ in range(6):
         # the stopped car: same lane (dy = 0), standing (dv = -25/20, clipped to -1), dx > 0
@@ -80,18 +80,18 @@ def test_standstill_car_enters_the_sensor_range_at_t4_and_nobody_changes_lanes(e
 
 
 def test_speeding_car_keeps_55_m_per_s(env):
-    res = run_episode(env, Keep(), scenario=CASES["speeding"].build(CFG.env), max_steps=4, record_frames=True)
+    res = run_episode(env, Keep(), scenario=CASES["speeding"].scenario, max_steps=4, record_frames=True)
     speeds = [next(r["v"] for r in f["vehicles"] if r["id"] == "v01") for f in res.frames]
     assert speeds == pytest.approx([55.0] * 5)
     assert next(r for r in res.frames[0]["vehicles"] if r["id"] == "v01")["desired"] == pytest.approx(55.0)
 
 
 def test_oncoming_cars_drive_against_the_ego(env):
-    res = run_episode(env, Keep(), scenario=CASES["oncoming"].build(CFG.env), max_steps=3, record_frames=True)
+    res = run_episode(env, Keep(), scenario=CASES["oncoming"].scenario, max_steps=3, record_frames=True)
     onc = [r for r in res.frames[-1]["vehicles"] if r["direction"] < 0]
     assert len(onc) == 5 and all(r["v"] == pytest.approx(-25.0) for r in onc)
     assert all(r["y"] == pytest.approx(CFG.env.n_lanes * CFG.env.lane_width) for r in onc)
-    assert read_frame(CFG.env)["vehicles"][0]["id"] == "ego"
+    assert read_frame(CFG.env, env.sumo)["vehicles"][0]["id"] == "ego"
 
 
 def test_ood_suite_reports_collision_gap_and_cv_per_action(tmp_path):

@@ -1,0 +1,186 @@
+"""Out-of-distribution cases written as data: a TOML file of named cases.
+
+Why data: a user who trained an agent wants to probe it in situations of their own, without
+writing Python; `rpf-eval --ood --cases-file my_cases.toml` runs such a file exactly like the
+built-in cases, which are themselves such a file (actors/data/ood_cases.toml, whose header
+comment is the format's reference).  One table per case:
+
+    [cut_in]
+    network = "oneway"                   # or "twoway" (one oncoming lane on the left)
+    steps = 20                           # decisions to run (fewer on a collision)
+    ego = { lane = 0, position = 1000.0, speed = 25.0 }
+    vehicles = [
+      { lane = 1, position = 1030.0, speed = 20.0, desired_speed = 20.0, keep_lane = true },
+    ]
+
+A bad file is refused before anything runs, with a CaseFileError that names the file, the
+case and the field (`my_cases.toml: case 'cut_in': vehicles[0].speed: expected a number,
+got 'fast'`); whether the vehicles fit on the road of a config is checked by `check_cases`
+with scenario.validate_scenario's messages, prefixed the same way.
+"""
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rpf.actors.scenario import DIRECTIONS, FORWARD, EgoSpec, Scenario, ScenarioError, VehicleSpec, validate_scenario
+from rpf.actors.sumo_net import NETWORKS
+from rpf.common.config import EnvConfig
+from rpf.common.spaces import N_ACTIONS
+
+BUILTIN_CASES_FILE = Path(__file__).resolve().parent / "data" / "ood_cases.toml"
+CASE_NAME = re.compile(r"[A-Za-z0-9_-]+")
+DEFAULT_PICTURE_TIME, DEFAULT_VIEW = 10, (-60.0, 340.0)
+_CASE_KEYS = {"description", "network", "steps", "ego", "vehicles", "picture_time", "view", "plotted_actions"}
+_EGO_KEYS = ("lane", "position", "speed")
+_VEHICLE_KEYS = ("lane", "position", "speed", "desired_speed")
+_VEHICLE_OPTIONAL = ("direction", "keep_lane", "length", "width")
+
+
+class CaseFileError(ValueError):
+    """A cases file that cannot be read, or a case in it with a missing or bad field."""
+
+
+@dataclass(frozen=True)
+class OODCase:
+    """One case: the exact initial situation and how to run and draw it."""
+    name: str
+    scenario: Scenario
+    steps: int                                  # decisions to run (fewer on collision)
+    lane_changes_off: tuple[int, ...] = ()      # scenario vehicles whose SUMO lane changes are off
+    picture_time: int = DEFAULT_PICTURE_TIME    # t of the top-down picture (the paper's: 12 s and 7 s)
+    view: tuple[float, float] = DEFAULT_VIEW    # picture window, m relative to the ego's front
+    plotted_actions: tuple[int, ...] = tuple(range(N_ACTIONS))
+    description: str = ""
+
+
+def load_cases(path: str | Path) -> dict[str, OODCase]:
+    """Every case of the TOML file at `path`, in file order."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise CaseFileError(f"cases file {p}: no such file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise CaseFileError(f"cases file {p} cannot be read: {e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise CaseFileError(f"cases file {p} is not valid TOML: {e}") from None
+    return parse_cases(data, p.name)
+
+
+def builtin_cases() -> dict[str, OODCase]:
+    """standstill, speeding, oncoming: SPEC §4's cases, from the file shipped with the package."""
+    return load_cases(BUILTIN_CASES_FILE)
+
+
+def parse_cases(data: dict[str, Any], source: str) -> dict[str, OODCase]:
+    """The cases of a parsed TOML document; `source` names it in errors."""
+    if not data:
+        raise CaseFileError(f"{source}: no case in the file (one [name] table per case)")
+    out = {}
+    for name, table in data.items():
+        where = f"{source}: case {name!r}"
+        if not CASE_NAME.fullmatch(name):
+            raise CaseFileError(f"{where}: a case name may hold only letters, digits, '_' and '-' "
+                                f"(it names the output files)")
+        if not isinstance(table, dict):
+            raise CaseFileError(f"{where}: expected a table ([{name}] with its fields), got {table!r}")
+        out[name] = _parse_case(name, table, where)
+    return out
+
+
+def check_cases(cases: dict[str, OODCase], cfg: EnvConfig, source: str = "") -> None:
+    """Whether every case can be placed on the road of `cfg` (lanes, positions, speeds,
+    overlaps); a CaseFileError naming the case and the field otherwise."""
+    for name, case in cases.items():
+        try:
+            validate_scenario(case.scenario, cfg)
+        except ScenarioError as e:
+            raise CaseFileError(f"{source + ': ' if source else ''}case {name!r}: {e}") from None
+
+
+def _parse_case(name: str, t: dict[str, Any], where: str) -> OODCase:
+    unknown = sorted(set(t) - _CASE_KEYS)
+    if unknown:
+        raise CaseFileError(f"{where}: unknown field(s) {unknown}; a case has {sorted(_CASE_KEYS)}")
+    for key in ("steps", "ego"):
+        if key not in t:
+            raise CaseFileError(f"{where}: missing field {key!r}")
+    network = t.get("network", "oneway")
+    if network not in NETWORKS:
+        raise CaseFileError(f"{where}: network: expected one of {NETWORKS}, got {network!r}")
+    steps = _int(t["steps"], f"{where}: steps", 1)
+    ego_t = _table(t["ego"], f"{where}: ego", _EGO_KEYS, ())
+    ego = EgoSpec(lane=_int(ego_t["lane"], f"{where}: ego.lane", 0),
+                  position=_number(ego_t["position"], f"{where}: ego.position"),
+                  speed=_number(ego_t["speed"], f"{where}: ego.speed"))
+    rows = t.get("vehicles", [])
+    if not isinstance(rows, list):
+        raise CaseFileError(f"{where}: vehicles: expected a list of tables, got {rows!r}")
+    vehicles, keep = [], []
+    for i, row in enumerate(rows):
+        w = f"{where}: vehicles[{i}]"
+        v = _table(row, w, _VEHICLE_KEYS, _VEHICLE_OPTIONAL)
+        direction = v.get("direction", FORWARD)
+        if direction not in DIRECTIONS:
+            raise CaseFileError(f"{w}.direction: expected one of {DIRECTIONS}, got {direction!r}")
+        if not isinstance(v.get("keep_lane", False), bool):
+            raise CaseFileError(f"{w}.keep_lane: expected true or false, got {v['keep_lane']!r}")
+        if v.get("keep_lane", False):
+            keep.append(i)
+        vehicles.append(VehicleSpec(
+            lane=_int(v["lane"], f"{w}.lane", 0), position=_number(v["position"], f"{w}.position"),
+            speed=_number(v["speed"], f"{w}.speed"), desired_speed=_number(v["desired_speed"], f"{w}.desired_speed"),
+            direction=direction,
+            length=_number(v["length"], f"{w}.length") if "length" in v else None,
+            width=_number(v["width"], f"{w}.width") if "width" in v else None))
+    view = t.get("view", list(DEFAULT_VIEW))
+    if not isinstance(view, list) or len(view) != 2:
+        raise CaseFileError(f"{where}: view: expected [from, to] in m around the ego, got {view!r}")
+    lo, hi = (_number(x, f"{where}: view") for x in view)
+    if not lo < hi:
+        raise CaseFileError(f"{where}: view: 'from' must be below 'to', got {view!r}")
+    plotted = t.get("plotted_actions", list(range(N_ACTIONS)))
+    if not isinstance(plotted, list) or not plotted:
+        raise CaseFileError(f"{where}: plotted_actions: expected a list of actions 0..{N_ACTIONS - 1}, got {plotted!r}")
+    actions = tuple(_int(a, f"{where}: plotted_actions", 0) for a in plotted)
+    if max(actions) >= N_ACTIONS:
+        raise CaseFileError(f"{where}: plotted_actions: actions are 0..{N_ACTIONS - 1}, got {plotted!r}")
+    description = t.get("description", "")
+    if not isinstance(description, str):
+        raise CaseFileError(f"{where}: description: expected a string, got {description!r}")
+    return OODCase(name=name, scenario=Scenario(ego=ego, vehicles=tuple(vehicles), network=network), steps=steps,
+                   lane_changes_off=tuple(keep),
+                   picture_time=_int(t.get("picture_time", DEFAULT_PICTURE_TIME), f"{where}: picture_time", 0),
+                   view=(lo, hi), plotted_actions=actions, description=description)
+
+
+def _table(value: Any, where: str, required: tuple[str, ...], optional: tuple[str, ...]) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise CaseFileError(f"{where}: expected a table {{ {', '.join(f'{k} = ...' for k in required)} }}, "
+                            f"got {value!r}")
+    unknown = sorted(set(value) - set(required) - set(optional))
+    if unknown:
+        raise CaseFileError(f"{where}: unknown field(s) {unknown}; expected {list(required + optional)}")
+    missing = [k for k in required if k not in value]
+    if missing:
+        raise CaseFileError(f"{where}: missing field(s) {missing}")
+    return value
+
+
+def _number(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise CaseFileError(f"{where}: expected a number, got {value!r}")
+    return float(value)
+
+
+def _int(value: Any, where: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise CaseFileError(f"{where}: expected a whole number, got {value!r}")
+    if value < minimum:
+        raise CaseFileError(f"{where}: must be >= {minimum}, got {value!r}")
+    return value
