@@ -1,0 +1,153 @@
+"""Regenerate results/ from finished training runs: shipped models, curves, OOD runs, figures.
+
+    .venv/bin/python results/make_results.py --rpf runs/rpf_s0 [--rpf runs/rpf_s1 ...] --dqn runs/dqn_s0 [...]
+
+Per run: its newest checkpoint becomes results/models/<algo>_seed<seed>.pt, its
+eval/history.csv is copied to results/runs/<algo>_seed<seed>/history.csv, and its
+episodes.csv is summarised per 10,000 transitions (training_curve.csv).  Then, with the first
+RPF and DQN runs: the safe policy on the 100 test episodes over a range of thresholds
+(threshold_sweep.csv), the OOD suite with DQN, RPF greedy and RPF safe at the chosen c_v_safe
+(results/ood/), the figures (results/figures/), and the fingerprint the reproduction test
+checks (results/expected.json, actors/reproduce.py).  Prints the tables RESULTS.md quotes.
+
+c_v_safe is chosen the paper's way, from the in-distribution c_v of the chosen action at the
+final checkpoint: twice its mean on the test episodes (the paper: settled near 0.01 -> 0.02),
+unless --c-v-safe gives one.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from rpf.actors.eval_outputs import json_ready, write_csv
+from rpf.actors.eval_watch import CheckpointEvaluator, read_history
+from rpf.actors.figures import make_figures
+from rpf.actors.ood_scenarios import run_ood_suite
+from rpf.actors.reproduce import fingerprint
+from rpf.common.checkpoint_file import read_acting_checkpoint
+from rpf.common.config import load_config
+from rpf.common.run_dir import RunDir
+
+RESULTS = Path(__file__).resolve().parent
+THRESHOLDS = (0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0)
+
+
+def ship_run(run: Path) -> tuple[str, Path]:
+    """Copy a run's newest checkpoint and curves into results/; returns (name, shipped checkpoint)."""
+    layout = RunDir(run)
+    ckpt = layout.latest_checkpoint()
+    if ckpt is None:
+        raise SystemExit(f"{run}: no checkpoint")
+    ck = read_acting_checkpoint(ckpt)
+    name = f"{ck.algo}_seed{ck.seed}"
+    models = RESULTS / "models"
+    models.mkdir(parents=True, exist_ok=True)
+    shipped = models / f"{name}.pt"
+    shutil.copyfile(ckpt, shipped)
+    out = RESULTS / "runs" / name
+    out.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(layout.eval_history, out / "history.csv")
+    shutil.copyfile(layout.config, out / "config.toml")
+    write_csv(out / "training_curve.csv", training_curve(layout.episodes_csv, 10_000))
+    print(f"{name}: {ckpt} ({ck.transitions:,} transitions) -> {shipped}")
+    return name, shipped
+
+
+def training_curve(path: Path, window: int) -> list[dict]:
+    """Per `window` transitions of training episodes: count, mean return, collision or
+    off-road share, median of the episodes' median c_v."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    out, steps, bucket = [], 0, []
+    for r in rows:
+        steps += int(r["length"])
+        bucket.append(r)
+        if steps >= (len(out) + 1) * window:
+            # runs recorded before episodes.csv had cv_median carry a per-episode cv_mean instead
+            cv = [float(b["cv_median"]) for b in bucket if b.get("cv_median")]
+            out.append({"transitions": steps, "episodes": len(bucket),
+                        "mean_return": float(np.mean([float(b["ret"]) for b in bucket])),
+                        "collision_or_off_road_share": float(np.mean([b["collision"] == "1" or b["off_road"] == "1"
+                                                                      for b in bucket])),
+                        "cv_median": float(np.median(cv)) if cv else ""})
+            bucket = []
+    return out
+
+
+def history_table(name: str, run: Path) -> None:
+    print(f"\n{name}: evaluation on the 100 test episodes (greedy)")
+    print("| transitions | collision-free | normalised return | c_v mean | c_v p99 |")
+    print("| --- | --- | --- | --- | --- |")
+    for r in sorted(read_history(RunDir(run).eval_history), key=lambda r: int(r["transitions"])):
+        print(f"| {int(r['nominal_transitions'] or r['transitions']):,} | {float(r['collision_free_share']):.2f} | "
+              f"{float(r['normalised_return']):.3f} | {float(r['cv_mean']):.4f} | {float(r['cv_p99']):.4f} |")
+
+
+def threshold_sweep(rpf: Path, cfg) -> tuple[float, list[dict]]:
+    """Greedy c_v at the final checkpoint, then the safe policy at each threshold."""
+    ev = CheckpointEvaluator(cfg, RESULTS / "cache")
+    try:
+        greedy = ev.evaluate(rpf, "greedy")
+        rows = [{"policy": "greedy", "c_v_safe": "", **_brief(greedy)}]
+        for t in THRESHOLDS:
+            rows.append({"policy": "safe", "c_v_safe": t, **_brief(ev.evaluate(rpf, "safe", t))})
+    finally:
+        ev.close()
+    return float(greedy["cv_mean"]), rows
+
+
+def _brief(s: dict) -> dict:
+    keys = ("collision_free_share", "normalised_return", "fallback_share", "cv_mean", "cv_p1", "cv_p99")
+    return {k: s[k] for k in keys}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--rpf", action="append", required=True, help="an RPF run directory (repeatable)")
+    p.add_argument("--dqn", action="append", required=True, help="a DQN run directory (repeatable)")
+    p.add_argument("--c-v-safe", type=float, help="threshold for the safe policy (default: 2 x settled c_v)")
+    p.add_argument("--no-gif", action="store_true")
+    a = p.parse_args()
+    shipped = {}
+    for run in [*a.rpf, *a.dqn]:
+        name, path = ship_run(Path(run))
+        shipped[name] = path
+        history_table(name, Path(run))
+    rpf_ckpt, dqn_ckpt = (shipped[next(n for n in shipped if n.startswith(algo))] for algo in ("rpf", "dqn"))
+    cfg = load_config(RunDir(a.rpf[0]).config)
+    cv_mean, sweep = threshold_sweep(rpf_ckpt, cfg)
+    c_v_safe = a.c_v_safe or float(f"{2 * cv_mean:.2g}")
+    write_csv(RESULTS / "threshold_sweep.csv", sweep)
+    print(f"\nc_v of the chosen action at the final RPF checkpoint: mean {cv_mean:.4f} -> c_v_safe {c_v_safe:g}")
+    print("| policy | c_v_safe | collision-free | normalised return | fallback share |")
+    print("| --- | --- | --- | --- | --- |")
+    for r in sweep:
+        print(f"| {r['policy']} | {r['c_v_safe']} | {r['collision_free_share']:.2f} | {r['normalised_return']:.3f} | "
+              f"{r['fallback_share']:.4f} |")
+    shutil.rmtree(RESULTS / "ood", ignore_errors=True)
+    rows = run_ood_suite(cfg, rpf_ckpt, dqn_ckpt, RESULTS / "ood", None, c_v_safe)
+    print("\n| case | agent | collision | off road | steps | min gap (m) | fallbacks |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for r in rows:
+        print(f"| {r['case']} | {r['agent']} | {r['collision']} | {r['off_road']} | {r['steps']} | "
+              f"{r['min_gap']:.1f} | {r['fallbacks']} |")
+    # results/ itself as the last "run": its ood/ folder gives the OOD figures
+    made = make_figures([*(Path(r) for r in [*a.rpf, *a.dqn]), RESULTS], RESULTS / "figures", cfg,
+                        gif=not a.no_gif)
+    print(f"\n{len(made)} figures in {RESULTS / 'figures'}")
+    expected = fingerprint(rpf_ckpt, dqn_ckpt, cfg, c_v_safe)
+    expected["models"] = {"rpf": str(rpf_ckpt.relative_to(RESULTS.parent)),
+                          "dqn": str(dqn_ckpt.relative_to(RESULTS.parent))}
+    (RESULTS / "expected.json").write_text(json.dumps(json_ready(expected), indent=1, allow_nan=False) + "\n")
+    print(f"fingerprint for tests/test_shipped_results.py in {RESULTS / 'expected.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
