@@ -30,6 +30,7 @@ from rpf.common.metrics import free_base_port
 from rpf.common.run_dir import RunDir
 from rpf.common.spaces import N_ACTIONS
 from rpf.common.transport import free_tcp_port
+from rpf.learner.episode_log import training_curve
 
 
 def random_actor(seed: int = 0) -> FunctionActor:
@@ -45,21 +46,6 @@ def random_baseline(cache: Path) -> dict:
         return summarise(run_test_episodes(env, random_actor(), TEST_SEEDS), sumo)
     finally:
         env.close()
-
-
-def training_curve(path: Path, window: int) -> list[tuple[int, int, float, float]]:
-    """(transitions so far, episodes, mean return, collision-or-off-road share) per window."""
-    with open(path) as f:
-        rows = list(csv.DictReader(f))
-    out, steps, bucket = [], 0, []
-    for r in rows:
-        steps += int(r["length"])
-        bucket.append(r)
-        if steps >= (len(out) + 1) * window:
-            out.append((steps, len(bucket), float(np.mean([float(b["ret"]) for b in bucket])),
-                        float(np.mean([b["collision"] == "1" or b["off_road"] == "1" for b in bucket]))))
-            bucket = []
-    return out
 
 
 def main() -> int:
@@ -102,8 +88,9 @@ def main() -> int:
     print(f"\n{a.algo} training episodes (the acting member's greedy policy), per 10,000 transitions:")
     print("| transitions | episodes | mean return | collision or off-road share |")
     print("| --- | --- | --- | --- |")
-    for steps, n, ret, col in training_curve(layout.episodes_csv, 10_000):
-        print(f"| {steps:,} | {n} | {ret:.2f} | {col:.2f} |")
+    for w in training_curve(layout.episodes_csv, 10_000):
+        print(f"| {w['transitions']:,} | {w['episodes']} | {w['mean_return']:.2f} | "
+              f"{w['collision_or_off_road_share']:.2f} |")
     return 0
 
 

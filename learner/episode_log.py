@@ -102,3 +102,24 @@ class EpisodeLog:
     def close(self) -> None:
         with self._lock:
             self._file.close()
+
+
+def training_curve(path: Path, window: int) -> list[dict]:
+    """episodes.csv summarised per `window` transitions: transitions so far, episodes, mean return,
+    collision or off-road share, median of the episodes' median c_v ("" where the run's
+    episodes.csv predates the cv_median column, or K=1)."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    out, steps, bucket = [], 0, []
+    for r in rows:
+        steps += int(r["length"])
+        bucket.append(r)
+        if steps >= (len(out) + 1) * window:
+            cv = [float(b["cv_median"]) for b in bucket if b.get("cv_median")]
+            out.append({"transitions": steps, "episodes": len(bucket),
+                        "mean_return": float(np.mean([float(b["ret"]) for b in bucket])),
+                        "collision_or_off_road_share": float(np.mean([b["collision"] == "1" or b["off_road"] == "1"
+                                                                      for b in bucket])),
+                        "cv_median": float(np.median(cv)) if cv else ""})
+            bucket = []
+    return out

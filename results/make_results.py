@@ -17,13 +17,10 @@ unless --c-v-safe gives one.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import shutil
 import sys
 from pathlib import Path
-
-import numpy as np
 
 from rpf.actors.eval_outputs import json_ready, write_csv
 from rpf.actors.eval_watch import CheckpointEvaluator, read_history
@@ -33,6 +30,7 @@ from rpf.actors.reproduce import fingerprint
 from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import load_config
 from rpf.common.run_dir import RunDir
+from rpf.learner.episode_log import training_curve
 
 RESULTS = Path(__file__).resolve().parent
 THRESHOLDS = (0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0)
@@ -57,27 +55,6 @@ def ship_run(run: Path) -> tuple[str, Path]:
     write_csv(out / "training_curve.csv", training_curve(layout.episodes_csv, 10_000))
     print(f"{name}: {ckpt} ({ck.transitions:,} transitions) -> {shipped}")
     return name, shipped
-
-
-def training_curve(path: Path, window: int) -> list[dict]:
-    """Per `window` transitions of training episodes: count, mean return, collision or
-    off-road share, median of the episodes' median c_v."""
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    out, steps, bucket = [], 0, []
-    for r in rows:
-        steps += int(r["length"])
-        bucket.append(r)
-        if steps >= (len(out) + 1) * window:
-            # runs recorded before episodes.csv had cv_median carry a per-episode cv_mean instead
-            cv = [float(b["cv_median"]) for b in bucket if b.get("cv_median")]
-            out.append({"transitions": steps, "episodes": len(bucket),
-                        "mean_return": float(np.mean([float(b["ret"]) for b in bucket])),
-                        "collision_or_off_road_share": float(np.mean([b["collision"] == "1" or b["off_road"] == "1"
-                                                                      for b in bucket])),
-                        "cv_median": float(np.median(cv)) if cv else ""})
-            bucket = []
-    return out
 
 
 def history_table(name: str, run: Path) -> None:
