@@ -4,14 +4,16 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: train test lint clean
+.PHONY: setup train test lint clean deploy-test deploy-up deploy-clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/pip install -q -e '.[test,sb3]'
 	touch $(STAMP)
+
+setup: $(STAMP)
 
 train: $(STAMP)
 	$(BIN)/rpf-train $(ARGS)
@@ -24,3 +26,18 @@ lint: $(STAMP)
 
 clean:
 	rm -rf $(VENV) build *.egg-info
+
+# The compose stack (deploy/docker-compose.yml) under podman for a few minutes, with its figures
+# (README "Deployment"): root; installs podman, runc, docker-compose, debootstrap when missing and
+# builds the images when needed.  deploy-up runs the stack until Ctrl-C; deploy-clean removes the images.
+deploy-test: $(STAMP)
+	deploy/install_tools.sh
+	$(BIN)/python -m rpf.deploy.deploy_check $(ARGS)
+
+deploy-up: $(STAMP)
+	deploy/install_tools.sh
+	deploy/build_image.sh
+	$(BIN)/python -m rpf.deploy.podman_stack up $(ARGS)
+
+deploy-clean:
+	deploy/build_image.sh --remove

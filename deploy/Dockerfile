@@ -8,6 +8,11 @@
 ARG BASE=docker.io/library/python:3.11-slim-bookworm
 FROM ${BASE}
 LABEL rpf.project=rpf-highway
+# Shared libraries the SUMO wheels (libsumo, eclipse-sumo) link against and do not bundle.
+RUN apt-get update -qq \
+ && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+        libx11-6 libxext6 libxrender1 libgl1 libatomic1 >/dev/null \
+ && rm -rf /var/lib/apt/lists/*
 
 # torch==2.13.0 first, as a CPU build: PyPI's plain torch wheel for Linux is the multi-GB CUDA
 # one, so the CPU index (download.pytorch.org) is an extra index, or WHEELS names a folder
@@ -15,6 +20,9 @@ LABEL rpf.project=rpf-highway
 # above PyPI's, and the check after the install refuses a CUDA build instead of shipping 3 GB.
 ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
 ARG WHEELS=
+# Behind a TLS-intercepting proxy, the CA bundle pip should trust (a file mounted into the
+# build); empty: the base image's certificates.  Build arguments do not persist in the image.
+ARG PIP_CERT=
 ENV VIRTUAL_ENV=/opt/venv PATH=/opt/venv/bin:$PATH PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 MPLBACKEND=Agg
 RUN python3 -m venv /opt/venv \
@@ -24,7 +32,7 @@ RUN python3 -m venv /opt/venv \
 # The dependencies (read from pyproject.toml) in a layer of their own, so that a source edit
 # rebuilds only the small layers below.
 WORKDIR /app
-COPY pyproject.toml README.md ./
+COPY pyproject.toml ./
 RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" \
         > /tmp/requirements.txt \
  && pip install -q -r /tmp/requirements.txt && rm /tmp/requirements.txt
