@@ -87,7 +87,12 @@ def hosts():
         pytest.skip(why)
     h = TwoHosts()
     try:
-        h.create()
+        try:
+            h.create()
+        except subprocess.CalledProcessError as e:
+            if "not permitted" in e.stderr or "denied" in e.stderr:      # root without CAP_NET_ADMIN
+                pytest.skip(f"cannot create network namespaces here: {e.stderr.strip()}")
+            raise
         yield h
     finally:
         left = h.delete()
