@@ -26,19 +26,9 @@ from rpf.common.metrics import free_base_port
 from rpf.common.run_dir import RunDir
 from rpf.common.transport import Transport, free_tcp_port
 from rpf.common.wire import StatusMsg, WeightsMsg, decode, encode
+from rpf.deploy.deploy_rates import cpu_seconds
 from rpf.deploy.readiness import NotReadyError, wait_ready
 from rpf.learner.agent import EnsembleAgent
-
-TICK = os.sysconf("SC_CLK_TCK")
-
-
-def cpu_seconds(pid: int) -> float:
-    """utime + stime of a process and its threads (from /proc)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except FileNotFoundError:
-        return float("nan")
-    return (int(fields[11]) + int(fields[12])) / TICK
 
 
 def endpoints(ns: str) -> list[str]:
