@@ -38,6 +38,8 @@ class PolicyActor:
         self.member = 0            # the episode's member (rule "member")
         self.env_steps = 0
         self.global_steps = 0      # transitions of the whole run, for the DQN epsilon schedule
+        self._prior_s: np.ndarray | None = None    # p_k(s) [K, 10] of the state last chosen on
+        self._next: tuple | None = None            # (version, next_obs, Q, p) computed in observe
 
     @property
     def k(self) -> int:
@@ -61,7 +63,13 @@ class PolicyActor:
             self.member = int(self.rng.integers(self.net.k))
 
     def select_action(self, obs: np.ndarray) -> Decision:
-        q = self.net.q_values(obs)                      # [K, 10]
+        nxt, self._next = self._next, None
+        if nxt is not None and nxt[0] == self.version and nxt[1] is obs:
+            q, self._prior_s = nxt[2], nxt[3]           # computed by observe() for this state
+        elif self.adder is not None:
+            q, self._prior_s = self.net.q_and_prior(obs)    # [K, 10], prior p_k [K, 10] or None
+        else:
+            q = self.net.q_values(obs)                  # evaluation: nothing is stored
         eps = epsilon(max(self.global_steps, self.env_steps), self.cfg) if self.rule == "epsilon" else 0.0
         return choose_action(q, self.rule, member=self.member, eps=eps, rng=self.rng, c_v_safe=self.c_v_safe)
 
@@ -69,7 +77,18 @@ class PolicyActor:
                 terminated: bool, truncated: bool) -> None:
         self.env_steps += 1
         if self.adder is not None:
-            self.adder.add(obs, decision.action, reward, next_obs, terminated, truncated, self.version)
+            prior = None
+            if self._prior_s is not None and not (truncated and not terminated):
+                # The transition carries p_k(s) and p_k(s') (common/batches.py); s' is the next
+                # state chosen on, so its Q is kept for select_action.  A terminal s' is never
+                # bootstrapped from: zeros.
+                if terminated:
+                    p_next = np.zeros_like(self._prior_s)
+                else:
+                    q_next, p_next = self.net.q_and_prior(next_obs)
+                    self._next = (self.version, next_obs, q_next, p_next)
+                prior = np.stack((self._prior_s, p_next), axis=1)          # [K, 2, 10]
+            self.adder.add(obs, decision.action, reward, next_obs, terminated, truncated, self.version, prior)
             if terminated or truncated:
                 self.adder.end_episode()
 

@@ -31,7 +31,7 @@ def main() -> None:
         for algo in ALGOS:
             paths[algo] = RunDir(tmp / algo).checkpoint(50_000)
             paths[algo].parent.mkdir(parents=True)
-            agent = EnsembleAgent(AgentConfig(algo=algo, prior_cache=False))
+            agent = EnsembleAgent(AgentConfig(algo=algo))
             save_checkpoint(paths[algo], agent, {"transitions": 50_000, "updates": 0, "algo": algo, "seed": 0})
         t0 = time.perf_counter()
         sumo_driver_returns(cfg.env, TEST_SEEDS, tmp / "cache")

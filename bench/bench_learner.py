@@ -1,5 +1,6 @@
 """Learner speed, side by side in one run: ms per update for the K=10 RPF ensemble and the K=1
-DQN at 1 and 2 threads, the prior cache question, bf16 (speed and c_v accuracy), acting latency.
+DQN at 1 and 2 threads, the prior outputs from the batch vs computed, compiled vs torch Adam,
+where the time goes against the arithmetic limit, bf16 (speed and c_v accuracy), acting latency.
 
     python bench/bench_learner.py [--quick]
 
@@ -10,6 +11,7 @@ it, the setup of a learner process.  Bounded: about a minute (--quick: ~20 s).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import numpy as np
@@ -18,7 +20,7 @@ import torch
 from rpf.common.acting import ActingNetwork, ensemble_stats
 from rpf.common.batches import SampledBatch
 from rpf.common.config import AgentConfig
-from rpf.learner import kernels
+from rpf.learner import adam_step, kernels
 from rpf.learner import network as net
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.process import init_learner_process
@@ -136,62 +138,44 @@ def tensors(b: SampledBatch, member: int | None = None) -> dict[str, torch.Tenso
     return {f: v[member] for f, v in t.items()} if member is not None else t
 
 
-class SteadyStateCache:
-    """Updates through the prior cache as in a long run: every slot sampled before, except
-    one per update whose content is new (one insert per update), so one miss per update."""
-
-    def __init__(self, agent: EnsembleAgent, batches: list[SampledBatch]):
-        self.agent, self.batches, self.i = agent, batches, 0
-        for j, b in enumerate(batches):
-            b.index = np.arange(b.index.size).reshape(b.index.shape) + j * b.index.size
-            agent.prior_cache.lookup(b.index, b.obs, b.next_obs)          # warm
-
-    def __call__(self):
-        self.i = (self.i + 1) % len(self.batches)
-        b = self.batches[self.i]
-        self.n = getattr(self, "n", 0) + 1
-        b.obs[0, 0, 1] = np.float32(0.2 + 0.8 * ((self.n * 0.6180339887) % 1.0))   # a new transition
-        return self.agent.update(b)
+def with_prior(agent: EnsembleAgent, batches: list[SampledBatch]) -> list[SampledBatch]:
+    """The batches with the prior outputs a run's batches carry (the actors computed them)."""
+    out = []
+    for b in batches:
+        with torch.no_grad():
+            p = [net.forward_members(agent.prior_params(), torch.from_numpy(x)) for x in (b.obs, b.next_obs)]
+        out.append(dataclasses.replace(b, prior=np.ascontiguousarray(torch.stack(p, dim=2).numpy())))
+    return out
 
 
 def update_timings(threads: int, rng: np.random.Generator, rounds: int, per: int) -> dict[str, float]:
     init_learner_process(AgentConfig(torch_threads=threads))     # what a learner process with `threads` runs under
     rpf = EnsembleAgent(AgentConfig(torch_threads=threads))
-    no_cache = EnsembleAgent(AgentConfig(torch_threads=threads, prior_cache=False))
+    torch_adam = EnsembleAgent(AgentConfig(torch_threads=threads))
+    torch_adam._compiled_adam = False                            # noqa: SLF001 - the reference Adam, for the ratio
+    computes = EnsembleAgent(AgentConfig(torch_threads=threads))
     dqn = EnsembleAgent(AgentConfig(algo="dqn", torch_threads=threads))
     ref = EnsembleAgent(AgentConfig(torch_threads=threads))
     ref_opt = torch.optim.Adam([ref.online], lr=ref.cfg.lr, fused=True)
     batches = make_batches(rng, 10, 32, 4)
-    with torch.no_grad():                      # prior outputs as given by a free, perfect cache
-        given = [(tensors(b), tuple(net.forward_members(rpf.prior_params(), torch.from_numpy(x))
-                                    for x in (b.obs, b.next_obs))) for b in batches]
+    given = with_prior(rpf, batches)
     dqn_batches = [dataclass_slice(b) for b in batches]
     plain = autograd_update(ref, ref_opt, autocast=False)
     bf16 = autograd_update(ref, ref_opt, autocast=True)
     cleanrl = cleanrl_dqn_update(dqn.cfg)
     return interleaved({
-        "K=10 RPF, fast path, prior cache (1 miss/update)": SteadyStateCache(rpf, make_batches(rng, 10, 32, 4)),
-        "K=10 RPF, fast path, prior computed in the pass": Cycle(no_cache.update, batches),
-        "K=10 RPF, fast path, prior outputs given (bound)":
-            Cycle(lambda c: rpf.update_tensors(**c[0], prior_outputs=c[1]), given),
+        RUN: Cycle(rpf.update, given),
+        "K=10 RPF, fast path, prior outputs given, torch's fused Adam": Cycle(torch_adam.update, given),
+        "K=10 RPF, fast path, prior computed in the pass": Cycle(computes.update, batches),
         "K=10 RPF, autograd stacked (reference), fp32": Cycle(lambda b: plain(tensors(b)), batches),
         "K=10 RPF, autograd stacked, bf16 autocast": Cycle(lambda b: bf16(tensors(b)), batches),
         "K=1 DQN, fast path (same code)": Cycle(dqn.update, dqn_batches),
-        "K=1 DQN, CleanRL-style nn.Module + autograd": Cycle(lambda b: cleanrl(tensors(b, 0)), dqn_batches),
+        CLEANRL: Cycle(lambda b: cleanrl(tensors(b, 0)), dqn_batches),
     }, rounds, per)
 
 
-def cold_cache_update(rng: np.random.Generator) -> float:
-    """Seconds of one K=10 update whose 320 transitions all miss the cache (start, resume)."""
-    agent = EnsembleAgent(AgentConfig())
-    batches = make_batches(rng, 10, 32, 6)
-    for i, b in enumerate(batches):
-        b.index = np.arange(320).reshape(10, 32) + 320 * i
-    agent.update(batches[0])
-    t0 = time.perf_counter()
-    for b in batches[1:]:
-        agent.update(b)
-    return (time.perf_counter() - t0) / (len(batches) - 1)
+RUN = "K=10 RPF, fast path, prior outputs from the batch (as in a run)"
+CLEANRL = "K=1 DQN, CleanRL-style nn.Module + autograd"
 
 
 def dataclass_slice(b: SampledBatch) -> SampledBatch:
@@ -235,10 +219,11 @@ def bf16_kernels(rounds: int) -> dict[str, float]:
 
 
 def time_split(rng: np.random.Generator, n: int = 300) -> dict[str, float]:
-    """Seconds per update in each part of a steady-state K=10 update (1 miss/update), by
-    wrapping the parts with timers; the rest is glue (checks, tensor wrapping, counters)."""
+    """Seconds per update in each part of a K=10 update as a run does it (prior outputs from
+    the batch), by wrapping the parts with timers; the rest is glue (checks, tensor wrapping,
+    counters)."""
     agent = EnsembleAgent(AgentConfig(torch_threads=1))
-    run = SteadyStateCache(agent, make_batches(rng, 10, 32, 4))
+    run = Cycle(agent.update, with_prior(agent, make_batches(rng, 10, 32, 4)))
     for _ in range(30):
         run()
     spent: dict[str, float] = {}
@@ -256,21 +241,52 @@ def time_split(rng: np.random.Generator, n: int = 300) -> dict[str, float]:
     for role, mp in passes.items():
         mp.forward = timed(f"forward, {role} pass", mp.forward)
     passes["online"].backward = timed("backward (online pass, s only)", passes["online"].backward)
-    agent.prior_cache.lookup = timed("prior cache lookup (hashes, gather, 1 miss)", agent.prior_cache.lookup)
-    agent.optimizer.step = timed("Adam (fused)", agent.optimizer.step)
-    loss_kernel = kernels.double_dqn_loss
-    kernels.double_dqn_loss = timed("Double-DQN loss kernel", loss_kernel)
+    patched = [(kernels, "double_dqn_loss", "Double-DQN loss kernel"), (adam_step, "adam_step", "Adam (compiled)")]
+    originals = [getattr(mod, name) for mod, name, _ in patched]
+    for mod, name, label in patched:
+        setattr(mod, name, timed(label, getattr(mod, name)))
     try:
         t0 = time.perf_counter()
         for _ in range(n):
             run()
         total = time.perf_counter() - t0
     finally:
-        kernels.double_dqn_loss = loss_kernel
+        for (mod, name, _), fn in zip(patched, originals):
+            setattr(mod, name, fn)
     out = {name: v / n for name, v in spent.items()}
     out["glue"] = total / n - sum(out.values())
     out["total"] = total / n
     return out
+
+
+def present_rows(obs: np.ndarray) -> int:
+    return int((obs[..., net.MASK] != 0).sum())
+
+
+def update_flops(b: SampledBatch) -> dict[str, float]:
+    """Floating-point operations of one K=10 update on batch b, counted as 2 per multiply-add of
+    the dense layers on the present vehicles: target on s', online on s' and s, and the backward
+    on s (weight and input gradients of every layer; dense-equivalent: the fast path's compaction
+    skips the rows that won no channel).  Split by layer shape: the vehicle layers and the head."""
+    hv, hid, na = net.HIDDEN_VEHICLE, net.HIDDEN, net.N_HEAD
+    veh_row = 2 * (net.N_VEHICLE_FEATURES * hv + hv * hv)              # layer 1 + layer 2 per vehicle row
+    head_state = 2 * ((hv + net.N_EGO_FEATURES) * hid + hid * hid + hid * na)
+    r_s, r_next, states = present_rows(b.obs), present_rows(b.next_obs), b.obs.shape[0] * b.obs.shape[1]
+    forward_veh = veh_row * (2 * r_next + r_s)                        # target + online on s'; online on s
+    forward_head = head_state * 3 * states
+    backward_veh, backward_head = 2 * veh_row * r_s, 2 * head_state * states
+    return {"vehicle layers": forward_veh + backward_veh, "head layers": forward_head + backward_head}
+
+
+def matmul_rates(rounds: int) -> dict[str, float]:
+    """This core's fp32 batched-matmul rate (FLOP/s, torch at 1 thread) at the update's shapes:
+    [10, ~900, 32] x [10, 32, 32] (vehicle layer 2) and [10, 64, 64] x [10, 64, 64] (head)."""
+    k = 10
+    a_v, w_v, o_v = torch.rand(k, 900, 32), torch.rand(k, 32, 32), torch.empty(k, 900, 32)
+    a_h, w_h, o_h = torch.rand(k, 64, 64), torch.rand(k, 64, 64), torch.empty(k, 64, 64)
+    t = interleaved({"vehicle": lambda: torch.bmm(a_v, w_v, out=o_v),
+                     "head": lambda: torch.bmm(a_h, w_h, out=o_h)}, rounds, 20)
+    return {"vehicle layers": 2 * k * 900 * 32 * 32 / t["vehicle"], "head layers": 2 * k * 64 * 64 * 64 / t["head"]}
 
 
 def bf16_accuracy(rng: np.random.Generator, n_updates: int) -> dict[str, float]:
@@ -315,23 +331,34 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {name} | {res[1][name] * 1e3:.2f} | {res[2][name] * 1e3:.2f} |")
     for th in (1, 2):
         r = res[th]
-        fast = r["K=10 RPF, fast path, prior cache (1 miss/update)"]
-        computed = r["K=10 RPF, fast path, prior computed in the pass"]
+        run, computed = r[RUN], r["K=10 RPF, fast path, prior computed in the pass"]
         autograd = r["K=10 RPF, autograd stacked (reference), fp32"]
-        same_code = r["K=1 DQN, fast path (same code)"]
-        print(f"\n{th} thread(s): K=10 (cache) / K=1 DQN same code = {fast / same_code:.2f}x; "
-              f"K=10 (cache) / CleanRL-style DQN = {fast / r['K=1 DQN, CleanRL-style nn.Module + autograd']:.2f}x; "
+        print(f"\n{th} thread(s): K=10 / K=1 DQN same code = {run / r['K=1 DQN, fast path (same code)']:.2f}x; "
+              f"K=10 / CleanRL-style DQN = {run / r[CLEANRL]:.2f}x; "
               f"K=10 fast / autograd reference = {computed / autograd:.2f}x; "
               f"bf16 autocast / fp32 (autograd) = {r['K=10 RPF, autograd stacked, bf16 autocast'] / autograd:.2f}x; "
-              f"the prior cache saves {(computed - fast) * 1e3:.2f} ms ({(computed - fast) / computed:.0%}) per update")
-    print(f"\ncold cache (all 320 transitions miss, e.g. just after start or resume): "
-          f"{cold_cache_update(rng) * 1e3:.2f} ms per update, 1 thread")
+              f"prior outputs from the batch save {(computed - run) * 1e3:.2f} ms ({(computed - run) / computed:.0%}); "
+              f"compiled Adam / torch's fused Adam (whole update) = "
+              f"{run / r['K=10 RPF, fast path, prior outputs given, torch' + chr(39) + 's fused Adam']:.2f}x")
     print("\n## acting latency (median)")
     for name, t in acting_timings(rng, rounds).items():
         print(f"| {name} | {t * 1e6:.1f} us |")
-    print("\n## where a K=10 update's time goes (1 thread, steady state), us per update")
-    for name, t in time_split(rng).items():
+    print("\n## where a K=10 update's time goes (1 thread, as in a run), us per update")
+    split = time_split(rng)
+    for name, t in split.items():
         print(f"| {name} | {t * 1e6:.0f} |")
+    flops = update_flops(with_prior(EnsembleAgent(AgentConfig()), make_batches(rng, 10, 32, 1))[0])
+    rates = matmul_rates(rounds)
+    bound = sum(flops[p] / rates[p] for p in flops)
+    print("\n## the physical limit: the update's FLOPs over this core's fp32 matmul rate at its shapes (1 thread)")
+    print("| part | MFLOP per update | matmul rate, GFLOP/s | seconds at that rate, us |\n| --- | --- | --- | --- |")
+    for part in flops:
+        print(f"| {part} | {flops[part] / 1e6:.1f} | {rates[part] / 1e9:.0f} "
+              f"| {flops[part] / rates[part] * 1e6:.0f} |")
+    print(f"update {split['total'] * 1e6:.0f} us = {split['total'] / bound:.1f}x the arithmetic bound of "
+          f"{bound * 1e6:.0f} us "
+          f"({bound / split['total']:.0%} of the limit); the remainder is the non-matmul kernels (layer 1, pool, "
+          f"their backward, loss, Adam), dispatch and memory traffic between the passes")
     print("\n## bf16 (AMX) vs fp32, the fast path's matmuls (K=10, ~1,000 vehicle rows, 64 states), median us")
     kern = bf16_kernels(rounds)
     for op in ("convert h1", "layer 2 (vehicles)", "head layer 2"):
@@ -342,12 +369,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {name} | {v:.5f} |")
     for th in (1, 2):
         r = res[th]
-        k10 = r["K=10 RPF, fast path, prior cache (1 miss/update)"]
-        dqn, plain = r["K=1 DQN, fast path (same code)"], r["K=1 DQN, CleanRL-style nn.Module + autograd"]
-        print(f"\nverdict ({th} thread(s)): K=10 update {k10 * 1e3:.2f} ms "
-              f"(target 2.5: {'met' if k10 <= 2.5e-3 else 'NOT met'}); "
-              f"{k10 / plain:.2f}x a single-network DQN update (CleanRL style; target 1.5x: "
-              f"{'met' if k10 <= 1.5 * plain else 'NOT met'}); {k10 / dqn:.2f}x the K=1 run of the same fast path")
+        k10, plain = r[RUN], r[CLEANRL]
+        print(f"\nverdict ({th} thread(s)): K=10 update {k10 * 1e3:.2f} ms = {k10 / plain:.2f}x a single-network DQN "
+              f"update (CleanRL style) [target <= 0.6x: {'met' if k10 <= 0.6 * plain else 'NOT met'}]; "
+              f"{k10 / r['K=1 DQN, fast path (same code)']:.2f}x the K=1 run of the same fast path")
     print(f"bf16: {'not used' if acc['max |c_v bf16 - c_v fp32|'] > 0.001 else 'accurate enough'} "
           f"(max c_v error {acc['max |c_v bf16 - c_v fp32|']:.4f} vs the 0.01 level)")
     torch.set_num_threads(threads_before)

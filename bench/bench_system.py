@@ -6,7 +6,10 @@
    ratio (one K=10 update per inserted transition), measured over a steady-state window after
    learning starts: transitions/s, updates/s, CPU share per role, projected 5M wall time.
 
-Usage: python bench/bench_system.py [--actor-seconds 30] [--system-seconds 120] [--actors 2]
+Both systems, RPF (K=10) then the DQN baseline, run in one bench run so their ratio is
+measured under the same machine load.
+
+Usage: python bench/bench_system.py [--actor-seconds 30] [--system-seconds 120] [--actors 2] [--algos rpf,dqn]
 """
 from __future__ import annotations
 
@@ -94,8 +97,8 @@ def read_status(run_dir: RunDir) -> dict:
         return {}
 
 
-def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path, extra: list[str]) -> None:
-    run_dir = RunDir(tmp / "system")
+def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path, extra: list[str]) -> dict:
+    run_dir = RunDir(tmp / ("system-" + "-".join(x.replace("=", "_") for x in extra)))
     args = [sys.executable, "-m", "rpf.deploy.launcher", "--no-eval", "--actors", str(n_actors),
             "--run-dir", str(run_dir.root), *endpoints("benchs"), "--set", f"replay.learning_starts={learning_starts}",
             "--set", "learner.total_transitions=100000000", "--set", "learner.checkpoint_every=100000000"]
@@ -124,13 +127,17 @@ def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path,
     print(f"whole system, {n_actors} actors, {resolved.algo} K={resolved.k}, overrides {extra or 'none'}, "
           f"paper ratio (1 update per inserted transition), "
           f"steady state over {dt:.0f} s:")
-    print(f"  {tps:,.0f} transitions/s, {ups:,.0f} updates/s (ratio {ups / max(tps, 1e-9):.2f})  [target >= 400]")
-    print(f"  projected 5M transitions: {5e6 / max(tps, 1e-9) / 3600:.1f} h (paper: 72 h)")
+    print(f"  {tps:,.0f} transitions/s, {ups:,.0f} updates/s (ratio {ups / max(tps, 1e-9):.2f})")
+    print(f"  projected 5M transitions: {5e6 / max(tps, 1e-9) / 3600:.1f} h (paper: 72 h RPF, 36 h DQN)")
     wait = s1["batch_wait_s"] - s0["batch_wait_s"]
     upd = s1["update_s"] - s0["update_s"]
-    print(f"  learner time in update {100 * upd / dt:.0f}%, waiting for batches {100 * wait / dt:.1f}% of wall time")
-    print("  CPU per role (% of one core): " + ", ".join(
-        f"{n} {100 * (c1[n] - c0[n]) / dt:.0f}%" for n in pids))
+    print(f"  learner time in update {100 * upd / dt:.0f}%, waiting for batches {100 * wait / dt:.1f}% of wall time "
+          f"({1e3 * upd / max(1, s1['updates'] - s0['updates']):.2f} ms per update in the run)")
+    cpu = {n: (c1[n] - c0[n]) / dt for n in pids}
+    print("  CPU per role (% of one core): " + ", ".join(f"{n} {100 * c:.0f}%" for n, c in cpu.items())
+          + f"; all {100 * sum(cpu.values()):.0f}% = {1e3 * sum(cpu.values()) / max(tps, 1e-9):.2f} ms of CPU "
+          "per transition")
+    return {"algo": resolved.algo, "tps": tps, "wait": wait / dt}
 
 
 def main() -> None:
@@ -141,12 +148,23 @@ def main() -> None:
     p.add_argument("--learning-starts", type=int, default=5000)
     p.add_argument("--set", dest="extra", action="append", default=[], help="config override for the system run")
     p.add_argument("--skip-actor", action="store_true")
+    p.add_argument("--algos", default="rpf,dqn", help="the systems to run, one after the other (default: rpf,dqn)")
     a = p.parse_args()
     print(f"cpus: {os.cpu_count()}")
     with tempfile.TemporaryDirectory() as d:
         if not a.skip_actor:
             actor_alone(a.actor_seconds, Path(d))
-        whole_system(a.system_seconds, a.actors, a.learning_starts, Path(d), a.extra)
+        res = {algo: whole_system(a.system_seconds, a.actors, a.learning_starts, Path(d),
+                                  [f"agent.algo={algo}", *a.extra]) for algo in a.algos.split(",")}
+    if "rpf" in res:
+        r = res["rpf"]
+        print(f"\nverdict: RPF K=10 {r['tps']:,.0f} transitions/s [target >= 1,000: "
+              f"{'met' if r['tps'] >= 1000 else 'NOT met'}]; learner waiting {100 * r['wait']:.1f}% "
+              f"[target <= 5%: {'met' if r['wait'] <= 0.05 else 'NOT met'}]")
+        if "dqn" in res:
+            ratio = r["tps"] / max(res["dqn"]["tps"], 1e-9)
+            print(f"RPF / DQN whole system, same bench run: {ratio:.2f}x [target >= 0.8x: "
+                  f"{'met' if ratio >= 0.8 else 'NOT met'}]")
 
 
 if __name__ == "__main__":

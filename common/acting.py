@@ -226,6 +226,18 @@ class ActingNetwork:
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
         """One state [128] -> Q [K, 10] of every member."""
+        return self._sum(self._member_q(obs))
+
+    def q_and_prior(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """One state [128] -> (Q [K, 10] as q_values gives it, the prior's own p_k [K, 10]
+        unscaled, or None without a prior): what a training actor sends along (common/batches.py)."""
+        q = self._member_q(obs)
+        if self._m == self.k:
+            return q, None
+        return self._sum(q), q[self.k:] / np.float32(self.beta)
+
+    def _member_q(self, obs: np.ndarray) -> np.ndarray:
+        """One state -> Q [M, 10] of the M stacked networks (online, then beta-scaled prior)."""
         obs = np.asarray(obs, dtype=np.float32)
         if obs.shape != (OBS_DIM,):
             raise ValueError(f"obs must have shape ({OBS_DIM},), got {obs.shape}")
@@ -247,6 +259,10 @@ class ActingNetwork:
         z[:, 0, HIDDEN_VEHICLE:] = obs[EGO]
         return self._head(z)[:, 0]
 
+    def _sum(self, q: np.ndarray) -> np.ndarray:
+        """[M, ...] stacked Q -> [K, ...] online + beta * prior."""
+        return q[:self.k] + q[self.k:] if self._m > self.k else q
+
     def q_values_batch(self, obs: np.ndarray) -> np.ndarray:
         """Many states [N, 128] -> Q [N, K, 10]."""
         obs = np.asarray(obs, dtype=np.float32)
@@ -262,10 +278,10 @@ class ActingNetwork:
         np.maximum(h, 0.0, out=h)
         h = h.reshape(m, n, N_SLOTS, HIDDEN_VEHICLE) * (obs[:, MASK] > 0.5)[None, :, :, None]
         z = np.concatenate((h.max(axis=2), np.broadcast_to(obs[:, EGO], (m, n, N_EGO_FEATURES))), axis=-1)
-        return self._head(z).transpose(1, 0, 2)
+        return self._sum(self._head(z)).transpose(1, 0, 2)
 
     def _head(self, z: np.ndarray) -> np.ndarray:
-        """z [M, N, 35] -> summed Q [K, N, 10] (online + pre-scaled prior)."""
+        """z [M, N, 35] -> Q [M, N, 10] of each stacked network (the prior's pre-scaled)."""
         w = self._w
         h = np.matmul(z, w["w3"])
         h += w["b3"]
@@ -276,5 +292,4 @@ class ActingNetwork:
         o = np.matmul(h, w["w5"])
         o += w["b5"]
         adv = o[..., 1:]
-        q = o[..., :1] + adv - adv.mean(axis=-1, keepdims=True)
-        return q[:self.k] + q[self.k:] if self._m > self.k else q
+        return o[..., :1] + adv - adv.mean(axis=-1, keepdims=True)

@@ -3,6 +3,13 @@
 `Transitions` is what an actor sends: N transitions, one array per field.
 `SampledBatch` is what the learner trains on: for every member k its own B transitions,
 arrays shaped [K, B, ...].  The wire format (common/wire.py) encodes exactly these.
+
+`prior` (RPF only, None otherwise): the fixed prior's Q values p_k(s), p_k(s') of the
+transition.  Why they travel with it: the actor computed p_k(s) for every member anyway to
+act (c_v needs all K), the prior never changes, and recomputing it was ~15% of a K=10
+update.  Transitions carry all K members' [N, K, 2, 10] (index 0: s, 1: s'; zeros for s'
+of a terminal transition, whose target never reads them); a SampledBatch carries each
+member's own [K, B, 2, 10].
 """
 from __future__ import annotations
 
@@ -25,6 +32,21 @@ FIELD_DTYPES: dict[str, np.dtype] = {
     "terminated": np.dtype(np.bool_),
     "weight_version": np.dtype(np.int64),
 }
+PRIOR_DTYPE = np.dtype(np.float32)
+
+
+def check_prior(prior: np.ndarray | None, lead_shape: tuple[int, ...], k: int | None) -> None:
+    """`prior` None, or float32 finite of shape lead_shape (the leading [N, K] or [K, B]) + (2, 10);
+    k (when given) must be the K of the [N, K] lead."""
+    if prior is None:
+        return
+    if not isinstance(prior, np.ndarray) or prior.dtype != PRIOR_DTYPE:
+        raise BatchError(f"field 'prior': expected a float32 numpy array, got "
+                         f"{getattr(prior, 'dtype', type(prior).__name__)}")
+    if prior.shape != lead_shape + (2, N_ACTIONS) or (k is not None and lead_shape[1] != k):
+        raise BatchError(f"field 'prior': shape {prior.shape}, expected {lead_shape + (2, N_ACTIONS)}")
+    if not np.isfinite(prior).all():
+        raise BatchError("field 'prior': contains NaN or inf")
 
 
 def _check(name: str, arr: np.ndarray, lead: tuple[int, ...]) -> None:
@@ -54,6 +76,7 @@ class Transitions:
     next_obs: np.ndarray        # float32 [N, OBS_DIM]
     terminated: np.ndarray      # bool    [N]  (True: s' is terminal, no bootstrap)
     weight_version: np.ndarray  # int64   [N]
+    prior: np.ndarray | None = None   # float32 [N, K, 2, 10] p_k(s), p_k(s') of every member (RPF)
 
     def __len__(self) -> int:
         return int(self.action.shape[0])
@@ -64,11 +87,24 @@ class Transitions:
         n = (len(self),)
         for name in FIELD_DTYPES:
             _check(name, getattr(self, name), n)
+        if self.prior is not None:
+            if not isinstance(self.prior, np.ndarray) or self.prior.ndim != 4:
+                raise BatchError("field 'prior': expected a 4-d [N, K, 2, 10] numpy array")
+            check_prior(self.prior, (len(self), self.prior.shape[1]), None)
         return self
+
+    def slice(self, a: int, b: int) -> Transitions:
+        """Rows a:b (views)."""
+        return Transitions(**{f: getattr(self, f)[a:b] for f in FIELD_DTYPES},
+                           prior=None if self.prior is None else self.prior[a:b])
 
     @staticmethod
     def concat(parts: list[Transitions]) -> Transitions:
-        return Transitions(**{f: np.concatenate([getattr(p, f) for p in parts]) for f in FIELD_DTYPES})
+        priors = [p.prior for p in parts]
+        if any(p is None for p in priors) and not all(p is None for p in priors):
+            raise BatchError("field 'prior': present in some of the transitions to concatenate, not all")
+        return Transitions(**{f: np.concatenate([getattr(p, f) for p in parts]) for f in FIELD_DTYPES},
+                           prior=None if priors[0] is None else np.concatenate(priors))
 
 
 @dataclass
@@ -81,6 +117,7 @@ class SampledBatch:
     terminated: np.ndarray
     weight_version: np.ndarray
     index: np.ndarray           # int64 [K, B]
+    prior: np.ndarray | None = None   # float32 [K, B, 2, 10] member k's own p_k(s), p_k(s') (RPF)
 
     @property
     def k(self) -> int:
@@ -98,4 +135,5 @@ class SampledBatch:
             _check(name, getattr(self, name), lead)
         if not isinstance(self.index, np.ndarray) or self.index.dtype != np.int64 or self.index.shape != lead:
             raise BatchError(f"field 'index': expected int64 {lead}")
+        check_prior(self.prior, lead, None)
         return self

@@ -79,7 +79,6 @@ class AgentConfig:
     c_v_safe: float = 0.02
     c_v_min: float = 0.01
     torch_threads: int = 1
-    prior_cache: bool = True               # learner-side cache of prior outputs per replay slot (RPF)
 
     @property
     def k(self) -> int:

@@ -24,8 +24,9 @@ class Adder(Protocol):
     """Receives every step of an episode; decides what is stored (the time-out rule) and sends it."""
 
     def add(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray,
-            terminated: bool, truncated: bool, weight_version: int) -> bool:
-        """Take one step; True if it will be stored."""
+            terminated: bool, truncated: bool, weight_version: int, prior: np.ndarray | None = None) -> bool:
+        """Take one step; True if it will be stored.  `prior`: [K, 2, 10] the fixed prior's
+        p_k(s), p_k(s') (RPF; see common/batches.py)."""
         ...
 
     def end_episode(self) -> None:

@@ -121,10 +121,10 @@ LEARNER = (
     M("rpf_learner_last_checkpoint_transitions", GAUGE, "Transitions at the newest checkpoint.",
       "last_checkpoint"),
     M("rpf_learner_episodes_total", COUNTER, "Episode statistics received from actors.", "episodes"),
-    M("rpf_learner_prior_cache_hits_total", COUNTER, "Prior outputs read from the cache (RPF).",
-      "prior_cache_hits"),
-    M("rpf_learner_prior_cache_misses_total", COUNTER, "Prior outputs computed and cached (RPF).",
-      "prior_cache_misses"),
+    M("rpf_learner_prior_given_updates_total", COUNTER, "Updates whose batch carried the prior outputs "
+      "(RPF: actors send them with each transition).", "prior_given_updates"),
+    M("rpf_learner_prior_computed_updates_total", COUNTER, "Updates that computed the prior outputs "
+      "themselves (RPF batches without them).", "prior_computed_updates"),
 )
 
 _BY_MEMBER = ("actor", "member")

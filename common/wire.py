@@ -15,7 +15,7 @@ from typing import Any, ClassVar
 import msgpack
 import numpy as np
 
-from rpf.common.batches import FIELD_DTYPES, BatchError, SampledBatch, Transitions
+from rpf.common.batches import FIELD_DTYPES, PRIOR_DTYPE, BatchError, SampledBatch, Transitions
 from rpf.common.config import ALGOS
 from rpf.common.spaces import N_ACTIONS, OBS_DIM
 from rpf.common.wire_fields import (
@@ -41,7 +41,10 @@ DEFAULT_MAX_BYTES = 64 * 1024 * 1024
 
 # ---------------------------------------------------------------- batches
 def _pack_columns(obj: Any, names: tuple[str, ...]) -> dict:
-    return {n: pack_array(getattr(obj, n)) for n in names}
+    out = {n: pack_array(getattr(obj, n)) for n in names}
+    if obj.prior is not None:                    # optional (RPF): absent, not an empty array, otherwise
+        out["prior"] = pack_array(obj.prior)
+    return out
 
 
 def _columns(value: Any, name: str, lead: tuple[int | None, ...], extra: tuple[str, ...] = ()
@@ -49,7 +52,7 @@ def _columns(value: Any, name: str, lead: tuple[int | None, ...], extra: tuple[s
     if not isinstance(value, dict):
         raise WireError("malformed", f"field {name!r}: expected a map of arrays")
     names = tuple(FIELD_DTYPES) + extra
-    unknown = set(value) - set(names)
+    unknown = set(value) - set(names) - {"prior"}
     if unknown:
         raise WireError("unknown_field", f"field {name!r}: unknown columns {sorted(unknown)}")
     first = read_array(get_field(value, "action"), "action", FIELD_DTYPES["action"], lead, finite=False)
@@ -60,6 +63,10 @@ def _columns(value: Any, name: str, lead: tuple[int | None, ...], extra: tuple[s
             tail = (OBS_DIM,) if n in ("obs", "next_obs") else ()
             out[n] = read_array(get_field(value, n), n, FIELD_DTYPES.get(n, np.dtype(np.int64)), lead + tail,
                             finite=False)
+    if "prior" in value:
+        # [N, K, 2, 10] in Transitions, [K, B, 2, 10] in a batch: K is checked by the receiver
+        prior_lead = lead + (None,) if len(lead) == 1 else lead
+        out["prior"] = read_array(value["prior"], "prior", PRIOR_DTYPE, prior_lead + (2, N_ACTIONS), finite=False)
     return out
 
 
@@ -68,7 +75,7 @@ def _validated(batch: Any) -> Any:
     try:
         return batch.validate()
     except BatchError as e:
-        if any(a.dtype.kind == "f" and not np.isfinite(a).all() for a in vars(batch).values()):
+        if any(a is not None and a.dtype.kind == "f" and not np.isfinite(a).all() for a in vars(batch).values()):
             reason = "non_finite"
         elif batch.action.size and (batch.action.min() < 0 or batch.action.max() >= N_ACTIONS):
             reason = "action_range"

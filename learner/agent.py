@@ -12,12 +12,13 @@ Summing over members (not averaging) gives every member exactly its own single-n
 gradient.  The DQN baseline is the same code with K=1 and beta=0 (AgentConfig.k / .beta).
 
 Speed (see bench/bench_learner.py): no autograd.  Two fast_pass.MemberPass run over the
-stacked weights' views, target on s' and online on [s' | s] (and the prior on [s' | s] when
-not cached), the vehicle branch on the present vehicles only; the loss above and its
-gradient are one compiled kernel (losses.double_dqn_loss_and_grad); then the hand-written
-backward of the online pass's s half (tested against autograd) into a flat .grad that one
-fused Adam steps.  With cfg.prior_cache (default) the prior's outputs come from a
-learner-side cache keyed by replay slot (learner/prior_cache.py).
+stacked weights' views, target on s' and online on [s' | s], the vehicle branch on the
+present vehicles only; the loss above and its gradient are one compiled kernel
+(losses.double_dqn_loss_and_grad); then the hand-written backward of the online pass's s
+half (tested against autograd) into a flat .grad that one compiled Adam loop steps
+(learner/adam_step.py, over torch.optim.Adam's state).  The prior's outputs come with the
+batch (SampledBatch.prior: the actors computed them to act, common/batches.py); a batch
+without them gets a third pass, the prior on [s' | s].
 
 Process-wide settings (torch threads, glibc's allocator, flush-denormal, loading the
 kernels) are not made here: the process entry calls process.init_learner_process(cfg)
@@ -32,10 +33,9 @@ import torch
 
 from rpf.common.batches import BatchError, SampledBatch
 from rpf.common.config import ALGOS, AgentConfig
-from rpf.learner import losses
+from rpf.learner import adam_step, losses
 from rpf.learner import network as net
 from rpf.learner.fast_pass import MemberPass
-from rpf.learner.prior_cache import PriorCache
 
 
 @dataclass
@@ -73,12 +73,13 @@ class EnsembleAgent:
         self.online.grad = torch.zeros_like(self.online)
         self._grads = net.views(self.online.grad, k)
         self.optimizer = torch.optim.Adam([self.online], lr=cfg.lr, fused=True)
+        self._compiled_adam = adam_step.supports(self.optimizer)    # the reference: optimizer.step()
         self.updates = 0
         # One MemberPass per network and state block of the update (learner/fast_pass.py),
         # made on first use per batch size: their buffers are reused every update.
         self._passes: dict[int, dict[str, MemberPass]] = {}
         self._both: dict[int, torch.Tensor] = {}       # [K, 2B, 128] = [s' | s], per batch size
-        self.prior_cache = PriorCache(self.prior_params(), k) if self.has_prior and cfg.prior_cache else None
+        self.prior_given = self.prior_computed = 0     # updates whose prior outputs came with the batch / not
 
     # --- views on the three networks (name -> [K, ...]) -------------------------------
     def online_params(self) -> dict[str, torch.Tensor]:
@@ -108,8 +109,12 @@ class EnsembleAgent:
                 raise BatchError(f"field {name!r}: {arr.dtype} {arr.shape}, expected {np.dtype(want)} "
                                  f"{(self.k, b, *tail)}")
         prior = None
-        if self.prior_cache is not None:
-            prior = self.prior_cache.lookup(batch.index, batch.obs, batch.next_obs)
+        if self.has_prior and batch.prior is not None:
+            p = batch.prior
+            if p.dtype != np.float32 or p.shape != (self.k, b, 2, net.N_ACTIONS):
+                raise BatchError(f"field 'prior': {p.dtype} {p.shape}, "
+                                 f"expected float32 {(self.k, b, 2, net.N_ACTIONS)}")
+            prior = torch.from_numpy(p[:, :, 0]), torch.from_numpy(p[:, :, 1])
         return self.update_tensors(torch.from_numpy(batch.obs), torch.from_numpy(batch.action),
                                    torch.from_numpy(batch.reward), torch.from_numpy(batch.next_obs),
                                    torch.from_numpy(batch.terminated), prior_outputs=prior)
@@ -131,8 +136,10 @@ class EnsembleAgent:
             zeros = torch.zeros(self.k, b, net.N_ACTIONS)
             return zeros, zeros
         if given is not None:
+            self.prior_given += 1
             p_s, p_next = given
             return p_s.contiguous(), p_next.contiguous()
+        self.prior_computed += 1
         p_next, p_s = net.dueling(self._passes[b]["prior"].forward(self._prior_views, both)).split(b, dim=1)
         return p_s.contiguous(), p_next.contiguous()
 
@@ -141,7 +148,7 @@ class EnsembleAgent:
                        next_obs: torch.Tensor, terminated: torch.Tensor,
                        prior_outputs: tuple[torch.Tensor, torch.Tensor] | None = None) -> UpdateStats:
         """`update` on tensors.  `prior_outputs` = (p(s), p(s')) [K, B, 10], this agent's prior
-        on the batch (from the PriorCache), saves computing them; None computes them here."""
+        on the batch (sent with it), saves computing them; None computes them here."""
         b = action.shape[1]
         cfg, passes = self.cfg, self._passes_for(b)
         # Target network on s'.
@@ -158,8 +165,11 @@ class EnsembleAgent:
             gamma=cfg.gamma, delta=cfg.huber_delta)
         # Backward through the online pass's s half into the flat .grad.
         passes["online"].backward(self._online_views, res.grad_online, self._grads, first=b)
-        # One fused Adam step over every member.
-        self.optimizer.step()
+        # One Adam step over every member (compiled, on torch.optim.Adam's own state).
+        if self._compiled_adam:
+            adam_step.adam_step(self.optimizer)
+        else:
+            self.optimizer.step()
         # Target <- online every cfg.target_update_period updates.
         self.updates += 1
         synced = self.updates % cfg.target_update_period == 0
@@ -195,5 +205,3 @@ class EnsembleAgent:
             self.prior.copy_(state["prior"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.updates = int(state["updates"])
-        if self.prior_cache is not None:
-            self.prior_cache.reload(self.prior_params())

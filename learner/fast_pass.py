@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from rpf.common.spaces import N_SLOTS, N_VEHICLE_FEATURES, OBS_DIM
-from rpf.learner import cache_kernels, kernels
+from rpf.learner import adam_step, kernels
 from rpf.learner import network as net
 
 HV = net.HIDDEN_VEHICLE
@@ -118,5 +118,5 @@ def warm_up() -> None:
     if not _warmed_up:
         self_check()
         kernels.warm_up()
-        cache_kernels.warm_up()
+        adam_step.warm_up()
         _warmed_up = True

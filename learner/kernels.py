@@ -1,5 +1,5 @@
 """Compiled (numba) kernels for the learner's fast path: everything of an update that is not a
-dense matmul (the prior cache's kernels: learner/cache_kernels.py).
+dense matmul.
 
 Why: in the update the matmuls are cheap (MKL runs layer 2 of the vehicle branch at ~140
 GFLOP/s), but everything between them was a chain of torch ops, each a pass over MB-sized

@@ -141,9 +141,8 @@ class LearnerWorker:
                  wait_share=self.c.batch_wait_s / max(1e-9, self.c.batch_wait_s + self.c.update_s),
                  total_transitions=self.cfg.learner.total_transitions, algo=self.cfg.agent.algo,
                  uptime_s=time.monotonic() - self._started, pid=os.getpid())
-        cache = self.agent.prior_cache
-        if cache is not None:
-            s.update(prior_cache_hits=cache.hits, prior_cache_misses=cache.misses, prior_cache_slots=len(cache))
+        if self.agent.has_prior:
+            s.update(prior_given_updates=self.agent.prior_given, prior_computed_updates=self.agent.prior_computed)
         return s
 
     def _write_status(self) -> None:

@@ -25,15 +25,23 @@ class TransitionAdder:
         self._cols = {f: np.zeros((capacity, OBS_DIM) if f in ("obs", "next_obs") else capacity, d)
                       for f, d in FIELD_DTYPES.items()}
         self._send = send
+        self._prior: np.ndarray | None = None     # [capacity, K, 2, 10], made by the first add with one
         self.n = 0              # buffered now
         self.stored = 0         # accepted for storage since the start (buffered or sent)
 
     def add(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray,
-            terminated: bool, truncated: bool, weight_version: int) -> bool:
-        """One step of an episode; False (nothing stored) for a time-out's last step."""
+            terminated: bool, truncated: bool, weight_version: int, prior: np.ndarray | None = None) -> bool:
+        """One step of an episode; False (nothing stored) for a time-out's last step.  `prior`:
+        [K, 2, 10] p_k(s), p_k(s') (RPF actors), given for every transition or for none."""
         if truncated and not terminated:
             return False
         i, c = self.n, self._cols
+        if (prior is None) != (self._prior is None) and self.stored:
+            raise ValueError("prior outputs given for some transitions and not others")
+        if prior is not None:
+            if self._prior is None or self._prior.shape[1:] != prior.shape:
+                self._prior = np.zeros((c["action"].shape[0], *prior.shape), np.float32)
+            self._prior[i] = prior
         c["obs"][i] = obs
         c["action"][i] = action
         c["reward"][i] = reward
@@ -52,6 +60,7 @@ class TransitionAdder:
 
     def take(self) -> Transitions:
         """What is buffered, as one Transitions (copied), and empty the buffer."""
-        t = Transitions(**{f: a[:self.n].copy() for f, a in self._cols.items()})
+        t = Transitions(**{f: a[:self.n].copy() for f, a in self._cols.items()},
+                        prior=None if self._prior is None else self._prior[:self.n].copy())
         self.n = 0
         return t

@@ -22,11 +22,11 @@ from multiprocessing import resource_tracker, shared_memory
 
 import numpy as np
 
-from rpf.common.batches import FIELD_DTYPES, SampledBatch
-from rpf.common.spaces import OBS_DIM
+from rpf.common.batches import FIELD_DTYPES, PRIOR_DTYPE, SampledBatch
+from rpf.common.spaces import N_ACTIONS, OBS_DIM
 
 _MAGIC = 0x5250465F534C4F54            # "RPF_SLOT"
-_HEADER = 64                           # magic, k, b, n_slots (int64) + 32-byte token
+_HEADER = 128                          # magic, k, b, n_slots, with_prior (int64); 32-byte token at 64
 _FIELDS = (*FIELD_DTYPES, "index")
 _CREATED: set[str] = set()             # segments made by this process
 
@@ -42,12 +42,13 @@ def host_id() -> str:
     return f"{socket.gethostname()}/{boot}"
 
 
-def _layout(k: int, b: int) -> tuple[dict[str, tuple[int, np.dtype, tuple[int, ...]]], int]:
+def _layout(k: int, b: int, with_prior: bool) -> tuple[dict[str, tuple[int, np.dtype, tuple[int, ...]]], int]:
     """Per-slot offsets: counters int64[4] (batch_seq, inserts, samples, size), then arrays."""
     table, off = {"counters": (0, np.dtype(np.int64), (4,))}, 32
-    for name in _FIELDS:
-        dt = FIELD_DTYPES.get(name, np.dtype(np.int64))
-        shape = (k, b, OBS_DIM) if name in ("obs", "next_obs") else (k, b)
+    for name in _FIELDS + (("prior",) if with_prior else ()):
+        dt = PRIOR_DTYPE if name == "prior" else FIELD_DTYPES.get(name, np.dtype(np.int64))
+        shape = ((k, b, OBS_DIM) if name in ("obs", "next_obs") else
+                 (k, b, 2, N_ACTIONS) if name == "prior" else (k, b))
         table[name] = (off, dt, shape)
         off += -(-int(np.prod(shape)) * dt.itemsize // 64) * 64      # 64-byte aligned
     return table, off
@@ -56,31 +57,32 @@ def _layout(k: int, b: int) -> tuple[dict[str, tuple[int, np.dtype, tuple[int, .
 class BatchSlots:
     """A ring of n_slots [K, B] batches in one shared-memory segment."""
 
-    def __init__(self, shm: shared_memory.SharedMemory, k: int, b: int, n_slots: int, owner: bool):
+    def __init__(self, shm: shared_memory.SharedMemory, k: int, b: int, n_slots: int, owner: bool,
+                 with_prior: bool = False):
         self._shm, self.k, self.b, self.n_slots, self.owner = shm, k, b, n_slots, owner
-        self.name = shm.name
-        self._table, self._slot_bytes = _layout(k, b)
+        self.name, self.with_prior = shm.name, with_prior
+        self._table, self._slot_bytes = _layout(k, b, with_prior)
         self._views = [self._slot_views(i) for i in range(n_slots)]
         # numpy keeps no buffer export on the mapping, so unmapping while another thread
         # copies a slot would crash: read() and close() exclude each other
         self._lock = threading.Lock()
 
     @classmethod
-    def create(cls, k: int, b: int, n_slots: int) -> BatchSlots:
-        _, slot_bytes = _layout(k, b)
+    def create(cls, k: int, b: int, n_slots: int, with_prior: bool = False) -> BatchSlots:
+        _, slot_bytes = _layout(k, b, with_prior)
         shm = shared_memory.SharedMemory(create=True, size=_HEADER + n_slots * slot_bytes)
         _CREATED.add(shm.name)
-        head = np.ndarray((4,), np.int64, shm.buf, 0)
-        head[:] = (_MAGIC, k, b, n_slots)
-        shm.buf[32:64] = secrets.token_bytes(32)
-        return cls(shm, k, b, n_slots, owner=True)
+        head = np.ndarray((5,), np.int64, shm.buf, 0)
+        head[:] = (_MAGIC, k, b, n_slots, int(with_prior))
+        shm.buf[64:96] = secrets.token_bytes(32)
+        return cls(shm, k, b, n_slots, owner=True, with_prior=with_prior)
 
     @property
     def token(self) -> str:
-        return bytes(self._shm.buf[32:64]).hex()
+        return bytes(self._shm.buf[64:96]).hex()
 
     @classmethod
-    def attach(cls, name: str, token: str, k: int, b: int, n_slots: int) -> BatchSlots:
+    def attach(cls, name: str, token: str, k: int, b: int, n_slots: int, with_prior: bool = False) -> BatchSlots:
         """Open a learner's segment; ValueError/OSError if it is not the one described."""
         shm = shared_memory.SharedMemory(name=name)
         if name not in _CREATED:
@@ -88,12 +90,13 @@ class BatchSlots:
             # this process's resource tracker from unlinking it at exit
             resource_tracker.unregister(shm._name, "shared_memory")  # noqa: SLF001
         try:
-            head = tuple(np.ndarray((4,), np.int64, shm.buf, 0))
-            if head != (_MAGIC, k, b, n_slots) or bytes(shm.buf[32:64]).hex() != token:
-                raise ValueError(f"segment {name!r} header {head} does not match K={k} B={b} slots={n_slots}")
-            if shm.size < _HEADER + n_slots * _layout(k, b)[1]:
+            head = tuple(np.ndarray((5,), np.int64, shm.buf, 0))
+            if head != (_MAGIC, k, b, n_slots, int(with_prior)) or bytes(shm.buf[64:96]).hex() != token:
+                raise ValueError(f"segment {name!r} header {head} does not match K={k} B={b} slots={n_slots} "
+                                 f"prior={int(with_prior)}")
+            if shm.size < _HEADER + n_slots * _layout(k, b, with_prior)[1]:
                 raise ValueError(f"segment {name!r} is too small ({shm.size} bytes)")
-            return cls(shm, k, b, n_slots, owner=False)
+            return cls(shm, k, b, n_slots, owner=False, with_prior=with_prior)
         except ValueError:
             shm.close()
             raise
@@ -112,7 +115,8 @@ class BatchSlots:
             if not self._views:
                 raise ValueError(f"slots {self.name!r} are closed")
             v = self._views[slot]
-            batch = SampledBatch(**{n: v[n].copy() for n in _FIELDS})
+            batch = SampledBatch(**{n: v[n].copy() for n in _FIELDS},
+                                 prior=v["prior"].copy() if self.with_prior else None)
             return batch, tuple(int(x) for x in v["counters"])  # type: ignore[return-value]
 
     def close(self) -> None:

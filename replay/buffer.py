@@ -11,6 +11,10 @@ member k's set (with replacement, like standard DQN replay).  Expected cost is B
 (q_k = member's share, ~p_add = 0.5: ~2B), vectorised over all K members at once, with
 no per-member index bookkeeping to update on insert or overwrite.  Where a member's
 share is tiny (q_k < 1/64) an exact O(size) scan of its bit column is used instead.
+
+With `with_prior` (RPF) each slot also keeps the transition's prior outputs for all K
+members ([K, 2, 10], sent by the actor: common/batches.py), and a sampled batch gives each
+member its own.
 """
 from __future__ import annotations
 
@@ -21,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from rpf.common.batches import SampledBatch, Transitions
+from rpf.common.batches import PRIOR_DTYPE, SampledBatch, Transitions
 from rpf.common.spaces import N_ACTIONS, OBS_DIM
 
 
@@ -54,7 +58,8 @@ _COLUMNS = ("obs", "action", "reward", "next_obs", "terminated", "weight_version
 class ReplayBuffer:
     """Not thread-safe: the service serialises add/sample with its own lock."""
 
-    def __init__(self, capacity: int, k: int, p_add: float = 0.5, seed: int | list[int] = 0):
+    def __init__(self, capacity: int, k: int, p_add: float = 0.5, seed: int | list[int] = 0,
+                 with_prior: bool = False):
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
         if not 1 <= k <= 64:
@@ -70,6 +75,9 @@ class ReplayBuffer:
         self.terminated = np.zeros(capacity, np.bool_)
         self.weight_version = np.zeros(capacity, np.int64)
         self.mask = np.zeros(capacity, mask_dtype(k))
+        self.prior = _zeros((capacity, k, 2, N_ACTIONS), PRIOR_DTYPE) if with_prior else None
+        self._columns = _COLUMNS + (("prior",) if with_prior else ())
+        self._members = np.arange(k)[:, None]
         self._shifts = np.arange(k, dtype=self.mask.dtype)
         self.member_count = np.zeros(k, np.int64)
         self.cursor = 0
@@ -83,7 +91,7 @@ class ReplayBuffer:
         """Touch every page now (seconds taken): first touch of fresh memory is slow (on this
         VM ~0.4 GB/s), and it is better paid once at start than while actors wait."""
         t0 = time.perf_counter()
-        for c in _COLUMNS:
+        for c in self._columns:
             flat = getattr(self, c).reshape(-1).view(np.uint8)
             flat[::4096] = flat[::4096].copy()  # a write fault per page; values kept
         return time.perf_counter() - t0
@@ -91,8 +99,11 @@ class ReplayBuffer:
     @property
     def bytes_per_transition(self) -> int:
         """Stored bytes per slot: one copy of the data plus the packed mask word."""
-        return sum(getattr(self, c).itemsize * (OBS_DIM if c in ("obs", "next_obs") else 1)
-                   for c in _COLUMNS)
+        return sum(getattr(self, c)[0].nbytes for c in self._columns)
+
+    @property
+    def with_prior(self) -> bool:
+        return self.prior is not None
 
     def bits(self, slots: np.ndarray) -> np.ndarray:
         """bool [n, K]: member membership of the given slots."""
@@ -100,7 +111,10 @@ class ReplayBuffer:
 
     # ------------------------------------------------------------------ insert
     def add(self, t: Transitions) -> int:
-        """Store validated transitions; returns how many older ones were overwritten."""
+        """Store validated transitions; returns how many older ones were overwritten.  A buffer
+        that keeps prior outputs refuses (ValueError, storing nothing) transitions without them."""
+        if self.prior is not None and (t.prior is None or t.prior.shape[1] != self.k):
+            raise ValueError(f"transitions without prior outputs for K={self.k} given to a buffer that keeps them")
         n, done, overwritten = len(t), 0, 0
         while done < n:
             m = min(n - done, self.capacity - self.cursor)
@@ -123,6 +137,8 @@ class ReplayBuffer:
         self.reward[dst] = t.reward[src]
         self.terminated[dst] = t.terminated[src]
         self.weight_version[dst] = t.weight_version[src]
+        if self.prior is not None:
+            self.prior[dst] = t.prior[src]
         self.cursor = (c + m) % self.capacity
         self.size = max(self.size, c + m)        # the ring fills from slot 0, so this is exact
         self.inserts += m
@@ -177,6 +193,13 @@ class ReplayBuffer:
             else:
                 cols[name] = out[name]
                 np.take(src, flat, axis=0, out=out[name].reshape(flat.size, *src.shape[1:]))
+        if self.prior is not None:
+            own = self.prior[idx, self._members[:idx.shape[0]]]          # member k's own [K, B, 2, 10]
+            if out is None:
+                cols["prior"] = own
+            else:
+                out["prior"][...] = own
+                cols["prior"] = out["prior"]
         action = np.take(self.action, flat).reshape(lead)
         if out is None:
             cols["action"], cols["index"] = action.astype(np.int64), idx.astype(np.int64)
@@ -191,19 +214,21 @@ class ReplayBuffer:
 
     # ------------------------------------------------------------------ snapshot state
     def state_meta(self) -> dict[str, Any]:
-        return {"capacity": self.capacity, "k": self.k, "p_add": self.p_add, "cursor": self.cursor,
+        return {"capacity": self.capacity, "k": self.k, "p_add": self.p_add, "with_prior": self.with_prior,
+                "cursor": self.cursor,
                 "size": self.size, "inserts": self.inserts,
                 "mask_rng": self.mask_rng.bit_generator.state,
                 "sample_rng": self.sample_rng.bit_generator.state}
 
     def state_arrays(self) -> dict[str, np.ndarray]:
         """Views of the filled rows (no copy)."""
-        return {c: getattr(self, c)[:self.size] for c in _COLUMNS}
+        return {c: getattr(self, c)[:self.size] for c in self._columns}
 
     @classmethod
     def empty_like_meta(cls, meta: dict[str, Any]) -> ReplayBuffer:
         """A buffer shaped by snapshot metadata, to be filled by `load_arrays` (then `finish_load`)."""
-        buf = cls(int(meta["capacity"]), int(meta["k"]), float(meta["p_add"]))
+        buf = cls(int(meta["capacity"]), int(meta["k"]), float(meta["p_add"]),
+                  with_prior=bool(meta.get("with_prior", False)))
         size, cursor, inserts = int(meta["size"]), int(meta["cursor"]), int(meta["inserts"])
         if not (0 <= size <= buf.capacity and 0 <= cursor < buf.capacity and inserts >= size
                 and (size == buf.capacity or cursor == size)):
@@ -215,7 +240,7 @@ class ReplayBuffer:
 
     def array_for(self, name: str, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
         """Where snapshot array `name` must be read to (checks dtype and shape)."""
-        if name not in _COLUMNS:
+        if name not in self._columns:
             raise ValueError(f"unknown snapshot array {name!r}")
         target = getattr(self, name)[:self.size]
         if np.dtype(dtype) != target.dtype or tuple(shape) != target.shape:

@@ -181,7 +181,7 @@ class BatchIterator:
             raise ValueError(f"prefetch must be in 1..1023, got {self.prefetch}")
         self._writable = writable
         self._credit_every = max(1, self.prefetch // 4)
-        self._slots = (BatchSlots.create(cfg.agent.k, cfg.agent.batch_size, self.prefetch + 1)
+        self._slots = (BatchSlots.create(cfg.agent.k, cfg.agent.batch_size, self.prefetch + 1, cfg.agent.beta != 0.0)
                        if shared_memory else None)
         self._host = host_id()
         self.via: dict[str, int] = {"shm": 0, "zenoh": 0}   # batches received by each path
@@ -224,7 +224,8 @@ class BatchIterator:
                 self.via["zenoh"] += 1
                 if self._writable:
                     b = msg.batch
-                    msg.batch = SampledBatch(**{f: np.array(getattr(b, f)) for f in (*FIELD_DTYPES, "index")})
+                    msg.batch = SampledBatch(**{f: np.array(getattr(b, f)) for f in (*FIELD_DTYPES, "index")},
+                                             prior=None if b.prior is None else np.array(b.prior))
         except WireError as e:
             self.rejected += 1
             log.warning("learner %s: bad batch dropped: %s", self.learner_id, e)

@@ -41,8 +41,9 @@ class LearnerRegistry:
     """Thread-safe; the sampler thread waits in `next_with_credit`."""
 
     def __init__(self, transport: Transport | None, keys: Keys, k: int, batch_size: int,
-                 expiry_s: float = 10.0):
+                 expiry_s: float = 10.0, with_prior: bool = False):
         self._transport, self._keys, self._k, self._b = transport, keys, k, batch_size
+        self._with_prior = with_prior
         self._expiry = expiry_s
         self._links: dict[str, LearnerLink] = {}
         self._cv = threading.Condition()
@@ -70,7 +71,8 @@ class LearnerRegistry:
         if msg.host != host_id():
             return None
         try:
-            slots = BatchSlots.attach(msg.shm_name, msg.shm_token, self._k, self._b, msg.n_slots)
+            slots = BatchSlots.attach(msg.shm_name, msg.shm_token, self._k, self._b, msg.n_slots,
+                                      self._with_prior)
         except (OSError, ValueError) as e:
             log.warning("learner %s: shared-memory slots unusable (%s): batches go over Zenoh",
                         msg.learner_id, e)

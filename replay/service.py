@@ -22,7 +22,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rpf.common.batches import FIELD_DTYPES, Transitions
+from rpf.common.batches import Transitions
 from rpf.common.cli import EXIT_BAD_CONFIG, config_error, config_parser, parse_config
 from rpf.common.config import ConfigError, RunConfig, membership_p, replay_entropy
 from rpf.common.keys import Keys
@@ -81,10 +81,6 @@ class _Writer:
     last_seen: float = 0.0
 
 
-def _slice(t: Transitions, a: int, b: int) -> Transitions:
-    return Transitions(**{f: getattr(t, f)[a:b] for f in FIELD_DTYPES})
-
-
 class ReplayService:
     """The buffer, its rate limiter and the insert/sample protocol; Zenoh optional (tests)."""
 
@@ -98,12 +94,15 @@ class ReplayService:
         self.service_id = secrets.randbits(62)
         self.counters = ReplayCounters()
         self.limiter = RateLimiter(r.samples_per_insert, max(1, r.learning_starts), r.error_buffer)
-        self.buffer = ReplayBuffer(r.capacity, self.k, membership_p(cfg), replay_entropy(cfg.seed))
+        # RPF: every slot keeps the prior outputs its actor sent (common/batches.py)
+        self.with_prior = cfg.agent.beta != 0.0
+        self.buffer = ReplayBuffer(r.capacity, self.k, membership_p(cfg), replay_entropy(cfg.seed),
+                                   with_prior=self.with_prior)
         self._data = threading.Lock()          # buffer + limiter records + counters
         self._cv = threading.Condition()       # writers, pending queue, learners
         self._writers: dict[int, _Writer] = {}
         self._pending: collections.deque[tuple[int, int, Transitions]] = collections.deque()
-        self.learners = LearnerRegistry(None, self.keys, self.k, self.batch_size, LEARNER_EXPIRY_S)
+        self.learners = LearnerRegistry(None, self.keys, self.k, self.batch_size, LEARNER_EXPIRY_S, self.with_prior)
         self._transport: Transport | None = None
         self._subs: list[Subscription] = []
         self._threads: list[threading.Thread] = []
@@ -120,6 +119,7 @@ class ReplayService:
         """One insert message (Zenoh callback thread): validate, dedupe, queue."""
         try:
             msg = decode(raw, TransitionsMsg, self.cfg.replay.max_message_bytes)
+            self._check_prior(msg.transitions.prior)
         except WireError as e:
             with self._cv:
                 self.counters.rejected[e.reason] = self.counters.rejected.get(e.reason, 0) + 1
@@ -146,6 +146,15 @@ class ReplayService:
                 return
             ack = InsertAckMsg(msg.writer_id, self.service_id, w.received, w.stored, nack)
         self._send_ack(ack)
+
+    def _check_prior(self, prior) -> None:
+        if self.with_prior and prior is None:
+            raise WireError("missing_field", f"field 'prior' missing: this run (K={self.k}, beta="
+                                             f"{self.cfg.agent.beta}) stores the prior outputs of every transition")
+        if not self.with_prior and prior is not None:
+            raise WireError("unknown_field", "field 'prior': this run has no prior (beta = 0)")
+        if prior is not None and prior.shape[1] != self.k:
+            raise WireError("shape", f"field 'prior': {prior.shape[1]} members, this run has K={self.k}")
 
     def process_one(self, timeout: float = 0.1) -> bool:
         """Store the oldest queued message (waiting on the rate limiter); False if none."""
@@ -176,7 +185,7 @@ class ReplayService:
                 with self._data:
                     self.counters.insert_wait_s += time.monotonic() - t0
                     if n:
-                        part = t if (done, n) == (0, len(t)) else _slice(t, done, done + n)
+                        part = t if (done, n) == (0, len(t)) else t.slice(done, done + n)
                         self.limiter.record_insert(n, self.buffer.add(part))
                 done += n
             with self._data:
@@ -291,7 +300,8 @@ class ReplayService:
     def restore(self) -> None:
         """Load the snapshot whole, or raise SnapshotError and keep the empty buffer."""
         r = self.cfg.replay
-        buf, limiter_state, writers, counters = load_replay_state(self.snapshot_path, r.capacity, self.k, r.p_add)
+        buf, limiter_state, writers, counters = load_replay_state(self.snapshot_path, r.capacity, self.k,
+                                                                     membership_p(self.cfg), self.with_prior)
         limiter = RateLimiter(r.samples_per_insert, max(1, r.learning_starts), r.error_buffer)
         try:
             limiter.load_state(limiter_state)
@@ -306,7 +316,8 @@ class ReplayService:
     # ------------------------------------------------------------------ lifecycle
     def start(self, transport: Transport) -> None:
         self._transport = transport
-        self.learners = LearnerRegistry(transport, self.keys, self.k, self.batch_size, LEARNER_EXPIRY_S)
+        self.learners = LearnerRegistry(transport, self.keys, self.k, self.batch_size, LEARNER_EXPIRY_S,
+                                        self.with_prior)
         self._subs = [transport.subscribe(self.keys.replay_insert, self.handle_insert),
                       transport.subscribe(self.keys.replay_credit, self.handle_credit),
                       transport.queryable(self.keys.replay_status,

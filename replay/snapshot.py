@@ -133,10 +133,11 @@ def save_replay_state(path: str | Path, buffer: ReplayBuffer, limiter: dict[str,
     return write_snapshot(path, buffer.state_arrays(), meta)
 
 
-def load_replay_state(path: str | Path, capacity: int, k: int, p_add: float
+def load_replay_state(path: str | Path, capacity: int, k: int, p_add: float, with_prior: bool = False
                       ) -> tuple[ReplayBuffer, dict[str, int], dict[int, int], dict[str, Any]]:
     """(buffer, limiter state, writers, counters), all or nothing: SnapshotError if the file is
-    damaged or was made for another capacity, K or p_add."""
+    damaged or was made for another capacity, K or p_add, or without the prior outputs a
+    `with_prior` buffer needs (a snapshot of an older version: start with --no-restore)."""
     path = Path(path)
     meta = read_meta(path)
     try:
@@ -145,6 +146,10 @@ def load_replay_state(path: str | Path, capacity: int, k: int, p_add: float
             raise SnapshotError(f"{path}: snapshot has capacity={bm['capacity']} K={bm['k']} "
                                 f"p_add={bm['p_add']}, config capacity={capacity} K={k} p_add={p_add}; "
                                 "start with --no-restore or the matching config")
+        if bool(bm.get("with_prior", False)) != with_prior:
+            raise SnapshotError(f"{path}: snapshot {'has' if bm.get('with_prior') else 'lacks'} the transitions' "
+                                f"prior outputs, this run {'needs' if with_prior else 'has no prior'}; "
+                                "start with --no-restore (an older snapshot lacks them)")
         buf = ReplayBuffer.empty_like_meta(bm)
         read_snapshot(path, buf.array_for)
         buf.finish_load()

@@ -21,7 +21,7 @@ from rpf.learner.checkpoint import save_checkpoint
 
 
 def new_agent(algo: str = "rpf", seed: int = 0) -> EnsembleAgent:
-    return EnsembleAgent(AgentConfig(algo=algo, prior_cache=False), seed=seed)
+    return EnsembleAgent(AgentConfig(algo=algo), seed=seed)
 
 
 def save_run_checkpoint(run_dir: Path, agent: EnsembleAgent, transitions: int, seed: int = 0) -> Path:
@@ -74,7 +74,7 @@ def short_real_run(run_dir: Path, algo: str, data: dict[str, np.ndarray], n_chec
     apart, `updates_per_checkpoint` real updates between them.  Like a real run's, the exact
     counts overshoot the multiples of the interval by a few transitions, differently per seed."""
     write_run_config(run_dir, [f"agent.algo={algo}", f"seed={seed}", *overrides])
-    agent = EnsembleAgent(AgentConfig(algo=algo, prior_cache=False, target_update_period=50), seed=seed)
+    agent = EnsembleAgent(AgentConfig(algo=algo, target_update_period=50), seed=seed)
     rng = np.random.default_rng(seed)
     paths = []
     for i in range(1, n_checkpoints + 1):

@@ -137,3 +137,49 @@ def test_training_cv_is_summarised_by_median_share_above_threshold_and_nonfinite
     assert median == pytest.approx(0.021) and above == 0.6 and nonfinite == 1
     assert result([float("nan")] * 3).cv_summary(0.02) == (None, None, 0)           # K = 1
     assert result([float("inf")]).cv_summary(0.02) == (None, 1.0, 1)
+
+
+def test_rpf_transitions_carry_the_priors_outputs_on_s_and_s_and_actions_are_unchanged():
+    """The actor sends p_k(s), p_k(s') of every member (what the learner would compute from its
+    own prior); reusing s''s Q for the next choice changes no action."""
+    import torch
+
+    from rpf.learner import network as net
+
+    cfg = RunConfig()
+    agent = EnsembleAgent(cfg.agent, seed=5)
+    sent, plain = [], []
+    actor = training_actor(cfg, 0, TransitionAdder(1000, sent.append))
+    actor.set_weights(1, agent.acting_state())
+    env = HighwayEnv(RunConfig().env)
+    try:
+        seeds = [next_training_seed(actor) for _ in range(3)]
+        for s in seeds:
+            run_episode(env, actor, seed=s)
+    finally:
+        env.close()
+    t = type(sent[0]).concat(sent).validate()
+    assert t.prior.shape == (len(t), 10, 2, 10)
+    with torch.no_grad():
+        want = [net.forward_shared(agent.prior_params(), torch.from_numpy(x)).numpy() for x in (t.obs, t.next_obs)]
+    np.testing.assert_allclose(t.prior[:, :, 0], want[0], rtol=1e-4, atol=1e-4)
+    live = ~t.terminated
+    np.testing.assert_allclose(t.prior[live, :, 1], want[1][live], rtol=1e-4, atol=1e-4)
+    assert (t.prior[t.terminated, :, 1] == 0).all()
+    # the same episodes with Q computed afresh at every choice (no reuse) pick the same actions
+    fresh = training_actor(cfg, 0, TransitionAdder(1000, plain.append))
+    fresh.set_weights(1, agent.acting_state())
+    observe = fresh.observe
+
+    def observe_then_forget(*args):
+        observe(*args)
+        fresh._next = None                       # noqa: SLF001 - what select_action would reuse
+    fresh.observe = observe_then_forget
+    assert [next_training_seed(fresh) for _ in range(3)] == seeds
+    env = HighwayEnv(RunConfig().env)
+    try:
+        for s in seeds:
+            run_episode(env, fresh, seed=s)
+    finally:
+        env.close()
+    np.testing.assert_array_equal(type(plain[0]).concat(plain).action, t.action)

@@ -15,7 +15,6 @@ from rpf.common.spaces import MASK, OBS_DIM
 from rpf.learner import losses
 from rpf.learner import network as net
 from rpf.learner.agent import EnsembleAgent
-from rpf.learner.prior_cache import PriorCache
 from rpf.learner.process import init_learner_process
 
 
@@ -37,9 +36,9 @@ def reference_loss(agent: EnsembleAgent, online: torch.Tensor, batch: SampledBat
     return terms.loss.sum()
 
 
-@pytest.mark.parametrize("algo,cache", [("rpf", True), ("rpf", False), ("dqn", False)])
-def test_update_gradient_and_step_equal_autograd_and_adam(algo, cache):
-    cfg = AgentConfig(algo=algo, n_members=3, prior_cache=cache)
+@pytest.mark.parametrize("algo,given", [("rpf", True), ("rpf", False), ("dqn", False)])
+def test_update_gradient_and_step_equal_autograd_and_adam(algo, given):
+    cfg = AgentConfig(algo=algo, n_members=3)
     agent = EnsembleAgent(cfg, seed=1)
     agent.target.add_(0.01)                       # target != online, to see who evaluates
     agent.load_state_dict(agent.state_dict())
@@ -47,6 +46,8 @@ def test_update_gradient_and_step_equal_autograd_and_adam(algo, cache):
     ref = agent.online.detach().clone().requires_grad_(True)
     loss = reference_loss(agent, ref, batch)
     loss.backward()
+    if given:
+        batch = dataclasses.replace(batch, prior=_prior_of(agent, batch))
     stats = agent.update(batch)
     assert stats.loss.shape == (agent.k,)
     assert np.isclose(stats.loss.sum(), loss.item(), rtol=1e-5)
@@ -128,42 +129,36 @@ def test_constructing_an_agent_leaves_process_wide_settings_alone():
         EnsembleAgent(AgentConfig(algo="ppo"))
 
 
-def test_prior_cache_serves_each_member_its_own_prior_and_notices_overwritten_slots():
-    agent = EnsembleAgent(AgentConfig(n_members=3))
-    cache = agent.prior_cache
-    first = make_batch(3, 8, seed=20)
-
-    def direct(b):
-        with torch.no_grad():
-            return [net.forward_members(agent.prior_params(), torch.from_numpy(x)) for x in (b.obs, b.next_obs)]
-
-    for got, want in zip(cache.lookup(first.index, first.obs, first.next_obs), direct(first)):
-        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
-    assert cache.misses == 24 and cache.hits == 0
-    again = cache.lookup(first.index, first.obs, first.next_obs)
-    assert cache.hits == 24
-    overwritten = make_batch(3, 8, seed=21)                 # same slots, new transitions
-    for got, want in zip(cache.lookup(overwritten.index, overwritten.obs, overwritten.next_obs), direct(overwritten)):
-        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
-    assert cache.misses == 48
-    same_slot = dataclasses.replace(overwritten, index=np.zeros((3, 8), np.int64))   # a meaningless index
-    for got, want in zip(cache.lookup(same_slot.index, same_slot.obs, same_slot.next_obs), direct(same_slot)):
-        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
-    assert again[0].shape == (3, 8, 10)
-    with pytest.raises(ValueError, match="index must be >= 0"):
-        cache.lookup(-first.index - 1, first.obs, first.next_obs)
+def _prior_of(agent: EnsembleAgent, batch) -> np.ndarray:
+    """[K, B, 2, 10] p_k(s), p_k(s') of member k's own transitions, by the reference forward."""
+    with torch.no_grad():
+        p_s, p_n = (net.forward_members(agent.prior_params(), torch.from_numpy(x)) for x in (batch.obs, batch.next_obs))
+    return np.ascontiguousarray(torch.stack((p_s, p_n), dim=2).numpy())
 
 
-def test_prior_cache_values_do_not_depend_on_other_transitions():
-    """What makes a resumed run (empty cache) repeat the uninterrupted run's numbers."""
-    agent = EnsembleAgent(AgentConfig(n_members=4))
-    cache = PriorCache(agent.prior_params(), 4)
-    b = make_batch(1, 8, seed=22)
-    obs, nxt = b.obs[0], b.next_obs[0]
-    together = cache.compute(obs, nxt)
-    for i in (0, 3, 7):
-        alone = cache.compute(obs[i:i + 1], nxt[i:i + 1])
-        np.testing.assert_array_equal(alone[0], together[i])
+def test_prior_outputs_sent_with_the_batch_give_the_update_of_the_computed_ones():
+    computed, given = EnsembleAgent(AgentConfig(n_members=3), seed=4), EnsembleAgent(AgentConfig(n_members=3), seed=4)
+    for i in range(3):
+        batch = make_batch(3, 8, seed=30 + i)
+        a = computed.update(batch)
+        b = given.update(dataclasses.replace(batch, prior=_prior_of(given, batch)))
+        np.testing.assert_allclose(b.loss, a.loss, rtol=1e-5)
+        np.testing.assert_allclose(b.td_target, a.td_target, rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(given.online.detach(), computed.online.detach(), atol=1e-6, rtol=1e-5)
+    assert (computed.prior_computed, computed.prior_given) == (3, 0)
+    assert (given.prior_computed, given.prior_given) == (0, 3)
+
+
+def test_prior_outputs_are_used_as_given_and_checked():
+    agent = EnsembleAgent(AgentConfig(n_members=2))
+    batch = make_batch(2, 8, seed=33, p_terminal=0.0)
+    prior = _prior_of(agent, batch)
+    prior[:, :, 1] += 0.5                      # p(s') shifted: the target moves by gamma * beta * 0.5
+    y_shifted = EnsembleAgent(AgentConfig(n_members=2)).update(dataclasses.replace(batch, prior=prior)).td_target
+    y = EnsembleAgent(AgentConfig(n_members=2)).update(batch).td_target
+    np.testing.assert_allclose(y_shifted - y, 0.99 * 50.0 * 0.5, rtol=1e-4)
+    with pytest.raises(BatchError, match="prior"):
+        agent.update(dataclasses.replace(batch, prior=prior[:1]))
 
 
 def _cluster(rng: np.random.Generator, n: int, centre: float) -> np.ndarray:

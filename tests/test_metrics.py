@@ -138,7 +138,8 @@ def test_replay_service_state_exported(tmp_path):
     rng = np.random.default_rng(0)
     t = Transitions(obs=rng.uniform(-1, 1, (150, 128)).astype(np.float32), action=rng.integers(0, 10, 150),
                     reward=np.ones(150, np.float32), next_obs=rng.uniform(-1, 1, (150, 128)).astype(np.float32),
-                    terminated=np.zeros(150, bool), weight_version=np.zeros(150, np.int64))
+                    terminated=np.zeros(150, bool), weight_version=np.zeros(150, np.int64),
+                    prior=np.zeros((150, 10, 2, 10), np.float32))
     svc.handle_insert(encode(TransitionsMsg(0, 1, t, 42)))
     assert svc.process_one(1.0)
     m = ProcessMetrics("replay", cfg.metrics)

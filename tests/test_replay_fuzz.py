@@ -9,6 +9,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from replay_helpers import numbered as _numbered
 from rpf.common.batches import Transitions
 from rpf.common.config import load_config
 from rpf.common.transport import Transport, free_tcp_port
@@ -21,11 +22,7 @@ MAX_BYTES = 64 * 1024
 
 
 def numbered(start: int, n: int = N) -> Transitions:
-    rng = np.random.default_rng(start)
-    return Transitions(obs=rng.uniform(-1, 1, (n, 128)).astype(np.float32),
-                       action=rng.integers(0, 10, n), reward=np.arange(start, start + n, dtype=np.float32),
-                       next_obs=rng.uniform(-1, 1, (n, 128)).astype(np.float32),
-                       terminated=rng.random(n) < 0.1, weight_version=np.zeros(n, np.int64))
+    return _numbered(start, n, weight_version=0)
 
 
 def _arr(a: np.ndarray) -> list:

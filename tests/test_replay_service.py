@@ -2,6 +2,7 @@
 and the `python -m rpf.replay.service` process itself (readiness marker, SIGTERM, restart, restore)."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -13,6 +14,7 @@ import time
 import numpy as np
 import pytest
 
+from replay_helpers import numbered as _numbered
 from rpf.common.batches import Transitions
 from rpf.common.config import load_config
 from rpf.common.readiness import clear_ready, mark_ready
@@ -25,12 +27,8 @@ from rpf.replay.service import ReplayService
 from rpf.replay.snapshot import SnapshotError
 
 
-def numbered(start: int, n: int) -> Transitions:
-    rng = np.random.default_rng(start)
-    return Transitions(obs=rng.uniform(-1, 1, (n, 128)).astype(np.float32),
-                       action=rng.integers(0, 10, n), reward=np.arange(start, start + n, dtype=np.float32),
-                       next_obs=rng.uniform(-1, 1, (n, 128)).astype(np.float32),
-                       terminated=rng.random(n) < 0.1, weight_version=np.zeros(n, np.int64))
+def numbered(start: int, n: int, k: int = 10) -> Transitions:
+    return _numbered(start, n, k, weight_version=0)
 
 
 def make_cfg(tmp_path, *extra: str):
@@ -99,7 +97,7 @@ def _fill(transport, cfg, n_messages: int) -> None:
     """Store n_messages x 100 numbered transitions through one writer."""
     w = ReplayWriter(transport, cfg, actor_id=0)
     for j in range(n_messages):
-        w.add(numbered(j * 100, 100))
+        w.add(numbered(j * 100, 100, cfg.agent.k))
     assert w.flush(20)
 
 
@@ -165,6 +163,7 @@ def test_snapshot_restore_in_process_and_corrupt_snapshot_refused(tmp_path):
     assert back.status()["size"] == 700 and back.status()["member_sizes"] == svc.status()["member_sizes"]
     assert back.limiter.state() == svc.limiter.state() and back._writers[42].stored == 7
     assert np.array_equal(back.buffer.mask, svc.buffer.mask)
+    assert np.array_equal(back.buffer.prior[:700], svc.buffer.prior[:700])         # the prior outputs too
     assert np.array_equal(back.sample_batch().batch.index, svc.sample_batch().batch.index)
     data = bytearray(back.snapshot_path.read_bytes())
     data[-5000] ^= 0xFF
@@ -267,6 +266,10 @@ def test_batches_arrive_by_shared_memory_or_zenoh_identically(running, shm):
         assert b is not None and b.obs.shape == (3, 32, 128) and b.obs.flags.writeable
         assert np.array_equal(b.obs.reshape(-1, 128), svc.buffer.obs[b.index.reshape(-1)])
         assert np.array_equal(b.reward.reshape(-1), b.index.reshape(-1).astype(np.float32))
+        # each member gets its own prior outputs of the sampled transition (replay_helpers.numbered_prior)
+        assert b.prior.shape == (3, 32, 2, 10)
+        assert np.array_equal(b.prior[:, :, 0, 0], b.reward)
+        assert np.array_equal(b.prior[:, :, 1, 0], np.broadcast_to(np.arange(3, dtype=np.float32)[:, None], (3, 32)))
         seqs.append(it.last.batch_seq)
     assert seqs == sorted(seqs) and len(set(seqs)) == 30
     assert it.via == ({"shm": it.via["shm"], "zenoh": 0} if shm else {"shm": 0, "zenoh": it.via["zenoh"]})
@@ -343,3 +346,34 @@ def test_ready_marker_is_removed_only_by_its_writer(tmp_path):
     clear_ready(run_dir, "replay")
     assert not marker.exists()
     clear_ready(run_dir, "replay")                                           # nothing there: fine
+
+
+def test_prior_outputs_must_fit_the_run_and_a_bad_one_changes_nothing(tmp_path):
+    """RPF inserts must carry [N, K, 2, 10] finite prior outputs, DQN inserts none; a refused
+    message is counted by reason and stores nothing; a DQN snapshot never feeds an RPF run."""
+    cfg = make_cfg(tmp_path)
+    svc = ReplayService(cfg, restore=False)
+    good = numbered(0, 50)
+    nan = numbered(50, 50)
+    nan.prior[3, 2, 1, 4] = np.nan
+    cases = {"missing_field": dataclasses.replace(numbered(50, 50), prior=None),
+             "shape": numbered(50, 50, k=4), "non_finite": nan}
+    svc.handle_insert(encode(TransitionsMsg(0, 1, good, 42)))
+    for seq, t in enumerate(cases.values(), start=2):
+        svc.handle_insert(encode(TransitionsMsg(0, seq, t, 42)))
+    assert svc.process_one(1.0) and not svc.process_one(0.05)
+    assert svc.buffer.size == 50 and np.array_equal(svc.buffer.prior[:50], good.prior)
+    assert {r: svc.counters.rejected.get(r) for r in cases} == dict.fromkeys(cases, 1)
+    svc.handle_insert(encode(TransitionsMsg(0, 2, numbered(50, 50), 42)))     # still accepted after them
+    assert svc.process_one(1.0) and svc.buffer.size == 100
+
+    dqn_cfg = make_cfg(tmp_path / "dqn", "agent.algo=dqn")
+    dqn = ReplayService(dqn_cfg, restore=False)
+    dqn.handle_insert(encode(TransitionsMsg(0, 1, numbered(0, 50), 42)))
+    dqn.handle_insert(encode(TransitionsMsg(0, 1, numbered(0, 50, k=None), 42)))
+    assert dqn.counters.rejected.get("unknown_field") == 1 and dqn.process_one(1.0) and dqn.buffer.size == 50
+    assert dqn.buffer.prior is None
+    dqn.snapshot()
+    rpf_on_dqn = make_cfg(tmp_path / "dqn", "agent.n_members=1", "replay.p_add=1.0")   # K=1 RPF: a prior
+    with pytest.raises(SnapshotError, match="prior outputs"):
+        ReplayService(rpf_on_dqn, restore=True)

@@ -24,7 +24,7 @@ def _streams(tmp_path, seed: int) -> tuple:
     actor = training_actor(cfg, actor_id=1)
     episode_seeds = [next_training_seed(actor) for _ in range(5)]
     svc = ReplayService(cfg, restore=False)
-    svc.buffer.add(numbered(0, 500))
+    svc.buffer.add(numbered(0, 500, cfg.agent.k))
     return agent.online.detach().clone(), agent.prior.clone(), episode_seeds, svc.buffer.bits(np.arange(500)), \
         svc.buffer.sample_indices(8)
 
@@ -42,6 +42,6 @@ def test_dqn_replay_holds_every_transition_rpf_half(tmp_path):
     assert membership_p(dqn) == 1.0 and membership_p(rpf) == rpf.replay.p_add == 0.5
     for cfg, share in ((dqn, (1.0, 1.0)), (rpf, (0.45, 0.55))):
         svc = ReplayService(cfg, restore=False)
-        svc.buffer.add(numbered(0, 2000))
+        svc.buffer.add(numbered(0, 2000, cfg.agent.k if svc.with_prior else None))
         frac = svc.buffer.member_count / svc.buffer.size
         assert share[0] <= frac.min() and frac.max() <= share[1], frac

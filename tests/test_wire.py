@@ -1,6 +1,8 @@
 """Wire format: every message round-trips; every kind of bad input is refused by reason."""
 from __future__ import annotations
 
+import dataclasses
+
 import msgpack
 import numpy as np
 import pytest
@@ -48,6 +50,21 @@ def test_sampled_batch_round_trip():
     m = decode(encode(wire.SampledBatchMsg(sb, 5, 100, 7, 90)))
     assert (m.batch_seq, m.inserts, m.samples, m.size) == (5, 100, 7, 90)
     same_columns(m.batch, sb, (*FIELD_DTYPES, "index"))
+
+
+def test_prior_outputs_round_trip_when_present_and_stay_absent_otherwise():
+    t = transitions(6)
+    assert decode(encode(wire.TransitionsMsg(0, 1, t))).transitions.prior is None
+    t.prior = np.random.default_rng(1).normal(size=(6, 4, 2, 10)).astype(np.float32)
+    back = decode(encode(wire.TransitionsMsg(0, 1, t))).transitions
+    assert back.prior.dtype == np.float32 and np.array_equal(back.prior, t.prior)
+    sb = sampled(k=4, b=3)
+    sb.prior = np.random.default_rng(2).normal(size=(4, 3, 2, 10)).astype(np.float32)
+    assert np.array_equal(decode(encode(wire.SampledBatchMsg(sb, 1, 2, 3, 4))).batch.prior, sb.prior)
+    for bad, reason in ((t.prior[:5], "shape"), (t.prior[..., :9], "shape"), (t.prior.astype(np.float64), "dtype")):
+        with pytest.raises(WireError) as e:
+            decode(encode(wire.TransitionsMsg(0, 1, dataclasses.replace(t, prior=np.ascontiguousarray(bad)))))
+        assert e.value.reason == reason
 
 
 def test_weights_round_trip():
