@@ -170,16 +170,22 @@ class BatchIterator:
     learner offers slots; replay/batch_slots.py), else as SampledBatchMsg over Zenoh.
     Either way they are decoded/copied into private writable arrays on the Zenoh thread,
     so `next()` normally just pops a ready batch.  `wait_stats()`: how long it waited.
+
+    `zero_copy` (the learner's choice): a shared-memory batch is not copied; `next()` returns
+    views of its slot, valid until the following `next()` call.  Why it is safe: the credit
+    rule keeps the service at most n_slots - 1 batches ahead of the last one taken, so the
+    slot of the batch in use is rewritten only after the next one is taken.  Why: the copy
+    (~330 KB per K=10 batch) ran on the Zenoh thread, competing with the update for the GIL.
     """
 
     def __init__(self, transport: Transport, cfg: RunConfig, prefetch: int | None = None,
                  learner_id: str | None = None, credit_period_s: float = 0.5, writable: bool = True,
-                 shared_memory: bool = True):
+                 shared_memory: bool = True, zero_copy: bool = False):
         self.learner_id = learner_id or f"learner-{secrets.token_hex(4)}"
         self.prefetch = int(prefetch or cfg.replay.prefetch)
         if not 1 <= self.prefetch <= 1023:
             raise ValueError(f"prefetch must be in 1..1023, got {self.prefetch}")
-        self._writable = writable
+        self._writable, self._zero_copy = writable, zero_copy
         self._credit_every = max(1, self.prefetch // 4)
         self._slots = (BatchSlots.create(cfg.agent.k, cfg.agent.batch_size, self.prefetch + 1, cfg.agent.beta != 0.0)
                        if shared_memory else None)
@@ -187,7 +193,7 @@ class BatchIterator:
         self.via: dict[str, int] = {"shm": 0, "zenoh": 0}   # batches received by each path
         keys = Keys(cfg.transport.namespace)
         self._cv = threading.Condition()
-        self._ready: collections.deque[SampledBatchMsg] = collections.deque()
+        self._ready: collections.deque[SampledBatchMsg | SampledSlotMsg] = collections.deque()
         self.consumed = 0
         self.rejected = 0
         self.last: SampledBatchMsg | None = None      # counters of the latest batch
@@ -211,6 +217,12 @@ class BatchIterator:
                 if self._slots is None or msg.slot >= self._slots.n_slots:
                     raise WireError("value_range", f"slot {msg.slot} but this learner has "
                                     f"{self._slots.n_slots if self._slots else 0} slots")
+                if self._zero_copy:
+                    self.via["shm"] += 1
+                    with self._cv:                                   # read in next(), in place
+                        self._ready.append(msg)
+                        self._cv.notify_all()
+                    return
                 try:
                     batch, counters = self._slots.read(msg.slot)     # a private copy
                 except ValueError:                                   # closing
@@ -245,15 +257,22 @@ class BatchIterator:
             self._send_credit()
 
     def next(self, timeout: float | None = None) -> SampledBatch | None:
-        """The next batch, waiting up to `timeout` s (None: forever); None on timeout/close."""
+        """The next batch, waiting up to `timeout` s (None: forever); None on timeout/close.
+        With zero_copy a shared-memory batch is a view valid until the next call."""
         t0 = time.perf_counter()
-        with self._cv:
-            if not self._cv.wait_for(lambda: self._ready or self._closed.is_set(), timeout) \
-                    or not self._ready:
-                return None
-            msg = self._ready.popleft()
-            self.consumed += 1
-            starving = not self._ready
+        while True:
+            with self._cv:
+                if not self._cv.wait_for(lambda: self._ready or self._closed.is_set(), timeout) \
+                        or not self._ready:
+                    return None
+                msg = self._ready.popleft()
+                self.consumed += 1
+                starving = not self._ready
+            if isinstance(msg, SampledSlotMsg):
+                msg = self._slot_batch(msg)
+                if msg is None:
+                    continue
+            break
         waited = time.perf_counter() - t0
         self.wait_s_total += waited
         self._waits.append(waited)
@@ -261,6 +280,23 @@ class BatchIterator:
             self._send_credit()
         self.last = msg
         return msg.batch
+
+    def _slot_batch(self, msg: SampledSlotMsg) -> SampledBatchMsg | None:
+        """Views of an announced slot as a SampledBatchMsg; None (counted) if the slot holds
+        another batch than announced or the slots are closed."""
+        try:
+            views = self._slots.views(msg.slot)
+        except (IndexError, AttributeError):                           # closed
+            return None
+        counters = tuple(int(x) for x in views["counters"])
+        if counters[0] != msg.batch_seq:
+            self.rejected += 1
+            log.warning("learner %s: bad batch dropped: slot %d holds batch %d, announced %d",
+                        self.learner_id, msg.slot, counters[0], msg.batch_seq)
+            return None
+        batch = SampledBatch(**{f: views[f] for f in (*FIELD_DTYPES, "index")},
+                             prior=views["prior"] if self._slots.with_prior else None)
+        return SampledBatchMsg(batch, *counters)
 
     def __iter__(self) -> BatchIterator:
         return self

@@ -82,12 +82,26 @@ class RateLimiter:
             self._cv.notify_all()
 
     # ------------------------------------------------------------ blocking waits
-    def await_insertable(self, n: int, timeout: float | None = None) -> int:
-        """Wait until at least one of n items may be inserted; return how many (0 on
-        timeout or cancel).  The caller inserts that many, then calls record_insert."""
+    def await_insertable(self, n: int, timeout: float | None = None, at_least: int = 1) -> int:
+        """Wait until min(n, at_least) of n items may be inserted; return how many may (fewer on
+        timeout, 0 on cancel).  The caller inserts that many, then calls record_insert.
+
+        `at_least` > 1 is hysteresis: when the learner is the slower side, every sample frees
+        one insert, and waking the inserter for each (a thread switch and a one-row write per
+        transition) cost more replay CPU than the rest of the insert path.  Waiting for a chunk
+        changes no bound, only when inserts happen; the caller keeps it below error_buffer (see
+        `insert_chunk`), so the sampler can always free that many."""
+        want = max(1, min(n, at_least))
         with self._cv:
-            self._cv.wait_for(lambda: self._cancelled or self.insertable(n) > 0, timeout)
+            self._cv.wait_for(lambda: self._cancelled or self.insertable(n) >= want, timeout)
             return 0 if self._cancelled else self.insertable(n)
+
+    def insert_chunk(self, preferred: int = 64) -> int:
+        """The largest wait-for chunk that keeps the two sides from blocking each other: at most
+        half the slack between the bounds (at least 1)."""
+        if not self.limited:
+            return 1
+        return max(1, min(preferred, int((self.max_diff - self.min_diff) / self.spi / 2)))
 
     def await_can_sample(self, timeout: float | None = None) -> bool:
         with self._cv:

@@ -98,6 +98,7 @@ class ReplayService:
         self.with_prior = cfg.agent.beta != 0.0
         self.buffer = ReplayBuffer(r.capacity, self.k, membership_p(cfg), replay_entropy(cfg.seed),
                                    with_prior=self.with_prior)
+        self._insert_chunk = self.limiter.insert_chunk()
         self._data = threading.Lock()          # buffer + limiter records + counters
         self._cv = threading.Condition()       # writers, pending queue, learners
         self._writers: dict[int, _Writer] = {}
@@ -179,7 +180,7 @@ class ReplayService:
                 if acks and self.limiter.insertable(len(t) - done) == 0:
                     self._ack_stored(acks)             # do not hold earlier acks while blocked
                 t0 = time.monotonic()
-                n = self.limiter.await_insertable(len(t) - done, timeout=0.2)
+                n = self.limiter.await_insertable(len(t) - done, timeout=0.2, at_least=self._insert_chunk)
                 if n == 0 and self._stop.is_set():
                     n = len(t) - done          # finishing this message beats losing or duplicating it
                 with self._data:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -131,3 +132,26 @@ def test_state_round_trip_and_bad_state_refused():
     assert rl2.state() == rl.state() and rl2.size == 10
     with pytest.raises(ValueError):
         rl2.load_state({"inserts": -1, "deletes": 0, "samples": 0})
+
+
+def test_inserter_waits_for_a_chunk_but_never_past_a_bound():
+    """Hysteresis: with at_least=m an insert waits until m are allowed (m samples freed them),
+    not one at a time; the bounds themselves are unchanged, and the chunk stays inside them."""
+    rl = RateLimiter(1.0, 10, 100.0)
+    rl.record_insert(110)                            # error = 110 = max_diff: inserts blocked
+    assert rl.insertable(50) == 0 and rl.insert_chunk() == 55    # half of (max - min) = 110 / 2
+    got: list[int] = []
+    waiter = threading.Thread(target=lambda: got.append(rl.await_insertable(50, timeout=5.0, at_least=8)))
+    waiter.start()
+    for _ in range(7):
+        rl.record_sample(1)
+    time.sleep(0.2)
+    assert waiter.is_alive() and not got           # 7 freed: still waiting for 8
+    rl.record_sample(1)
+    waiter.join(5.0)
+    assert got == [8]                                # exactly what the bound allows, no more
+    rl.record_insert(8)
+    assert rl.await_insertable(50, timeout=0.05, at_least=8) == 0     # timed out, nothing allowed
+    rl.record_sample(3)
+    assert rl.await_insertable(50, timeout=0.05, at_least=8) == 3     # on time-out: what is allowed
+    assert RateLimiter(1.0, 10, 1.0).insert_chunk() == 1 and RateLimiter(0.0, 10, 1.0).insert_chunk() == 1

@@ -254,12 +254,12 @@ def test_service_process_refuses_bad_config_and_corrupt_snapshot(tmp_path):
     assert res.returncode == 2 and "snapshot" in res.stderr
 
 
-@pytest.mark.parametrize("shm", [True, False])
-def test_batches_arrive_by_shared_memory_or_zenoh_identically(running, shm):
+@pytest.mark.parametrize("shm,zero_copy", [(True, False), (True, True), (False, False)])
+def test_batches_arrive_by_shared_memory_or_zenoh_identically(running, shm, zero_copy):
     cfg, svc, client = running("agent.n_members=3")
     t = client()
     _fill(t, cfg, 8)
-    it = BatchIterator(t, cfg, prefetch=4, shared_memory=shm)
+    it = BatchIterator(t, cfg, prefetch=4, shared_memory=shm, zero_copy=zero_copy)
     seqs = []
     for _ in range(30):
         b = it.next(timeout=10)
