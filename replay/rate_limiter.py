@@ -42,6 +42,7 @@ class RateLimiter:
         self.samples = 0
         self._cv = threading.Condition()
         self._cancelled = False
+        self._insert_want = 0          # >0 while an inserter waits for this many (await_insertable)
 
     # ------------------------------------------------------------ pure checks (lock held or not)
     @property
@@ -74,12 +75,17 @@ class RateLimiter:
         with self._cv:
             self.inserts += n
             self.deletes += deleted
-            self._cv.notify_all()
+            if self.can_sample(1):                  # only a sampler waits for inserts
+                self._cv.notify_all()
 
     def record_sample(self, n: int = 1) -> None:
+        """Wakes a waiting inserter only once its chunk is allowed: at the paper's ratio every
+        sample frees one insert, and a wake-up per sample (the waiter re-checking and sleeping
+        again) was the replay's largest cost after the chunking."""
         with self._cv:
             self.samples += n
-            self._cv.notify_all()
+            if self._insert_want and self.insertable(self._insert_want) >= self._insert_want:
+                self._cv.notify_all()
 
     # ------------------------------------------------------------ blocking waits
     def await_insertable(self, n: int, timeout: float | None = None, at_least: int = 1) -> int:
@@ -93,7 +99,11 @@ class RateLimiter:
         `insert_chunk`), so the sampler can always free that many."""
         want = max(1, min(n, at_least))
         with self._cv:
-            self._cv.wait_for(lambda: self._cancelled or self.insertable(n) >= want, timeout)
+            self._insert_want = want
+            try:
+                self._cv.wait_for(lambda: self._cancelled or self.insertable(n) >= want, timeout)
+            finally:
+                self._insert_want = 0
             return 0 if self._cancelled else self.insertable(n)
 
     def insert_chunk(self, preferred: int = 64) -> int:
