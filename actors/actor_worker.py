@@ -210,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
         metrics.close()
     log.info("stopped (%s): %d episodes, %d env steps", shutdown.signal_name or "done",
              worker.episodes, worker.actor.env_steps)
-    return 0
+    return shutdown.exit_code()
 
 
 if __name__ == "__main__":

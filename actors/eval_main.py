@@ -128,7 +128,7 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
             evaluator.close()
             metrics.close()
         logger.info("watch ends after %d evaluations%s", n, f" ({stop.signal_name})" if stop.signal_name else "")
-        return 0
+        return stop.exit_code()            # 0 only when the watch ended by itself (the run finished, --once)
     ckpt = Path(args.checkpoint) if args.checkpoint else None
     run_dir = RunDir(args.run_dir) if args.run_dir else (RunDir.of_checkpoint(ckpt) if ckpt else None)
     cfg = io.resolve_config(run_dir, args.config, args.overrides)
@@ -158,7 +158,7 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
             evaluator.close()
     if summary is None:
         logger.warning("interrupted by %s", stop.signal_name)
-        return 130
+        return stop.exit_code(130)
     print(json.dumps(io.json_ready({k: v for k, v in summary.items() if k != "seeds"})))
     return 0
 

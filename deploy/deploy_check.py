@@ -110,7 +110,8 @@ def down_cleanly(stack: PodmanStack, vol: Path) -> None:
     took = time.time() - t0
     codes = stack.died_events(t0 - 1)
     say(f"down: {took:.1f} s; exit codes {dict(codes)}")
-    bad = {n: c for n, c in codes if c != 0}
+    # a clean stop on `down`'s SIGTERM exits 128 + 15 (common/shutdown.py); 0 would be a finished learner
+    bad = {n: c for n, c in codes if c not in (0, 128 + signal.SIGTERM)}
     if bad:
         raise CheckFailed(f"containers did not stop cleanly: {bad}")
     last = read_json(vol / "status" / "learner.json").get("transitions")

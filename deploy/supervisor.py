@@ -36,7 +36,9 @@ class _Child:
 
 class Supervisor:
     """Keeps every child running until `stop_all`; a child that exits non-zero or is killed is
-    restarted, one that exits 0 has finished its work and stays stopped."""
+    restarted, one that exits 0 has finished its work and stays stopped.  A child stopped by a
+    signal from outside exits 128 + signum after its clean stop (common/shutdown.py), so it
+    is restarted too: only the learner's "reached total_transitions" (exit 0) ends a run."""
 
     def __init__(self, specs: list[ChildSpec], log_dir: Path, max_backoff_s: float = 10.0,
                  env: dict[str, str] | None = None):

@@ -275,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
     done = worker.c.transitions >= cfg.learner.total_transitions
     log.info("%s after %d updates, %d transitions", "finished" if done else f"stopped ({shutdown.signal_name})",
              worker.c.updates, worker.c.transitions)
-    return 0
+    return 0 if done else shutdown.exit_code()      # only reaching total_transitions is "done"
 
 
 if __name__ == "__main__":

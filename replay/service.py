@@ -408,7 +408,7 @@ def main(argv: list[str] | None = None) -> int:
         clear_ready(run_dir, "replay")
         transport.close()
         metrics.close()
-    return 0
+    return shutdown.exit_code()            # a service never finishes: stopped by a signal
 
 
 if __name__ == "__main__":

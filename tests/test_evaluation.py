@@ -222,7 +222,7 @@ def test_watch_picks_up_new_checkpoints_and_restarts_without_duplicates(tmp_path
     finally:
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 0, err
+    assert proc.returncode == 128 + signal.SIGTERM, err            # stopped, not finished
     assert [r["checkpoint"] for r in rows] == ["ckpt_0000050000.pt", "ckpt_0000100000.pt"]
     assert rows[1]["transitions"] == "100000" and rows[1]["algo"] == "rpf" and rows[1]["n_episodes"] == "2"
     assert float(rows[1]["cv_p1"]) <= float(rows[1]["cv_mean"]) <= float(rows[1]["cv_p99"])

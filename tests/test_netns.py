@@ -155,4 +155,4 @@ def test_actor_in_another_namespace_feeds_replay_and_gets_weights(hosts, tmp_pat
     rows = _episodes(run_dir)
     assert {r["actor_id"] for r in rows} == {"7"}
     assert max(int(r["weight_version"]) for r in rows) > 0                        # weights came back
-    assert all(p.returncode == 0 for p in procs), [p.returncode for p in procs]
+    assert all(p.returncode == 128 + signal.SIGTERM for p in procs), [p.returncode for p in procs]   # clean stops

@@ -221,7 +221,7 @@ def test_service_process_sigterm_snapshot_restart_restore(tmp_path):
         assert w.flush(20)
         assert replay_status(client, cfg)["size"] == 500
         code, out = _stop(proc)
-        assert code == 0, out
+        assert code == 128 + signal.SIGTERM, out           # stopped, not finished
         assert (tmp_path / "replay" / "snapshot.bin").is_file() and "snapshot" in out
         assert not marker.exists()                             # removed on a clean stop
         w.add(numbered(500, 100))                  # sent while the service is down
@@ -230,11 +230,11 @@ def test_service_process_sigterm_snapshot_restart_restore(tmp_path):
         st = replay_status(client, cfg)
         assert st["restored_inserts"] == 500 and st["size"] == 600 and st["duplicates"] >= 0
         code, out = _stop(proc)
-        assert code == 0, out
+        assert code == 128 + signal.SIGTERM, out           # stopped, not finished
         proc = _start(args, "--no-restore")
         assert _wait_status(client, cfg)["size"] == 0
         code, out = _stop(proc)
-        assert code == 0, out
+        assert code == 128 + signal.SIGTERM, out           # stopped, not finished
     finally:
         if proc.poll() is None:
             proc.kill()

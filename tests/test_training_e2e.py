@@ -104,10 +104,14 @@ def test_rpf_run_survives_actor_sigkill_and_resumes(tmp_path):
     train_log = run_dir / "logs" / "train.log"
     victim = _pids(train_log.read_text(), "actor-0")[-1]
     os.kill(victim, signal.SIGKILL)
+    # a SIGTERM from outside (not from rpf-train) is a clean stop, not the end of the actor's work
+    os.kill(_pids(train_log.read_text(), "actor-1")[-1], signal.SIGTERM)
+    _wait_for(lambda: len(_pids(train_log.read_text(), "actor-1")) >= 2, proc, 60, "actor-1's restart")
     _finish(proc)
 
     log = train_log.read_text()
     assert re.search(r"actor-0 died with exit code -9", log), log
+    assert re.search(r"actor-1 died with exit code 143", log), log
     assert log.index("replay ready") < log.index("started learner") < log.index("learner ready") \
         < log.index("started actor-0")                                    # actors wait for both services
     assert len(_pids(log, "actor-0")) >= 2, "the killed actor was not restarted"
