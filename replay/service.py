@@ -77,8 +77,9 @@ class ReplayCounters:
 @dataclass
 class _Writer:
     received: int = 0
-    stored: int = 0
+    stored: int = 0             # acknowledged as stored
     last_seen: float = 0.0
+    in_buffer: int = 0          # every message up to this seq is wholly in the buffer (what a snapshot records)
 
 
 class ReplayService:
@@ -100,6 +101,7 @@ class ReplayService:
                                    with_prior=self.with_prior)
         self._insert_chunk = self.limiter.insert_chunk()
         self._data = threading.Lock()          # buffer + limiter records + counters
+        self._message_lock = threading.Lock()  # held while one message is being stored (snapshots wait)
         self._cv = threading.Condition()       # writers, pending queue, learners
         self._writers: dict[int, _Writer] = {}
         self._pending: collections.deque[tuple[int, int, Transitions]] = collections.deque()
@@ -133,6 +135,7 @@ class ReplayService:
             if msg.base_seq - 1 > w.received:            # writer knows these are stored
                 self.counters.skipped_seqs += msg.base_seq - 1 - w.received
                 w.received = w.stored = msg.base_seq - 1
+                w.in_buffer = max(w.in_buffer, w.stored)
             if msg.seq <= w.received:
                 self.counters.duplicates += 1
             elif msg.seq > w.received + 1:
@@ -175,25 +178,33 @@ class ReplayService:
                     self._pending.extendleft(reversed(batch[i:]))
                 batch = batch[:i]
                 break
-            done = 0
-            while done < len(t):
-                if acks and self.limiter.insertable(len(t) - done) == 0:
-                    self._ack_stored(acks)             # do not hold earlier acks while blocked
-                t0 = time.monotonic()
-                n = self.limiter.await_insertable(len(t) - done, timeout=0.2, at_least=self._insert_chunk)
-                if n == 0 and self._stop.is_set():
-                    n = len(t) - done          # finishing this message beats losing or duplicating it
-                with self._data:
-                    self.counters.insert_wait_s += time.monotonic() - t0
-                    if n:
-                        part = t if (done, n) == (0, len(t)) else t.slice(done, done + n)
-                        self.limiter.record_insert(n, self.buffer.add(part))
-                done += n
-            with self._data:
-                self.counters.messages_stored += 1
+            with self._message_lock:                   # a snapshot sees all of a message or none
+                self._store_message(writer_id, seq, t, acks)
             acks[writer_id] = seq
         self._ack_stored(acks)
         return len(batch)
+
+    def _store_message(self, writer_id: int, seq: int, t: Transitions, acks: dict[int, int]) -> None:
+        """Insert one message, in parts where the rate limiter allows only part of it now."""
+        done = 0
+        while done < len(t):
+            if acks and self.limiter.insertable(len(t) - done) == 0:
+                self._ack_stored(acks)             # do not hold earlier acks while blocked
+            t0 = time.monotonic()
+            n = self.limiter.await_insertable(len(t) - done, timeout=0.2, at_least=self._insert_chunk)
+            if n == 0 and self._stop.is_set():
+                n = len(t) - done          # finishing this message beats losing or duplicating it
+            with self._data:
+                self.counters.insert_wait_s += time.monotonic() - t0
+                if n:
+                    part = t if (done, n) == (0, len(t)) else t.slice(done, done + n)
+                    self.limiter.record_insert(n, self.buffer.add(part))
+            done += n
+        with self._data, self._cv:             # the snapshot's order: _data, then _cv
+            self.counters.messages_stored += 1
+            w = self._writers.get(writer_id)
+            if w is not None:
+                w.in_buffer = max(w.in_buffer, seq)
 
     def _ack_stored(self, acks: dict[int, int]) -> None:
         with self._cv:
@@ -284,16 +295,29 @@ class ReplayService:
                      service_id=self.service_id, snapshot_path=str(self.snapshot_path))
         return c
 
-    def snapshot(self) -> int:
-        """Write buffer, masks, counters, RNG and protocol state atomically; returns bytes."""
+    def snapshot(self, wait_s: float = 60.0) -> int:
+        """Write buffer, masks, counters, RNG and protocol state atomically; returns bytes (0 when
+        a message being stored did not finish within wait_s: the rate limiter holds it, the
+        learner being away; the next interval tries again).
+
+        Consistent at message boundaries: a message stored in part is not in it (it waits for
+        the inserter to finish the message), and each writer's sequence number is the last
+        message wholly in the buffer, not the last acknowledged one (acks go out in groups), so
+        after a restore the writers' resends add exactly what the snapshot lacks."""
         t0 = time.monotonic()
-        with self._data:
-            with self._cv:
-                writers = {i: w.stored for i, w in self._writers.items()}
-                counters = dataclasses.asdict(self.counters)
-            nbytes = save_replay_state(self.snapshot_path, self.buffer, self.limiter.state(), writers, counters)
-            self.counters.snapshots += 1
-            self.counters.snapshot_bytes, self.counters.snapshot_s = nbytes, time.monotonic() - t0
+        if not self._message_lock.acquire(timeout=wait_s):
+            log.warning("snapshot skipped: a message has waited %.0f s on the rate limiter", wait_s)
+            return 0
+        try:
+            with self._data:
+                with self._cv:
+                    writers = {i: w.in_buffer for i, w in self._writers.items()}
+                    counters = dataclasses.asdict(self.counters)
+                nbytes = save_replay_state(self.snapshot_path, self.buffer, self.limiter.state(), writers, counters)
+                self.counters.snapshots += 1
+                self.counters.snapshot_bytes, self.counters.snapshot_s = nbytes, time.monotonic() - t0
+        finally:
+            self._message_lock.release()
         log.info("snapshot %s: %d transitions, %.1f MB in %.2f s", self.snapshot_path,
                  self.buffer.size, nbytes / 1e6, time.monotonic() - t0)
         return nbytes
@@ -311,7 +335,7 @@ class ReplayService:
             raise SnapshotError(f"{self.snapshot_path}: snapshot state rejected: {e!r}") from None
         restored.restored_inserts = buf.inserts
         self.buffer, self.limiter, self.counters = buf, limiter, restored
-        self._writers = {i: _Writer(s, s, time.monotonic()) for i, s in writers.items()}
+        self._writers = {i: _Writer(s, s, time.monotonic(), s) for i, s in writers.items()}
         log.info("restored %s: %d transitions (%d inserted in all)", self.snapshot_path, buf.size, buf.inserts)
 
     # ------------------------------------------------------------------ lifecycle

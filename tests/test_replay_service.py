@@ -377,3 +377,31 @@ def test_prior_outputs_must_fit_the_run_and_a_bad_one_changes_nothing(tmp_path):
     rpf_on_dqn = make_cfg(tmp_path / "dqn", "agent.n_members=1", "replay.p_add=1.0")   # K=1 RPF: a prior
     with pytest.raises(SnapshotError, match="prior outputs"):
         ReplayService(rpf_on_dqn, restore=True)
+
+
+def test_a_snapshot_holds_whole_messages_and_the_last_whole_one_per_writer(tmp_path):
+    """A message the rate limiter admits in parts is in a snapshot wholly or not at all, and
+    the writer's sequence number saved is that of the last message wholly stored."""
+    cfg = make_cfg(tmp_path, "replay.learning_starts=10", "replay.error_buffer=5", "agent.n_members=2")
+    svc = ReplayService(cfg, restore=False)
+    svc.handle_insert(encode(TransitionsMsg(0, 1, numbered(0, 10, 2), 42)))
+    assert svc.process_one(1.0) and svc.buffer.size == 10          # stage 1: free
+    svc.handle_insert(encode(TransitionsMsg(0, 2, numbered(10, 50, 2), 42)))
+    inserter = threading.Thread(target=svc.process_one, args=(1.0,))
+    inserter.start()
+    deadline = time.monotonic() + 10
+    while svc.buffer.size < 15 and time.monotonic() < deadline:   # ratio bound: 5 of the 50 so far
+        time.sleep(0.01)
+    time.sleep(0.1)
+    assert svc.buffer.size == 15 and inserter.is_alive()
+    assert svc.snapshot(wait_s=0.2) == 0                           # mid-message: skipped, not partial
+    snap = threading.Thread(target=svc.snapshot)
+    snap.start()
+    while inserter.is_alive() and time.monotonic() < deadline:    # the learner samples: the rest goes in
+        svc.sample_batch()
+        time.sleep(0.002)
+    inserter.join(5)
+    snap.join(30)
+    back = ReplayService(cfg, restore=True)
+    assert back.buffer.size == 60 and back._writers[42].stored == 2       # noqa: SLF001
+    assert np.array_equal(back.buffer.reward[:60], np.arange(60, dtype=np.float32))
