@@ -242,7 +242,10 @@ class InsertAckMsg(Message):
 @dataclass
 class SampleCreditMsg(Message):
     """Learner -> service: 'I have consumed `received` batches; keep up to `window` in flight'.
-    A co-located learner also offers shared-memory slots (replay/batch_slots.py)."""
+    A co-located learner also offers shared-memory slots (replay/batch_slots.py).  `updates`:
+    the learner's update count (-1: unknown), with which the service reconciles its rate
+    limiter's sample count when a learner connects (a restarted learner resumed from a
+    checkpoint lost the updates since; a restarted service lost its batches in flight)."""
     TYPE: ClassVar[str] = "sample_credit"
     learner_id: str
     received: int
@@ -251,6 +254,7 @@ class SampleCreditMsg(Message):
     shm_name: str = ""
     shm_token: str = ""
     n_slots: int = 0
+    updates: int = -1
 
     @classmethod
     def _unpack(cls, d: dict) -> SampleCreditMsg:
@@ -260,7 +264,9 @@ class SampleCreditMsg(Message):
         strs = [get_typed(d, n, str) for n in ("host", "shm_name", "shm_token")]
         if any(len(x) > 256 for x in strs):
             raise WireError("value_range", "credit host/shm fields longer than 256 characters")
-        return cls(lid, get_int(d, "received"), get_int(d, "window", 1, 1024), *strs, get_int(d, "n_slots", 0, 1025))
+        updates = get_int(d, "updates", -1) if "updates" in d else -1
+        return cls(lid, get_int(d, "received"), get_int(d, "window", 1, 1024), *strs, get_int(d, "n_slots", 0, 1025),
+                   updates)
 
 
 @dataclass

@@ -83,7 +83,9 @@ class LearnerWorker:
                                                lambda _r: encode(StatusMsg("learner", self.status())))]
         self._weights_pub = self.transport.publisher(self.keys.learner_weights)
         self._control_pub = self.transport.publisher(self.keys.control)
-        self.batches = BatchIterator(self.transport, cfg, zero_copy=True)   # each batch is done with before the next
+        # zero_copy: each batch is done with before the next; start_updates: replay's limiter
+        # counts samples from this learner's updates on (lost updates are granted again)
+        self.batches = BatchIterator(self.transport, cfg, zero_copy=True, start_updates=self.agent.updates)
         self._started = time.monotonic()
         self._origin = secrets.randbits(62)          # tells actors this learner process apart
         self._rate = (time.monotonic(), self.c.updates, self.c.transitions, 0)  # (t, updates, transitions, env steps)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from rpf.common.keys import Keys
@@ -41,14 +42,21 @@ class LearnerRegistry:
     """Thread-safe; the sampler thread waits in `next_with_credit`."""
 
     def __init__(self, transport: Transport | None, keys: Keys, k: int, batch_size: int,
-                 expiry_s: float = 10.0, with_prior: bool = False):
+                 expiry_s: float = 10.0, with_prior: bool = False,
+                 on_connect: Callable[[SampleCreditMsg], None] | None = None):
         self._transport, self._keys, self._k, self._b = transport, keys, k, batch_size
-        self._with_prior = with_prior
+        self._with_prior, self._on_connect = with_prior, on_connect
         self._expiry = expiry_s
         self._links: dict[str, LearnerLink] = {}
         self._cv = threading.Condition()
 
     def on_credit(self, msg: SampleCreditMsg) -> None:
+        with self._cv:
+            known = msg.learner_id in self._links
+        if not known and self._transport is not None and self._on_connect is not None:
+            # before the link exists, so no batch is sent to it yet; outside this lock, which
+            # the service's status() takes under its own
+            self._on_connect(msg)
         with self._cv:
             ln = self._links.get(msg.learner_id)
             if ln is None:
@@ -56,7 +64,8 @@ class LearnerRegistry:
                     return
                 pub = self._transport.publisher(self._keys.replay_batch(msg.learner_id))
                 ln = self._links[msg.learner_id] = LearnerLink(msg.learner_id, pub)
-                log.info("learner %s connected (window %d)", msg.learner_id, msg.window)
+                log.info("learner %s connected (window %d, %s updates)", msg.learner_id, msg.window,
+                         msg.updates if msg.updates >= 0 else "unknown")
             ln.received, ln.window = max(ln.received, msg.received), msg.window
             ln.sent = max(ln.sent, ln.received)       # a restarted service resynchronises here
             ln.last_seen = time.monotonic()

@@ -87,6 +87,16 @@ class RateLimiter:
             if self._insert_want and self.insertable(self._insert_want) >= self._insert_want:
                 self._cv.notify_all()
 
+    def reconcile_samples(self, samples: int) -> int:
+        """Set the sample count to what the learner really applied (its update count when it
+        connects); returns the change.  Lower: a learner resumed from a checkpoint lost the
+        updates after it, and they are granted again, so the run keeps one update per insert;
+        higher: a restored snapshot predates updates the learner kept."""
+        with self._cv:
+            change, self.samples = samples - self.samples, int(samples)
+            self._cv.notify_all()
+            return change
+
     # ------------------------------------------------------------ blocking waits
     def await_insertable(self, n: int, timeout: float | None = None, at_least: int = 1) -> int:
         """Wait until min(n, at_least) of n items may be inserted; return how many may (fewer on

@@ -105,7 +105,8 @@ class ReplayService:
         self._cv = threading.Condition()       # writers, pending queue, learners
         self._writers: dict[int, _Writer] = {}
         self._pending: collections.deque[tuple[int, int, Transitions]] = collections.deque()
-        self.learners = LearnerRegistry(None, self.keys, self.k, self.batch_size, LEARNER_EXPIRY_S, self.with_prior)
+        self.learners = LearnerRegistry(None, self.keys, self.k, self.batch_size, LEARNER_EXPIRY_S, self.with_prior,
+                                        self._learner_connected)
         self._transport: Transport | None = None
         self._subs: list[Subscription] = []
         self._threads: list[threading.Thread] = []
@@ -241,6 +242,16 @@ class ReplayService:
             return
         self.learners.on_credit(msg)
 
+    def _learner_connected(self, msg: SampleCreditMsg) -> None:
+        """A learner (new, restarted, or met again by a restarted service): the rate limiter's
+        samples become its update count (SampleCreditMsg.updates)."""
+        if msg.updates < 0:
+            return
+        with self._data:
+            change = self.limiter.reconcile_samples(msg.updates)
+        if change:
+            log.info("learner %s has %d updates: rate limiter's samples %+d", msg.learner_id, msg.updates, change)
+
     def sample_batch(self, out: dict | None = None) -> SampledBatchMsg | None:
         """Draw one [K, B] batch if the rate limiter and the buffer allow it now (into `out`,
         a shared-memory slot, when given: its counters too)."""
@@ -342,7 +353,7 @@ class ReplayService:
     def start(self, transport: Transport) -> None:
         self._transport = transport
         self.learners = LearnerRegistry(transport, self.keys, self.k, self.batch_size, LEARNER_EXPIRY_S,
-                                        self.with_prior)
+                                        self.with_prior, self._learner_connected)
         self._subs = [transport.subscribe(self.keys.replay_insert, self.handle_insert),
                       transport.subscribe(self.keys.replay_credit, self.handle_credit),
                       transport.queryable(self.keys.replay_status,

@@ -405,3 +405,30 @@ def test_a_snapshot_holds_whole_messages_and_the_last_whole_one_per_writer(tmp_p
     back = ReplayService(cfg, restore=True)
     assert back.buffer.size == 60 and back._writers[42].stored == 2       # noqa: SLF001
     assert np.array_equal(back.buffer.reward[:60], np.arange(60, dtype=np.float32))
+
+
+def test_a_restarted_learner_gets_its_lost_updates_granted_again(running):
+    """The rate limiter's sample count follows the learner's updates when a learner connects:
+    a learner resumed from a checkpoint at 5 updates (after 20 were applied and lost) may draw
+    those 15 again, so the run keeps one update per inserted transition."""
+    cfg, svc, client = running("agent.n_members=2", "replay.learning_starts=200", "replay.error_buffer=100")
+    t = client()
+    _fill(t, cfg, 3)                  # 300 inserted: the ratio allows 300 - (200 - 100) = 200 samples in all
+    first = BatchIterator(t, cfg, prefetch=2, start_updates=0)
+    for _ in range(20):
+        assert first.next(timeout=10) is not None
+    first.close()
+    time.sleep(0.5)
+    before = svc.limiter.samples
+    assert 20 <= before <= 22                                         # + the window in flight to `first`
+    resumed = BatchIterator(t, cfg, prefetch=2, start_updates=5)
+    deadline = time.monotonic() + 10
+    while resumed.learner_id not in svc.learners.describe() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert svc.limiter.samples <= 5 + 2                               # reconciled (+ what it was sent since)
+    n = 0
+    while resumed.next(timeout=2) is not None:
+        n += 1
+    assert 200 - 5 - 2 <= n <= 200 - 5                 # from 5 on; without reconciling 200 - 22 at most
+    assert svc.limiter.samples == 200
+    resumed.close()
