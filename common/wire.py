@@ -124,16 +124,18 @@ class TransitionsMsg(Message):
 
 @dataclass
 class SampledBatchMsg(Message):
-    """One [K, B] batch for a learner, with the service's counters when it was drawn."""
+    """One [K, B] batch for a learner, with the service's counters when it was drawn and the
+    service instance's id (a restarted service has another: its counters may restart)."""
     TYPE: ClassVar[str] = "sampled_batch"
     batch: SampledBatch
     batch_seq: int
     inserts: int
     samples: int
     size: int
+    service_id: int = 0
 
     def _pack(self) -> dict:
-        d = {n: getattr(self, n) for n in ("batch_seq", "inserts", "samples", "size")}
+        d = {n: getattr(self, n) for n in ("batch_seq", "inserts", "samples", "size", "service_id")}
         d["batch"] = _pack_columns(self.batch, tuple(FIELD_DTYPES) + ("index",))
         return d
 
@@ -141,7 +143,7 @@ class SampledBatchMsg(Message):
     def _unpack(cls, d: dict) -> SampledBatchMsg:
         cols = _columns(get_field(d, "batch"), "batch", (None, None), ("index",))
         return cls(_validated(SampledBatch(**cols)), get_int(d, "batch_seq"), get_int(d, "inserts"),
-                   get_int(d, "samples"), get_int(d, "size"))
+                   get_int(d, "samples"), get_int(d, "size"), get_int(d, "service_id") if "service_id" in d else 0)
 
 
 @dataclass

@@ -64,6 +64,28 @@ class LearnerCounters:
     last_checkpoint_time: float | None = None  # wall time of the newest checkpoint written or resumed from
 
 
+class RunTransitions:
+    """The run's transition count from replay's insert counter, cumulative across restarts of
+    either side.  Why not max(count, inserts): a replay restarted without a snapshot counts
+    from 0 again (from its snapshot's count with one), and the run's count would freeze until
+    the new counter passed the old one.  So each replay instance (service_id) counts on from
+    where the run was when the learner first heard of it.  (Without a write-ahead log a crashed
+    replay loses what it stored since its snapshot; those transitions stay counted, as the
+    learner trained on them.  Messages it stored but had not acknowledged yet are resent to
+    the new instance and counted again: at most one acknowledgement group.)"""
+
+    def __init__(self):
+        self.offset = 0
+        self.service_id: int | None = None
+
+    def count(self, inserts: int, current: int, service_id: int) -> int:
+        """The count after replay instance `service_id` reported `inserts` (current: the
+        learner's count so far, from its checkpoint at a start)."""
+        if service_id != self.service_id:          # first contact, or a restarted replay
+            self.offset, self.service_id = max(0, current - inserts), service_id
+        return max(current, self.offset + inserts)
+
+
 class LearnerWorker:
     def __init__(self, cfg: RunConfig, shutdown: ShutdownFlag, resume: bool, metrics: ProcessMetrics | None = None):
         self.cfg, self.shutdown = cfg, shutdown
@@ -86,6 +108,7 @@ class LearnerWorker:
         # zero_copy: each batch is done with before the next; start_updates: replay's limiter
         # counts samples from this learner's updates on (lost updates are granted again)
         self.batches = BatchIterator(self.transport, cfg, zero_copy=True, start_updates=self.agent.updates)
+        self._run_transitions = RunTransitions()
         self._started = time.monotonic()
         self._origin = secrets.randbits(62)          # tells actors this learner process apart
         self._rate = (time.monotonic(), self.c.updates, self.c.transitions, 0)  # (t, updates, transitions, env steps)
@@ -166,7 +189,8 @@ class LearnerWorker:
         answered."""
         st = replay_status(self.transport, self.cfg, timeout=1.0)
         if st is not None:
-            self.c.transitions = max(self.c.transitions, int(st["inserts"]))
+            self.c.transitions = self._run_transitions.count(int(st["inserts"]), self.c.transitions,
+                                                             int(st["service_id"]))
         return st is not None
 
     def _mark_ready(self) -> None:
@@ -196,7 +220,8 @@ class LearnerWorker:
                 self.update_seconds.observe(t2 - t1)
                 if self.c.updates > 1:
                     self.c.batch_wait_s += t1 - t0
-                self.c.transitions = max(self.c.transitions, self.batches.last.inserts)
+                last = self.batches.last
+                self.c.transitions = self._run_transitions.count(last.inserts, self.c.transitions, last.service_id)
                 since_broadcast += 1
                 if since_broadcast >= cfg.learner.broadcast_every:
                     self.c.loss, self.c.q_mean = float(stats.loss.mean()), float(stats.q_mean.mean())

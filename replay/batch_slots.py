@@ -43,8 +43,8 @@ def host_id() -> str:
 
 
 def _layout(k: int, b: int, with_prior: bool) -> tuple[dict[str, tuple[int, np.dtype, tuple[int, ...]]], int]:
-    """Per-slot offsets: counters int64[4] (batch_seq, inserts, samples, size), then arrays."""
-    table, off = {"counters": (0, np.dtype(np.int64), (4,))}, 32
+    """Per-slot offsets: counters int64[5] (batch_seq, inserts, samples, size, service_id), then arrays."""
+    table, off = {"counters": (0, np.dtype(np.int64), (5,))}, 64
     for name in _FIELDS + (("prior",) if with_prior else ()):
         dt = PRIOR_DTYPE if name == "prior" else FIELD_DTYPES.get(name, np.dtype(np.int64))
         shape = ((k, b, OBS_DIM) if name in ("obs", "next_obs") else

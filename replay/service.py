@@ -262,9 +262,9 @@ class ReplayService:
             self.limiter.record_sample(1)
             self.counters.batches_sent += 1
             msg = SampledBatchMsg(batch, self.counters.batches_sent, self.buffer.inserts,
-                                  self.limiter.samples, self.buffer.size)
+                                  self.limiter.samples, self.buffer.size, self.service_id)
         if out is not None:
-            out["counters"][:] = (msg.batch_seq, msg.inserts, msg.samples, msg.size)
+            out["counters"][:] = (msg.batch_seq, msg.inserts, msg.samples, msg.size, msg.service_id)
         return msg
 
     def _sampler_loop(self) -> None:

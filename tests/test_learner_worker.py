@@ -21,3 +21,23 @@ def test_final_checkpoint_is_judged_by_counters_not_by_an_existing_file():
     assert _worker(transitions=50_300, updates=40_000, last_checkpoint=50_000,
                    last_checkpoint_updates=40_000).unsaved()
     assert not _worker().unsaved()                  # a learner that never did anything writes nothing
+
+
+def test_the_run_transition_count_is_cumulative_across_replay_and_learner_restarts():
+    from rpf.learner.learner_worker import RunTransitions
+
+    c = RunTransitions()
+    n = 0
+    for inserts in (0, 100, 2500, 24_027):
+        n = c.count(inserts, n, service_id=1)
+    assert n == 24_027
+    for inserts in (0, 10, 500):                   # replay restarted without a snapshot
+        n = c.count(inserts, n, service_id=2)
+    assert n == 24_027 + 500                       # continues, no freeze
+    for inserts in (20_000, 20_100):               # restarted again, from a snapshot at 20,000
+        n = c.count(inserts, n, service_id=3)
+    assert n == 24_527 + 100                       # no jump either
+    resumed = RunTransitions()                     # a learner resumed from its checkpoint at 24,627
+    assert resumed.count(30_000, 24_627, 3) == 30_000              # replay went on meanwhile
+    fresh_replay = RunTransitions()
+    assert fresh_replay.count(40, 24_627, 4) == 24_627 and fresh_replay.count(140, 24_627, 4) == 24_727

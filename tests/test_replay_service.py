@@ -290,9 +290,9 @@ def test_shared_memory_slots_refuse_a_wrong_token_and_round_trip():
         v = other.views(2)
         v["obs"][...] = 0.25
         v["action"][...] = 7
-        v["counters"][:] = (11, 1, 2, 3)
+        v["counters"][:] = (11, 1, 2, 3, 77)
         batch, counters = slots.read(2)
-        assert counters == (11, 1, 2, 3) and (batch.obs == 0.25).all() and (batch.action == 7).all()
+        assert counters == (11, 1, 2, 3, 77) and (batch.obs == 0.25).all() and (batch.action == 7).all()
         v["obs"][...] = 0.5                        # the read was a private copy
         assert (batch.obs == 0.25).all()
         del v

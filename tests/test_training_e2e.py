@@ -201,3 +201,22 @@ def test_learner_sigkill_resumes_from_checkpoint_and_actors_follow(tmp_path):
     # the actor drops its newer-numbered weights for the resumed learner's
     assert "weights from a new learner process" in (run_dir / "logs" / "actor-0.log").read_text()
     assert _status(run_dir)["transitions"] >= 4500
+
+
+def test_replay_sigkill_without_snapshot_keeps_the_run_count_going(tmp_path):
+    """Issue 14, item 1: a replay restarted empty counts from 0; the run's transition count
+    goes on from where it was (it froze until the new count passed the old one)."""
+    run_dir = tmp_path / "kill_replay"
+    proc = _train(["--actors", "1", "--no-eval", *_overrides(run_dir, 5000)])
+    _wait_for(lambda: _status(run_dir).get("transitions", 0) > 2500, proc, 180, "2,500 transitions")
+    train_log = run_dir / "logs" / "train.log"
+    (run_dir / "replay" / "snapshot.bin").unlink(missing_ok=True)   # as if it died before its first snapshot
+    os.kill(_pids(train_log.read_text(), "replay")[-1], signal.SIGKILL)
+    _finish(proc)
+    assert re.search(r"replay died with exit code -9", train_log.read_text())
+    replay_log = (run_dir / "logs" / "replay.log").read_text()
+    assert "restored" not in replay_log
+    assert _status(run_dir)["transitions"] >= 5000
+    stored = [int(n) for n in re.findall(r"snapshot \S+: (\d+) transitions", replay_log)]
+    # the restarted replay's own count at the end: what it took to go from ~2,500 to 5,000, not 5,000 again
+    assert stored and stored[-1] < 5000 - 1500, stored
