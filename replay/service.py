@@ -71,6 +71,7 @@ class ReplayCounters:
     snapshots: int = 0
     snapshot_bytes: int = 0
     snapshot_s: float = 0.0
+    snapshot_hold_s: float = 0.0           # of which inserts and samples were held (the copy)
     restored_inserts: int = 0
 
 
@@ -324,13 +325,21 @@ class ReplayService:
                 with self._cv:
                     writers = {i: w.in_buffer for i, w in self._writers.items()}
                     counters = dataclasses.asdict(self.counters)
-                nbytes = save_replay_state(self.snapshot_path, self.buffer, self.limiter.state(), writers, counters)
-                self.counters.snapshots += 1
-                self.counters.snapshot_bytes, self.counters.snapshot_s = nbytes, time.monotonic() - t0
+                # A copy (a memcpy, ~0.2 s for a full 500k buffer) and the write outside the
+                # lock: writing and hashing ~1 GB under it stopped sampling and inserts for 3-4 s.
+                meta, limiter = self.buffer.state_meta(), self.limiter.state()
+                arrays = {name: a.copy() for name, a in self.buffer.state_arrays().items()}
+                held = time.monotonic() - t0
         finally:
             self._message_lock.release()
-        log.info("snapshot %s: %d transitions, %.1f MB in %.2f s", self.snapshot_path,
-                 self.buffer.size, nbytes / 1e6, time.monotonic() - t0)
+        nbytes = save_replay_state(self.snapshot_path, meta, arrays, limiter, writers, counters)
+        del arrays
+        with self._data:
+            self.counters.snapshots += 1
+            self.counters.snapshot_bytes, self.counters.snapshot_s = nbytes, time.monotonic() - t0
+            self.counters.snapshot_hold_s = held
+        log.info("snapshot %s: %d transitions, %.1f MB in %.2f s (inserts and samples held %.2f s)",
+                 self.snapshot_path, int(meta["size"]), nbytes / 1e6, time.monotonic() - t0, held)
         return nbytes
 
     def restore(self) -> None:

@@ -124,13 +124,14 @@ def read_snapshot(path: str | Path,
 
 
 # ---------------------------------------------------------------- the replay service's state
-def save_replay_state(path: str | Path, buffer: ReplayBuffer, limiter: dict[str, int],
-                      writers: dict[int, int], counters: dict[str, Any]) -> int:
-    """Buffer rows and masks, RNG states, rate-limiter counts, per-writer stored seq and the
-    service counters, in one atomic file; returns its size."""
-    meta = {"buffer": buffer.state_meta(), "limiter": limiter,
+def save_replay_state(path: str | Path, buffer_meta: dict[str, Any], buffer_arrays: dict[str, np.ndarray],
+                      limiter: dict[str, int], writers: dict[int, int], counters: dict[str, Any]) -> int:
+    """Buffer rows and masks (ReplayBuffer.state_meta / state_arrays, or copies of them), RNG
+    states, rate-limiter counts, per-writer stored seq and the service counters, in one atomic
+    file; returns its size."""
+    meta = {"buffer": buffer_meta, "limiter": limiter,
             "writers": {str(i): s for i, s in writers.items()}, "counters": counters}
-    return write_snapshot(path, buffer.state_arrays(), meta)
+    return write_snapshot(path, buffer_arrays, meta)
 
 
 def load_replay_state(path: str | Path, capacity: int, k: int, p_add: float, with_prior: bool = False
