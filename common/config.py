@@ -101,6 +101,14 @@ class TransportConfig:
     namespace: str = "rpf"                 # prefix of every key expression
     block_close_s: float = 5.0             # a BLOCK sender stuck this long closes its link
     query_timeout_s: float = 5.0           # default timeout of status queries
+    # Across hosts (README "Faults and security"): tls/HOST:PORT endpoints, checked against a CA
+    # the operator makes; and Zenoh user/password authentication.  "" = off (loopback only).
+    tls_root_ca: str = ""                  # PEM of the CA that signed the services' certificates
+    tls_certificate: str = ""              # this process's certificate, for its tls/ listen endpoints
+    tls_private_key: str = ""              # and its private key
+    auth_user: str = ""                    # user name this process presents to its peers
+    auth_password_file: str = ""           # file whose first line is its password
+    auth_dictionary_file: str = ""         # user:password lines it accepts from peers
 
 
 @dataclass

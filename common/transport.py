@@ -12,6 +12,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import os
 import socket
 import threading
 import time
@@ -47,6 +48,39 @@ def role_endpoints(cfg: TransportConfig, role: str) -> tuple[list[str], list[str
     if role in ("actor", "client"):
         return [], list(cfg.replay_listen) + list(cfg.learner_listen) + list(cfg.connect)
     raise ValueError(f"role {role!r}: expected one of {ROLES}")
+
+
+def security_settings(cfg: TransportConfig | None, listen: list[str], connect: list[str]) -> dict[str, object]:
+    """Zenoh config entries for TLS and user/password authentication from cfg's tls_* and
+    auth_* keys; ValueError naming the key when one is missing or its file unreadable."""
+    if cfg is None:
+        return {}
+    out: dict[str, object] = {}
+
+    def readable(key: str) -> str:
+        path = getattr(cfg, key)
+        if not path:
+            raise ValueError(f"transport.{key} is needed here (tls/ endpoints or auth)")
+        if not os.access(path, os.R_OK):
+            raise ValueError(f"transport.{key}={path!r}: no readable file")
+        return path
+
+    if any(e.startswith("tls/") for e in listen + connect) or cfg.tls_root_ca:
+        out["transport/link/tls/root_ca_certificate"] = readable("tls_root_ca")
+    if any(e.startswith("tls/") for e in listen):
+        out["transport/link/tls/listen_certificate"] = readable("tls_certificate")
+        out["transport/link/tls/listen_private_key"] = readable("tls_private_key")
+    if cfg.auth_user or cfg.auth_password_file or cfg.auth_dictionary_file:
+        if not cfg.auth_user:
+            raise ValueError("transport.auth_user is needed with transport.auth_password_file / auth_dictionary_file")
+        with open(readable("auth_password_file")) as f:
+            password = f.readline().strip()
+        if not password:
+            raise ValueError(f"transport.auth_password_file={cfg.auth_password_file!r}: empty first line")
+        out["transport/auth/usrpwd/user"] = cfg.auth_user
+        out["transport/auth/usrpwd/password"] = password
+        out["transport/auth/usrpwd/dictionary_file"] = readable("auth_dictionary_file")
+    return out
 
 
 def _guarded(fn: Callable, what: str) -> Callable:
@@ -132,7 +166,9 @@ class Transport:
     """One Zenoh session opened from explicit endpoints; `close()` (or `with`) ends it."""
 
     def __init__(self, listen: Iterable[str] = (), connect: Iterable[str] = (),
-                 multicast_scouting: bool = False, block_close_s: float = 5.0):
+                 multicast_scouting: bool = False, block_close_s: float = 5.0,
+                 security: TransportConfig | None = None):
+        """`security`: a TransportConfig whose tls_* / auth_* keys are used (checked first)."""
         conf = zenoh.Config()
         conf.insert_json5("mode", '"peer"')
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
@@ -140,6 +176,8 @@ class Transport:
         conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
         conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
                           str(int(block_close_s * 1e6)))
+        for key, value in security_settings(security, list(listen), list(connect)).items():
+            conf.insert_json5(key, json.dumps(value))
         self.listen, self.connect = list(listen), list(connect)
         self._session = zenoh.open(conf)
         # close at interpreter exit too: Zenoh threads must not call into a finalising interpreter
@@ -148,7 +186,7 @@ class Transport:
     @classmethod
     def for_role(cls, cfg: TransportConfig, role: str) -> Transport:
         listen, connect = role_endpoints(cfg, role)
-        return cls(listen, connect, cfg.multicast_scouting, cfg.block_close_s)
+        return cls(listen, connect, cfg.multicast_scouting, cfg.block_close_s, security=cfg)
 
     def publisher(self, key: str, block: bool = True) -> Publisher:
         cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import pytest
+from security_helpers import make_ca, make_credentials, make_server_cert
 
 from rpf.common.config import load_config, save_config
 from rpf.common.run_dir import RunDir
@@ -119,17 +120,48 @@ def _episodes(run_dir: RunDir) -> list[dict]:
         return []
 
 
-def test_actor_in_another_namespace_feeds_replay_and_gets_weights(hosts, tmp_path):
+def _security(secure: bool, hosts: TwoHosts, d: Path) -> tuple[str, dict[str, list[str]]]:
+    """(endpoint scheme, config overrides per kind of process: "service", "actor", and the
+    strangers "no_tls", "wrong_ca", "wrong_password") for README "Faults and security"."""
+    if not secure:
+        return "tcp", {"service": [], "actor": []}
+    ca = make_ca(d)
+    crt, key = make_server_cert(d, ca, [hosts.service_ip])
+    other_ca = make_ca(d, "other")
+    svc_pw, svc_dict = make_credentials(d, "service", "svc-secret", {"service": "svc-secret", "actor7": "a7-secret"})
+    act_pw, act_dict = make_credentials(d, "actor7", "a7-secret", {"service": "svc-secret"})
+    bad_pw, _ = make_credentials(d, "intruder", "guess", {"service": "svc-secret"})
+    actor = [f"transport.tls_root_ca={ca[0]}", "transport.auth_user=actor7",
+             f"transport.auth_password_file={act_pw}", f"transport.auth_dictionary_file={act_dict}"]
+    service = [f"transport.tls_root_ca={ca[0]}", f"transport.tls_certificate={crt}", f"transport.tls_private_key={key}",
+               "transport.auth_user=service", f"transport.auth_password_file={svc_pw}",
+               f"transport.auth_dictionary_file={svc_dict}"]
+    return "tls", {"service": service, "actor": actor,
+                   "wrong_ca": [x.replace(str(ca[0]), str(other_ca[0])) for x in actor],
+                   "wrong_password": [x.replace(str(act_pw), str(bad_pw)) for x in actor]}
+
+
+def _config(base: list[str], extra: list[str], path: Path) -> Path:
+    save_config(load_config(None, base + extra), path)
+    return path
+
+
+@pytest.mark.parametrize("secure", [False, True], ids=["plain", "tls_auth"])
+def test_actor_in_another_namespace_feeds_replay_and_gets_weights(hosts, tmp_path, secure):
+    """Plain: the README's commands.  tls_auth: the same over TLS with user/password; strangers
+    in the actor's namespace (without TLS, trusting another CA, with a wrong password) can
+    neither insert, nor receive weights, nor query status."""
+    scheme, sec = _security(secure, hosts, tmp_path)
     # Fresh namespaces: nothing else listens there, so the usual ports are free by construction.
-    replay_ep, learner_ep = f"tcp/{hosts.service_ip}:7447", f"tcp/{hosts.service_ip}:7448"
-    cfg = load_config(None, [f"run_dir={tmp_path / 'run'}", f"transport.namespace=ns{os.getpid()}",
-                             f"transport.replay_listen={replay_ep}", f"transport.learner_listen={learner_ep}",
-                             "replay.learning_starts=200", "replay.capacity=20000", "replay.prefault=false",
-                             "learner.broadcast_every=20", "learner.total_transitions=1000000",
-                             "agent.target_update_period=500", "metrics.port=0"])
-    conf = tmp_path / "config.toml"
-    save_config(cfg, conf)
-    run_dir = RunDir(cfg.run_dir)
+    replay_ep, learner_ep = f"{scheme}/{hosts.service_ip}:7447", f"{scheme}/{hosts.service_ip}:7448"
+    base = [f"run_dir={tmp_path / 'run'}", f"transport.namespace=ns{os.getpid()}",
+            f"transport.replay_listen={replay_ep}", f"transport.learner_listen={learner_ep}",
+            "replay.learning_starts=200", "replay.capacity=20000", "replay.prefault=false",
+            "learner.broadcast_every=20", "learner.total_transitions=1000000",
+            "agent.target_update_period=500", "metrics.port=0", "actor.weights_timeout_s=15"]
+    conf = _config(base, sec["service"], tmp_path / "config.toml")
+    actor_conf = _config(base, sec["actor"], tmp_path / "actor.toml")
+    run_dir = RunDir(tmp_path / "run")
     procs: list[subprocess.Popen] = []
     try:
         procs.append(hosts.run(hosts.service, ["-m", "rpf.replay.service", "--config", str(conf)], tmp_path / "r.log"))
@@ -137,22 +169,51 @@ def test_actor_in_another_namespace_feeds_replay_and_gets_weights(hosts, tmp_pat
         procs.append(hosts.run(hosts.service, ["-m", "rpf.learner.learner_worker", "--config", str(conf)],
                                tmp_path / "l.log"))
         wait_ready(run_dir.ready_marker("learner"), procs[-1], timeout_s=90, depends_on={"replay": procs[0]})
-        actor = hosts.run(hosts.actor, ["-m", "rpf.actors.actor_worker", "--config", str(conf), "--actor-id", "7"],
-                          tmp_path / "a.log")
+        actor = hosts.run(hosts.actor, ["-m", "rpf.actors.actor_worker", "--config", str(actor_conf),
+                                        "--actor-id", "7"], tmp_path / "a.log")
         procs.insert(0, actor)
         deadline = time.monotonic() + 120
         while not any(int(r["weight_version"]) > 0 for r in _episodes(run_dir)):
             assert all(p.poll() is None for p in procs), "a process died; see its log in " + str(tmp_path)
             assert time.monotonic() < deadline, "no episode acted on updated weights within 120 s"
             time.sleep(0.5)
+        strangers = _strangers(hosts, base, sec, replay_ep, tmp_path) if secure else {}
     finally:
         _stop(procs)
+    for name, (proc, query) in strangers.items():
+        log = (tmp_path / f"{name}.log").read_text()
+        assert proc.returncode == 1 and "no weights" in log, (name, proc.returncode, log[-1500:])   # none received
+        assert query.returncode == 0 and "status: None" in query.stdout, (name, query.stdout, query.stderr[-1500:])
     logs = {n: (tmp_path / f"{n}.log").read_text() for n in "rla"}
     assert f"listening on ['{replay_ep}']" in logs["r"]
     snapshot = [line for line in logs["r"].splitlines() if "snapshot" in line and "transitions" in line]
     assert snapshot and " 0 transitions" not in snapshot[-1], logs["r"][-2000:]     # replay stored the actor's
     assert "acting with weights version" in logs["a"], logs["a"][-2000:]
     rows = _episodes(run_dir)
-    assert {r["actor_id"] for r in rows} == {"7"}
+    assert {r["actor_id"] for r in rows} == {"7"}                                 # strangers inserted nothing
     assert max(int(r["weight_version"]) for r in rows) > 0                        # weights came back
     assert all(p.returncode == 128 + signal.SIGTERM for p in procs), [p.returncode for p in procs]   # clean stops
+
+
+def _strangers(hosts: TwoHosts, base: list[str], sec: dict[str, list[str]], replay_ep: str, d: Path) -> dict:
+    """Actors without the right credentials, run to their weights time-out, and a status query
+    by each; returns name -> (actor process, query result)."""
+    kinds = {"no_tls": [f"transport.replay_listen={replay_ep.replace('tls/', 'tcp/')}",
+                        f"transport.learner_listen={replay_ep.replace('tls/', 'tcp/').replace(':7447', ':7448')}"],
+             "wrong_ca": sec["wrong_ca"], "wrong_password": sec["wrong_password"]}
+    procs = {}
+    for i, (name, extra) in enumerate(kinds.items()):
+        conf = _config(base, extra, d / f"{name}.toml")
+        procs[name] = (conf, hosts.run(hosts.actor, ["-m", "rpf.actors.actor_worker", "--config", str(conf),
+                                                     "--actor-id", str(20 + i)], d / f"{name}.log"))
+    query = ("import sys; from rpf.common.config import load_config; from rpf.common.transport import Transport; "
+             "from rpf.replay.client import replay_status; cfg = load_config(sys.argv[1], []); "
+             "t = Transport.for_role(cfg.transport, 'client'); print('status:', replay_status(t, cfg, timeout=3)); "
+             "t.close()")
+    out = {}
+    for name, (conf, proc) in procs.items():
+        q = subprocess.run(["ip", "netns", "exec", hosts.actor, sys.executable, "-c", query, str(conf)],
+                           capture_output=True, text=True, timeout=60)
+        proc.wait(60)
+        out[name] = (proc, q)
+    return out
