@@ -122,6 +122,8 @@ class ReplayConfig:
     prefetch: int = 8                      # batches in flight or ready for the learner
     max_message_bytes: int = 16 * 1024 * 1024
     snapshot_interval_s: float = 600.0
+    wal: bool = True                       # write-ahead log: an insert is acknowledged once logged (replay/wal.py)
+    wal_fsync: bool = True                 # fsync it before each group of acks (off: survives a process crash only)
     snapshot_path: str = ""                # "" -> <run_dir>/replay/snapshot.bin
     restore: bool = True                   # load the snapshot at start if there is one
     writer_window: int = 4                 # unacknowledged messages a ReplayWriter may have

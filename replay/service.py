@@ -49,6 +49,7 @@ from rpf.replay.buffer import ReplayBuffer
 from rpf.replay.learners import LearnerRegistry
 from rpf.replay.rate_limiter import RateLimiter
 from rpf.replay.snapshot import SnapshotError, load_replay_state, save_replay_state
+from rpf.replay.wal import WALError, WriteAheadLog, read_records, segments
 
 log = logging.getLogger("rpf.replay")
 LEARNER_EXPIRY_S = 10.0
@@ -105,7 +106,7 @@ class ReplayService:
         self._message_lock = threading.Lock()  # held while one message is being stored (snapshots wait)
         self._cv = threading.Condition()       # writers, pending queue, learners
         self._writers: dict[int, _Writer] = {}
-        self._pending: collections.deque[tuple[int, int, Transitions]] = collections.deque()
+        self._pending: collections.deque[tuple[int, int, Transitions, bytes]] = collections.deque()
         self.learners = LearnerRegistry(None, self.keys, self.k, self.batch_size, LEARNER_EXPIRY_S, self.with_prior,
                                         self._learner_connected)
         self._transport: Transport | None = None
@@ -114,8 +115,12 @@ class ReplayService:
         self._stop = threading.Event()
         self._snapshot_requested = threading.Event()
         self._rlog = RateLimitedLog(log)
-        if restore and self.snapshot_path.exists():
+        self.wal_dir = self.snapshot_path.parent / "wal"
+        if restore and (self.snapshot_path.exists() or segments(self.wal_dir)):
             self.restore()
+        self.wal = WriteAheadLog(self.wal_dir, r.wal_fsync) if r.wal else None
+        if self.wal is not None and not restore:
+            self.wal.clear()                   # a fresh buffer: an old log belongs to another
         if r.prefault:
             log.info("buffer memory touched in %.2f s", self.buffer.prefault())
 
@@ -147,7 +152,7 @@ class ReplayService:
                 self.counters.overload += 1
             else:
                 w.received = msg.seq
-                self._pending.append((msg.writer_id, msg.seq, msg.transitions))
+                self._pending.append((msg.writer_id, msg.seq, msg.transitions, raw))
                 self._cv.notify_all()
                 return
             ack = InsertAckMsg(msg.writer_id, self.service_id, w.received, w.stored, nack)
@@ -174,20 +179,21 @@ class ReplayService:
                 return 0
             batch = [self._pending.popleft() for _ in range(min(max_messages, len(self._pending)))]
         acks: dict[int, int] = {}
-        for i, (writer_id, seq, t) in enumerate(batch):
+        for i, (writer_id, seq, t, raw) in enumerate(batch):
             if self._stop.is_set():                    # not started: leave them unacknowledged
                 with self._cv:
                     self._pending.extendleft(reversed(batch[i:]))
                 batch = batch[:i]
                 break
             with self._message_lock:                   # a snapshot sees all of a message or none
-                self._store_message(writer_id, seq, t, acks)
+                self._store_message(writer_id, seq, t, raw, acks)
             acks[writer_id] = seq
         self._ack_stored(acks)
         return len(batch)
 
-    def _store_message(self, writer_id: int, seq: int, t: Transitions, acks: dict[int, int]) -> None:
-        """Insert one message, in parts where the rate limiter allows only part of it now."""
+    def _store_message(self, writer_id: int, seq: int, t: Transitions, raw: bytes, acks: dict[int, int]) -> None:
+        """Insert one message, in parts where the rate limiter allows only part of it now; once
+        whole, append it to the write-ahead log (acks wait for the log's sync)."""
         done = 0
         while done < len(t):
             if acks and self.limiter.insertable(len(t) - done) == 0:
@@ -204,11 +210,16 @@ class ReplayService:
             done += n
         with self._data, self._cv:             # the snapshot's order: _data, then _cv
             self.counters.messages_stored += 1
+            if self.wal is not None:
+                self.wal.append(raw)
             w = self._writers.get(writer_id)
             if w is not None:
                 w.in_buffer = max(w.in_buffer, seq)
 
     def _ack_stored(self, acks: dict[int, int]) -> None:
+        if self.wal is not None and acks:
+            with self._data:
+                self.wal.sync()                    # durable before anyone is told it is stored
         with self._cv:
             out = []
             for writer_id, seq in acks.items():
@@ -329,11 +340,15 @@ class ReplayService:
                 # lock: writing and hashing ~1 GB under it stopped sampling and inserts for 3-4 s.
                 meta, limiter = self.buffer.state_meta(), self.limiter.state()
                 arrays = {name: a.copy() for name, a in self.buffer.state_arrays().items()}
+                wal_next = self.wal.rotate() if self.wal is not None else 0    # the log from here on
                 held = time.monotonic() - t0
         finally:
             self._message_lock.release()
-        nbytes = save_replay_state(self.snapshot_path, meta, arrays, limiter, writers, counters)
+        nbytes = save_replay_state(self.snapshot_path, meta, arrays, limiter, writers, counters, wal_next)
         del arrays
+        if self.wal is not None:
+            with self._data:
+                self.wal.drop_before(wal_next)      # the snapshot on disk holds those
         with self._data:
             self.counters.snapshots += 1
             self.counters.snapshot_bytes, self.counters.snapshot_s = nbytes, time.monotonic() - t0
@@ -343,22 +358,44 @@ class ReplayService:
         return nbytes
 
     def restore(self) -> None:
-        """Load the snapshot whole, or raise SnapshotError and keep the empty buffer."""
+        """Load the snapshot whole (if any), then store again what the write-ahead log holds
+        after it; or raise SnapshotError / WALError and keep the empty buffer."""
         r = self.cfg.replay
-        buf, limiter_state, writers, counters = load_replay_state(self.snapshot_path, r.capacity, self.k,
-                                                                     membership_p(self.cfg), self.with_prior)
+        buf = ReplayBuffer(r.capacity, self.k, membership_p(self.cfg), replay_entropy(self.cfg.seed),
+                           with_prior=self.with_prior)
         limiter = RateLimiter(r.samples_per_insert, max(1, r.learning_starts), r.error_buffer)
-        try:
-            limiter.load_state(limiter_state)
-            restored = ReplayCounters(**counters)
-        except (KeyError, TypeError, ValueError) as e:
-            raise SnapshotError(f"{self.snapshot_path}: snapshot state rejected: {e!r}") from None
+        restored, writers, wal_next = ReplayCounters(), {}, 0
+        if self.snapshot_path.exists():
+            buf, limiter_state, writers, counters, wal_next = load_replay_state(
+                self.snapshot_path, r.capacity, self.k, membership_p(self.cfg), self.with_prior)
+            try:
+                limiter.load_state(limiter_state)
+                restored = ReplayCounters(**counters)
+            except (KeyError, TypeError, ValueError) as e:
+                raise SnapshotError(f"{self.snapshot_path}: snapshot state rejected: {e!r}") from None
         restored.restored_inserts = buf.inserts
-        self.buffer, self.limiter, self.counters = buf, limiter, restored
-        self._writers = {i: _Writer(s, s, time.monotonic(), s) for i, s in writers.items()}
-        log.info("restored %s: %d transitions (%d inserted in all)", self.snapshot_path, buf.size, buf.inserts)
+        ws = {i: _Writer(s, s, time.monotonic(), s) for i, s in writers.items()}
+        replayed = 0
+        for raw in read_records(self.wal_dir, wal_next):
+            try:
+                msg = decode(raw, TransitionsMsg, max(r.max_message_bytes, len(raw)))
+                self._check_prior(msg.transitions.prior)
+            except WireError as e:
+                raise WALError(f"{self.wal_dir}: a logged message does not decode: {e}") from None
+            w = ws.setdefault(msg.writer_id, _Writer())
+            if msg.seq <= w.in_buffer:
+                continue
+            limiter.record_insert(len(msg.transitions), buf.add(msg.transitions))
+            w.received = w.stored = w.in_buffer = msg.seq
+            w.last_seen = time.monotonic()
+            restored.messages_stored += 1
+            replayed += 1
+        self.buffer, self.limiter, self.counters, self._writers = buf, limiter, restored, ws
+        self._insert_chunk = self.limiter.insert_chunk()
+        log.info("restored %s: %d transitions (%d inserted in all), %d messages from the write-ahead log",
+                 self.snapshot_path if self.snapshot_path.exists() else "(no snapshot)", buf.size, buf.inserts,
+                 replayed)
 
-    # ------------------------------------------------------------------ lifecycle
     def start(self, transport: Transport) -> None:
         self._transport = transport
         self.learners = LearnerRegistry(transport, self.keys, self.k, self.batch_size, LEARNER_EXPIRY_S,
@@ -407,6 +444,8 @@ class ReplayService:
         self.learners.close()
         if snapshot:
             self.snapshot()
+        if self.wal is not None:
+            self.wal.close()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -428,7 +467,7 @@ def main(argv: list[str] | None = None) -> int:
         service = ReplayService(cfg, restore=cfg.replay.restore and not args.no_restore)
     except ConfigError as e:                     # a cross-field check of the replay section
         return config_error(parser, e)
-    except (SnapshotError, ValueError) as e:
+    except (SnapshotError, WALError, ValueError) as e:
         log.error("cannot start: %s", e)
         return 2
     except MetricsError as e:

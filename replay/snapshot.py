@@ -125,18 +125,20 @@ def read_snapshot(path: str | Path,
 
 # ---------------------------------------------------------------- the replay service's state
 def save_replay_state(path: str | Path, buffer_meta: dict[str, Any], buffer_arrays: dict[str, np.ndarray],
-                      limiter: dict[str, int], writers: dict[int, int], counters: dict[str, Any]) -> int:
+                      limiter: dict[str, int], writers: dict[int, int], counters: dict[str, Any],
+                      wal_next: int = 0) -> int:
     """Buffer rows and masks (ReplayBuffer.state_meta / state_arrays, or copies of them), RNG
-    states, rate-limiter counts, per-writer stored seq and the service counters, in one atomic
-    file; returns its size."""
-    meta = {"buffer": buffer_meta, "limiter": limiter,
+    states, rate-limiter counts, per-writer stored seq, the service counters and the first
+    write-ahead-log segment it does not contain (replay/wal.py), in one atomic file; returns
+    its size."""
+    meta = {"buffer": buffer_meta, "limiter": limiter, "wal_next": int(wal_next),
             "writers": {str(i): s for i, s in writers.items()}, "counters": counters}
     return write_snapshot(path, buffer_arrays, meta)
 
 
 def load_replay_state(path: str | Path, capacity: int, k: int, p_add: float, with_prior: bool = False
-                      ) -> tuple[ReplayBuffer, dict[str, int], dict[int, int], dict[str, Any]]:
-    """(buffer, limiter state, writers, counters), all or nothing: SnapshotError if the file is
+                      ) -> tuple[ReplayBuffer, dict[str, int], dict[int, int], dict[str, Any], int]:
+    """(buffer, limiter state, writers, counters, wal_next), all or nothing: SnapshotError if the file is
     damaged or was made for another capacity, K or p_add, or without the prior outputs a
     `with_prior` buffer needs (a snapshot of an older version: start with --no-restore)."""
     path = Path(path)
@@ -155,6 +157,6 @@ def load_replay_state(path: str | Path, capacity: int, k: int, p_add: float, wit
         read_snapshot(path, buf.array_for)
         buf.finish_load()
         writers = {int(i): int(s) for i, s in meta["writers"].items()}
-        return buf, dict(meta["limiter"]), writers, dict(meta["counters"])
+        return buf, dict(meta["limiter"]), writers, dict(meta["counters"]), int(meta.get("wal_next", 0))
     except (KeyError, TypeError, ValueError) as e:
         raise SnapshotError(f"{path}: snapshot content rejected: {e!r}") from None

@@ -204,10 +204,11 @@ def test_learner_sigkill_resumes_from_checkpoint_and_actors_follow(tmp_path):
 
 
 def test_replay_sigkill_without_snapshot_keeps_the_run_count_going(tmp_path):
-    """Issue 14, item 1: a replay restarted empty counts from 0; the run's transition count
-    goes on from where it was (it froze until the new count passed the old one)."""
+    """Issue 14, item 1: a replay restarted empty (no snapshot, no write-ahead log: off here)
+    counts from 0; the run's transition count goes on from where it was (it froze until the new
+    count passed the old one)."""
     run_dir = tmp_path / "kill_replay"
-    proc = _train(["--actors", "1", "--no-eval", *_overrides(run_dir, 5000)])
+    proc = _train(["--actors", "1", "--no-eval", *_overrides(run_dir, 5000), "--set", "replay.wal=false"])
     _wait_for(lambda: _status(run_dir).get("transitions", 0) > 2500, proc, 180, "2,500 transitions")
     train_log = run_dir / "logs" / "train.log"
     (run_dir / "replay" / "snapshot.bin").unlink(missing_ok=True)   # as if it died before its first snapshot

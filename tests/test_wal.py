@@ -1,0 +1,107 @@
+"""The replay service's write-ahead log (replay/wal.py): records round-trip, a torn tail is
+cut, older damage refuses; a service abandoned without a stop (as by a crash) is recovered
+exactly, with and without a snapshot in between; and a real SIGKILLed rpf-replay loses
+nothing it acknowledged."""
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from replay_helpers import numbered
+from rpf.common.config import load_config
+from rpf.common.transport import Transport, free_tcp_port
+from rpf.common.wire import TransitionsMsg, encode
+from rpf.replay.client import ReplayWriter, replay_status
+from rpf.replay.service import ReplayService
+from rpf.replay.wal import WALError, WriteAheadLog, read_records, segments
+
+
+def test_records_round_trip_a_torn_tail_is_cut_and_older_damage_refused(tmp_path):
+    wal = WriteAheadLog(tmp_path, fsync=True)
+    payloads = [bytes([i]) * (100 + i) for i in range(5)]
+    for p in payloads[:3]:
+        wal.append(p)
+    first = wal.rotate()
+    for p in payloads[3:]:
+        wal.append(p)
+    wal.close()
+    assert list(read_records(tmp_path)) == payloads and list(read_records(tmp_path, first)) == payloads[3:]
+    newest = segments(tmp_path)[-1][1]
+    size = newest.stat().st_size
+    with open(newest, "r+b") as f:                       # a crash in the middle of the last write
+        f.truncate(size - 7)
+    assert list(read_records(tmp_path)) == payloads[:4]
+    assert newest.stat().st_size < size - 7              # cut back to the last whole record
+    older = segments(tmp_path)[0][1]
+    data = bytearray(older.read_bytes())
+    data[20] ^= 0xFF                                     # a bit flip in an older segment
+    older.write_bytes(bytes(data))
+    with pytest.raises(WALError, match="older segment"):
+        list(read_records(tmp_path))
+    WriteAheadLog(tmp_path).drop_before(first)
+    assert [n for n, _ in segments(tmp_path)][0] == first
+
+
+def _cfg(tmp_path, *extra):
+    return load_config(None, [f"run_dir={tmp_path}", "replay.capacity=5000", "replay.learning_starts=100",
+                              "replay.prefault=false", "agent.n_members=3", *extra])
+
+
+def _store(svc: ReplayService, first_seq: int, n_messages: int) -> None:
+    for j in range(first_seq, first_seq + n_messages):
+        svc.handle_insert(encode(TransitionsMsg(0, j, numbered(j * 50, 50, 3), 42)))
+        assert svc.process_one(1.0)
+
+
+@pytest.mark.parametrize("snapshot_between", [False, True])
+def test_an_abandoned_service_is_recovered_exactly_from_snapshot_and_log(tmp_path, snapshot_between):
+    crashed = ReplayService(_cfg(tmp_path), restore=False)
+    _store(crashed, 1, 3)
+    if snapshot_between:
+        crashed.snapshot()
+    _store(crashed, 4, 4)                                # acknowledged (logged and synced), never snapshotted
+    back = ReplayService(_cfg(tmp_path), restore=True)   # crashed.stop() never ran
+    n = crashed.buffer.size
+    assert back.buffer.size == n == 350 and back.buffer.inserts == crashed.buffer.inserts
+    for col in ("obs", "reward", "mask", "prior", "action"):
+        assert np.array_equal(getattr(back.buffer, col)[:n], getattr(crashed.buffer, col)[:n]), col
+    assert back._writers[42].stored == 7 and back.limiter.state() == crashed.limiter.state()   # noqa: SLF001
+    back.handle_insert(encode(TransitionsMsg(0, 7, numbered(7 * 50, 50, 3), 42)))   # a resend: a duplicate
+    back.handle_insert(encode(TransitionsMsg(0, 8, numbered(8 * 50, 50, 3), 42)))
+    assert back.process_one(1.0) and not back.process_one(0.05)
+    assert back.buffer.size == 400 and back.counters.duplicates == 1
+    assert np.array_equal(np.sort(back.buffer.reward[:400]), np.arange(50, 450, dtype=np.float32))   # once each
+    fresh = ReplayService(_cfg(tmp_path), restore=False)     # --no-restore: the old log is dropped
+    assert fresh.buffer.size == 0 and list(read_records(fresh.wal_dir)) == []
+
+
+def test_sigkilled_replay_process_loses_no_acknowledged_transition(tmp_path):
+    port = free_tcp_port()
+    args = [f"transport.replay_listen=tcp/127.0.0.1:{port}",
+            f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}", f"transport.namespace=w{port}",
+            f"run_dir={tmp_path}", "replay.capacity=20000", "replay.learning_starts=500",
+            "replay.writer_resend_s=1.0", "replay.snapshot_interval_s=0"]
+    cfg = load_config(None, args)
+    argv = [sys.executable, "-m", "rpf.replay.service"] + [x for a in args for x in ("--set", a)]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    client = Transport.for_role(cfg.transport, "client")
+    try:
+        w = ReplayWriter(client, cfg, actor_id=1)
+        for j in range(6):
+            w.add(numbered(j * 100, 100))
+        assert w.flush(30)                                # all 600 acknowledged
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        w.add(numbered(600, 100))                         # sent while it is down
+        proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+        assert w.flush(40)                                # resent to the new instance
+        st = replay_status(client, cfg)
+        assert st["size"] == 700 and st["restored_inserts"] == 0 and st["inserts"] == 700, st
+    finally:
+        proc.kill()
+        proc.wait(10)
+        client.close()
