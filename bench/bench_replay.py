@@ -1,7 +1,9 @@
 """Replay service throughput over loopback Zenoh, every party in its own process.
 
 1. ingest: writer processes (spawn) -> `python -m rpf.replay.service`, no rate limit,
-   messages of --msg transitions; transitions/s from the first add to the last ack.
+   messages of --msg transitions (K=10 RPF, with their prior outputs); transitions/s from the
+   first add to the last ack, without the write-ahead log, with it (no fsync) and with it and
+   fsync per ack group (the default), each against its own service process, in rounds.
 2. delivery: a learner process (spawn) pulls [K, 32] batches through BatchIterator as fast
    as it can: batches/s and MB/s, over Zenoh and over the shared-memory slots, same run.
    (On one host "Zenoh" is itself shared memory: Zenoh 1.10's default transport_optimization
@@ -28,12 +30,16 @@ import time
 import numpy as np
 
 
-def overrides(port: int, run_dir: str, prefetch: int) -> list[str]:
+def overrides(port: int, run_dir: str, prefetch: int, extra: tuple[str, ...] = ()) -> list[str]:
     from rpf.common.transport import free_tcp_port
     return [f"transport.replay_listen=tcp/127.0.0.1:{port}", f"transport.namespace=bench{port}",
             f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}",
             f"run_dir={run_dir}", "replay.samples_per_insert=0", "replay.learning_starts=1000",
-            "replay.snapshot_interval_s=0", "replay.writer_window=8", f"replay.prefetch={prefetch}"]
+            "replay.snapshot_interval_s=0", "replay.writer_window=8", f"replay.prefetch={prefetch}", *extra]
+
+
+WAL_VARIANTS = {"no write-ahead log": ("replay.wal=false",), "log, no fsync": ("replay.wal_fsync=false",),
+                "log + fsync per ack group (default)": ()}
 
 
 def transitions(n: int, seed: int):
@@ -42,7 +48,8 @@ def transitions(n: int, seed: int):
     return Transitions(obs=rng.uniform(-1, 1, (n, 128)).astype(np.float32), action=rng.integers(0, 10, n),
                        reward=rng.normal(size=n).astype(np.float32),
                        next_obs=rng.uniform(-1, 1, (n, 128)).astype(np.float32),
-                       terminated=rng.random(n) < 0.01, weight_version=np.zeros(n, np.int64))
+                       terminated=rng.random(n) < 0.01, weight_version=np.zeros(n, np.int64),
+                       prior=rng.normal(size=(n, 10, 2, 10)).astype(np.float32))
 
 
 def writer_main(ov: list[str], idx: int, n_msgs: int, msg: int, start, out) -> None:
@@ -145,39 +152,73 @@ def main() -> None:
         bench_shm.breakdown(args.shm_fill)
 
 
+def start_service(ov: list[str], run_dir: str):
+    log = open(os.path.join(run_dir, "service.log"), "a")
+    return subprocess.Popen([sys.executable, "-m", "rpf.replay.service", "--no-restore",
+                             *sum((["--set", o] for o in ov), [])], stdout=log, stderr=subprocess.STDOUT), log
+
+
+def ingest(ov: list[str], n_writers: int, total: int, msg: int, ctx) -> tuple[float, str]:
+    """transitions/s of n_writers writer processes into the service of `ov`, and a summary."""
+    n_msgs = total // (n_writers * msg)
+    start, out = ctx.Event(), ctx.Queue()
+    procs = [ctx.Process(target=writer_main, args=(ov, i, n_msgs, msg, start, out)) for i in range(n_writers)]
+    for p in procs:
+        p.start()
+    time.sleep(3.0)                    # writers connected and warmed up
+    before = status(ov)["inserts"]
+    start.set()
+    res = [out.get(timeout=180) for _ in procs]
+    for p in procs:
+        p.join(30)
+    n = status(ov)["inserts"] - before
+    wall = max(r[1] for r in res) - min(r[0] for r in res)
+    return n / wall, (f"{n_writers} writer process(es) x {n_msgs} msgs x {msg} transitions: {n / wall:,.0f} "
+                      f"transitions/s ({n} stored in {wall:.2f} s; writer blocked {sum(r[2] for r in res):.2f} s, "
+                      f"resends {sum(r[3] for r in res)})")
+
+
+def wal_cost(args: argparse.Namespace, ctx, rounds: int = 2) -> None:
+    """Ingest without and with the write-ahead log, a service process per variant, in rounds."""
+    from rpf.common.transport import free_tcp_port
+    rates: dict[str, list[float]] = {v: [] for v in WAL_VARIANTS}
+    for _ in range(rounds):
+        for name, extra in WAL_VARIANTS.items():
+            run_dir = tempfile.mkdtemp(prefix="bench_wal_")
+            ov = overrides(free_tcp_port(), run_dir, args.prefetch, extra)
+            svc, log = start_service(ov, run_dir)
+            try:
+                status(ov)
+                rate, _ = ingest(ov, args.writers, args.transitions // 2, args.msg, ctx)
+                rates[name].append(rate)
+            finally:
+                svc.send_signal(signal.SIGTERM)
+                svc.wait(60)
+                log.close()
+                shutil.rmtree(run_dir, ignore_errors=True)
+    base = float(np.median(rates["no write-ahead log"]))
+    print(f"write-ahead log cost, ingest with {args.writers} writers (median of {rounds} rounds):")
+    for name, r in rates.items():
+        print(f"  {name}: {np.median(r):,.0f} transitions/s ({np.median(r) / base:.2f}x)")
+
+
 def replay_bench(args: argparse.Namespace) -> None:
-    """Sections 1-3 against one `python -m rpf.replay.service` process."""
+    """Sections 1-3 against `python -m rpf.replay.service` processes."""
     from rpf.common.transport import free_tcp_port
     from rpf.replay.buffer import ReplayBuffer
+    ctx = mp.get_context("spawn")
+    print(f"cpus: {os.cpu_count()}  bytes/transition in replay (K=10, with prior outputs): "
+          f"{ReplayBuffer(1, 10, with_prior=True).bytes_per_transition}")
+    wal_cost(args, ctx)
     port = free_tcp_port()
     run_dir = tempfile.mkdtemp(prefix="bench_replay_")
     ov = overrides(port, run_dir, args.prefetch)
-    log = open(os.path.join(run_dir, "service.log"), "w")
-    svc = subprocess.Popen([sys.executable, "-m", "rpf.replay.service", "--no-restore",
-                            *sum((["--set", o] for o in ov), [])], stdout=log, stderr=subprocess.STDOUT)
-    ctx = mp.get_context("spawn")
+    svc, log = start_service(ov, run_dir)
     try:
         status(ov)
-        print(f"cpus: {os.cpu_count()}  bytes/transition in replay: {ReplayBuffer(1, 10).bytes_per_transition}")
         for n_writers in sorted({1, args.writers}):
-            n_msgs = args.transitions // (n_writers * args.msg)
-            start, out = ctx.Event(), ctx.Queue()
-            procs = [ctx.Process(target=writer_main, args=(ov, i, n_msgs, args.msg, start, out))
-                     for i in range(n_writers)]
-            for p in procs:
-                p.start()
-            time.sleep(3.0)                    # writers connected and warmed up
-            before = status(ov)["inserts"]
-            start.set()
-            res = [out.get(timeout=180) for _ in procs]
-            for p in procs:
-                p.join(30)
-            after = status(ov)["inserts"]
-            wall = max(r[1] for r in res) - min(r[0] for r in res)
-            n = after - before
-            print(f"ingest: {n_writers} writer process(es) x {n_msgs} msgs x {args.msg} transitions: "
-                  f"{n / wall:,.0f} transitions/s ({n} stored in {wall:.2f} s; writer blocked "
-                  f"{sum(r[2] for r in res):.2f} s, resends {sum(r[3] for r in res)})  [target 200,000]")
+            _, summary = ingest(ov, n_writers, args.transitions, args.msg, ctx)
+            print(f"ingest (default service): {summary}  [target 200,000]")
         rates = {}
         for shm in (False, True):
             path = "shared memory" if shm else "Zenoh"

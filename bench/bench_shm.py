@@ -121,7 +121,8 @@ def overrides(port: int, run_dir: str, prefetch: int, fill: int) -> list[str]:
     return [f"transport.replay_listen=tcp/127.0.0.1:{port}", f"transport.namespace=shm{port}",
             f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}", f"run_dir={run_dir}",
             f"replay.capacity={fill}", "replay.prefault=false", "replay.samples_per_insert=0",
-            "replay.learning_starts=1000", "replay.snapshot_interval_s=0", f"replay.prefetch={prefetch}"]
+            "replay.learning_starts=1000", "replay.snapshot_interval_s=0", f"replay.prefetch={prefetch}",
+            "replay.wal=false"]                # delivery is measured here; the log's cost: bench_replay.py
 
 
 def random_transitions(n: int, per_msg: int = 1000) -> Iterator:
@@ -133,7 +134,8 @@ def random_transitions(n: int, per_msg: int = 1000) -> Iterator:
     distinct = [Transitions(obs=rng.uniform(-1, 1, (m, 128)).astype(np.float32), action=rng.integers(0, 10, m),
                             reward=rng.normal(size=m).astype(np.float32),
                             next_obs=rng.uniform(-1, 1, (m, 128)).astype(np.float32),
-                            terminated=rng.random(m) < 0.01, weight_version=np.zeros(m, np.int64))
+                            terminated=rng.random(m) < 0.01, weight_version=np.zeros(m, np.int64),
+                            prior=rng.normal(size=(m, 10, 2, 10)).astype(np.float32))
                 for _ in range(8)]
     return (distinct[i % 8] for i in range(n // m))
 
