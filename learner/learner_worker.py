@@ -28,6 +28,7 @@ from rpf.common.logs import setup_logging
 from rpf.common.metric_names import LEARNER, UPDATE_BUCKETS
 from rpf.common.metrics import BulkHistogram, MetricsError, ProcessMetrics
 from rpf.common.readiness import clear_ready, mark_ready
+from rpf.common.role_lock import RoleLock, RoleLockError
 from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
 from rpf.common.transport import Transport
@@ -279,6 +280,11 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_CONFIG
     setup_logging("learner", cfg.log_level)
     shutdown = ShutdownFlag()
+    try:
+        lock = RoleLock(RunDir(cfg.run_dir), "learner")          # one learner per run directory
+    except RoleLockError as e:
+        log.error("cannot start: %s", e)
+        return 1
     metrics = ProcessMetrics("learner", cfg.metrics)
     try:
         metrics.serve()
@@ -302,6 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     done = worker.c.transitions >= cfg.learner.total_transitions
     log.info("%s after %d updates, %d transitions", "finished" if done else f"stopped ({shutdown.signal_name})",
              worker.c.updates, worker.c.transitions)
+    lock.release()
     return 0 if done else shutdown.exit_code()      # only reaching total_transitions is "done"
 
 

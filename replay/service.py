@@ -30,6 +30,7 @@ from rpf.common.logs import RateLimitedLog, setup_logging
 from rpf.common.metric_names import REPLAY
 from rpf.common.metrics import MetricsError, ProcessMetrics
 from rpf.common.readiness import clear_ready, mark_ready
+from rpf.common.role_lock import RoleLock, RoleLockError
 from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
 from rpf.common.transport import Subscription, Transport
@@ -461,6 +462,11 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_CONFIG
     setup_logging("replay", cfg.log_level)
     shutdown = ShutdownFlag()
+    try:
+        lock = RoleLock(RunDir(cfg.run_dir), "replay")
+    except RoleLockError as e:
+        log.error("cannot start: %s", e)
+        return 1
     metrics = ProcessMetrics("replay", cfg.metrics)
     try:
         metrics.serve()                          # first: a taken port fails before a long restore
@@ -491,6 +497,7 @@ def main(argv: list[str] | None = None) -> int:
         clear_ready(run_dir, "replay")
         transport.close()
         metrics.close()
+    lock.release()
     return shutdown.exit_code()            # a service never finishes: stopped by a signal
 
 

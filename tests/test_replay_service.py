@@ -432,3 +432,29 @@ def test_a_restarted_learner_gets_its_lost_updates_granted_again(running):
     assert 200 - 5 - 2 <= n <= 200 - 5                 # from 5 on; without reconciling 200 - 22 at most
     assert svc.limiter.samples == 200
     resumed.close()
+
+
+def test_a_second_replay_or_learner_on_one_run_directory_is_refused(tmp_path):
+    """One replay and one learner per run: the second of either exits 1 naming the first's pid."""
+    from rpf.common.role_lock import RoleLock
+
+    cfg = make_cfg(tmp_path)
+    ports = [f"transport.replay_listen=tcp/127.0.0.1:{free_tcp_port()}", f"run_dir={tmp_path}"]
+    first = _start([f"transport.replay_listen={cfg.transport.replay_listen[0]}", f"run_dir={tmp_path}",
+                    f"transport.namespace={cfg.transport.namespace}"])
+    try:
+        wait_ready(RunDir(tmp_path).ready_marker("replay"), first, timeout_s=60)
+        second = subprocess.run([sys.executable, "-m", "rpf.replay.service",
+                                 *[x for a in ports for x in ("--set", a)]], capture_output=True, text=True, timeout=60)
+        assert second.returncode == 1 and f"another replay (pid {first.pid})" in second.stderr, second.stderr
+    finally:
+        _stop(first)
+    held = RoleLock(RunDir(tmp_path), "learner")                 # as a running learner holds it
+    try:
+        learner = subprocess.run([sys.executable, "-m", "rpf.learner.learner_worker", "--set", f"run_dir={tmp_path}",
+                                  "--set", f"transport.replay_listen=tcp/127.0.0.1:{free_tcp_port()}"],
+                                 capture_output=True, text=True, timeout=60)
+        assert learner.returncode == 1 and "another learner" in learner.stderr, learner.stderr
+    finally:
+        held.release()
+    RoleLock(RunDir(tmp_path), "replay").release()               # free again once the first is gone
