@@ -100,6 +100,23 @@ class WeightsClient:
         self._inbox.close()
 
 
+MAX_CONSECUTIVE_FAILURES = 5
+
+
+def episode_or_discard(env: HighwayEnv, actor: PolicyActor, adder: TransitionAdder, seed: int) -> EpisodeResult | None:
+    """One training episode; None when the simulation failed in it (libsumo raised: a SUMO
+    error, a crashed simulation).  The failure is logged with the episode's seed, so it can be
+    replayed, and what the adder holds of the episode is dropped (a part already sent, at
+    `actor.send_every` steps, stays: those are whole, valid transitions)."""
+    try:
+        return run_episode(env, actor, seed=seed)
+    except Exception as e:          # noqa: BLE001 - whatever SUMO raises; a failing streak re-raises in run()
+        dropped = adder.discard()
+        log.error("simulation failed in the episode with seed %d (%s: %s); episode discarded (%d unsent "
+                  "transitions dropped), going on", seed, type(e).__name__, e, dropped)
+        return None
+
+
 class ActorWorker:
     """Wires a training PolicyActor to replay (adder -> ReplayWriter), the learner's weights
     and episode statistics, and runs the episode loop."""
@@ -117,6 +134,7 @@ class ActorWorker:
         self._episodes_pub = self.transport.publisher(keys.learner_episodes)
         self._status = self.transport.queryable(keys.actor_status(actor_id), self._on_status)
         self.episodes = 0
+        self.simulation_failures = 0
         self.sent = 0
         self.started = time.monotonic()
         self.metrics = ActorMetrics(metrics or ProcessMetrics("actor", cfg.metrics), actor_id, cfg.agent.k,
@@ -128,6 +146,7 @@ class ActorWorker:
     def counters(self) -> dict:
         a = self.actor
         return {"episodes": self.episodes, "env_steps": a.env_steps, "sent": self.sent,
+                "simulation_failures": self.simulation_failures,
                 "weight_version": a.version, "weights_received": self.weights.received,
                 "weights_rejected": self.weights.rejected, "writer_blocked_s": self.writer.blocked_s,
                 "writer_resends": self.writer.resends,
@@ -161,8 +180,18 @@ class ActorWorker:
         self.wait_for_weights(self.cfg.actor.weights_timeout_s)
         a = self.actor
         last_log = time.monotonic()
+        failures = 0
         while not self.shutdown and (max_episodes is None or self.episodes < max_episodes):
-            res = run_episode(self.env, a, seed=next_training_seed(a))
+            res = episode_or_discard(self.env, a, self.adder, next_training_seed(a))
+            if res is None:
+                failures += 1
+                self.simulation_failures += 1
+                if failures >= MAX_CONSECUTIVE_FAILURES:
+                    raise RuntimeError(f"SUMO failed in {failures} episodes in a row; giving up")
+                self.env.close()
+                self.env = HighwayEnv(self.cfg.env)             # a fresh simulation
+                continue
+            failures = 0
             self.metrics.on_episode(a.member, res, a.env_steps)
             self._episodes_pub.put(encode(episode_stats(self.actor_id, self.episodes, a.member, res, a.version,
                                                         a.env_steps, self.cfg.agent.c_v_safe)))

@@ -58,6 +58,12 @@ class TransitionAdder:
         if self.n:
             self._send(self.take())
 
+    def discard(self) -> int:
+        """Drop what is buffered (an episode that failed); returns how many transitions."""
+        n, self.n = self.n, 0
+        self.stored -= n
+        return n
+
     def take(self) -> Transitions:
         """What is buffered, as one Transitions (copied), and empty the buffer."""
         t = Transitions(**{f: a[:self.n].copy() for f, a in self._cols.items()},

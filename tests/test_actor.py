@@ -183,3 +183,31 @@ def test_rpf_transitions_carry_the_priors_outputs_on_s_and_s_and_actions_are_unc
     finally:
         env.close()
     np.testing.assert_array_equal(type(plain[0]).concat(plain).action, t.action)
+
+
+def test_a_simulation_failing_mid_episode_discards_the_episode_and_the_actor_goes_on(caplog):
+    """Issue 14: SUMO raising inside an episode (here: step 4 of one episode, on real libsumo)
+    drops that episode's unsent transitions, logs its seed, and the next episode runs."""
+    from rpf.actors.actor_worker import episode_or_discard
+
+    class FailingOnce(HighwayEnv):
+        calls = 0
+
+        def step(self, action):
+            FailingOnce.calls += 1
+            if FailingOnce.calls == 4:
+                raise RuntimeError("simulated SUMO failure")
+            return super().step(action)
+
+    actor, adder, sent = _actor()
+    env = FailingOnce(RunConfig().env)
+    try:
+        with caplog.at_level("ERROR"):
+            assert episode_or_discard(env, actor, adder, seed=12345) is None
+        assert "seed 12345" in caplog.text and "simulated SUMO failure" in caplog.text
+        assert adder.n == 0 and adder.stored == 0 and sent == []      # nothing of the failed episode sent
+        res = episode_or_discard(env, actor, adder, seed=777)
+        assert res is not None and res.length > 0
+        assert len(type(sent[0]).concat(sent)) == adder.stored > 0
+    finally:
+        env.close()
