@@ -65,6 +65,8 @@ class WeightsClient:
         self._actor = actor
         self.origin: int | None = None      # the learner process the current weights came from
         self.rejected = 0
+        self.rejected_by_reason: dict[str, int] = {}
+        self.stale = 0                       # valid but not newer than what the actor has
         self.received = 0
         self.received_at: float | None = None   # monotonic time the acting weights arrived
 
@@ -77,11 +79,15 @@ class WeightsClient:
     def update(self, timeout: float = 0.0) -> bool:
         """Apply the newest weights if a newer version arrived; True if weights changed."""
         raw = self._inbox.recv(timeout) if (timeout > 0 or len(self._inbox)) else None
-        if raw is None:
-            return False
+        return False if raw is None else self.apply(raw)
+
+    def apply(self, raw: bytes) -> bool:
+        """One received weights message: applied if valid and newer (True), else counted by
+        reason and dropped; the acting weights are then those of before (never a part, never NaN)."""
         try:
             msg = decode(raw, WeightsMsg, 64 * 1024 * 1024)
             if not self.is_newer(msg, self.origin, self._actor.version):
+                self.stale += 1
                 return False
             self._actor.set_weights(msg.version, msg.weights)
             if msg.origin != self.origin and self.origin is not None:
@@ -89,7 +95,9 @@ class WeightsClient:
             self.origin = msg.origin
             self._actor.global_steps = msg.transitions
         except (WireError, ValueError) as e:
+            reason = e.reason if isinstance(e, WireError) else "weights"
             self.rejected += 1
+            self.rejected_by_reason[reason] = self.rejected_by_reason.get(reason, 0) + 1
             log.warning("rejected a weights message: %s", e)
             return False
         self.received += 1

@@ -25,6 +25,7 @@ class PolicyActor:
     def __init__(self, net: ActingNetwork | None, rule: str, cfg: AgentConfig | None = None, *,
                  rng: np.random.Generator | None = None, adder: Adder | None = None,
                  variable_client: VariableClient | None = None, c_v_safe: float | None = None, name: str = ""):
+        self.expect = None if cfg is None else (cfg.k, float(np.float32(cfg.beta)))   # (K, beta) weights must have
         self.cfg = cfg or AgentConfig()
         self.rule = rule
         self.c_v_safe = float(self.cfg.c_v_safe if c_v_safe is None else c_v_safe)
@@ -46,13 +47,15 @@ class PolicyActor:
         return 0 if self.net is None else self.net.k
 
     def set_weights(self, version: int, weights: dict[str, np.ndarray]) -> None:
-        """New acting weights (validated by ActingNetwork; on error the old ones stay)."""
-        if self.net is None:
-            net = ActingNetwork(weights)
-            check_rule_fits(self.rule, net.k, self.c_v_safe)
-            self.net = net
-        else:
-            self.net.load(weights)
+        """New acting weights (validated by ActingNetwork, and against this actor's K and beta
+        when it has a config: a message of another run's shape is refused; on error the old
+        weights stay)."""
+        net = ActingNetwork(weights)
+        if self.expect is not None and (net.k, net.beta) != self.expect:
+            raise ValueError(f"weights for K={net.k}, beta={net.beta}; this actor runs K={self.expect[0]}, "
+                             f"beta={self.expect[1]}")
+        check_rule_fits(self.rule, net.k, self.c_v_safe)
+        self.net = net
         self.version = version
 
     # --- common/core.Actor ---------------------------------------------------------------
