@@ -205,11 +205,15 @@ class EpisodeStatsMsg(Message):
 
     @classmethod
     def _unpack(cls, d: dict) -> EpisodeStatsMsg:
-        return cls(get_int(d, "actor_id"), get_int(d, "episode"), get_int(d, "seed"), get_int(d, "member"),
+        median, above = get_float(d, "cv_median", optional=True), get_float(d, "cv_above_safe", optional=True)
+        if median is not None and median < 0:
+            raise WireError("value_range", f"field 'cv_median': {median} < 0")
+        if above is not None and not 0.0 <= above <= 1.0:
+            raise WireError("value_range", f"field 'cv_above_safe': {above} outside [0, 1]")
+        return cls(get_int(d, "actor_id"), get_int(d, "episode"), get_int(d, "seed"), get_int(d, "member", 0, 1023),
                    get_float(d, "ret"), get_int(d, "length"), get_typed(d, "collision", bool),
                    get_typed(d, "off_road", bool), get_int(d, "near_collisions"), get_int(d, "lane_changes"),
-                   get_float(d, "cv_median", optional=True), get_float(d, "cv_above_safe", optional=True),
-                   get_int(d, "cv_nonfinite"), get_int(d, "weight_version", -1), get_int(d, "env_steps"))
+                   median, above, get_int(d, "cv_nonfinite"), get_int(d, "weight_version", -1), get_int(d, "env_steps"))
 
 
 @dataclass
