@@ -22,6 +22,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from rpf.common.batches import Transitions
 from rpf.common.cli import EXIT_BAD_CONFIG, config_error, config_parser, parse_config
 from rpf.common.config import ConfigError, RunConfig, membership_p, replay_entropy
@@ -329,24 +331,34 @@ class ReplayService:
         message wholly in the buffer, not the last acknowledged one (acks go out in groups), so
         after a restore the writers' resends add exactly what the snapshot lacks."""
         t0 = time.monotonic()
+        staging = self._staging()                 # allocated and touched outside the lock (page faults)
         if not self._message_lock.acquire(timeout=wait_s):
             log.warning("snapshot skipped: a message has waited %.0f s on the rate limiter", wait_s)
             return 0
         try:
             with self._data:
+                t_lock = time.monotonic()
                 with self._cv:
                     writers = {i: w.in_buffer for i, w in self._writers.items()}
                     counters = dataclasses.asdict(self.counters)
-                # A copy (a memcpy, ~0.2 s for a full 500k buffer) and the write outside the
-                # lock: writing and hashing ~1 GB under it stopped sampling and inserts for 3-4 s.
+                # A copy (a memcpy into memory touched beforehand: ~0.2 s for a full 500k buffer) and
+                # the write outside the lock: writing and hashing ~1 GB under it stopped sampling and
+                # inserts for 3-4 s, and copying into fresh memory (page faults) for 2-9 s.
                 meta, limiter = self.buffer.state_meta(), self.limiter.state()
-                arrays = {name: a.copy() for name, a in self.buffer.state_arrays().items()}
+                arrays = {}
+                for name, src in self.buffer.state_arrays().items():
+                    dst = staging.get(name)
+                    if dst is not None and len(dst) >= len(src):
+                        arrays[name] = dst[:len(src)]
+                        np.copyto(arrays[name], src)
+                    else:
+                        arrays[name] = src.copy()
                 wal_next = self.wal.rotate() if self.wal is not None else 0    # the log from here on
-                held = time.monotonic() - t0
+                held = time.monotonic() - t_lock
         finally:
             self._message_lock.release()
         nbytes = save_replay_state(self.snapshot_path, meta, arrays, limiter, writers, counters, wal_next)
-        del arrays
+        del arrays, staging
         if self.wal is not None:
             with self._data:
                 self.wal.drop_before(wal_next)      # the snapshot on disk holds those
@@ -357,6 +369,17 @@ class ReplayService:
         log.info("snapshot %s: %d transitions, %.1f MB in %.2f s (inserts and samples held %.2f s)",
                  self.snapshot_path, int(meta["size"]), nbytes / 1e6, time.monotonic() - t0, held)
         return nbytes
+
+    def _staging(self, margin: int = 100_000) -> dict[str, np.ndarray]:
+        """Arrays for a snapshot's copy of the buffer, for its size now plus `margin` rows (what
+        arrives before the lock is taken), every page touched."""
+        n = min(self.buffer.capacity, self.buffer.size + margin)
+        out = {}
+        for name, src in self.buffer.state_arrays().items():
+            a = np.empty((n, *src.shape[1:]), src.dtype)
+            a.reshape(-1).view(np.uint8)[::4096] = 0
+            out[name] = a
+        return out
 
     def restore(self) -> None:
         """Load the snapshot whole (if any), then store again what the write-ahead log holds
