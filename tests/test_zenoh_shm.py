@@ -26,8 +26,10 @@ N = 6
 SIZE = 337_166                       # one encoded [10, 32] SampledBatchMsg (odd on purpose)
 
 
-def deliver(shm: bool, shm_publish: bool) -> tuple[list[bytes], list[bytes], int]:
-    """N large payloads and one small one from a sender to a receiver session."""
+def deliver(shm: bool, shm_publish: bool, warm_up: bool = False) -> tuple[list[bytes], list[bytes], int]:
+    """N large payloads and one small one from a sender to a receiver session.  `warm_up`:
+    first large puts until one arrives by SHM (Zenoh sets SHM up lazily, and on a loaded
+    machine that took more than one put), not counted."""
     ep = tcp_endpoint(free_tcp_port())
     rng = np.random.default_rng(1)
     sent = [rng.bytes(SIZE) for _ in range(N)] + [b"small"]
@@ -44,6 +46,15 @@ def deliver(shm: bool, shm_publish: bool) -> tuple[list[bytes], list[bytes], int
         sub = rx.subscribe("t/shm", on)
         pub = tx.publisher("t/shm")
         time.sleep(0.3)                              # subscription known to the sender
+        if warm_up:
+            deadline = time.monotonic() + 10
+            while rx.shm_payloads == 0 and time.monotonic() < deadline:
+                pub.put(rng.bytes(SIZE))
+                time.sleep(0.05)
+            time.sleep(0.2)                          # the warm-up's last ones have arrived
+            got.clear()
+            done.clear()
+            rx.shm_payloads = 0
         for payload in sent:
             pub.put(payload)
             time.sleep(0.05)
@@ -62,9 +73,9 @@ def test_explicit_shm_provider_put_arrives_exact_as_zshm():
 
 @pytest.mark.timeout(60)
 def test_zenoh_defaults_already_hand_large_puts_over_by_shm():
-    sent, got, n_shm = deliver(shm=True, shm_publish=False)
+    sent, got, n_shm = deliver(shm=True, shm_publish=False, warm_up=True)
     assert got == sent
-    assert n_shm >= N - 1                            # the first may go before the lazy SHM set-up
+    assert n_shm == N                                # once set up, every large one
 
 
 @pytest.mark.timeout(60)
