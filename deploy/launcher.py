@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import subprocess
 import sys
 import time
@@ -225,7 +226,8 @@ def main(argv: list[str] | None = None) -> int:
         order = [s.name for s in specs if s.name.startswith("actor")] + \
                 [s.name for s in specs if s.name == "eval"] + ["learner", "replay"]
         codes = sup.stop_all(order, timeout_s=60.0)
-        bad = {n: c for n, c in codes.items() if c not in (None, 0)}
+        # 128 + SIGTERM: the clean stop our SIGTERM asked for (common/shutdown.py)
+        bad = {n: c for n, c in codes.items() if c not in (None, 0, 128 + signal.SIGTERM)}
         if bad:
             log.warning("children exited non-zero at shutdown: %s", bad)
         metrics.close()
