@@ -6,7 +6,9 @@ stores them as the rate limiter allows, then acknowledges (writers block on thei
 window, so fast actors are held back instead of losing data); one sampler thread draws
 [K, B] batches and pushes them to each learner against its credits (the learner always
 has `prefetch` batches in flight or waiting); the main thread snapshots on an interval and
-on SIGTERM/SIGINT, and sends heartbeat acks.  Protocol details: replay/client.py.
+on SIGTERM/SIGINT, and sends heartbeat acks.  Protocol details: replay/client.py.  An
+insert is acknowledged once it is in the write-ahead log; snapshot and recovery:
+replay/persistence.py.
 Once it serves, the process writes its readiness marker run_dir/status/replay.ready (pid,
 endpoints; the contract: deploy/readiness.py) for the launcher, and removes it when it stops.
 """
@@ -19,10 +21,7 @@ import logging
 import secrets
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-
-import numpy as np
 
 from rpf.common.batches import Transitions
 from rpf.common.cli import EXIT_BAD_CONFIG, config_error, config_parser, parse_config
@@ -50,9 +49,10 @@ from rpf.common.wire import (
 )
 from rpf.replay.buffer import ReplayBuffer
 from rpf.replay.learners import LearnerRegistry
+from rpf.replay.persistence import DurableState, ReplayCounters, WriterState
 from rpf.replay.rate_limiter import RateLimiter
-from rpf.replay.snapshot import SnapshotError, load_replay_state, save_replay_state
-from rpf.replay.wal import WALError, WriteAheadLog, read_records, segments
+from rpf.replay.snapshot import SnapshotError
+from rpf.replay.wal import WALError, WriteAheadLog, segments
 
 log = logging.getLogger("rpf.replay")
 LEARNER_EXPIRY_S = 10.0
@@ -60,34 +60,7 @@ WRITER_EXPIRY_S = 24 * 3600.0        # a writer idle this long is dropped from t
 HEARTBEAT_S = 1.0
 
 
-@dataclass
-class ReplayCounters:
-    """Every counter of the service in one place (status queries, later Prometheus)."""
-    messages_stored: int = 0
-    batches_sent: int = 0
-    duplicates: int = 0          # resent messages already received
-    gaps: int = 0                # messages ahead of the next expected seq (writer resends)
-    skipped_seqs: int = 0        # seqs a writer reported stored that this instance never saw
-    overload: int = 0            # dropped because too many messages were queued (resent later)
-    rejected: dict[str, int] = field(default_factory=dict)   # bad messages by WireError reason
-    insert_wait_s: float = 0.0   # inserter blocked by the rate limiter
-    sample_wait_s: float = 0.0   # credit available but the rate limiter said wait
-    snapshots: int = 0
-    snapshot_bytes: int = 0
-    snapshot_s: float = 0.0
-    snapshot_hold_s: float = 0.0           # of which inserts and samples were held (the copy)
-    restored_inserts: int = 0
-
-
-@dataclass
-class _Writer:
-    received: int = 0
-    stored: int = 0             # acknowledged as stored
-    last_seen: float = 0.0
-    in_buffer: int = 0          # every message up to this seq is wholly in the buffer (what a snapshot records)
-
-
-class ReplayService:
+class ReplayService(DurableState):
     """The buffer, its rate limiter and the insert/sample protocol; Zenoh optional (tests)."""
 
     def __init__(self, cfg: RunConfig, restore: bool = True):
@@ -108,7 +81,7 @@ class ReplayService:
         self._data = threading.Lock()          # buffer + limiter records + counters
         self._message_lock = threading.Lock()  # held while one message is being stored (snapshots wait)
         self._cv = threading.Condition()       # writers, pending queue, learners
-        self._writers: dict[int, _Writer] = {}
+        self._writers: dict[int, WriterState] = {}
         self._pending: collections.deque[tuple[int, int, Transitions, bytes]] = collections.deque()
         self.learners = LearnerRegistry(None, self.keys, self.k, self.batch_size, LEARNER_EXPIRY_S, self.with_prior,
                                         self._learner_connected)
@@ -140,7 +113,7 @@ class ReplayService:
             return
         nack = False
         with self._cv:
-            w = self._writers.setdefault(msg.writer_id, _Writer())
+            w = self._writers.setdefault(msg.writer_id, WriterState())
             w.last_seen = time.monotonic()
             if msg.base_seq - 1 > w.received:            # writer knows these are stored
                 self.counters.skipped_seqs += msg.base_seq - 1 - w.received
@@ -320,105 +293,6 @@ class ReplayService:
                      writers=len(self._writers), learners=self.learners.describe(),
                      service_id=self.service_id, snapshot_path=str(self.snapshot_path))
         return c
-
-    def snapshot(self, wait_s: float = 60.0) -> int:
-        """Write buffer, masks, counters, RNG and protocol state atomically; returns bytes (0 when
-        a message being stored did not finish within wait_s: the rate limiter holds it, the
-        learner being away; the next interval tries again).
-
-        Consistent at message boundaries: a message stored in part is not in it (it waits for
-        the inserter to finish the message), and each writer's sequence number is the last
-        message wholly in the buffer, not the last acknowledged one (acks go out in groups), so
-        after a restore the writers' resends add exactly what the snapshot lacks."""
-        t0 = time.monotonic()
-        staging = self._staging()                 # allocated and touched outside the lock (page faults)
-        if not self._message_lock.acquire(timeout=wait_s):
-            log.warning("snapshot skipped: a message has waited %.0f s on the rate limiter", wait_s)
-            return 0
-        try:
-            with self._data:
-                t_lock = time.monotonic()
-                with self._cv:
-                    writers = {i: w.in_buffer for i, w in self._writers.items()}
-                    counters = dataclasses.asdict(self.counters)
-                # A copy (a memcpy into memory touched beforehand: ~0.2 s for a full 500k buffer) and
-                # the write outside the lock: writing and hashing ~1 GB under it stopped sampling and
-                # inserts for 3-4 s, and copying into fresh memory (page faults) for 2-9 s.
-                meta, limiter = self.buffer.state_meta(), self.limiter.state()
-                arrays = {}
-                for name, src in self.buffer.state_arrays().items():
-                    dst = staging.get(name)
-                    if dst is not None and len(dst) >= len(src):
-                        arrays[name] = dst[:len(src)]
-                        np.copyto(arrays[name], src)
-                    else:
-                        arrays[name] = src.copy()
-                wal_next = self.wal.rotate() if self.wal is not None else 0    # the log from here on
-                held = time.monotonic() - t_lock
-        finally:
-            self._message_lock.release()
-        nbytes = save_replay_state(self.snapshot_path, meta, arrays, limiter, writers, counters, wal_next)
-        del arrays, staging
-        if self.wal is not None:
-            with self._data:
-                self.wal.drop_before(wal_next)      # the snapshot on disk holds those
-        with self._data:
-            self.counters.snapshots += 1
-            self.counters.snapshot_bytes, self.counters.snapshot_s = nbytes, time.monotonic() - t0
-            self.counters.snapshot_hold_s = held
-        log.info("snapshot %s: %d transitions, %.1f MB in %.2f s (inserts and samples held %.2f s)",
-                 self.snapshot_path, int(meta["size"]), nbytes / 1e6, time.monotonic() - t0, held)
-        return nbytes
-
-    def _staging(self, margin: int = 100_000) -> dict[str, np.ndarray]:
-        """Arrays for a snapshot's copy of the buffer, for its size now plus `margin` rows (what
-        arrives before the lock is taken), every page touched."""
-        n = min(self.buffer.capacity, self.buffer.size + margin)
-        out = {}
-        for name, src in self.buffer.state_arrays().items():
-            a = np.empty((n, *src.shape[1:]), src.dtype)
-            a.reshape(-1).view(np.uint8)[::4096] = 0
-            out[name] = a
-        return out
-
-    def restore(self) -> None:
-        """Load the snapshot whole (if any), then store again what the write-ahead log holds
-        after it; or raise SnapshotError / WALError and keep the empty buffer."""
-        r = self.cfg.replay
-        buf = ReplayBuffer(r.capacity, self.k, membership_p(self.cfg), replay_entropy(self.cfg.seed),
-                           with_prior=self.with_prior)
-        limiter = RateLimiter(r.samples_per_insert, max(1, r.learning_starts), r.error_buffer)
-        restored, writers, wal_next = ReplayCounters(), {}, 0
-        if self.snapshot_path.exists():
-            buf, limiter_state, writers, counters, wal_next = load_replay_state(
-                self.snapshot_path, r.capacity, self.k, membership_p(self.cfg), self.with_prior)
-            try:
-                limiter.load_state(limiter_state)
-                restored = ReplayCounters(**counters)
-            except (KeyError, TypeError, ValueError) as e:
-                raise SnapshotError(f"{self.snapshot_path}: snapshot state rejected: {e!r}") from None
-        restored.restored_inserts = buf.inserts
-        ws = {i: _Writer(s, s, time.monotonic(), s) for i, s in writers.items()}
-        replayed = 0
-        for raw in read_records(self.wal_dir, wal_next):
-            try:
-                msg = decode(raw, TransitionsMsg, max(r.max_message_bytes, len(raw)))
-                self._check_prior(msg.transitions.prior)
-            except WireError as e:
-                raise WALError(f"{self.wal_dir}: a logged message does not decode: {e}") from None
-            w = ws.setdefault(msg.writer_id, _Writer())
-            if msg.seq <= w.in_buffer:
-                continue
-            limiter.record_insert(len(msg.transitions), buf.add(msg.transitions))
-            w.received = w.stored = w.in_buffer = msg.seq
-            w.last_seen = time.monotonic()
-            restored.messages_stored += 1
-            replayed += 1
-        self.buffer, self.limiter, self.counters, self._writers = buf, limiter, restored, ws
-        self._insert_chunk = self.limiter.insert_chunk()
-        log.info("restored %s: %d transitions (%d inserted in all), %d messages from the write-ahead log",
-                 self.snapshot_path if self.snapshot_path.exists() else "(no snapshot)", buf.size, buf.inserts,
-                 replayed)
 
     def start(self, transport: Transport) -> None:
         self._transport = transport
