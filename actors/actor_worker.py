@@ -30,7 +30,7 @@ from rpf.common.logs import setup_logging
 from rpf.common.metrics import MetricsError, ProcessMetrics
 from rpf.common.shutdown import ShutdownFlag
 from rpf.common.transport import Transport
-from rpf.common.wire import EpisodeStatsMsg, StatusMsg, WeightsMsg, WireError, decode, encode
+from rpf.common.wire import EpisodeStatsMsg, StatusMsg, WeightsMsg, WireError, bind_run, decode, encode
 from rpf.replay.adder import TransitionAdder
 from rpf.replay.client import ReplayWriter
 
@@ -72,9 +72,9 @@ class WeightsClient:
 
     @staticmethod
     def is_newer(msg: WeightsMsg, origin: int | None, version: int) -> bool:
-        """Newer within one learner process; anything from another (a restarted or resumed
+        """Newer within one learner process; a newer learner epoch (a restarted or resumed
         learner, whose versions restart at its checkpoint's) replaces what we have."""
-        return msg.origin != origin or msg.version > version
+        return origin is None or msg.origin > origin or (msg.origin == origin and msg.version > version)
 
     def update(self, timeout: float = 0.0) -> bool:
         """Apply the newest weights if a newer version arrived; True if weights changed."""
@@ -86,11 +86,13 @@ class WeightsClient:
         reason and dropped; the acting weights are then those of before (never a part, never NaN)."""
         try:
             msg = decode(raw, WeightsMsg, 64 * 1024 * 1024)
+            if self.origin is not None and msg.origin < self.origin:
+                raise WireError("superseded", f"weights of learner epoch {msg.origin}, older than {self.origin}")
             if not self.is_newer(msg, self.origin, self._actor.version):
                 self.stale += 1
                 return False
             self._actor.set_weights(msg.version, msg.weights)
-            if msg.origin != self.origin and self.origin is not None:
+            if self.origin is not None and msg.origin != self.origin:
                 log.info("weights from a new learner process (version %d)", msg.version)
             self.origin = msg.origin
             self._actor.global_steps = msg.transitions
@@ -229,6 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     if cfg is None:
         return EXIT_BAD_CONFIG
     setup_logging(f"actor-{args.actor_id}", cfg.log_level)
+    bind_run(cfg.run_id)                # every message stamped with, and checked for, this run
     shutdown = ShutdownFlag()
     metrics = ProcessMetrics(f"actor-{args.actor_id}", cfg.metrics)
     try:

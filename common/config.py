@@ -7,6 +7,7 @@ Unknown keys and values of the wrong type are errors that name the key.
 from __future__ import annotations
 
 import dataclasses
+import re
 import tomllib
 import types
 import typing
@@ -169,6 +170,10 @@ class MetricsConfig:
 @dataclass
 class RunConfig:
     run_dir: str = "runs/default"
+    # Every wire message carries it and every role refuses another run's (common/wire.py).
+    # rpf-train makes one for a new run and keeps it in the run's config.toml; "" = unnamed
+    # (processes started by hand or by compose with the same config still agree on it).
+    run_id: str = ""
     # The run seed (SPEC §5): it alone sets every random stream of a run: the networks' and
     # priors' initialisation, each actor's episode seeds and member draws, the replay's masks
     # and sampling.  Runs with different seeds differ in all of them (agent_seed, actor_entropy, replay_entropy).
@@ -297,12 +302,17 @@ def membership_p(cfg: RunConfig) -> float:
     return 1.0 if cfg.agent.algo == "dqn" else cfg.replay.p_add
 
 
+RUN_ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{0,64}")
+
+
 def validate(cfg: RunConfig) -> None:
     """Cross-field checks that a type alone cannot express."""
     if cfg.agent.algo not in ALGOS:
         raise ConfigError(f"agent.algo: expected one of {ALGOS}, got {cfg.agent.algo!r}")
     if cfg.seed < 0:
         raise ConfigError(f"seed must be >= 0, got {cfg.seed}")
+    if not RUN_ID_PATTERN.fullmatch(cfg.run_id):
+        raise ConfigError(f"run_id: at most 64 letters, digits, '-' or '_', got {cfg.run_id!r}")
     if cfg.agent.n_members < 1:
         raise ConfigError(f"agent.n_members must be >= 1, got {cfg.agent.n_members}")
     if not 0.0 < cfg.replay.p_add <= 1.0:

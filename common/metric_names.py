@@ -73,6 +73,12 @@ REPLAY = (
       lambda s: {"insert": s["insert_wait_s"], "sample": s["sample_wait_s"]}, ("side",)),
     M("rpf_replay_rejected_messages_total", COUNTER, "Insert messages refused as invalid, by decode reason.",
       lambda s: {r: s["rejected"].get(r, 0) for r in sorted({*REASONS, *s["rejected"]})}, ("reason",)),
+    M("rpf_replay_rejected_credit_messages_total", COUNTER, "Sample credits refused as invalid, by decode reason.",
+      lambda s: {r: s["rejected_credits"].get(r, 0) for r in sorted({*REASONS, *s["rejected_credits"]})},
+      ("reason",)),
+    M("rpf_replay_rejected_control_messages_total", COUNTER, "Control messages refused as invalid, by decode "
+      "reason.", lambda s: {r: s["rejected_control"].get(r, 0) for r in sorted({*REASONS, *s["rejected_control"]})},
+      ("reason",)),
     M("rpf_replay_overload_messages_total", COUNTER, "Insert messages dropped because too many were queued "
       "(their writers resend them).", "overload"),
     M("rpf_replay_duplicate_messages_total", COUNTER, "Resent insert messages that had already arrived.",

@@ -1,11 +1,17 @@
 """Every message on the wire, defined once: msgpack maps with columnar raw arrays.
 
-A message is a msgpack map {"v": SCHEMA_VERSION, "t": <type>, <fields>...}.  An array is
+A message is a msgpack map {"v": SCHEMA_VERSION, "t": <type>, "run": <run id>, <fields>...}
+("run" absent when the run is unnamed).  An array is
 the triple [dtype string, shape list, raw little-endian bytes], one per field (columnar),
 so a batch of N transitions costs six arrays, not N dicts.  `decode` trusts nothing: size,
 msgpack structure, version, type, every field's presence, type, dtype, shape and value
 range are checked, and any failure raises `WireError` whose `reason` names the category
 (services count rejections by it) and whose message names the bad value.
+
+Run identity: every message carries the run id its process was bound to at entry
+(`bind_run`, from `RunConfig.run_id`), and `decode` refuses another run's messages
+(`wrong_run`), so two runs whose endpoints meet (a second `rpf-train` pointed at the first
+one's ports, a stale container) can neither insert into nor act on each other.
 """
 from __future__ import annotations
 
@@ -33,10 +39,23 @@ from rpf.common.wire_fields import (
 
 __all__ = ["REASONS", "WireError", "SCHEMA_VERSION", "DEFAULT_MAX_BYTES", "encode", "decode", "Message",
            "MESSAGE_TYPES", "TransitionsMsg", "SampledBatchMsg", "WeightsMsg", "EpisodeStatsMsg",
-           "StatusMsg", "InsertAckMsg", "SampleCreditMsg", "SampledSlotMsg", "ControlMsg"]
+           "StatusMsg", "InsertAckMsg", "SampleCreditMsg", "SampledSlotMsg", "ControlMsg", "bind_run", "bound_run"]
 
 SCHEMA_VERSION = 1
 DEFAULT_MAX_BYTES = 64 * 1024 * 1024
+_run_id = ""          # this process's run (bind_run); "" for a process outside any named run
+
+
+def bind_run(run_id: str) -> None:
+    """Process-wide, at a role's entry: stamp and expect `run_id` on every message."""
+    global _run_id
+    if not isinstance(run_id, str):
+        raise TypeError(f"run id must be a string, got {type(run_id).__name__}")
+    _run_id = run_id
+
+
+def bound_run() -> str:
+    return _run_id
 
 
 # ---------------------------------------------------------------- batches
@@ -150,8 +169,10 @@ class SampledBatchMsg(Message):
 class WeightsMsg(Message):
     """Learner -> actors: every parameter tensor of the K members (and priors), float32.
     `transitions` is the run's transition count when sent (drives the DQN epsilon schedule).
-    `origin` is random per learner process: versions compare only within one origin, since a
-    learner resumed from a checkpoint counts again from that checkpoint's version."""
+    `origin` is the learner process's epoch (its start time in ns): versions compare only within
+    one origin, since a learner resumed from a checkpoint counts again from that checkpoint's
+    version; a newer origin supersedes an older one (a second learner, or an old one still
+    running, is then ignored by actors instead of their flipping between the two)."""
     TYPE: ClassVar[str] = "weights"
     version: int
     algo: str
@@ -251,7 +272,8 @@ class SampleCreditMsg(Message):
     A co-located learner also offers shared-memory slots (replay/batch_slots.py).  `updates`:
     the learner's update count (-1: unknown), with which the service reconciles its rate
     limiter's sample count when a learner connects (a restarted learner resumed from a
-    checkpoint lost the updates since; a restarted service lost its batches in flight)."""
+    checkpoint lost the updates since; a restarted service lost its batches in flight).
+    `epoch`: the learner process's (WeightsMsg.origin); the service serves the newest epoch only."""
     TYPE: ClassVar[str] = "sample_credit"
     learner_id: str
     received: int
@@ -261,6 +283,7 @@ class SampleCreditMsg(Message):
     shm_token: str = ""
     n_slots: int = 0
     updates: int = -1
+    epoch: int = 0
 
     @classmethod
     def _unpack(cls, d: dict) -> SampleCreditMsg:
@@ -272,7 +295,7 @@ class SampleCreditMsg(Message):
             raise WireError("value_range", "credit host/shm fields longer than 256 characters")
         updates = get_int(d, "updates", -1) if "updates" in d else -1
         return cls(lid, get_int(d, "received"), get_int(d, "window", 1, 1024), *strs, get_int(d, "n_slots", 0, 1025),
-                   updates)
+                   updates, get_int(d, "epoch") if "epoch" in d else 0)
 
 
 @dataclass
@@ -309,14 +332,16 @@ def encode(msg: Message) -> bytes:
     """Message -> msgpack bytes (arrays copied once, as raw little-endian buffers)."""
     if MESSAGE_TYPES.get(getattr(type(msg), "TYPE", "")) is not type(msg):
         raise TypeError(f"not a wire message: {type(msg).__name__}")
-    return msgpack.packb({"v": SCHEMA_VERSION, "t": msg.TYPE, **msg._pack()}, use_bin_type=True)
+    head = {"v": SCHEMA_VERSION, "t": msg.TYPE, **({"run": _run_id} if _run_id else {})}   # absent: unnamed
+    return msgpack.packb({**head, **msg._pack()}, use_bin_type=True)
 
 
 def decode(raw: bytes, expect: type[Message] | tuple[type[Message], ...] | None = None,
-           max_bytes: int = DEFAULT_MAX_BYTES) -> Message:
+           max_bytes: int = DEFAULT_MAX_BYTES, check_run: bool = True) -> Message:
     """msgpack bytes -> a validated Message, or WireError naming what is wrong.
 
     Arrays in the result are read-only views of `raw`'s decoded buffers (copy to write).
+    `check_run=False` only for bytes this run wrote itself (the replay's write-ahead log).
     """
     if len(raw) > max_bytes:
         raise WireError("oversize", f"{len(raw)} bytes > limit {max_bytes}")
@@ -335,7 +360,10 @@ def decode(raw: bytes, expect: type[Message] | tuple[type[Message], ...] | None 
         raise WireError("unknown_type", f"message type {kind!r}")
     if expect is not None and not issubclass(cls, expect):
         raise WireError("unexpected_type", f"got {kind!r}, expected {expect}")
-    known = {f.name for f in fields(cls)} | {"v", "t"}  # type: ignore[arg-type]
+    run = d.get("run", "")
+    if check_run and run != _run_id:
+        raise WireError("wrong_run", f"{kind} from run {run!r}, this process serves run {_run_id!r}")
+    known = {f.name for f in fields(cls)} | {"v", "t", "run"}  # type: ignore[arg-type]
     unknown = set(d) - known
     if unknown:
         raise WireError("unknown_field", f"{kind}: unknown fields {sorted(unknown)}")

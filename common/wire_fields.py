@@ -11,7 +11,8 @@ from typing import Any
 import numpy as np
 
 REASONS = ("oversize", "malformed", "version", "unknown_type", "unexpected_type", "missing_field",
-           "unknown_field", "type", "dtype", "shape", "non_finite", "action_range", "value_range")
+           "unknown_field", "type", "dtype", "shape", "non_finite", "action_range", "value_range",
+           "wrong_run", "superseded")   # (superseded: a valid message of an older learner epoch)
 _DTYPES = {"<f4", "<f8", "<i8", "<i4", "|b1", "|u1", "<u2", "<u4"}   # arrays we ever send
 _INT64_MAX = 2**63 - 1
 

@@ -15,10 +15,12 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import secrets
 import signal
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 from tqdm import tqdm
@@ -30,7 +32,7 @@ from rpf.common.metric_names import SUPERVISOR
 from rpf.common.metrics import MetricsError, ProcessMetrics
 from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
-from rpf.deploy.metrics_ports import check_free, describe, metrics_ports
+from rpf.deploy.metrics_ports import check_free, check_listen_free, describe, metrics_ports
 from rpf.deploy.readiness import NotReadyError, wait_ready
 from rpf.deploy.supervisor import ChildSpec, Supervisor
 
@@ -83,12 +85,25 @@ def progress_fields(st: dict) -> dict[str, str]:
             "ep": str(st.get("episodes", 0))}
 
 
+def saved_run_id(run_dir: RunDir) -> str:
+    """The run id in the run directory's config.toml ("" if none: a new run, or one older than run ids)."""
+    try:
+        return str(tomllib.loads(run_dir.config.read_text()).get("run_id", ""))
+    except (FileNotFoundError, tomllib.TOMLDecodeError):
+        return ""
+
+
 def prepare_run_dir(cfg: RunConfig, resume: bool) -> Path:
-    """Refuse to start over an existing run unless resuming; write the resolved config."""
+    """Refuse to start over an existing run unless resuming; give the run its identity (a new
+    one, or on --resume the one it had); write the resolved config."""
     run_dir = RunDir(cfg.run_dir)
     if not resume and run_dir.latest_checkpoint() is not None:
         raise ConfigError(f"{run_dir.root} already holds a run (checkpoints/); pass --resume to continue it "
                           f"or --set run_dir=... for a new one")
+    saved = saved_run_id(run_dir) if resume else ""
+    if cfg.run_id and saved and cfg.run_id != saved:
+        raise ConfigError(f"run_id {cfg.run_id!r} differs from {saved!r}, the id of the run in {run_dir.root}")
+    cfg.run_id = cfg.run_id or saved or secrets.token_hex(6)
     run_dir.logs.mkdir(parents=True, exist_ok=True)
     save_config(cfg, run_dir.config)
     return run_dir.config
@@ -191,6 +206,7 @@ def main(argv: list[str] | None = None) -> int:
         names = [*SERVICES, *(f"actor-{i}" for i in range(cfg.actor.n_actors)), *([] if args.no_eval else ["eval"])]
         ports = metrics_ports(cfg, names)
         check_free(cfg, ports)
+        check_listen_free(cfg)
         config_path = prepare_run_dir(cfg, args.resume)
     except ConfigError as e:
         return config_error(parser, e)
@@ -206,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     except MetricsError as e:
         log.error("%s", e)
         return 1
-    log.info("run %s: %s, %d actors, %d transitions; logs in %s", cfg.run_dir, cfg.agent.algo,
+    log.info("run %s (id %s): %s, %d actors, %d transitions; logs in %s", cfg.run_dir, cfg.run_id, cfg.agent.algo,
              cfg.actor.n_actors, cfg.learner.total_transitions, run_dir.logs)
     log.info("%s", describe(cfg, ports))
     code = 1

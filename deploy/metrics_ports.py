@@ -1,4 +1,5 @@
-"""Where rpf-train's processes serve /metrics: one port per child from metrics.base_port.
+"""Where rpf-train's processes serve /metrics: one port per child from metrics.base_port;
+and the check that the run's Zenoh listen endpoints are free before anything starts.
 
 Layout (common/config.py MetricsConfig): replay base, learner base+1, eval base+2, rpf-train
 itself base+3 (its supervisor's restarts), actor i base+10+i; base_port 0: no endpoints.
@@ -7,6 +8,8 @@ non-zero one is refused rather than silently overridden.  The ports are checked 
 anything starts: an actor whose port is taken would otherwise die and be restarted forever.
 """
 from __future__ import annotations
+
+import re
 
 from rpf.common.config import ConfigError, RunConfig
 from rpf.common.metrics import endpoint_url, port_is_free
@@ -47,3 +50,21 @@ def describe(cfg: RunConfig, ports: dict[str, int]) -> str:
     if not ports:
         return "no /metrics endpoints (metrics.base_port=0)"
     return "metrics: " + ", ".join(f"{n} {endpoint_url(cfg.metrics.host, p)}" for n, p in ports.items())
+
+
+_TCP_ENDPOINT = re.compile(r"(?:tcp|tls)/\[?([^\]]+?)\]?:(\d+)")
+
+
+def check_listen_free(cfg: RunConfig) -> None:
+    """Raise ConfigError naming each taken Zenoh listen endpoint: most likely another run is
+    there, and this run's services would die on start while its actors reached that one."""
+    t = cfg.transport
+    taken = []
+    for key, endpoints in (("replay_listen", t.replay_listen), ("learner_listen", t.learner_listen)):
+        for ep in endpoints:
+            m = _TCP_ENDPOINT.fullmatch(ep)
+            if m and int(m.group(2)) != 0 and not port_is_free(m.group(1), int(m.group(2))):
+                taken.append(f"transport.{key} {ep}")
+    if taken:
+        raise ConfigError(f"Zenoh endpoints in use: {', '.join(taken)} (another run? two runs on one "
+                          f"machine need their own transport.replay_listen and transport.learner_listen)")

@@ -14,7 +14,6 @@ import argparse
 import json
 import logging
 import os
-import secrets
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -32,7 +31,7 @@ from rpf.common.role_lock import RoleLock, RoleLockError
 from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
 from rpf.common.transport import Transport
-from rpf.common.wire import ControlMsg, StatusMsg, WeightsMsg, encode
+from rpf.common.wire import ControlMsg, StatusMsg, WeightsMsg, bind_run, encode
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from rpf.learner.episode_log import EpisodeLog
@@ -108,10 +107,12 @@ class LearnerWorker:
         self._control_pub = self.transport.publisher(self.keys.control)
         # zero_copy: each batch is done with before the next; start_updates: replay's limiter
         # counts samples from this learner's updates on (lost updates are granted again)
-        self.batches = BatchIterator(self.transport, cfg, zero_copy=True, start_updates=self.agent.updates)
+        # this learner process's epoch: actors and replay follow the newest (WeightsMsg.origin)
+        self._origin = time.time_ns()
+        self.batches = BatchIterator(self.transport, cfg, zero_copy=True, start_updates=self.agent.updates,
+                                     epoch=self._origin)
         self._run_transitions = RunTransitions()
         self._started = time.monotonic()
-        self._origin = secrets.randbits(62)          # tells actors this learner process apart
         self._rate = (time.monotonic(), self.c.updates, self.c.transitions, 0)  # (t, updates, transitions, env steps)
         self.rates = {"updates_per_s": 0.0, "transitions_per_s": 0.0, "env_steps_per_s": 0.0}
         self.ready = False                           # serving, and replay answered (marker written)
@@ -279,6 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     if cfg is None:
         return EXIT_BAD_CONFIG
     setup_logging("learner", cfg.log_level)
+    bind_run(cfg.run_id)                # every message stamped with, and checked for, this run
     shutdown = ShutdownFlag()
     try:
         lock = RoleLock(RunDir(cfg.run_dir), "learner")          # one learner per run directory

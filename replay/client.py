@@ -180,13 +180,15 @@ class BatchIterator:
 
     def __init__(self, transport: Transport, cfg: RunConfig, prefetch: int | None = None,
                  learner_id: str | None = None, credit_period_s: float = 0.5, writable: bool = True,
-                 shared_memory: bool = True, zero_copy: bool = False, start_updates: int = -1):
+                 shared_memory: bool = True, zero_copy: bool = False, start_updates: int = -1,
+                 epoch: int = 0):
         self.learner_id = learner_id or f"learner-{secrets.token_hex(4)}"
         self.prefetch = int(prefetch or cfg.replay.prefetch)
         if not 1 <= self.prefetch <= 1023:
             raise ValueError(f"prefetch must be in 1..1023, got {self.prefetch}")
         self._writable, self._zero_copy = writable, zero_copy
         self._start_updates = start_updates       # the learner's updates before its first batch (-1: unknown)
+        self._epoch = epoch                       # the learner process's; the service serves the newest
         self._credit_every = max(1, self.prefetch // 4)
         self._slots = (BatchSlots.create(cfg.agent.k, cfg.agent.batch_size, self.prefetch + 1, cfg.agent.beta != 0.0)
                        if shared_memory else None)
@@ -252,7 +254,7 @@ class BatchIterator:
         self._credit_pub.put(encode(SampleCreditMsg(
             self.learner_id, self.consumed, self.prefetch, self._host if sl else "",
             sl.name if sl else "", sl.token if sl else "", sl.n_slots if sl else 0,
-            self._start_updates + self.consumed if self._start_updates >= 0 else -1)))
+            self._start_updates + self.consumed if self._start_updates >= 0 else -1, self._epoch)))
 
     def _credit_loop(self, period: float) -> None:
         while not self._closed.wait(period):

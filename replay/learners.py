@@ -1,6 +1,8 @@
 """The replay service's side of the sample protocol: learners, their credits, their path.
 
-A learner is known by the id in its SampleCreditMsg.  Credits are idempotent (consumed so
+A learner is known by the id in its SampleCreditMsg.  Only the newest learner epoch is
+served: a learner with a newer one drops the older ones' links, whose credits are then
+refused (two learners of one run would otherwise split the samples).  Credits are idempotent (consumed so
 far + window), so a lost or repeated credit does no harm and a restarted service
 resynchronises from the next one; a learner silent for `expiry_s` is dropped.  A learner
 that offers shared-memory slots on this host gets its batches there (batch_slots.py).
@@ -31,6 +33,7 @@ class LearnerLink:
     last_seen: float = 0.0
     slots: BatchSlots | None = None      # shared-memory path when co-located
     shm_tried: bool = False
+    epoch: int = 0
 
     def close(self) -> None:
         self.publisher.close()
@@ -48,10 +51,20 @@ class LearnerRegistry:
         self._with_prior, self._on_connect = with_prior, on_connect
         self._expiry = expiry_s
         self._links: dict[str, LearnerLink] = {}
+        self.epoch = 0                       # the newest learner epoch seen
         self._cv = threading.Condition()
 
-    def on_credit(self, msg: SampleCreditMsg) -> None:
+    def on_credit(self, msg: SampleCreditMsg) -> bool:
+        """False when refused: the credit of a learner superseded by a newer epoch."""
         with self._cv:
+            if msg.epoch < self.epoch:
+                return False
+            if msg.epoch > self.epoch:
+                self.epoch = msg.epoch
+                for lid in [i for i, ln in self._links.items() if ln.epoch < msg.epoch]:
+                    log.warning("learner %s superseded by %s (a newer learner epoch): no more batches to it",
+                                lid, msg.learner_id)
+                    self._links.pop(lid).close()
             known = msg.learner_id in self._links
         if not known and self._transport is not None and self._on_connect is not None:
             # before the link exists, so no batch is sent to it yet; outside this lock, which
@@ -60,10 +73,10 @@ class LearnerRegistry:
         with self._cv:
             ln = self._links.get(msg.learner_id)
             if ln is None:
-                if self._transport is None:
-                    return
+                if self._transport is None or msg.epoch < self.epoch:   # (superseded meanwhile)
+                    return msg.epoch >= self.epoch
                 pub = self._transport.publisher(self._keys.replay_batch(msg.learner_id))
-                ln = self._links[msg.learner_id] = LearnerLink(msg.learner_id, pub)
+                ln = self._links[msg.learner_id] = LearnerLink(msg.learner_id, pub, epoch=msg.epoch)
                 log.info("learner %s connected (window %d, %s updates)", msg.learner_id, msg.window,
                          msg.updates if msg.updates >= 0 else "unknown")
             ln.received, ln.window = max(ln.received, msg.received), msg.window
@@ -75,6 +88,7 @@ class LearnerRegistry:
             if ln.slots is not None and ln.window >= ln.slots.n_slots:
                 ln.window = ln.slots.n_slots - 1      # never overwrite a slot not yet read
             self._cv.notify_all()
+        return True
 
     def _attach(self, msg: SampleCreditMsg) -> BatchSlots | None:
         if msg.host != host_id():

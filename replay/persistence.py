@@ -31,7 +31,9 @@ class ReplayCounters:
     gaps: int = 0                # messages ahead of the next expected seq (writer resends)
     skipped_seqs: int = 0        # seqs a writer reported stored that this instance never saw
     overload: int = 0            # dropped because too many messages were queued (resent later)
-    rejected: dict[str, int] = field(default_factory=dict)   # bad messages by WireError reason
+    rejected: dict[str, int] = field(default_factory=dict)   # bad insert messages by WireError reason
+    rejected_credits: dict[str, int] = field(default_factory=dict)   # bad sample credits, by reason
+    rejected_control: dict[str, int] = field(default_factory=dict)   # bad control messages, by reason
     insert_wait_s: float = 0.0   # inserter blocked by the rate limiter
     sample_wait_s: float = 0.0   # credit available but the rate limiter said wait
     snapshots: int = 0
@@ -142,7 +144,7 @@ class DurableState:
         replayed = 0
         for raw in read_records(self.wal_dir, wal_next):
             try:
-                msg = decode(raw, TransitionsMsg, max(r.max_message_bytes, len(raw)))
+                msg = decode(raw, TransitionsMsg, max(r.max_message_bytes, len(raw)), check_run=False)
                 self._check_prior(msg.transitions.prior)
             except WireError as e:
                 raise WALError(f"{self.wal_dir}: a logged message does not decode: {e}") from None

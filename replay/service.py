@@ -18,6 +18,7 @@ import argparse
 import collections
 import dataclasses
 import logging
+import os
 import secrets
 import threading
 import time
@@ -44,6 +45,7 @@ from rpf.common.wire import (
     StatusMsg,
     TransitionsMsg,
     WireError,
+    bind_run,
     decode,
     encode,
 )
@@ -94,11 +96,25 @@ class ReplayService(DurableState):
         self.wal_dir = self.snapshot_path.parent / "wal"
         if restore and (self.snapshot_path.exists() or segments(self.wal_dir)):
             self.restore()
+        elif not restore:
+            self._set_aside_old_state()
         self.wal = WriteAheadLog(self.wal_dir, r.wal_fsync) if r.wal else None
-        if self.wal is not None and not restore:
-            self.wal.clear()                   # a fresh buffer: an old log belongs to another
         if r.prefault:
             log.info("buffer memory touched in %.2f s", self.buffer.prefault())
+
+    def _set_aside_old_state(self) -> None:
+        """A fresh buffer (--no-restore): the old snapshot goes to `<name>.discarded` and the old
+        log is deleted, so a crash before this buffer's first snapshot cannot bring them back
+        mixed with the new log."""
+        if self.snapshot_path.exists():
+            aside = self.snapshot_path.with_name(self.snapshot_path.name + ".discarded")
+            os.replace(self.snapshot_path, aside)
+            log.warning("not restoring: the old snapshot is kept as %s", aside)
+        old = segments(self.wal_dir)
+        for _, p in old:
+            p.unlink()
+        if old:
+            log.warning("not restoring: %d old log segments deleted from %s", len(old), self.wal_dir)
 
     # ------------------------------------------------------------------ inserts
     def handle_insert(self, raw: bytes) -> None:
@@ -226,9 +242,15 @@ class ReplayService(DurableState):
         try:
             msg = decode(raw, SampleCreditMsg, 4096)
         except WireError as e:
+            with self._cv:
+                self.counters.rejected_credits[e.reason] = self.counters.rejected_credits.get(e.reason, 0) + 1
             self._rlog.warning("credit-" + e.reason, "rejected credit message: %s", e)
             return
-        self.learners.on_credit(msg)
+        if not self.learners.on_credit(msg):
+            with self._cv:
+                self.counters.rejected_credits["superseded"] = self.counters.rejected_credits.get("superseded", 0) + 1
+            self._rlog.warning("credit-superseded", "credit of learner %s (epoch %d) refused: learner epoch %d "
+                               "is newer", msg.learner_id, msg.epoch, self.learners.epoch)
 
     def _learner_connected(self, msg: SampleCreditMsg) -> None:
         """A learner (new, restarted, or met again by a restarted service): the rate limiter's
@@ -314,6 +336,8 @@ class ReplayService(DurableState):
         try:
             msg = decode(raw, ControlMsg, 1 << 16)
         except WireError as e:
+            with self._cv:
+                self.counters.rejected_control[e.reason] = self.counters.rejected_control.get(e.reason, 0) + 1
             self._rlog.warning("control", "rejected a control message: %s", e)
             return
         if msg.command == "snapshot":
@@ -358,6 +382,7 @@ def main(argv: list[str] | None = None) -> int:
     if cfg is None:
         return EXIT_BAD_CONFIG
     setup_logging("replay", cfg.log_level)
+    bind_run(cfg.run_id)                # every message stamped with, and checked for, this run
     shutdown = ShutdownFlag()
     try:
         lock = RoleLock(RunDir(cfg.run_dir), "replay")

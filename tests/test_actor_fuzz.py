@@ -1,6 +1,6 @@
 """Fuzzing the actor's subscribed key (the learner's weights): 10,000 random and mutated
 messages through the real WeightsClient, good ones interleaved.  No crash; each bad one is
-rejected and counted by reason; the acting weights stay the last good ones (never NaN, never
+rejected and counted by reason (another run's too); the acting weights stay the last good ones (never NaN, never
 another run's K or prior); every good one is taken."""
 from __future__ import annotations
 
@@ -56,6 +56,8 @@ def _mutations(rng: np.random.Generator, kind: int, template: dict, good_raw: by
         d[["version", "k", "transitions", "origin"][int(rng.integers(4))]] = ["x", -5, 1.5, None][int(rng.integers(4))]
     elif kind == 10:
         d["algo"] = ["ppo", "", 7][int(rng.integers(3))]
+    elif kind == 11:
+        d["run"] = ["otherrun", 3, None][int(rng.integers(3))]                        # another run's learner
     else:
         w[name] = [w[name][0], [2**40, 32], w[name][2]]                              # huge claimed shape
     return msgpack.packb(d, use_bin_type=True)
@@ -82,7 +84,7 @@ def test_weights_fuzz_rejects_everything_bad_and_takes_every_good_message():
                 last_good = {n: a.copy() for n, a in state.items()}
                 template = msgpack.unpackb(good_raw, raw=False)
                 template["version"] = version + 1000          # would be newer: only its damage stops it
-            kind = int(rng.integers(12))
+            kind = int(rng.integers(13))
             flips += kind == 1
             bad = _mutations(rng, kind, template, good_raw, other_k)
             assert not client.apply(bad)
@@ -94,6 +96,23 @@ def test_weights_fuzz_rejects_everything_bad_and_takes_every_good_message():
         ref = training_actor(cfg, 1)
         ref.set_weights(version, last_good)
         assert np.array_equal(ref.net.q_values(np.zeros(128, np.float32)), q)      # the last good weights
-        assert set(client.rejected_by_reason) >= {"malformed", "non_finite", "shape", "dtype", "weights"}
+        assert set(client.rejected_by_reason) >= {"malformed", "non_finite", "shape", "dtype", "weights", "wrong_run"}
         client.close()
 
+
+
+def test_weights_follow_the_newest_learner_epoch_and_never_flip_back():
+    """Two learner processes publishing at once (or an old one left running): once weights of
+    the newer epoch arrived, the older one's are refused, whatever their version."""
+    cfg = load_config(None, ["agent.n_members=2"])
+    actor = training_actor(cfg, 0)
+    state = EnsembleAgent(cfg.agent, seed=0).acting_state()
+    with Transport() as t:
+        client = WeightsClient(t, Keys("epochs"), actor)
+        assert client.apply(encode(WeightsMsg(50, "rpf", 2, state, origin=100)))
+        assert not client.apply(encode(WeightsMsg(50, "rpf", 2, state, origin=100)))       # not newer
+        assert client.apply(encode(WeightsMsg(3, "rpf", 2, state, origin=200)))            # a resumed learner
+        assert not client.apply(encode(WeightsMsg(999, "rpf", 2, state, origin=100)))      # the old one again
+        assert client.rejected_by_reason == {"superseded": 1} and actor.version == 3 and client.origin == 200
+        assert client.apply(encode(WeightsMsg(4, "rpf", 2, state, origin=200)))
+        client.close()

@@ -74,3 +74,10 @@ def test_each_entry_answers_help_without_starting(module, prog, capsys):
     with pytest.raises(SystemExit) as e:
         main(["--help"])
     assert e.value.code == 0 and f"usage: {prog}" in capsys.readouterr().out
+
+
+def test_run_id_is_checked():
+    assert load_config(None, ["run_id=a1-B_2"]).run_id == "a1-B_2"
+    for bad in ("a b", "x" * 65, "ü"):
+        with pytest.raises(ConfigError, match="run_id"):
+            load_config(None, [f"run_id={bad}"])

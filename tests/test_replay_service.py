@@ -458,3 +458,59 @@ def test_a_second_replay_or_learner_on_one_run_directory_is_refused(tmp_path):
     finally:
         held.release()
     RoleLock(RunDir(tmp_path), "replay").release()               # free again once the first is gone
+
+
+def test_another_runs_writer_can_neither_insert_nor_read_status(tmp_path):
+    """A real service process of run 'runA'; this process plays a stranger run, then runA."""
+    from rpf.common import wire
+    port = free_tcp_port()
+    args = [f"transport.replay_listen=tcp/127.0.0.1:{port}", f"transport.namespace=r{port}",
+            f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}", f"run_dir={tmp_path}",
+            "replay.capacity=5000", "replay.learning_starts=100", "replay.writer_resend_s=1.0", "run_id=runA"]
+    cfg = load_config(None, args)
+    proc = _start(args)
+    client = Transport.for_role(cfg.transport, "actor")
+    try:
+        wait_ready(RunDir(tmp_path).ready_marker("replay"), proc, timeout_s=60)
+        wire.bind_run("runB")
+        stranger = ReplayWriter(client, cfg, actor_id=7)
+        stranger.add(numbered(0, 100))
+        assert not stranger.flush(3)                            # never acknowledged
+        assert replay_status(client, cfg, timeout=2.0) is None  # its reply is runA's: refused here
+        stranger.close(flush_timeout=0)
+        wire.bind_run("runA")
+        st = _wait_status(client, cfg)
+        assert st["size"] == 0 and st["rejected"].get("wrong_run", 0) >= 1, st
+        w = ReplayWriter(client, cfg, actor_id=1)
+        w.add(numbered(100, 100))
+        assert w.flush(20) and replay_status(client, cfg)["size"] == 100
+        w.close()
+    finally:
+        wire.bind_run("")
+        if proc.poll() is None:
+            _stop(proc)
+        client.close()
+
+
+def test_a_newer_learner_epoch_supersedes_the_older_learner(running):
+    """Two learners in one namespace: batches go to the newest epoch only; the older one's
+    credits are refused and counted, so the two never split the samples."""
+    cfg, svc, client = running("agent.n_members=2")
+    t = client()
+    _fill(t, cfg, 12)
+    old = BatchIterator(t, cfg, prefetch=2, epoch=100)
+    for _ in range(5):
+        assert old.next(timeout=10) is not None
+    new = BatchIterator(t, cfg, prefetch=2, epoch=200)
+    for _ in range(5):
+        assert new.next(timeout=10) is not None
+    assert list(svc.learners.describe()) == [new.learner_id]
+    drained = 0
+    while old.next(timeout=1.0) is not None:            # what it had in flight, then nothing
+        drained += 1
+    assert drained <= 2
+    assert svc.status()["rejected_credits"].get("superseded", 0) >= 1
+    late = BatchIterator(t, cfg, prefetch=2, epoch=150)  # an old learner process that comes back
+    assert late.next(timeout=2.0) is None and new.next(timeout=10) is not None
+    for it in (old, new, late):
+        it.close()

@@ -3,6 +3,7 @@ exit 0, clean stop; a service's marker counts only with its pid, a child that di
 from __future__ import annotations
 
 import json
+import socket
 import subprocess
 import sys
 import textwrap
@@ -10,9 +11,11 @@ import time
 
 import pytest
 
+from rpf.common.config import ConfigError, load_config
 from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
-from rpf.deploy.launcher import progress_fields
+from rpf.deploy.launcher import prepare_run_dir, progress_fields, saved_run_id
+from rpf.deploy.metrics_ports import check_listen_free
 from rpf.deploy.readiness import NotReadyError, wait_ready
 from rpf.deploy.supervisor import ChildSpec, Supervisor
 
@@ -144,3 +147,34 @@ def test_supervisor_exposes_the_process_to_wait_on(tmp_path):
             == sup.pid("replay")
     finally:
         sup.stop_all(["replay"], timeout_s=10)
+
+
+def test_a_new_run_gets_an_identity_and_a_resumed_run_keeps_its_own(tmp_path):
+    cfg = load_config(None, [f"run_dir={tmp_path}"])
+    prepare_run_dir(cfg, resume=False)
+    first = saved_run_id(RunDir(tmp_path))
+    assert len(first) == 12 and cfg.run_id == first
+    other = tmp_path / "other"
+    prepare_run_dir(load_config(None, [f"run_dir={other}"]), resume=False)
+    assert saved_run_id(RunDir(other)) not in ("", first)          # two runs never share one
+    again = load_config(None, [f"run_dir={tmp_path}"])
+    prepare_run_dir(again, resume=True)
+    assert again.run_id == first == saved_run_id(RunDir(tmp_path))
+    with pytest.raises(ConfigError, match="differs"):
+        prepare_run_dir(load_config(None, [f"run_dir={tmp_path}", "run_id=someoneelse"]), resume=True)
+
+
+def test_a_second_run_on_taken_zenoh_ports_fails_before_starting(tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        taken = s.getsockname()[1]
+        cfg = load_config(None, [f"transport.learner_listen=tcp/127.0.0.1:{taken}"])
+        with pytest.raises(ConfigError, match=f"transport.learner_listen tcp/127.0.0.1:{taken}"):
+            check_listen_free(cfg)
+        r = subprocess.run([sys.executable, "-m", "rpf.deploy.launcher", "--set", f"run_dir={tmp_path / 'run'}",
+                            "--set", "metrics.base_port=0",
+                            "--set", f"transport.replay_listen=tcp/127.0.0.1:{taken}"],
+                           capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "Zenoh endpoints in use" in r.stderr, r.stderr
+    assert not (tmp_path / "run" / "logs").exists()             # nothing started, nothing written

@@ -75,8 +75,14 @@ def test_an_abandoned_service_is_recovered_exactly_from_snapshot_and_log(tmp_pat
     assert back.process_one(1.0) and not back.process_one(0.05)
     assert back.buffer.size == 400 and back.counters.duplicates == 1
     assert np.array_equal(np.sort(back.buffer.reward[:400]), np.arange(50, 450, dtype=np.float32))   # once each
+    had_snapshot = back.snapshot_path.exists()
     fresh = ReplayService(_cfg(tmp_path), restore=False)     # --no-restore: the old log is dropped
     assert fresh.buffer.size == 0 and list(read_records(fresh.wal_dir)) == []
+    assert not fresh.snapshot_path.exists()                  # set aside, not left to mix with the new log
+    assert fresh.snapshot_path.with_name("snapshot.bin.discarded").exists() == had_snapshot
+    _store(fresh, 1, 2)                                      # a new writer session, then a crash
+    again = ReplayService(_cfg(tmp_path), restore=True)
+    assert again.buffer.size == 100                          # only the new buffer's data
 
 
 def test_sigkilled_replay_process_loses_no_acknowledged_transition(tmp_path):

@@ -240,3 +240,31 @@ def test_sampled_batch_refuses_bad_index():
 def test_encode_refuses_non_messages():
     with pytest.raises(TypeError):
         encode(object())  # type: ignore[arg-type]
+
+
+@pytest.fixture
+def bound():
+    """bind_run for one test, then back to the unnamed run the other tests use."""
+    yield wire.bind_run
+    wire.bind_run("")
+
+
+def test_messages_carry_their_run_and_another_runs_are_refused(bound):
+    msg = wire.ControlMsg("snapshot", "learner", {"transitions": 5})
+    assert "run" not in msgpack.unpackb(encode(msg))               # unnamed: no field, as before
+    bound("runA")
+    raw = encode(msg)
+    assert msgpack.unpackb(raw)["run"] == "runA"
+    assert decode(raw) == msg
+    for other in ("runB", ""):
+        bound(other)
+        with pytest.raises(WireError) as e:
+            decode(raw)
+        assert e.value.reason == "wrong_run" and "'runA'" in str(e.value)
+    assert decode(raw, check_run=False) == msg                     # the replay's own log only
+    bound("runB")
+    unnamed = msgpack.packb({"v": wire.SCHEMA_VERSION, "t": "control", "command": "x", "sender": "s", "args": {}})
+    with pytest.raises(WireError, match="wrong_run"):
+        decode(unnamed)                                            # a stranger without an id is a stranger
+    with pytest.raises(TypeError):
+        bound(5)
