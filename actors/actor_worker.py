@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import sys
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -21,6 +22,7 @@ from rpf.actors.actor_metrics import ActorMetrics
 from rpf.actors.environment_loop import EpisodeResult, run_episode
 from rpf.actors.highway_env import HighwayEnv
 from rpf.actors.policy_actor import PolicyActor
+from rpf.common.audit import AckAudit
 from rpf.common.batches import Transitions
 from rpf.common.cli import EXIT_BAD_CONFIG, config_parser, parse_config
 from rpf.common.config import RunConfig, actor_entropy
@@ -28,6 +30,7 @@ from rpf.common.episode_seeds import TRAINING_SEED_LIMIT
 from rpf.common.keys import Keys
 from rpf.common.logs import setup_logging
 from rpf.common.metrics import MetricsError, ProcessMetrics
+from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
 from rpf.common.transport import Transport
 from rpf.common.wire import EpisodeStatsMsg, StatusMsg, WeightsMsg, WireError, bind_run, decode, encode
@@ -60,9 +63,11 @@ def episode_stats(actor_id: int, episode: int, member: int, res: EpisodeResult, 
 class WeightsClient:
     """The variable client: newest WeightsMsg only (a latest-only inbox), applied on update()."""
 
-    def __init__(self, transport: Transport, keys: Keys, actor: PolicyActor):
+    def __init__(self, transport: Transport, keys: Keys, actor: PolicyActor,
+                 on_applied: Callable[[int, int], None] | None = None):
         self._inbox = transport.inbox(keys.learner_weights, latest_only=True)
         self._actor = actor
+        self._on_applied = on_applied        # (origin, version) of each applied message (the audit)
         self.origin: int | None = None      # the learner process the current weights came from
         self.rejected = 0
         self.rejected_by_reason: dict[str, int] = {}
@@ -96,6 +101,8 @@ class WeightsClient:
                 log.info("weights from a new learner process (version %d)", msg.version)
             self.origin = msg.origin
             self._actor.global_steps = msg.transitions
+            if self._on_applied is not None:
+                self._on_applied(msg.origin, msg.version)
         except (WireError, ValueError) as e:
             reason = e.reason if isinstance(e, WireError) else "weights"
             self.rejected += 1
@@ -135,10 +142,13 @@ class ActorWorker:
         self.cfg, self.shutdown, self.actor_id = cfg, shutdown, actor_id
         keys = Keys(cfg.transport.namespace)
         self.transport = Transport.for_role(cfg.transport, "actor")
-        self.writer = ReplayWriter(self.transport, cfg, actor_id)
+        self.audit = AckAudit(RunDir(cfg.run_dir).root / "audit", actor_id) if cfg.actor.audit_acked else None
+        self.writer = ReplayWriter(self.transport, cfg, actor_id,
+                                   on_stored=None if self.audit is None else self.audit.stored)
         self.adder = TransitionAdder(cfg.actor.send_every, self._send)
         self.actor = training_actor(cfg, actor_id, self.adder)
-        self.weights = WeightsClient(self.transport, keys, self.actor)
+        self.weights = WeightsClient(self.transport, keys, self.actor,
+                                     on_applied=None if self.audit is None else self.audit.weights)
         self.actor.variable_client = self.weights
         self.env = HighwayEnv(cfg.env)
         self._episodes_pub = self.transport.publisher(keys.learner_episodes)
@@ -189,6 +199,10 @@ class ActorWorker:
     def run(self, max_episodes: int | None = None) -> None:
         self.wait_for_weights(self.cfg.actor.weights_timeout_s)
         a = self.actor
+        if a.global_steps > 0:          # joining a run under way (a restart, --resume): a stream of its own
+            a.rng = np.random.default_rng(actor_entropy(self.cfg.seed, self.actor_id, a.global_steps))
+            log.info("joined at %d run transitions: episode stream %s", a.global_steps,
+                     actor_entropy(self.cfg.seed, self.actor_id, a.global_steps))
         last_log = time.monotonic()
         failures = 0
         while not self.shutdown and (max_episodes is None or self.episodes < max_episodes):
@@ -221,6 +235,8 @@ class ActorWorker:
         self._episodes_pub.close()
         self.env.close()
         self.transport.close()
+        if self.audit is not None:
+            self.audit.close()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -138,6 +138,9 @@ class ActorConfig:
     n_actors: int = 2
     send_every: int = 100                   # flush a batch at episode end or every N steps
     weights_timeout_s: float = 120.0        # give up (exit 1) when no weights arrive by then
+    # append a digest of every acknowledged transition and each applied weights version to
+    # RUN_DIR/audit/ (common/audit.py): the chaos test's end-to-end exactly-once check
+    audit_acked: bool = False
 
 
 @dataclass
@@ -286,9 +289,12 @@ def agent_seed(run_seed: int) -> int:
     return int(run_seed)
 
 
-def actor_entropy(run_seed: int, actor_id: int) -> list[int]:
-    """numpy SeedSequence entropy of actor `actor_id` (its episode seeds, member draws, exploration)."""
-    return [ACTOR_STREAM, int(actor_id), int(run_seed)]
+def actor_entropy(run_seed: int, actor_id: int, start_transitions: int = 0) -> list[int]:
+    """numpy SeedSequence entropy of actor `actor_id` (its episode seeds, member draws, exploration).
+    `start_transitions`: the run's transition count when this actor process started acting; a
+    restarted or resumed actor thus gets a fresh stream instead of replaying the episodes its
+    first process began with (0, a run's first start: the stream as it always was)."""
+    return [ACTOR_STREAM, int(actor_id), int(run_seed)] + ([int(start_transitions)] if start_transitions else [])
 
 
 def replay_entropy(run_seed: int) -> list[int]:

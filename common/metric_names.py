@@ -98,6 +98,8 @@ REPLAY = (
     M("rpf_replay_snapshot_age_seconds", GAUGE, "Seconds since the snapshot on disk was written (since the "
       "process started when there is none).", _age("snapshot_path")),
     M("rpf_replay_snapshots_total", COUNTER, "Snapshots written.", "snapshots"),
+    M("rpf_replay_snapshot_failures_total", COUNTER, "Snapshots that could not be written (disk full, "
+      "read-only); the previous one and the log since it are kept.", "snapshot_failures"),
     M("rpf_replay_snapshot_size_bytes", GAUGE, "Size of the newest snapshot written.", "snapshot_bytes"),
     M("rpf_replay_snapshot_duration_seconds", GAUGE, "Time the newest snapshot took to write.", "snapshot_s"),
 )
@@ -124,6 +126,8 @@ LEARNER = (
     M("rpf_learner_checkpoint_age_seconds", GAUGE, "Seconds since the newest checkpoint was written or resumed "
       "from (since the process started when there is none).", _since("last_checkpoint_time")),
     M("rpf_learner_checkpoints_total", COUNTER, "Checkpoints written (continues on --resume).", "checkpoints"),
+    M("rpf_learner_checkpoint_failures_total", COUNTER, "Checkpoints that could not be written (disk full, "
+      "read-only); the newest good one stays.", "checkpoint_failures"),
     M("rpf_learner_last_checkpoint_transitions", GAUGE, "Transitions at the newest checkpoint.",
       "last_checkpoint"),
     M("rpf_learner_episodes_total", COUNTER, "Episode statistics received from actors.", "episodes"),

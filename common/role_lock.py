@@ -21,8 +21,12 @@ class RoleLockError(RuntimeError):
 class RoleLock:
     def __init__(self, run_dir: RunDir, role: str):
         self.path = run_dir.status_dir / f"{role}.lock"
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:            # a read-only or unwritable run directory: say where
+            raise RoleLockError(f"cannot write {self.path}: {e.strerror}; the run directory must be "
+                                f"writable") from None
         try:
             fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

@@ -23,7 +23,7 @@ from rpf.common.atomic import atomic_write
 from rpf.common.cli import EXIT_BAD_CONFIG, config_error, config_parser, parse_config
 from rpf.common.config import ALGOS, ConfigError, RunConfig, agent_seed
 from rpf.common.keys import Keys
-from rpf.common.logs import setup_logging
+from rpf.common.logs import RateLimitedLog, setup_logging
 from rpf.common.metric_names import LEARNER, UPDATE_BUCKETS
 from rpf.common.metrics import BulkHistogram, MetricsError, ProcessMetrics
 from rpf.common.readiness import clear_ready, mark_ready
@@ -54,6 +54,7 @@ class LearnerCounters:
     checkpoints: int = 0
     last_checkpoint: int = 0       # transitions at the newest checkpoint
     last_checkpoint_updates: int = 0   # updates at the newest checkpoint (written or resumed from)
+    checkpoint_failures: int = 0       # checkpoints that could not be written (disk full, read-only)
     update_s: float = 0.0          # time inside agent.update
     batch_wait_s: float = 0.0      # time waiting for a batch while learning
     loss: float | None = None
@@ -116,6 +117,8 @@ class LearnerWorker:
         self._rate = (time.monotonic(), self.c.updates, self.c.transitions, 0)  # (t, updates, transitions, env steps)
         self.rates = {"updates_per_s": 0.0, "transitions_per_s": 0.0, "env_steps_per_s": 0.0}
         self.ready = False                           # serving, and replay answered (marker written)
+        self.final_checkpoint_failed = False
+        self._rlog = RateLimitedLog(log)
         self.update_seconds = BulkHistogram(UPDATE_BUCKETS)
         self.update_seconds.touch()
         (metrics or ProcessMetrics("learner", cfg.metrics)).add(
@@ -144,15 +147,23 @@ class LearnerWorker:
         self.episodes.learner_version = self.c.weight_version
         self.c.broadcasts += 1
 
-    def checkpoint(self) -> Path:
+    def checkpoint(self) -> Path | None:
+        """Write one; None when it could not be written (a full or read-only disk: logged with the
+        path; the newest good checkpoint stays as it was, and the next interval tries again)."""
         path = self.run_dir.checkpoint(self.c.transitions)
+        extra = {"transitions": self.c.transitions, "updates": self.c.updates, "algo": self.cfg.agent.algo,
+                 "seed": self.cfg.seed, "weight_version": self.c.weight_version,
+                 "checkpoints": self.c.checkpoints + 1, "episodes": self.episodes.episodes}
+        try:
+            save_checkpoint(path, self.agent, extra)
+        except OSError as e:
+            self.c.checkpoint_failures += 1
+            log.error("checkpoint %s not written (%s); the newest good one stays (%s); training goes on",
+                      path, e, self.run_dir.latest_checkpoint())
+            return None
         self.c.checkpoints += 1
         self.c.last_checkpoint = self.c.transitions
         self.c.last_checkpoint_updates = self.c.updates
-        extra = {"transitions": self.c.transitions, "updates": self.c.updates, "algo": self.cfg.agent.algo,
-                 "seed": self.cfg.seed, "weight_version": self.c.weight_version,
-                 "checkpoints": self.c.checkpoints, "episodes": self.episodes.episodes}
-        save_checkpoint(path, self.agent, extra)
         self.c.last_checkpoint_time = time.time()
         # Ask replay for a snapshot at the same point, so --resume finds both.
         self._control_pub.put(encode(ControlMsg("snapshot", "learner", {"transitions": self.c.transitions})))
@@ -182,9 +193,12 @@ class LearnerWorker:
                           # actors report cumulative steps per episode: a restarted actor restarts its count
                           "env_steps_per_s": max(0, env_steps - e) / (now - t)}
         self._rate = (now, self.c.updates, self.c.transitions, env_steps)
-        with atomic_write(self.run_dir.status("learner"), "w", durable=False) as f:
-            f.write(json.dumps(self.status()))
-        self.episodes.flush()
+        try:
+            with atomic_write(self.run_dir.status("learner"), "w", durable=False) as f:
+                f.write(json.dumps(self.status()))
+            self.episodes.flush()
+        except OSError as e:             # a full or read-only disk: the run's progress still counts
+            self._rlog.warning("status", "status or episodes.csv not written: %s", e)
 
     def _poll_transitions(self) -> bool:
         """Before learning starts no batches come: ask replay how much it holds; True if it
@@ -255,8 +269,8 @@ class LearnerWorker:
     def close(self) -> None:
         """No longer ready; final checkpoint and status, then the transport."""
         clear_ready(self.run_dir, "learner")
-        if self.unsaved():
-            self.checkpoint()
+        if self.unsaved() and self.checkpoint() is None:
+            self.final_checkpoint_failed = True
         self._write_status()
         self.batches.close()
         for s in self._subs:
@@ -311,6 +325,10 @@ def main(argv: list[str] | None = None) -> int:
     log.info("%s after %d updates, %d transitions", "finished" if done else f"stopped ({shutdown.signal_name})",
              worker.c.updates, worker.c.transitions)
     lock.release()
+    if worker.final_checkpoint_failed:
+        log.error("the final checkpoint could not be written: exit 1 (the newest good one: %s)",
+                  worker.run_dir.latest_checkpoint())
+        return 1
     return 0 if done else shutdown.exit_code()      # only reaching total_transitions is "done"
 
 

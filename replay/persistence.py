@@ -37,6 +37,7 @@ class ReplayCounters:
     insert_wait_s: float = 0.0   # inserter blocked by the rate limiter
     sample_wait_s: float = 0.0   # credit available but the rate limiter said wait
     snapshots: int = 0
+    snapshot_failures: int = 0   # snapshots that could not be written (disk full, read-only)
     snapshot_bytes: int = 0
     snapshot_s: float = 0.0
     snapshot_hold_s: float = 0.0           # of which inserts and samples were held (the copy)
@@ -64,6 +65,19 @@ class DurableState:
     _message_lock: threading.Lock
 
     def snapshot(self, wait_s: float = 60.0) -> int:
+        """`write_snapshot`, but a snapshot that cannot be written (a full or read-only disk) is
+        logged with its path and counted, and the service serves on: the previous snapshot and
+        the log since it (not deleted until a snapshot is on disk) still hold everything."""
+        try:
+            return self.write_snapshot(wait_s)
+        except OSError as e:
+            with self._data:
+                self.counters.snapshot_failures += 1
+            log.error("snapshot %s not written (%s); the previous snapshot and the log since it are kept",
+                      self.snapshot_path, e)
+            return 0
+
+    def write_snapshot(self, wait_s: float = 60.0) -> int:
         """Write buffer, masks, counters, RNG and protocol state atomically; returns bytes (0 when
         a message being stored did not finish within wait_s: the rate limiter holds it, the
         learner being away; the next interval tries again).

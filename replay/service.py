@@ -93,6 +93,7 @@ class ReplayService(DurableState):
         self._stop = threading.Event()
         self._snapshot_requested = threading.Event()
         self._rlog = RateLimitedLog(log)
+        self.failed: str | None = None          # why the service stopped by itself (exit 1)
         self.wal_dir = self.snapshot_path.parent / "wal"
         if restore and (self.snapshot_path.exists() or segments(self.wal_dir)):
             self.restore()
@@ -300,7 +301,13 @@ class ReplayService(DurableState):
         # at stop the message in progress is finished; queued ones stay unacknowledged, so
         # their writers resend them to the next service instance (no loss, no duplicate)
         while not self._stop.is_set():
-            self.process_pending(0.1)
+            try:
+                self.process_pending(0.1)
+            except OSError as e:        # the log cannot be written (disk full, read-only): stop
+                self.failed = (f"cannot write the write-ahead log in {self.wal_dir} ({e}); stopping: nothing "
+                               f"that is not in the log was acknowledged, writers resend it")
+                log.error("%s", self.failed)
+                return
 
     # ------------------------------------------------------------------ status, snapshots
     def status(self) -> dict:
@@ -348,7 +355,7 @@ class ReplayService(DurableState):
         when asked (ControlMsg 'snapshot')."""
         interval = self.cfg.replay.snapshot_interval_s
         next_snapshot = time.monotonic() + interval if interval > 0 else float("inf")
-        while not shutdown.wait(HEARTBEAT_S):
+        while not shutdown.wait(HEARTBEAT_S) and self.failed is None:
             self._heartbeat()
             if self._snapshot_requested.is_set() or time.monotonic() >= next_snapshot:
                 self._snapshot_requested.clear()
@@ -364,10 +371,13 @@ class ReplayService(DurableState):
         for th in self._threads:
             th.join(timeout=30)
         self.learners.close()
-        if snapshot:
+        if snapshot and self.failed is None:
             self.snapshot()
         if self.wal is not None:
-            self.wal.close()
+            try:
+                self.wal.close()
+            except OSError as e:        # what it could not write was never acknowledged
+                log.error("closing the write-ahead log in %s: %s", self.wal_dir, e)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -412,7 +422,7 @@ def main(argv: list[str] | None = None) -> int:
         mark_ready(run_dir, "replay", {"listen": cfg.transport.replay_listen, "namespace": cfg.transport.namespace,
                             "service_id": service.service_id})
         service.run(shutdown)
-        log.info("%s: stopping", shutdown.signal_name or "shutdown")
+        log.info("%s: stopping", shutdown.signal_name or service.failed or "shutdown")
         clear_ready(run_dir, "replay")                          # no longer serving: the snapshot follows
         service.stop(snapshot=True)
     finally:
@@ -420,6 +430,8 @@ def main(argv: list[str] | None = None) -> int:
         transport.close()
         metrics.close()
     lock.release()
+    if service.failed is not None:
+        return 1
     return shutdown.exit_code()            # a service never finishes: stopped by a signal
 
 

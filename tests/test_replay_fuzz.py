@@ -225,3 +225,111 @@ def test_each_mutator_is_refused_with_its_reason(kind, tmp_path):
         svc.handle_insert(msgpack.packb(fn({**template, "transitions": dict(template["transitions"])}, rng),
                                         use_bin_type=True))
     assert svc.counters.rejected == {reason: 20}
+
+
+def _mutated_small(rng, good: dict) -> bytes:
+    """One bad message built from a good credit or control map: every field broken in turn,
+    plus truncations, noise and other types."""
+    kind = int(rng.integers(9))
+    raw = msgpack.packb(good, use_bin_type=True)
+    if kind == 0:
+        return raw[:int(rng.integers(0, len(raw)))]
+    if kind == 1:
+        return rng.bytes(int(rng.integers(1, 400)))
+    d = dict(good)
+    name = [k for k in d if k not in ("v", "t")][int(rng.integers(len(d) - 2))]
+    if kind == 2:
+        d[name] = [1.5, None, [1, 2], {"a": 1}, b"\xff", "x" * 300, -(2**70)][int(rng.integers(7))]
+    elif kind == 3:
+        del d[name]
+    elif kind == 4:
+        d["v"] = [0, 2, "1"][int(rng.integers(3))]
+    elif kind == 5:
+        d["t"] = ["transitions", "weights", "", 5][int(rng.integers(4))]
+    elif kind == 6:
+        d["junk"] = 1
+    elif kind == 7:
+        d["run"] = "another"
+    else:
+        d[name] = rng.bytes(int(rng.integers(0, 50)))
+    try:
+        return msgpack.packb(d, use_bin_type=True)
+    except (OverflowError, TypeError):
+        return raw[:-1]
+
+
+def _decodes(raw: bytes, cls):
+    from rpf.common.wire import WireError, decode
+    try:
+        return decode(raw, cls, 1 << 16)
+    except WireError:
+        return None
+
+
+def test_credit_and_control_fuzz_10000_each_with_good_ones_interleaved(tmp_path):
+    """Replay's other subscribed keys: sample credits and control messages.  Bad ones never
+    create a learner, move a credit or request a snapshot; each is counted by reason; the
+    good ones interleaved all take effect."""
+    from rpf.common.wire import ControlMsg, SampleCreditMsg
+    svc = ReplayService(cfg_for(tmp_path), restore=False)
+    rng = np.random.default_rng(11)
+    good_credit = msgpack.unpackb(encode(SampleCreditMsg("learner-a", 0, 4, updates=0, epoch=5)), raw=False)
+    good_control = msgpack.unpackb(encode(ControlMsg("snapshot", "learner", {"transitions": 1})), raw=False)
+    received, snapshots_asked, want_credits, want_control = 0, 0, 0, 0
+    svc.learners._transport = Transport()                          # a session of its own: links get publishers
+    try:
+        svc.handle_credit(encode(SampleCreditMsg("learner-a", 0, 4, updates=0, epoch=5)))
+        for i in range(10_000):
+            raw = _mutated_small(rng, good_credit)
+            msg = _decodes(raw, SampleCreditMsg)            # a mutation may leave a valid message
+            want_credits += msg is None or msg.epoch < 5      # (an older epoch: refused as superseded)
+            before = (svc.learners.epoch, {k: (ln.received, ln.window) for k, ln in svc.learners._links.items()})
+            svc.handle_credit(raw)
+            assert (svc.learners.epoch, {k: (ln.received, ln.window)
+                                         for k, ln in svc.learners._links.items()}) == before
+            raw = _mutated_small(rng, good_control)
+            msg = _decodes(raw, ControlMsg)
+            want_control += msg is None
+            svc.handle_control(raw)
+            assert svc._snapshot_requested.is_set() == (msg is not None and msg.command == "snapshot")
+            svc._snapshot_requested.clear()
+            if i % 100 == 0:                                           # good ones, interleaved
+                received += 1
+                svc.handle_credit(encode(SampleCreditMsg("learner-a", received, 4, updates=received, epoch=5)))
+                assert svc.learners._links["learner-a"].received == received
+                svc.handle_control(encode(ControlMsg("snapshot", "learner", {"transitions": i})))
+                assert svc._snapshot_requested.is_set()
+                svc._snapshot_requested.clear()
+                snapshots_asked += 1
+        c = svc.counters
+        assert sum(c.rejected_credits.values()) == want_credits >= 9_000, c.rejected_credits
+        assert sum(c.rejected_control.values()) == want_control >= 9_000, c.rejected_control
+        for counted in (c.rejected_credits, c.rejected_control):
+            assert {"malformed", "missing_field", "type", "wrong_run", "unknown_field", "version"} <= set(counted)
+        assert snapshots_asked == 100 and list(svc.learners._links) == ["learner-a"]
+    finally:
+        svc.learners.close()
+        svc.learners._transport.close()
+
+
+def test_status_queries_with_junk_payloads_are_answered_and_change_nothing(tmp_path):
+    cfg = cfg_for(tmp_path)
+    svc = ReplayService(cfg, restore=False)
+    server = Transport.for_role(cfg.transport, "replay")
+    client = Transport.for_role(cfg.transport, "actor")
+    rng = np.random.default_rng(3)
+    try:
+        svc.start(server)
+        assert client.wait_for_peers(1, 10)
+        before = replay_status(client, cfg)
+        for _ in range(10_000):
+            junk = rng.bytes(int(rng.integers(0, 2000))) if rng.random() < 0.9 else None
+            replies = client.get(svc.keys.replay_status, payload=junk, timeout=5.0)
+            assert len(replies) == 1
+        after = replay_status(client, cfg)
+        for key in ("size", "inserts", "messages_stored", "rejected", "rejected_credits"):
+            assert after[key] == before[key], key
+    finally:
+        svc.stop(snapshot=False)
+        client.close()
+        server.close()

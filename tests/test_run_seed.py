@@ -45,3 +45,13 @@ def test_dqn_replay_holds_every_transition_rpf_half(tmp_path):
         svc.buffer.add(numbered(0, 2000, cfg.agent.k if svc.with_prior else None))
         frac = svc.buffer.member_count / svc.buffer.size
         assert share[0] <= frac.min() and frac.max() <= share[1], frac
+
+
+def test_an_actor_that_joins_a_run_under_way_does_not_replay_its_first_episodes():
+    """A restarted (or resumed) actor process: its stream depends on the run's transition count
+    when it joined, so it does not play again the episode seeds its first process began with
+    (the chaos test found such repeats as identical transitions in replay)."""
+    from rpf.common.config import actor_entropy
+    assert actor_entropy(0, 0) == actor_entropy(0, 0, 0) == [0, 0, 0]       # a first start: as always
+    streams = {tuple(np.random.default_rng(actor_entropy(0, 0, n)).integers(2**31, size=5)) for n in (0, 5000, 5001)}
+    assert len(streams) == 3

@@ -1,0 +1,246 @@
+"""Chaos: a real `rpf-train` run during which every role is SIGKILLed again and again.
+
+One run of the whole system (replay, learner, actors, evaluator under rpf-train's supervisor)
+with `actor.audit_acked` on.  Once learning has started, the roles are killed in shuffled
+rounds (an actor, the replay service, the learner, the evaluator), each at a random moment,
+until each has been killed `--kills-per-role` times; after each kill the bench waits for the
+supervisor's restart and for the run to move again (the recovery time).  Then the run goes
+on to `--transitions` and must finish by itself.  Checked at the end:
+
+- every transition an actor had acknowledged is in the restored buffer exactly once (the
+  actors' audit digests against the buffer's rows: common/audit.py); lost and duplicated
+  must be 0;
+- weight versions applied by each actor never go backwards within one learner origin, and
+  origins never go back;
+- each learner kill lost at most one checkpoint interval of updates;
+- training finished (rpf-train exit 0, learner at `--transitions`).
+
+Prints a table and exits 1 if an invariant fails.  A short version runs in the test suite
+(tests/test_chaos.py).
+
+Usage: python bench/bench_chaos.py [--kills-per-role 5] [--transitions 150000] [--actors 2] [--seed 0]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rpf.common.audit import read_acked, read_weights, transition_digests
+from rpf.common.config import load_config
+from rpf.common.run_dir import RunDir
+from rpf.common.transport import free_tcp_port
+from rpf.replay.service import ReplayService
+
+ROLES = ("actor", "replay", "learner", "eval")
+MODULES = {"actor": "rpf.actors.actor_worker", "replay": "rpf.replay.service",
+           "learner": "rpf.learner.learner_worker", "eval": "rpf.actors.eval_main"}
+RECOVERY_TIMEOUT_S = 300.0
+
+
+def pids_of(config: Path, role: str, actor_id: int | None = None) -> list[int]:
+    """Processes of this run's `role` (by their command lines)."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            argv = (d / "cmdline").read_bytes().decode(errors="replace").split("\0")
+        except OSError:
+            continue
+        if MODULES[role] in argv and str(config) in argv:
+            if actor_id is None or argv[argv.index("--actor-id") + 1] == str(actor_id):
+                found.append(int(d.name))
+    return found
+
+
+def learner_status(run_dir: RunDir) -> dict:
+    try:
+        return json.loads(run_dir.status("learner").read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return {}
+
+
+def ready_pid(run_dir: RunDir, role: str) -> int | None:
+    try:
+        return int(json.loads(run_dir.ready_marker(role).read_text())["pid"])
+    except (FileNotFoundError, json.JSONDecodeError, KeyError, ValueError):
+        return None
+
+
+def wait_for(pred, timeout: float, what: str, launcher: subprocess.Popen) -> float:
+    t0 = time.monotonic()
+    while not pred():
+        if launcher.poll() is not None:
+            raise RuntimeError(f"rpf-train exited ({launcher.returncode}) while waiting for {what}")
+        if time.monotonic() - t0 > timeout:
+            raise RuntimeError(f"timed out after {timeout:.0f} s waiting for {what}")
+        time.sleep(0.1)
+    return time.monotonic() - t0
+
+
+def resumed_updates(log_path: Path, after_line: int) -> int | None:
+    """The update count the newest learner resumed from (its log's 'resumed from' line)."""
+    try:
+        lines = log_path.read_text(errors="replace").splitlines()[after_line:]
+    except FileNotFoundError:
+        return None
+    for line in reversed(lines):
+        if "resumed from" in line:
+            return int(line.split("resumed from", 1)[1].split(":", 1)[1].split("updates")[0].strip())
+    return None
+
+
+def kill_one(role: str, rng: random.Random, run_dir: RunDir, config: Path, n_actors: int,
+             launcher: subprocess.Popen) -> dict:
+    """SIGKILL one process of `role`; wait until it is back and the run moves again."""
+    actor_id = rng.randrange(n_actors) if role == "actor" else None
+    pids = pids_of(config, role, actor_id)
+    if not pids:
+        raise RuntimeError(f"no {role} process to kill")
+    before = learner_status(run_dir)
+    log_lines = len(run_dir.log("learner").read_text(errors="replace").splitlines()) if role == "learner" else 0
+    os.kill(pids[0], signal.SIGKILL)
+    t_kill = time.monotonic()
+
+    def back() -> bool:
+        now = pids_of(config, role, actor_id)
+        if not now or now[0] == pids[0]:
+            return False
+        if role in ("replay", "learner") and ready_pid(run_dir, role) != now[0]:
+            return False
+        if role == "eval":
+            return True
+        return learner_status(run_dir).get("transitions", 0) > before.get("transitions", 0) + 100
+    wait_for(back, RECOVERY_TIMEOUT_S, f"{role} to recover", launcher)
+    out = {"role": role, "recovery_s": time.monotonic() - t_kill}
+    if role == "learner":
+        resumed = resumed_updates(run_dir.log("learner"), log_lines)
+        out["updates_lost"] = None if resumed is None else max(0, before.get("updates", 0) - resumed)
+    return out
+
+
+def audit_buffer(cfg_path: Path) -> np.ndarray:
+    """Digests of the buffer as a restart would see it (snapshot + write-ahead log)."""
+    cfg = load_config(cfg_path, ["replay.prefault=false"])
+    svc = ReplayService(cfg, restore=True)
+    b, n = svc.buffer, svc.buffer.size
+    return transition_digests(b.obs[:n], b.action[:n], b.reward[:n], b.next_obs[:n], b.terminated[:n])
+
+
+def weight_order_violations(seen: dict[str, list[tuple[int, int]]]) -> int:
+    bad = 0
+    for entries in seen.values():
+        for (o1, v1), (o2, v2) in zip(entries, entries[1:], strict=False):
+            bad += o2 < o1 or (o2 == o1 and v2 <= v1)
+    return bad
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--kills-per-role", type=int, default=5)
+    p.add_argument("--transitions", type=int, default=150_000)
+    p.add_argument("--actors", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--gap-s", type=float, default=3.0, help="mean seconds between a recovery and the next kill")
+    p.add_argument("--run-dir", help="keep the run here (default: a temporary directory)")
+    p.add_argument("--timeout-s", type=float, default=3600.0)
+    args = p.parse_args(argv)
+    rng = random.Random(args.seed)
+    tmp = tempfile.TemporaryDirectory(prefix="chaos-") if args.run_dir is None else None
+    root = Path(args.run_dir or tmp.name) / "run"
+    run_dir = RunDir(root)
+    port = free_tcp_port()
+    checkpoint_every = max(2000, args.transitions // 30)
+    sets = [f"run_dir={root}", f"learner.total_transitions={args.transitions}", "replay.learning_starts=2000",
+            f"replay.capacity={2 * args.transitions + 50_000}", f"learner.checkpoint_every={checkpoint_every}",
+            "replay.snapshot_interval_s=20", "replay.writer_resend_s=1.0", "eval.n_episodes=3",
+            "actor.audit_acked=true", "metrics.base_port=0", f"seed={args.seed}",
+            f"transport.replay_listen=tcp/127.0.0.1:{port}",
+            f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}", f"transport.namespace=chaos{port}"]
+    root.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "rpf.deploy.launcher", "--actors", str(args.actors)]
+    for s in sets:
+        cmd += ["--set", s]
+    out = open(root / "chaos-launcher.out", "w")
+    t_start = time.monotonic()
+    launcher = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
+    config = run_dir.config
+    kills: list[dict] = []
+    failure = None
+    try:
+        wait_for(lambda: learner_status(run_dir).get("updates", 0) > 500, 600, "learning to start", launcher)
+        order: list[str] = []
+        while len(order) < args.kills_per_role * len(ROLES):
+            order += rng.sample(ROLES, len(ROLES))
+        for role in order:
+            time.sleep(rng.uniform(0.2, 2 * args.gap_s))
+            if learner_status(run_dir).get("transitions", 0) > 0.9 * args.transitions:
+                failure = f"the run neared its end after {len(kills)} kills: give more --transitions"
+                break
+            kills.append(kill_one(role, rng, run_dir, config, args.actors, launcher))
+            print(f"  killed {role:<8} recovered in {kills[-1]['recovery_s']:5.1f} s"
+                  + (f", {kills[-1]['updates_lost']} updates lost" if role == "learner" else ""), flush=True)
+        code = launcher.wait(timeout=max(60.0, args.timeout_s - (time.monotonic() - t_start)))
+    except (RuntimeError, subprocess.TimeoutExpired) as e:
+        failure = failure or str(e)
+        launcher.send_signal(signal.SIGINT)
+        code = launcher.wait(120)
+    finally:
+        out.close()
+    wall = time.monotonic() - t_start
+    finished = code == 0 and "learner finished" in (root / "chaos-launcher.out").read_text(errors="replace")
+
+    acked_files = read_acked(root / "audit")
+    acked = np.concatenate(list(acked_files.values())) if acked_files else np.zeros(0, np.uint64)
+    stored = audit_buffer(config)
+    values, counts = np.unique(stored, return_counts=True)
+    duplicates = int((counts - 1).sum())
+    lost = int((~np.isin(acked, values)).sum())
+    never_acked = int((~np.isin(values, acked)).sum())
+    acked_twice = len(acked) - len(np.unique(acked))
+    order_bad = weight_order_violations(read_weights(root / "audit"))
+    interval_updates = checkpoint_every * 1.0 + 1000
+    lost_updates = [k["updates_lost"] for k in kills if k["role"] == "learner" and k.get("updates_lost") is not None]
+
+    print(f"\nchaos: rpf-train, {args.actors} actors, K=10, {args.transitions} transitions, "
+          f"{len(kills)} SIGKILLs, wall {wall:.0f} s")
+    print(f"{'role':<9}{'kills':>6}{'recovery median':>18}{'max':>8}")
+    for role in ROLES:
+        rec = [k["recovery_s"] for k in kills if k["role"] == role]
+        med = f"{statistics.median(rec):.1f} s" if rec else "-"
+        print(f"{role:<9}{len(rec):>6}{med:>18}{(f'{max(rec):.1f} s' if rec else '-'):>8}")
+    checks = {
+        f"each role killed >= {args.kills_per_role} times": all(
+            sum(k["role"] == r for k in kills) >= args.kills_per_role for r in ROLES),
+        f"acknowledged transitions lost: {lost} (of {len(acked)} acknowledged)": lost == 0,
+        f"duplicates in the buffer: {duplicates} (of {len(stored)} stored)": duplicates == 0,
+        f"acknowledged twice by the service: {acked_twice}": acked_twice == 0,
+        f"weight versions going backwards within a learner origin: {order_bad}": order_bad == 0,
+        f"updates lost per learner kill: {lost_updates} (at most one checkpoint interval, "
+        f"{checkpoint_every} transitions + error buffer)": all(u <= interval_updates for u in lost_updates)
+        and len(lost_updates) == sum(k["role"] == "learner" for k in kills),
+        f"training finished by itself (rpf-train exit {code})": finished,
+    }
+    print(f"stored but never acknowledged (an actor killed before its ack arrived): {never_acked}")
+    for text, ok in checks.items():
+        print(f"  [{'ok' if ok else 'FAILED'}] {text}")
+    if failure:
+        print(f"  [FAILED] {failure}")
+    if tmp is not None:
+        tmp.cleanup()
+    return 0 if all(checks.values()) and failure is None else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

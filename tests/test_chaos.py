@@ -1,0 +1,21 @@
+"""The short chaos run (bench/bench_chaos.py): a real rpf-train whose every role (an actor,
+replay, the learner, the evaluator) is SIGKILLed twice at random moments; it must finish
+with every acknowledged transition in the buffer exactly once, weight versions monotonic per
+learner origin, at most a checkpoint interval of updates lost per learner kill."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_short_chaos_run_loses_nothing_acknowledged(tmp_path):
+    r = subprocess.run([sys.executable, str(REPO / "bench" / "bench_chaos.py"), "--kills-per-role", "2",
+                        "--transitions", "40000", "--gap-s", "1.5", "--run-dir", str(tmp_path), "--seed", "1"],
+                       capture_output=True, text=True, timeout=1500)
+    out = r.stdout + r.stderr
+    assert r.returncode == 0, out[-4000:] + (tmp_path / "run" / "chaos-launcher.out").read_text()[-3000:]
+    assert "[FAILED]" not in out and out.count("[ok]") == 7, out
+    assert "acknowledged transitions lost: 0" in out and "duplicates in the buffer: 0" in out
