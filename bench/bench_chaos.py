@@ -8,8 +8,8 @@ supervisor's restart and for the run to move again (the recovery time).  Then th
 on to `--transitions` and must finish by itself.  Checked at the end:
 
 - every transition an actor had acknowledged is in the restored buffer exactly once (the
-  actors' audit digests against the buffer's rows: common/audit.py); lost and duplicated
-  must be 0;
+  actors' audit records against the buffer's `source` column: common/audit.py); lost and
+  duplicated must be 0;
 - weight versions applied by each actor never go backwards within one learner origin, and
   origins never go back;
 - each learner kill lost at most one checkpoint interval of updates;
@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rpf.common.audit import read_acked, read_weights, transition_digests
+from rpf.common.audit import read_acked, read_weights
 from rpf.common.config import load_config
 from rpf.common.run_dir import RunDir
 from rpf.common.transport import free_tcp_port
@@ -130,12 +130,22 @@ def kill_one(role: str, rng: random.Random, run_dir: RunDir, config: Path, n_act
     return out
 
 
-def audit_buffer(cfg_path: Path) -> np.ndarray:
-    """Digests of the buffer as a restart would see it (snapshot + write-ahead log)."""
+def buffer_sources(cfg_path: Path) -> np.ndarray:
+    """(writer, seq << 16 | row) of every row of the buffer as a restart sees it (snapshot + log)."""
     cfg = load_config(cfg_path, ["replay.prefault=false"])
     svc = ReplayService(cfg, restore=True)
-    b, n = svc.buffer, svc.buffer.size
-    return transition_digests(b.obs[:n], b.action[:n], b.reward[:n], b.next_obs[:n], b.terminated[:n])
+    return svc.buffer.source[:svc.buffer.size].copy()
+
+
+def keys(acked: np.ndarray, stored: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One int64 per (writer, seq << 16 | row) pair: the writer as its index among all writers."""
+    writers = np.unique(np.concatenate([acked[:, 0], stored[:, 0]]))
+    if len(writers) >= 1 << 15 or max(acked[:, 1].max(initial=0), stored[:, 1].max(initial=0)) >= 1 << 47:
+        raise RuntimeError("too many writers or messages to number")
+
+    def key(pairs: np.ndarray) -> np.ndarray:
+        return (np.searchsorted(writers, pairs[:, 0]).astype(np.int64) << 47) | pairs[:, 1]
+    return key(acked), key(stored)
 
 
 def weight_order_violations(seen: dict[str, list[tuple[int, int]]]) -> int:
@@ -201,9 +211,9 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.monotonic() - t_start
     finished = code == 0 and "learner finished" in (root / "chaos-launcher.out").read_text(errors="replace")
 
-    acked_files = read_acked(root / "audit")
-    acked = np.concatenate(list(acked_files.values())) if acked_files else np.zeros(0, np.uint64)
-    stored = audit_buffer(config)
+    sources = buffer_sources(config)
+    unknown = int((sources[:, 0] == 0).sum())            # rows without a source: must not exist here
+    acked, stored = keys(read_acked(root / "audit"), sources)
     values, counts = np.unique(stored, return_counts=True)
     duplicates = int((counts - 1).sum())
     lost = int((~np.isin(acked, values)).sum())
@@ -226,6 +236,7 @@ def main(argv: list[str] | None = None) -> int:
         f"acknowledged transitions lost: {lost} (of {len(acked)} acknowledged)": lost == 0,
         f"duplicates in the buffer: {duplicates} (of {len(stored)} stored)": duplicates == 0,
         f"acknowledged twice by the service: {acked_twice}": acked_twice == 0,
+        f"buffer rows of unknown source: {unknown}": unknown == 0,
         f"weight versions going backwards within a learner origin: {order_bad}": order_bad == 0,
         f"updates lost per learner kill: {lost_updates} (at most one checkpoint interval, "
         f"{checkpoint_every} transitions + error buffer)": all(u <= interval_updates for u in lost_updates)

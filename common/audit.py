@@ -2,42 +2,28 @@
 
 Why: "no acknowledged transition is lost or stored twice" is a claim about the whole system
 (actor, wire, replay's log and snapshots, restarts of each), so it is checked from outside:
-with `actor.audit_acked`, each actor appends an 8-byte digest of every transition the
-replay service acknowledged as stored to `RUN_DIR/audit/acked-<actor id>-<pid>.bin`, and each
-weights version it applied to `RUN_DIR/audit/weights-actor-<id>.txt` ("origin version").
-bench/bench_chaos.py then compares the digests with a restored buffer's contents (each
-acknowledged transition there exactly once) and checks that versions never go backwards
-within one learner origin.  Off by default: it costs a hash per transition and disk space.
+with `actor.audit_acked`, each actor process appends one record (writer id, seq, rows) per
+message the replay service acknowledged as stored to `RUN_DIR/audit/acked-<actor id>-<pid>.bin`,
+and each weights version it applied to `RUN_DIR/audit/weights-actor-<id>.txt` ("origin
+version").  bench/bench_chaos.py compares the records with the `source` column of a restored
+buffer (replay/buffer.py: each row's writer, seq and row), so every acknowledged row must be
+there exactly once, and checks that versions never go backwards within one learner origin.
+Content digests would not do: identical transitions are common (cruising with nobody in range).
+Off by default: it costs disk space.
 
 Appends are one small write() per acknowledgement, which SIGKILL does not tear; readers
-still ignore a partial tail (an acknowledged transition would then go unrecorded, which can
+still ignore a partial tail (an acknowledged message would then go unrecorded, which can
 hide a loss but never invent one).
 """
 from __future__ import annotations
 
-import hashlib
 import os
 from pathlib import Path
 
 import numpy as np
 
-DIGEST_BYTES = 8
-
-
-def transition_digests(obs: np.ndarray, action: np.ndarray, reward: np.ndarray, next_obs: np.ndarray,
-                       terminated: np.ndarray) -> np.ndarray:
-    """uint64 [N]: a digest per transition of what identifies it (not its weight version or
-    prior outputs), computed the same way from an actor's message and from buffer rows."""
-    n = len(action)
-    rows = np.hstack([np.ascontiguousarray(obs, np.float32).view(np.uint8).reshape(n, -1),
-                      np.ascontiguousarray(next_obs, np.float32).view(np.uint8).reshape(n, -1),
-                      np.ascontiguousarray(action, np.int64).view(np.uint8).reshape(n, -1),
-                      np.ascontiguousarray(reward, np.float32).view(np.uint8).reshape(n, -1),
-                      np.ascontiguousarray(terminated, np.bool_).view(np.uint8).reshape(n, -1)])
-    out = np.empty(n, np.uint64)
-    for i in range(n):
-        out[i] = int.from_bytes(hashlib.blake2b(rows[i].tobytes(), digest_size=DIGEST_BYTES).digest(), "little")
-    return out
+RECORD = np.dtype([("writer", "<i8"), ("seq", "<i8"), ("rows", "<i8")])
+ROW_BITS = 16        # replay's source column: (writer, seq << 16 | row); a message has < 65,536 rows
 
 
 class AckAudit:
@@ -50,12 +36,11 @@ class AckAudit:
         self._acked = os.open(self.dir / f"acked-{actor_id}-{os.getpid()}.bin", flags, 0o644)
         self._weights = os.open(self.dir / f"weights-actor-{actor_id}.txt", flags, 0o644)
 
-    def stored(self, batches: list) -> None:
-        """Transitions the service acknowledged as stored (common.batches.Transitions)."""
-        if batches:
-            d = np.concatenate([transition_digests(t.obs, t.action, t.reward, t.next_obs, t.terminated)
-                                for t in batches])
-            os.write(self._acked, d.astype("<u8").tobytes())
+    def stored(self, writer_id: int, messages: list[tuple[int, int]]) -> None:
+        """Messages (seq, rows) of `writer_id` the service acknowledged as stored."""
+        if messages:
+            rec = np.array([(writer_id, seq, rows) for seq, rows in messages], RECORD)
+            os.write(self._acked, rec.tobytes())
 
     def weights(self, origin: int, version: int) -> None:
         os.write(self._weights, f"{origin} {version}\n".encode())
@@ -65,13 +50,19 @@ class AckAudit:
         os.close(self._weights)
 
 
-def read_acked(directory: str | Path) -> dict[str, np.ndarray]:
-    """Digests per actor process's file; a torn last record is ignored."""
-    out = {}
+def read_acked(directory: str | Path) -> np.ndarray:
+    """Every acknowledged row as a (writer, seq << 16 | row) pair, [N, 2] int64."""
+    recs = []
     for p in sorted(Path(directory).glob("acked-*.bin")):
         raw = p.read_bytes()
-        out[p.name] = np.frombuffer(raw[: len(raw) // DIGEST_BYTES * DIGEST_BYTES], "<u8")
-    return out
+        recs.append(np.frombuffer(raw[: len(raw) // RECORD.itemsize * RECORD.itemsize], RECORD))
+    if not recs:
+        return np.zeros((0, 2), np.int64)
+    r = np.concatenate(recs)
+    writers = np.repeat(r["writer"], r["rows"])
+    first = np.repeat(np.cumsum(r["rows"]) - r["rows"], r["rows"])
+    rows = np.arange(len(writers)) - first
+    return np.stack([writers, (np.repeat(r["seq"], r["rows"]) << ROW_BITS) | rows], axis=1)
 
 
 def read_weights(directory: str | Path) -> dict[str, list[tuple[int, int]]]:

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from rpf.common.audit import ROW_BITS as SOURCE_ROW_BITS  # source[:, 1] = seq << 16 | row
 from rpf.common.batches import PRIOR_DTYPE, SampledBatch, Transitions
 from rpf.common.spaces import N_ACTIONS, OBS_DIM
 
@@ -52,7 +53,7 @@ def _zeros(shape: tuple[int, ...], dtype: type) -> np.ndarray:
     return np.frombuffer(region, dtype).reshape(shape)
 
 
-_COLUMNS = ("obs", "action", "reward", "next_obs", "terminated", "weight_version", "mask")
+_COLUMNS = ("obs", "action", "reward", "next_obs", "terminated", "weight_version", "mask", "source")
 
 
 class ReplayBuffer:
@@ -75,6 +76,10 @@ class ReplayBuffer:
         self.terminated = np.zeros(capacity, np.bool_)
         self.weight_version = np.zeros(capacity, np.int64)
         self.mask = np.zeros(capacity, mask_dtype(k))
+        # where each row came from: (writer id, seq << 16 | row in its message); 0s if unknown.
+        # Why: identical transitions are common (cruising with nobody in range), so only this
+        # tells "stored twice" from "seen twice" (bench/bench_chaos.py's exactly-once count).
+        self.source = np.zeros((capacity, 2), np.int64)
         self.prior = _zeros((capacity, k, 2, N_ACTIONS), PRIOR_DTYPE) if with_prior else None
         self._columns = _COLUMNS + (("prior",) if with_prior else ())
         self._members = np.arange(k)[:, None]
@@ -110,15 +115,19 @@ class ReplayBuffer:
         return ((self.mask[slots][:, None] >> self._shifts) & 1).astype(bool)
 
     # ------------------------------------------------------------------ insert
-    def add(self, t: Transitions) -> int:
-        """Store validated transitions; returns how many older ones were overwritten.  A buffer
-        that keeps prior outputs refuses (ValueError, storing nothing) transitions without them."""
+    def add(self, t: Transitions, writer_id: int = 0, seq: int = 0, first_row: int = 0) -> int:
+        """Store validated transitions (rows first_row... of message `seq` of writer `writer_id`,
+        when known); returns how many older ones were overwritten.  A buffer that keeps prior
+        outputs refuses (ValueError, storing nothing) transitions without them."""
         if self.prior is not None and (t.prior is None or t.prior.shape[1] != self.k):
             raise ValueError(f"transitions without prior outputs for K={self.k} given to a buffer that keeps them")
         n, done, overwritten = len(t), 0, 0
         while done < n:
             m = min(n - done, self.capacity - self.cursor)
+            c = self.cursor
             overwritten += self._write(t, done, m)
+            self.source[c:c + m, 0] = writer_id
+            self.source[c:c + m, 1] = (seq << SOURCE_ROW_BITS) | np.arange(first_row + done, first_row + done + m)
             done += m
         return overwritten
 
@@ -239,7 +248,8 @@ class ReplayBuffer:
         return buf
 
     def array_for(self, name: str, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
-        """Where snapshot array `name` must be read to (checks dtype and shape)."""
+        """Where snapshot array `name` must be read to (checks dtype and shape).  A snapshot
+        from before `source` existed lacks it: those rows keep source 0 (unknown)."""
         if name not in self._columns:
             raise ValueError(f"unknown snapshot array {name!r}")
         target = getattr(self, name)[:self.size]

@@ -49,14 +49,14 @@ class ReplayWriter:
 
     def __init__(self, transport: Transport, cfg: RunConfig, actor_id: int,
                  window: int | None = None, resend_s: float | None = None,
-                 on_stored: Callable[[list[Transitions]], None] | None = None):
+                 on_stored: Callable[[int, list[tuple[int, int]]], None] | None = None):
         self.actor_id = int(actor_id)
         self.window = int(window or cfg.replay.writer_window)
         self.resend_s = float(resend_s or cfg.replay.writer_resend_s)
         if self.window < 1:
             raise ValueError(f"writer window must be >= 1, got {self.window}")
         self.writer_id = secrets.randbits(62) | 1
-        self._on_stored = on_stored             # told what each ack covers (the audit: common/audit.py)
+        self._on_stored = on_stored             # (writer id, [(seq, rows)]) each ack covers (common/audit.py)
         keys = Keys(cfg.transport.namespace)
         self._pub = transport.publisher(keys.replay_insert)
         self._cv = threading.Condition()
@@ -88,14 +88,15 @@ class ReplayWriter:
             self.stored_seq = max(self.stored_seq, ack.stored_seq)
             stored = []
             while self._unstored and next(iter(self._unstored)) <= self.stored_seq:
-                stored.append(self._unstored.popitem(last=False)[1][0])
+                seq, entry = self._unstored.popitem(last=False)
+                stored.append((seq, len(entry[0])))
             if urgent:
                 for seq, entry in self._unstored.items():
                     if seq > ack.received_seq and now - entry[1] > 0.2:
                         entry[1] = -1e9                 # due now
             self._last_ack = now
             if self._on_stored is not None:
-                self._on_stored(stored)          # under the lock: in ack order, before add() may go on
+                self._on_stored(self.writer_id, stored)   # under the lock: in ack order
             self._cv.notify_all()
 
     def _due(self) -> list[tuple[int, Transitions]]:

@@ -64,12 +64,12 @@ class DurableState:
     _cv: threading.Condition
     _message_lock: threading.Lock
 
-    def snapshot(self, wait_s: float = 60.0) -> int:
+    def snapshot(self, wait_s: float = 60.0, copy: bool = True) -> int:
         """`write_snapshot`, but a snapshot that cannot be written (a full or read-only disk) is
         logged with its path and counted, and the service serves on: the previous snapshot and
         the log since it (not deleted until a snapshot is on disk) still hold everything."""
         try:
-            return self.write_snapshot(wait_s)
+            return self.write_snapshot(wait_s, copy)
         except OSError as e:
             with self._data:
                 self.counters.snapshot_failures += 1
@@ -77,7 +77,7 @@ class DurableState:
                       self.snapshot_path, e)
             return 0
 
-    def write_snapshot(self, wait_s: float = 60.0) -> int:
+    def write_snapshot(self, wait_s: float = 60.0, copy: bool = True) -> int:
         """Write buffer, masks, counters, RNG and protocol state atomically; returns bytes (0 when
         a message being stored did not finish within wait_s: the rate limiter holds it, the
         learner being away; the next interval tries again).
@@ -85,9 +85,12 @@ class DurableState:
         Consistent at message boundaries: a message stored in part is not in it (it waits for
         the inserter to finish the message), and each writer's sequence number is the last
         message wholly in the buffer, not the last acknowledged one (acks go out in groups), so
-        after a restore the writers' resends add exactly what the snapshot lacks."""
+        after a restore the writers' resends add exactly what the snapshot lacks.
+
+        copy=False (at stop, the inserter and sampler joined): the buffer is written as it is,
+        without the copy that lets a running service go on while the file is written."""
         t0 = time.monotonic()
-        staging = self._staging()                 # allocated and touched outside the lock (page faults)
+        staging = self._staging() if copy else {}  # allocated and touched outside the lock (page faults)
         if not self._message_lock.acquire(timeout=wait_s):
             log.warning("snapshot skipped: a message has waited %.0f s on the rate limiter", wait_s)
             return 0
@@ -104,7 +107,9 @@ class DurableState:
                 arrays = {}
                 for name, src in self.buffer.state_arrays().items():
                     dst = staging.get(name)
-                    if dst is not None and len(dst) >= len(src):
+                    if not copy:
+                        arrays[name] = src
+                    elif dst is not None and len(dst) >= len(src):
                         arrays[name] = dst[:len(src)]
                         np.copyto(arrays[name], src)
                     else:
@@ -165,7 +170,7 @@ class DurableState:
             w = ws.setdefault(msg.writer_id, WriterState())
             if msg.seq <= w.in_buffer:
                 continue
-            limiter.record_insert(len(msg.transitions), buf.add(msg.transitions))
+            limiter.record_insert(len(msg.transitions), buf.add(msg.transitions, msg.writer_id, msg.seq))
             w.received = w.stored = w.in_buffer = msg.seq
             w.last_seen = time.monotonic()
             restored.messages_stored += 1

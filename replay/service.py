@@ -199,7 +199,7 @@ class ReplayService(DurableState):
                 self.counters.insert_wait_s += time.monotonic() - t0
                 if n:
                     part = t if (done, n) == (0, len(t)) else t.slice(done, done + n)
-                    self.limiter.record_insert(n, self.buffer.add(part))
+                    self.limiter.record_insert(n, self.buffer.add(part, writer_id, seq, done))
             done += n
         with self._data, self._cv:             # the snapshot's order: _data, then _cv
             self.counters.messages_stored += 1
@@ -372,7 +372,7 @@ class ReplayService(DurableState):
             th.join(timeout=30)
         self.learners.close()
         if snapshot and self.failed is None:
-            self.snapshot()
+            self.snapshot(copy=False)          # nothing inserts or samples any more
         if self.wal is not None:
             try:
                 self.wal.close()

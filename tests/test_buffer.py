@@ -101,7 +101,7 @@ def test_not_ready_until_every_member_has_data():
 
 
 def test_bytes_per_transition_is_one_copy_plus_mask_bits():
-    assert ReplayBuffer(10, 10).bytes_per_transition == 512 + 512 + 1 + 4 + 1 + 8 + 2
+    assert ReplayBuffer(10, 10).bytes_per_transition == 512 + 512 + 1 + 4 + 1 + 8 + 2 + 16   # + source
     assert ReplayBuffer(10, 1).mask.dtype == np.uint8
 
 
@@ -177,3 +177,20 @@ def test_prefault_keeps_the_stored_values():
     before = {c: getattr(buf, c).copy() for c in ("obs", "next_obs", "reward", "mask", "action")}
     buf.prefault()
     assert all(np.array_equal(getattr(buf, c), v) for c, v in before.items())
+
+
+def test_audit_records_expand_to_the_rows_the_buffer_names_as_their_source(tmp_path):
+    """The chaos test's two sides agree: an actor's ack records (common/audit.py) and the
+    buffer's `source` column name the same (writer, seq << 16 | row) pairs, parts included."""
+    from replay_helpers import numbered
+    from rpf.common.audit import AckAudit, read_acked
+    buf = ReplayBuffer(100, 3, with_prior=True)
+    t = numbered(0, 30, 3)
+    buf.add(t.slice(0, 10), writer_id=9, seq=4, first_row=0)     # one message stored in two parts
+    buf.add(t.slice(10, 30), writer_id=9, seq=4, first_row=10)
+    buf.add(numbered(30, 5, 3), writer_id=11, seq=1)
+    audit = AckAudit(tmp_path, actor_id=0)
+    audit.stored(9, [(4, 30)])
+    audit.stored(11, [(1, 5)])
+    audit.close()
+    assert np.array_equal(read_acked(tmp_path), buf.source[:35])

@@ -17,5 +17,5 @@ def test_short_chaos_run_loses_nothing_acknowledged(tmp_path):
                        capture_output=True, text=True, timeout=1500)
     out = r.stdout + r.stderr
     assert r.returncode == 0, out[-4000:] + (tmp_path / "run" / "chaos-launcher.out").read_text()[-3000:]
-    assert "[FAILED]" not in out and out.count("[ok]") == 7, out
+    assert "[FAILED]" not in out and out.count("[ok]") == 8, out
     assert "acknowledged transitions lost: 0" in out and "duplicates in the buffer: 0" in out

@@ -67,8 +67,10 @@ def test_an_abandoned_service_is_recovered_exactly_from_snapshot_and_log(tmp_pat
     back = ReplayService(_cfg(tmp_path), restore=True)   # crashed.stop() never ran
     n = crashed.buffer.size
     assert back.buffer.size == n == 350 and back.buffer.inserts == crashed.buffer.inserts
-    for col in ("obs", "reward", "mask", "prior", "action"):
+    for col in ("obs", "reward", "mask", "prior", "action", "source"):
         assert np.array_equal(getattr(back.buffer, col)[:n], getattr(crashed.buffer, col)[:n]), col
+    assert (back.buffer.source[:n, 0] == 42).all()                # every row knows its writer, message, row
+    assert back.buffer.source[49, 1] == (1 << 16) | 49 and back.buffer.source[50, 1] == 2 << 16
     assert back._writers[42].stored == 7 and back.limiter.state() == crashed.limiter.state()   # noqa: SLF001
     back.handle_insert(encode(TransitionsMsg(0, 7, numbered(7 * 50, 50, 3), 42)))   # a resend: a duplicate
     back.handle_insert(encode(TransitionsMsg(0, 8, numbered(8 * 50, 50, 3), 42)))
