@@ -64,7 +64,8 @@ def test_actor_waits_out_a_minute_long_replay_outage_without_spinning_or_growing
         replay.send_signal(signal.SIGKILL)                     # replay gone
         replay.wait(10)
         time.sleep(5)                                          # the window fills, the actor blocks
-        sent_before, rss_before = actor_status()["sent"], _rss_mb(actor.pid)
+        before = actor_status()
+        sent_before, rss_before = before["sent"], _rss_mb(actor.pid)
         cpu_before, t0 = cpu_seconds(actor.pid), time.monotonic()
         time.sleep(OUTAGE_S)
         st = actor_status()
@@ -73,7 +74,7 @@ def test_actor_waits_out_a_minute_long_replay_outage_without_spinning_or_growing
         assert st["sent"] == sent_before                       # held back, nothing "sent" into the void
         assert cpu_share < 0.15, cpu_share                     # waiting, not spinning
         assert _rss_mb(actor.pid) - rss_before < 30            # the unacknowledged window is bounded
-        assert st["writer_blocked_s"] > OUTAGE_S * 0.8
+        assert st["env_steps"] == before["env_steps"]        # held back inside its send, not acting on
         replay = subprocess.Popen(replay_argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         wait_ready(RunDir(tmp_path).ready_marker("replay"), replay, timeout_s=120)
         deadline = time.monotonic() + 60
