@@ -106,10 +106,10 @@ class LearnerWorker:
                                                lambda _r: encode(StatusMsg("learner", self.status())))]
         self._weights_pub = self.transport.publisher(self.keys.learner_weights)
         self._control_pub = self.transport.publisher(self.keys.control)
-        # zero_copy: each batch is done with before the next; start_updates: replay's limiter
-        # counts samples from this learner's updates on (lost updates are granted again)
         # this learner process's epoch: actors and replay follow the newest (WeightsMsg.origin)
         self._origin = time.time_ns()
+        # zero_copy: each batch is done with before the next; start_updates: replay's limiter
+        # counts samples from this learner's updates on (lost updates are granted again)
         self.batches = BatchIterator(self.transport, cfg, zero_copy=True, start_updates=self.agent.updates,
                                      epoch=self._origin)
         self._run_transitions = RunTransitions()
