@@ -50,9 +50,12 @@ def main(argv: list[str] | None = None) -> int:
     newest = rpf.list_checkpoints()[-1][0] if rpf.list_checkpoints() else 0
     counts = [int(x) for x in a.at.split(",")] if a.at else [*range(1_000_000, newest, 1_000_000), newest]
     c_v_safe = a.c_v_safe if a.c_v_safe is not None else cfg.agent.c_v_safe
-    rows = []
+    rows, done = [], set()
     for want in counts:
         t, ckpt = nearest(rpf, want)
+        if t in done:                  # two counts with the same nearest checkpoint
+            continue
+        done.add(t)
         dqn = nearest(RunDir(a.dqn), want) if a.dqn else None
         out = RESULTS / "ood_over_training" / rpf.root.name / str(t)
         for r in run_ood_suite(cfg, ckpt, dqn[1] if dqn else None, out, None, c_v_safe):
