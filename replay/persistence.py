@@ -8,6 +8,7 @@ import dataclasses
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -64,12 +65,12 @@ class DurableState:
     _cv: threading.Condition
     _message_lock: threading.Lock
 
-    def snapshot(self, wait_s: float = 60.0, copy: bool = True) -> int:
+    def snapshot(self, wait_s: float = 60.0, copy: bool = True, abandon: Callable[[], bool] | None = None) -> int:
         """`write_snapshot`, but a snapshot that cannot be written (a full or read-only disk) is
         logged with its path and counted, and the service serves on: the previous snapshot and
         the log since it (not deleted until a snapshot is on disk) still hold everything."""
         try:
-            return self.write_snapshot(wait_s, copy)
+            return self.write_snapshot(wait_s, copy, abandon)
         except OSError as e:
             with self._data:
                 self.counters.snapshot_failures += 1
@@ -77,7 +78,7 @@ class DurableState:
                       self.snapshot_path, e)
             return 0
 
-    def write_snapshot(self, wait_s: float = 60.0, copy: bool = True) -> int:
+    def write_snapshot(self, wait_s: float = 60.0, copy: bool = True, abandon: Callable[[], bool] | None = None) -> int:
         """Write buffer, masks, counters, RNG and protocol state atomically; returns bytes (0 when
         a message being stored did not finish within wait_s: the rate limiter holds it, the
         learner being away; the next interval tries again).
@@ -88,12 +89,17 @@ class DurableState:
         after a restore the writers' resends add exactly what the snapshot lacks.
 
         copy=False (at stop, the inserter and sampler joined): the buffer is written as it is,
-        without the copy that lets a running service go on while the file is written."""
+        without the copy that lets a running service go on while the file is written.
+        `abandon`: checked while waiting for the message; True skips the snapshot at once (a
+        SIGTERM while the rate limiter holds a message, the learner gone: the stop's own snapshot
+        follows, instead of this wait outlasting the supervisor's patience)."""
         t0 = time.monotonic()
         staging = self._staging() if copy else {}  # allocated and touched outside the lock (page faults)
-        if not self._message_lock.acquire(timeout=wait_s):
-            log.warning("snapshot skipped: a message has waited %.0f s on the rate limiter", wait_s)
-            return 0
+        while not self._message_lock.acquire(timeout=min(0.5, wait_s)):
+            if (abandon is not None and abandon()) or time.monotonic() - t0 > wait_s:
+                log.warning("snapshot skipped: a message has waited %.0f s on the rate limiter%s",
+                            time.monotonic() - t0, " (stopping)" if abandon is not None and abandon() else "")
+                return 0
         try:
             with self._data:
                 t_lock = time.monotonic()

@@ -359,7 +359,7 @@ class ReplayService(DurableState):
             self._heartbeat()
             if self._snapshot_requested.is_set() or time.monotonic() >= next_snapshot:
                 self._snapshot_requested.clear()
-                self.snapshot()
+                self.snapshot(abandon=lambda: bool(shutdown))
                 next_snapshot = time.monotonic() + interval
 
     def stop(self, snapshot: bool = True) -> None:

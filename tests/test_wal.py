@@ -113,3 +113,30 @@ def test_sigkilled_replay_process_loses_no_acknowledged_transition(tmp_path):
         proc.kill()
         proc.wait(10)
         client.close()
+
+
+def test_a_snapshot_waiting_on_a_held_message_gives_up_at_once_on_stop(tmp_path):
+    """The learner gone, a message held by the rate limiter: a periodic snapshot waits for it (up
+    to 60 s) but gives up as soon as the service is told to stop, so the stop's own snapshot comes
+    before the supervisor's SIGKILL (seen at the end of the 5M run: replay killed after 60 s)."""
+    import threading
+    import time
+    svc = ReplayService(_cfg(tmp_path), restore=False)
+    _store(svc, 1, 2)
+    held = threading.Event()
+    release = threading.Event()
+
+    def store_in_progress():
+        with svc._message_lock:                          # as the inserter while the limiter holds it
+            held.set()
+            release.wait(30)
+    th = threading.Thread(target=store_in_progress)
+    th.start()
+    held.wait(5)
+    stop_at = time.monotonic() + 0.5
+    t0 = time.monotonic()
+    assert svc.snapshot(wait_s=60, abandon=lambda: time.monotonic() > stop_at) == 0
+    assert time.monotonic() - t0 < 5 and not svc.snapshot_path.exists()
+    release.set()
+    th.join()
+    assert svc.snapshot(wait_s=5) > 0                    # once the message is whole
