@@ -219,5 +219,7 @@ def test_replay_sigkill_without_snapshot_keeps_the_run_count_going(tmp_path):
     assert "restored" not in replay_log
     assert _status(run_dir)["transitions"] >= 5000
     stored = [int(n) for n in re.findall(r"snapshot \S+: (\d+) transitions", replay_log)]
-    # the restarted replay's own count at the end: what it took to go from ~2,500 to 5,000, not 5,000 again
-    assert stored and stored[-1] < 5000 - 1500, stored
+    # the restarted replay's own count at the end: what it took to go from the count at the kill
+    # (>= 2,500) to 5,000, plus up to replay.error_buffer (1,000) inserted while the run stops and a
+    # message in flight; not 5,000 again (a frozen count)
+    assert stored and stored[-1] < 5000 - 500, stored
