@@ -1,4 +1,4 @@
-"""An actor process whose replay service is gone for a minute: it waits and retries without
+"""An actor process whose replay service is gone for two minutes: it waits and retries without
 crashing, spinning or growing; when replay comes back (a new process, restored from its log)
 what the actor held is stored and it goes on.  Real processes: rpf-replay and rpf-actor; this
 test publishes the weights a learner would."""
@@ -20,7 +20,7 @@ from rpf.deploy.readiness import wait_ready
 from rpf.learner.agent import EnsembleAgent
 from rpf.replay.client import replay_status
 
-OUTAGE_S = 60.0
+OUTAGE_S = 120.0
 
 
 def _rss_mb(pid: int) -> float:
@@ -31,7 +31,7 @@ def _rss_mb(pid: int) -> float:
     raise AssertionError("no VmRSS")
 
 
-def test_actor_waits_out_a_minute_long_replay_outage_without_spinning_or_growing(tmp_path):
+def test_actor_waits_out_a_two_minute_replay_outage_without_spinning_or_growing(tmp_path):
     port = free_tcp_port()
     cfg = load_config(None, [f"run_dir={tmp_path}", f"transport.replay_listen=tcp/127.0.0.1:{port}",
                              f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}",
