@@ -40,6 +40,7 @@ from rpf.common.audit import read_acked, read_weights
 from rpf.common.config import load_config
 from rpf.common.run_dir import RunDir
 from rpf.common.transport import free_tcp_port
+from rpf.deploy.launcher import read_status
 from rpf.replay.service import ReplayService
 
 ROLES = ("actor", "replay", "learner", "eval")
@@ -65,10 +66,7 @@ def pids_of(config: Path, role: str, actor_id: int | None = None) -> list[int]:
 
 
 def learner_status(run_dir: RunDir) -> dict:
-    try:
-        return json.loads(run_dir.status("learner").read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
-        return {}
+    return read_status(run_dir) or {}
 
 
 def ready_pid(run_dir: RunDir, role: str) -> int | None:
