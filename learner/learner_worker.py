@@ -165,7 +165,8 @@ class LearnerWorker:
         self.c.last_checkpoint = self.c.transitions
         self.c.last_checkpoint_updates = self.c.updates
         self.c.last_checkpoint_time = time.time()
-        # Ask replay for a snapshot at the same point, so --resume finds both.
+        # Ask replay for a snapshot at the same point: without a write-ahead log that bounds what a
+        # crash loses (with one, replay ignores it: every acknowledged insert is logged already).
         self._control_pub.put(encode(ControlMsg("snapshot", "learner", {"transitions": self.c.transitions})))
         log.info("checkpoint %s (%d updates)", path, self.c.updates)
         return path

@@ -338,8 +338,8 @@ class ReplayService(DurableState):
             self._threads.append(th)
 
     def handle_control(self, raw: bytes) -> None:
-        """ControlMsg 'snapshot' (the learner sends it with each checkpoint): snapshot soon,
-        on the main loop, not on this Zenoh thread."""
+        """ControlMsg 'snapshot' (the learner sends it with each checkpoint): noted for the main
+        loop (not this Zenoh thread), which snapshots on it only without a write-ahead log."""
         try:
             msg = decode(raw, ControlMsg, 1 << 16)
         except WireError as e:
@@ -351,13 +351,17 @@ class ReplayService(DurableState):
             self._snapshot_requested.set()
 
     def run(self, shutdown: ShutdownFlag) -> None:
-        """Main loop until shutdown: heartbeats every second, snapshots every interval and
-        when asked (ControlMsg 'snapshot')."""
+        """Main loop until shutdown: heartbeats every second, snapshots every interval and,
+        without a write-ahead log, when the learner asks (ControlMsg 'snapshot', with each
+        checkpoint).  With the log every acknowledged insert is already durable, so a request
+        adds nothing a restart needs: a full buffer's snapshot writes ~0.9 GB in 15-18 s, and
+        one per checkpoint (every ~2 min of a run) cost the run's throughput for nothing."""
         interval = self.cfg.replay.snapshot_interval_s
         next_snapshot = time.monotonic() + interval if interval > 0 else float("inf")
         while not shutdown.wait(HEARTBEAT_S) and self.failed is None:
             self._heartbeat()
-            if self._snapshot_requested.is_set() or time.monotonic() >= next_snapshot:
+            asked = self._snapshot_requested.is_set() and self.wal is None
+            if asked or time.monotonic() >= next_snapshot:
                 self._snapshot_requested.clear()
                 self.snapshot(abandon=lambda: bool(shutdown))
                 next_snapshot = time.monotonic() + interval

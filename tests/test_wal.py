@@ -7,16 +7,19 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
+import threading
+import time
 
 import numpy as np
 import pytest
 
 from replay_helpers import numbered
 from rpf.common.config import load_config
+from rpf.common.shutdown import ShutdownFlag
 from rpf.common.transport import Transport, free_tcp_port
-from rpf.common.wire import TransitionsMsg, encode
+from rpf.common.wire import ControlMsg, TransitionsMsg, encode
 from rpf.replay.client import ReplayWriter, replay_status
-from rpf.replay.service import ReplayService
+from rpf.replay.service import HEARTBEAT_S, ReplayService
 from rpf.replay.wal import WALError, WriteAheadLog, read_records, segments
 
 
@@ -85,6 +88,30 @@ def test_an_abandoned_service_is_recovered_exactly_from_snapshot_and_log(tmp_pat
     _store(fresh, 1, 2)                                      # a new writer session, then a crash
     again = ReplayService(_cfg(tmp_path), restore=True)
     assert again.buffer.size == 100                          # only the new buffer's data
+
+
+@pytest.mark.parametrize("wal", [True, False])
+def test_a_learner_snapshot_request_writes_one_only_without_the_log(tmp_path, wal):
+    """With the write-ahead log every acknowledged insert is durable already, so the learner's
+    per-checkpoint request is not honoured (the interval and the stop still snapshot); without
+    the log it is what bounds a crash's loss, so it is."""
+    svc = ReplayService(_cfg(tmp_path, f"replay.wal={str(wal).lower()}", "replay.snapshot_interval_s=0"),
+                        restore=False)
+    _store(svc, 1, 2)
+    shutdown = ShutdownFlag(install=False)
+    main = threading.Thread(target=svc.run, args=(shutdown,))
+    main.start()
+    try:
+        svc.handle_control(encode(ControlMsg("snapshot", "learner", {"transitions": 100})))
+        deadline = time.monotonic() + 3 * HEARTBEAT_S + 2
+        while time.monotonic() < deadline and svc.counters.snapshots == 0:
+            time.sleep(0.05)
+    finally:
+        shutdown.set()
+        main.join(10)
+    assert svc.counters.snapshots == (0 if wal else 1) and svc.snapshot_path.exists() == (not wal)
+    svc.stop(snapshot=True)                               # the stop's snapshot is written either way
+    assert svc.snapshot_path.exists() and svc.counters.snapshots == (1 if wal else 2)
 
 
 def test_sigkilled_replay_process_loses_no_acknowledged_transition(tmp_path):
