@@ -96,9 +96,10 @@ class DurableState:
         t0 = time.monotonic()
         staging = self._staging() if copy else {}  # allocated and touched outside the lock (page faults)
         while not self._message_lock.acquire(timeout=min(0.5, wait_s)):
-            if (abandon is not None and abandon()) or time.monotonic() - t0 > wait_s:
+            stopping = abandon is not None and abandon()
+            if stopping or time.monotonic() - t0 > wait_s:
                 log.warning("snapshot skipped: a message has waited %.0f s on the rate limiter%s",
-                            time.monotonic() - t0, " (stopping)" if abandon is not None and abandon() else "")
+                            time.monotonic() - t0, " (stopping)" if stopping else "")
                 return 0
         try:
             with self._data:

@@ -146,8 +146,6 @@ def test_a_snapshot_waiting_on_a_held_message_gives_up_at_once_on_stop(tmp_path)
     """The learner gone, a message held by the rate limiter: a periodic snapshot waits for it (up
     to 60 s) but gives up as soon as the service is told to stop, so the stop's own snapshot comes
     before the supervisor's SIGKILL (seen at the end of the 5M run: replay killed after 60 s)."""
-    import threading
-    import time
     svc = ReplayService(_cfg(tmp_path), restore=False)
     _store(svc, 1, 2)
     held = threading.Event()
