@@ -13,6 +13,7 @@ ends the run at once with exit code 1 instead of leaving actors to talk to nobod
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import logging
 import secrets
@@ -42,6 +43,9 @@ PROGRESS_LOG_S = 30.0
 # reads a snapshot of up to ~0.5 GB, and CI machines are slow.  A child that dies is seen at once.
 READY_TIMEOUT_S = 180.0
 SERVICES = ("replay", "learner")        # started one after the other, each waited for
+# After the learner finishes: how long the evaluator may take over the checkpoints still pending
+# (the final one is written as the learner ends; 100 test episodes take ~20-60 s here).
+FINAL_EVAL_TIMEOUT_S = 600.0
 
 
 def child_specs(cfg: RunConfig, config_path: Path, n_actors: int, with_eval: bool,
@@ -174,6 +178,31 @@ def supervise(cfg: RunConfig, sup: Supervisor, shutdown: ShutdownFlag) -> int:
     return 0
 
 
+def unevaluated(run_dir: RunDir) -> list[str]:
+    """Checkpoints of the run without a greedy row in eval/history.csv, oldest first."""
+    done: set[str] = set()
+    if run_dir.eval_history.exists():
+        with open(run_dir.eval_history, newline="") as f:
+            done = {r["checkpoint"] for r in csv.DictReader(f) if r.get("policy", "greedy") == "greedy"}
+    return [p.name for _, p in run_dir.list_checkpoints() if p.name not in done]
+
+
+def wait_for_evaluations(run_dir: RunDir, sup: Supervisor, shutdown: ShutdownFlag, timeout_s: float) -> None:
+    """Why: the learner writes its final checkpoint as it ends, and stopping the evaluator right
+    then lost that checkpoint's evaluation (a finished 5M run without its 5M row).  So after a
+    normal finish the evaluator gets up to `timeout_s` to catch up, unless it exits or a signal
+    comes; what is still missing is named, with the command that evaluates it."""
+    pending = unevaluated(run_dir)
+    if pending:
+        log.info("waiting for the evaluator: %d checkpoint(s) pending, newest %s", len(pending), pending[-1])
+    deadline = time.monotonic() + timeout_s
+    while pending and sup.alive("eval") and time.monotonic() < deadline and not shutdown.wait(1.0):
+        pending = unevaluated(run_dir)
+    if pending:
+        log.warning("%d checkpoint(s) not evaluated (newest %s); `rpf-eval --config %s --watch %s --once` "
+                    "evaluates them", len(pending), pending[-1], run_dir.config, run_dir.root)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = config_parser("rpf-train", __doc__.splitlines()[0])
     p.add_argument("--resume", action="store_true", help="continue the run in run_dir")
@@ -233,6 +262,11 @@ def main(argv: list[str] | None = None) -> int:
                 if spec.name not in SERVICES:
                     sup.start(spec.name)
             code = supervise(cfg, sup, shutdown)
+            if code == 0 and sup.finished("learner") and not args.no_eval:
+                for spec in specs:
+                    if spec.name.startswith("actor"):
+                        sup.stop(spec.name, timeout_s=60.0)
+                wait_for_evaluations(run_dir, sup, shutdown, FINAL_EVAL_TIMEOUT_S)
         else:
             log.info("%s: stopping", not_started)
             code = 0

@@ -129,6 +129,10 @@ def test_rpf_run_survives_actor_sigkill_and_resumes(tmp_path):
     assert len(ckpts) >= 3 and ckpts[-1].name == f"ckpt_{st['transitions']:010d}.pt"
     assert (run_dir / "replay" / "snapshot.bin").stat().st_size > 0
     assert (run_dir / "config.toml").exists()
+    # the evaluator finished before it was stopped: every checkpoint, the final one too, is in history
+    with open(run_dir / "eval" / "history.csv") as f:
+        evaluated = {r["checkpoint"] for r in csv.DictReader(f) if r["policy"] == "greedy"}
+    assert {c.name for c in ckpts} <= evaluated, log[-3000:]
 
     # --resume continues from the newest checkpoint's counters and the replay snapshot.
     proc = _train(["--resume", "--actors", "1", "--no-eval", *_overrides(run_dir, 5500)])
