@@ -114,6 +114,14 @@ def read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def read_history(path: Path) -> list[dict[str, str]]:
+    """Complete rows of history.csv (a row cut short by a crash is dropped).  Here, not in
+    eval_watch, so that the launcher can read it without importing SUMO."""
+    if not path.exists():
+        return []
+    return [r for r in read_csv(path) if r.get("checkpoint") and None not in r.values()]
+
+
 def to_float(value: Any) -> float:
     """A CSV cell as float: '' / 'nan' / unparsable -> NaN."""
     try:

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from rpf.actors.environment_loop import run_test_episodes
-from rpf.actors.eval_outputs import read_csv, sumo_driver_returns, write_csv, write_json
+from rpf.actors.eval_outputs import read_history, sumo_driver_returns, write_csv, write_json
 from rpf.actors.evaluation import episode_rows, step_rows, summarise
 from rpf.actors.highway_env import HighwayEnv
 from rpf.actors.policy_actor import PolicyActor
@@ -90,13 +90,6 @@ class CheckpointEvaluator:
 
 
 # ------------------------------------------------------------------------- history
-def read_history(path: Path) -> list[dict[str, str]]:
-    """Complete rows of history.csv (a row cut short by a crash is dropped)."""
-    if not path.exists():
-        return []
-    return [r for r in read_csv(path) if r.get("checkpoint") and None not in r.values()]
-
-
 def append_history(path: Path, summary: dict[str, Any]) -> None:
     """Append one row (header first for a new file); flushed and fsync'ed."""
     import os

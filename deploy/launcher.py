@@ -13,7 +13,6 @@ ends the run at once with exit code 1 instead of leaving actors to talk to nobod
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import logging
 import secrets
@@ -26,6 +25,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from rpf.actors.eval_outputs import read_history
 from rpf.common.cli import EXIT_BAD_CONFIG, config_error, config_parser, parse_config
 from rpf.common.config import ALGOS, ConfigError, RunConfig, save_config
 from rpf.common.logs import setup_logging
@@ -180,10 +180,7 @@ def supervise(cfg: RunConfig, sup: Supervisor, shutdown: ShutdownFlag) -> int:
 
 def unevaluated(run_dir: RunDir) -> list[str]:
     """Checkpoints of the run without a greedy row in eval/history.csv, oldest first."""
-    done: set[str] = set()
-    if run_dir.eval_history.exists():
-        with open(run_dir.eval_history, newline="") as f:
-            done = {r["checkpoint"] for r in csv.DictReader(f) if r.get("policy", "greedy") == "greedy"}
+    done = {r["checkpoint"] for r in read_history(run_dir.eval_history) if r.get("policy", "greedy") == "greedy"}
     return [p.name for _, p in run_dir.list_checkpoints() if p.name not in done]
 
 
