@@ -93,6 +93,11 @@ def _guarded(fn: Callable, what: str) -> Callable:
     return call
 
 
+class PublishError(RuntimeError):
+    """A put on an undeclared publisher or a closed session (Zenoh's ZError, named here so
+    that callers need not import zenoh)."""
+
+
 class Publisher:
     """A declared publisher (BLOCK by default): `put(payload_bytes)`."""
 
@@ -100,7 +105,10 @@ class Publisher:
         self._pub, self.key = pub, key
 
     def put(self, payload: bytes) -> None:
-        self._pub.put(payload)
+        try:
+            self._pub.put(payload)
+        except zenoh.ZError as e:
+            raise PublishError(f"publishing on {self.key}: {e}") from e
 
     def close(self) -> None:
         self._pub.undeclare()

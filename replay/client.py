@@ -27,7 +27,7 @@ import numpy as np
 from rpf.common.batches import FIELD_DTYPES, SampledBatch, Transitions
 from rpf.common.config import RunConfig
 from rpf.common.keys import Keys
-from rpf.common.transport import Transport
+from rpf.common.transport import PublishError, Transport
 from rpf.common.wire import (
     InsertAckMsg,
     SampleCreditMsg,
@@ -265,7 +265,12 @@ class BatchIterator:
 
     def _credit_loop(self, period: float) -> None:
         while not self._closed.wait(period):
-            self._send_credit()
+            try:
+                self._send_credit()
+            except PublishError as e:        # the session was closed under this iterator
+                if not self._closed.is_set():
+                    log.warning("learner %s: credits stop: %s", self.learner_id, e)
+                return
 
     def next(self, timeout: float | None = None) -> SampledBatch | None:
         """The next batch, waiting up to `timeout` s (None: forever); None on timeout/close.

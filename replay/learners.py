@@ -2,7 +2,9 @@
 
 A learner is known by the id in its SampleCreditMsg.  Only the newest learner epoch is
 served: a learner with a newer one drops the older ones' links, whose credits are then
-refused (two learners of one run would otherwise split the samples).  Credits are idempotent (consumed so
+refused (two learners of one run would otherwise split the samples).  A dropped link is closed
+by the sampler thread, between two sends (`_pick`): the credit thread that supersedes it
+must not undeclare a publisher, or unmap slots, that a send in progress is using.  Credits are idempotent (consumed so
 far + window), so a lost or repeated credit does no harm and a restarted service
 resynchronises from the next one; a learner silent for `expiry_s` is dropped.  A learner
 that offers shared-memory slots on this host gets its batches there (batch_slots.py).
@@ -51,6 +53,7 @@ class LearnerRegistry:
         self._with_prior, self._on_connect = with_prior, on_connect
         self._expiry = expiry_s
         self._links: dict[str, LearnerLink] = {}
+        self._retired: list[LearnerLink] = []    # superseded, closed by the sampler in _pick
         self.epoch = 0                       # the newest learner epoch seen
         self._cv = threading.Condition()
 
@@ -64,7 +67,8 @@ class LearnerRegistry:
                 for lid in [i for i, ln in self._links.items() if ln.epoch < msg.epoch]:
                     log.warning("learner %s superseded by %s (a newer learner epoch): no more batches to it",
                                 lid, msg.learner_id)
-                    self._links.pop(lid).close()
+                    self._retired.append(self._links.pop(lid))
+                    self._cv.notify_all()             # the sampler closes it
             known = msg.learner_id in self._links
         if not known and self._transport is not None and self._on_connect is not None:
             # before the link exists, so no batch is sent to it yet; outside this lock, which
@@ -105,6 +109,10 @@ class LearnerRegistry:
         return slots
 
     def _pick(self) -> LearnerLink | None:
+        """Sampler thread only: the link it returned last is no longer in use here."""
+        for ln in self._retired:
+            ln.close()
+        self._retired.clear()
         now = time.monotonic()
         for lid in [i for i, ln in self._links.items() if now - ln.last_seen > self._expiry]:
             log.info("learner %s silent for %.0f s: dropped", lid, self._expiry)
@@ -130,6 +138,7 @@ class LearnerRegistry:
 
     def close(self) -> None:
         with self._cv:
-            for ln in self._links.values():
+            for ln in [*self._links.values(), *self._retired]:
                 ln.close()
             self._links.clear()
+            self._retired.clear()

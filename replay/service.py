@@ -22,6 +22,7 @@ import os
 import secrets
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from rpf.common.batches import Transitions
@@ -333,9 +334,18 @@ class ReplayService(DurableState):
                                           lambda _req: encode(StatusMsg("replay", self.status()))),
                       transport.subscribe(self.keys.control, self.handle_control)]
         for fn in (self._inserter_loop, self._sampler_loop):
-            th = threading.Thread(target=fn, name=fn.__name__.strip("_"), daemon=True)
+            th = threading.Thread(target=self._fails_service, args=(fn,), name=fn.__name__.strip("_"), daemon=True)
             th.start()
             self._threads.append(th)
+
+    def _fails_service(self, loop: Callable[[], None]) -> None:
+        """A worker loop that dies of an unexpected error stops the service (exit 1) instead
+        of leaving it up and silently serving nothing."""
+        try:
+            loop()
+        except Exception as e:  # any error: the loop is gone, so the process must not look healthy
+            self.failed = self.failed or f"{loop.__name__.strip('_')} failed: {type(e).__name__}: {e}"
+            log.exception("%s", self.failed)
 
     def handle_control(self, raw: bytes) -> None:
         """ControlMsg 'snapshot' (the learner sends it with each checkpoint): noted for the main

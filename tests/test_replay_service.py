@@ -514,3 +514,21 @@ def test_a_newer_learner_epoch_supersedes_the_older_learner(running):
     assert late.next(timeout=2.0) is None and new.next(timeout=10) is not None
     for it in (old, new, late):
         it.close()
+
+
+def test_a_sampler_that_dies_fails_the_service_instead_of_serving_nothing(running):
+    """An unexpected error in a worker loop sets `failed` (the process then exits 1); before,
+    the thread died and the service stayed up, heartbeating, with no batches ever again."""
+    cfg, svc, client = running()
+    t = client()
+    _fill(t, cfg, 6)
+
+    def broken(out=None):
+        raise RuntimeError("boom")
+    svc.sample_batch = broken
+    it = BatchIterator(t, cfg, prefetch=2)
+    deadline = time.monotonic() + 10
+    while svc.failed is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert svc.failed is not None and "sampler_loop failed: RuntimeError: boom" in svc.failed
+    it.close()
