@@ -6,10 +6,12 @@
    ratio (one K=10 update per inserted transition), measured over a steady-state window after
    learning starts: transitions/s, updates/s, CPU share per role, projected 5M wall time.
 
-Both systems, RPF (K=10) then the DQN baseline, run in one bench run so their ratio is
-measured under the same machine load.
+The systems, RPF (K=10), the DQN baseline and RPF without the learner's target helper, run
+in one bench run so their ratios are measured under the same machine load.  A system is an
+algo with optional overrides: "rpf+learner.target_helper=false".
 
-Usage: python bench/bench_system.py [--actor-seconds 30] [--system-seconds 120] [--actors 2] [--algos rpf,dqn]
+Usage: python bench/bench_system.py [--actor-seconds 30] [--system-seconds 120] [--actors 2]
+       [--algos rpf,dqn,rpf+learner.target_helper=false]
 """
 from __future__ import annotations
 
@@ -97,6 +99,22 @@ def read_status(run_dir: RunDir) -> dict:
         return {}
 
 
+def helpers(learner_pid: int | None) -> dict[str, int]:
+    """The learner's spawned helper processes (the target helper), by /proc's child list."""
+    out: dict[str, int] = {}
+    if learner_pid is None:
+        return out
+    try:
+        children = open(f"/proc/{learner_pid}/task/{learner_pid}/children").read().split()
+        for pid in children:
+            cmd = open(f"/proc/{pid}/cmdline", "rb").read()
+            if b"spawn_main" in cmd:
+                out[f"learner-helper-{len(out)}"] = int(pid)
+    except OSError:
+        pass
+    return out
+
+
 def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path, extra: list[str]) -> dict:
     run_dir = RunDir(tmp / ("system-" + "-".join(x.replace("=", "_") for x in extra)))
     args = [sys.executable, "-m", "rpf.deploy.launcher", "--no-eval", "--actors", str(n_actors),
@@ -112,6 +130,7 @@ def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path,
             time.sleep(1)
         log = run_dir.log("train").read_text()
         pids = {name: int(pid) for name, pid in re.findall(r"started (\S+) \(pid (\d+)\)", log)}
+        pids.update(helpers(pids.get("learner")))
         t0, s0 = time.monotonic(), read_status(run_dir)
         c0 = {n: cpu_seconds(p) for n, p in pids.items()}
         time.sleep(seconds)
@@ -137,6 +156,10 @@ def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path,
     print("  CPU per role (% of one core): " + ", ".join(f"{n} {100 * c:.0f}%" for n, c in cpu.items())
           + f"; all {100 * sum(cpu.values()):.0f}% = {1e3 * sum(cpu.values()) / max(tps, 1e-9):.2f} ms of CPU "
           "per transition")
+    if "target_given_updates" in s1:
+        given = s1["target_given_updates"] - s0.get("target_given_updates", 0)
+        computed = s1["target_computed_updates"] - s0.get("target_computed_updates", 0)
+        print(f"  target pass in the helper for {100 * given / max(1, given + computed):.1f}% of updates")
     return {"algo": resolved.algo, "tps": tps, "wait": wait / dt}
 
 
@@ -148,14 +171,18 @@ def main() -> None:
     p.add_argument("--learning-starts", type=int, default=5000)
     p.add_argument("--set", dest="extra", action="append", default=[], help="config override for the system run")
     p.add_argument("--skip-actor", action="store_true")
-    p.add_argument("--algos", default="rpf,dqn", help="the systems to run, one after the other (default: rpf,dqn)")
+    p.add_argument("--algos", default="rpf,dqn,rpf+learner.target_helper=false",
+                   help="the systems to run, one after the other: algo[+key=value...] (default: %(default)s)")
     a = p.parse_args()
     print(f"cpus: {os.cpu_count()}")
     with tempfile.TemporaryDirectory() as d:
         if not a.skip_actor:
             actor_alone(a.actor_seconds, Path(d))
-        res = {algo: whole_system(a.system_seconds, a.actors, a.learning_starts, Path(d),
-                                  [f"agent.algo={algo}", *a.extra]) for algo in a.algos.split(",")}
+        res = {}
+        for system in a.algos.split(","):
+            algo, *over = system.split("+")
+            res[system] = whole_system(a.system_seconds, a.actors, a.learning_starts, Path(d),
+                                       [f"agent.algo={algo}", *over, *a.extra])
     if "rpf" in res:
         r = res["rpf"]
         print(f"\nverdict: RPF K=10 {r['tps']:,.0f} transitions/s [target >= 1,000: "
@@ -165,6 +192,9 @@ def main() -> None:
             ratio = r["tps"] / max(res["dqn"]["tps"], 1e-9)
             print(f"RPF / DQN whole system, same bench run: {ratio:.2f}x [target >= 0.8x: "
                   f"{'met' if ratio >= 0.8 else 'NOT met'}]")
+        for system, other in res.items():
+            if system.startswith("rpf+"):
+                print(f"RPF / RPF with {system[4:]}, same bench run: {r['tps'] / max(other['tps'], 1e-9):.2f}x")
 
 
 if __name__ == "__main__":

@@ -75,11 +75,13 @@ class EnsembleAgent:
         self.optimizer = torch.optim.Adam([self.online], lr=cfg.lr, fused=True)
         self._compiled_adam = adam_step.supports(self.optimizer)    # the reference: optimizer.step()
         self.updates = 0
+        self.target_version = 0      # changes whenever the target weights do (learner/target_helper.py)
         # One MemberPass per network and state block of the update (learner/fast_pass.py),
         # made on first use per batch size: their buffers are reused every update.
         self._passes: dict[int, dict[str, MemberPass]] = {}
         self._both: dict[int, torch.Tensor] = {}       # [K, 2B, 128] = [s' | s], per batch size
         self.prior_given = self.prior_computed = 0     # updates whose prior outputs came with the batch / not
+        self.target_given = self.target_computed = 0   # updates whose target outputs were given / computed here
 
     # --- views on the three networks (name -> [K, ...]) -------------------------------
     def online_params(self) -> dict[str, torch.Tensor]:
@@ -94,11 +96,14 @@ class EnsembleAgent:
     def sync_target(self) -> None:
         """Target <- online (every cfg.target_update_period updates)."""
         self.target.copy_(self.online.detach())
+        self.target_version += 1
 
     # --- the update -----------------------------------------------------------------
-    def update(self, batch: SampledBatch) -> UpdateStats:
+    def update(self, batch: SampledBatch, target_outputs: torch.Tensor | None = None) -> UpdateStats:
         """One gradient step of every member on its own minibatch batch[k] ([K, B, ...] arrays,
-        values as SampledBatch.validate() admits them; only shapes and dtypes are checked here)."""
+        values as SampledBatch.validate() admits them; only shapes and dtypes are checked here).
+        `target_outputs`: the target's head outputs on batch.next_obs [K, B, 11] with the current
+        target weights (learner/target_helper.py), saves the target pass."""
         if batch.k != self.k:
             raise BatchError(f"batch has K={batch.k} member minibatches, agent has K={self.k}")
         b = batch.batch_size
@@ -115,9 +120,14 @@ class EnsembleAgent:
                 raise BatchError(f"field 'prior': {p.dtype} {p.shape}, "
                                  f"expected float32 {(self.k, b, 2, net.N_ACTIONS)}")
             prior = torch.from_numpy(p[:, :, 0]), torch.from_numpy(p[:, :, 1])
+        if target_outputs is not None and (target_outputs.dtype != torch.float32
+                                           or tuple(target_outputs.shape) != (self.k, b, net.N_HEAD)):
+            raise BatchError(f"target outputs: {target_outputs.dtype} {tuple(target_outputs.shape)}, "
+                             f"expected float32 {(self.k, b, net.N_HEAD)}")
         return self.update_tensors(torch.from_numpy(batch.obs), torch.from_numpy(batch.action),
                                    torch.from_numpy(batch.reward), torch.from_numpy(batch.next_obs),
-                                   torch.from_numpy(batch.terminated), prior_outputs=prior)
+                                   torch.from_numpy(batch.terminated), prior_outputs=prior,
+                                   target_outputs=target_outputs)
 
     def _passes_for(self, b: int) -> dict[str, MemberPass]:
         passes = self._passes.get(b)
@@ -146,13 +156,20 @@ class EnsembleAgent:
     @torch.no_grad()
     def update_tensors(self, obs: torch.Tensor, action: torch.Tensor, reward: torch.Tensor,
                        next_obs: torch.Tensor, terminated: torch.Tensor,
-                       prior_outputs: tuple[torch.Tensor, torch.Tensor] | None = None) -> UpdateStats:
+                       prior_outputs: tuple[torch.Tensor, torch.Tensor] | None = None,
+                       target_outputs: torch.Tensor | None = None) -> UpdateStats:
         """`update` on tensors.  `prior_outputs` = (p(s), p(s')) [K, B, 10], this agent's prior
-        on the batch (sent with it), saves computing them; None computes them here."""
+        on the batch (sent with it), saves computing them; None computes them here.  Likewise
+        `target_outputs`, the target's head outputs on s' [K, B, 11]."""
         b = action.shape[1]
         cfg, passes = self.cfg, self._passes_for(b)
-        # Target network on s'.
-        target_next = passes["target"].forward(self._target_views, next_obs)
+        # Target network on s' (given when a helper process ran it ahead).
+        if target_outputs is not None:
+            self.target_given += 1
+            target_next = target_outputs
+        else:
+            self.target_computed += 1
+            target_next = passes["target"].forward(self._target_views, next_obs)
         # Online network on [s' | s] in one pass: s' picks a*, the gradient flows through s.
         both = torch.cat((next_obs, obs), dim=1, out=self._both[b])
         online_out = passes["online"].forward(self._online_views, both)
@@ -201,6 +218,7 @@ class EnsembleAgent:
         """Inverse of state_dict(); the caller (checkpoint.load_checkpoint) has validated it."""
         self.online.data.copy_(state["online"])
         self.target.copy_(state["target"])
+        self.target_version += 1
         if self.prior is not None:
             self.prior.copy_(state["prior"])
         self.optimizer.load_state_dict(state["optimizer"])

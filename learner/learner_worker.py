@@ -36,6 +36,8 @@ from rpf.learner.agent import EnsembleAgent
 from rpf.learner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from rpf.learner.episode_log import EpisodeLog
 from rpf.learner.process import init_learner_process
+from rpf.learner.target_helper import TargetHelper
+from rpf.learner.target_helper import supported as target_helper_supported
 from rpf.replay.client import BatchIterator, replay_status
 
 log = logging.getLogger(__name__)
@@ -112,6 +114,7 @@ class LearnerWorker:
         # counts samples from this learner's updates on (lost updates are granted again)
         self.batches = BatchIterator(self.transport, cfg, zero_copy=True, start_updates=self.agent.updates,
                                      epoch=self._origin)
+        self.target_helper = self._start_target_helper()
         self._run_transitions = RunTransitions()
         self._started = time.monotonic()
         self._rate = (time.monotonic(), self.c.updates, self.c.transitions, 0)  # (t, updates, transitions, env steps)
@@ -123,6 +126,16 @@ class LearnerWorker:
         self.update_seconds.touch()
         (metrics or ProcessMetrics("learner", cfg.metrics)).add(
             lambda: {**self.status(), "update_seconds": self.update_seconds}, LEARNER)
+
+    def _start_target_helper(self) -> TargetHelper | None:
+        if not self.cfg.learner.target_helper:
+            return None
+        if self.batches.slots is None or not target_helper_supported():
+            log.info("no target helper: it needs shared-memory batches on x86-64; the learner runs the target pass")
+            return None
+        helper = TargetHelper(self.agent, self.batches.slots, self.cfg.agent.torch_threads)
+        self.batches.on_slot = helper.notify
+        return helper
 
     def _resume(self) -> None:
         path = self.run_dir.latest_checkpoint()
@@ -182,6 +195,8 @@ class LearnerWorker:
                  uptime_s=time.monotonic() - self._started, pid=os.getpid())
         if self.agent.has_prior:
             s.update(prior_given_updates=self.agent.prior_given, prior_computed_updates=self.agent.prior_computed)
+        s.update(target_given_updates=self.agent.target_given, target_computed_updates=self.agent.target_computed,
+                 target_helper_alive=self.target_helper is not None and self.target_helper.alive)
         return s
 
     def _write_status(self) -> None:
@@ -230,7 +245,11 @@ class LearnerWorker:
             batch = self.batches.next(timeout=0.2)
             t1 = time.perf_counter()
             if batch is not None:
-                stats = self.agent.update(batch)
+                target = (self.target_helper.outputs(self.batches.last_slot, self.batches.last.batch_seq)
+                          if self.target_helper is not None else None)
+                stats = self.agent.update(batch, target_outputs=target)
+                if self.target_helper is not None:
+                    self.target_helper.sync()          # after a target sync: the new weights to the helper
                 t2 = time.perf_counter()
                 self.c.updates = stats.updates
                 self.c.update_s += t2 - t1
@@ -273,6 +292,9 @@ class LearnerWorker:
         if self.unsaved() and self.checkpoint() is None:
             self.final_checkpoint_failed = True
         self._write_status()
+        self.batches.on_slot = None
+        if self.target_helper is not None:
+            self.target_helper.close()
         self.batches.close()
         for s in self._subs:
             s.close()

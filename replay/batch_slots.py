@@ -82,10 +82,12 @@ class BatchSlots:
         return bytes(self._shm.buf[64:96]).hex()
 
     @classmethod
-    def attach(cls, name: str, token: str, k: int, b: int, n_slots: int, with_prior: bool = False) -> BatchSlots:
-        """Open a learner's segment; ValueError/OSError if it is not the one described."""
+    def attach(cls, name: str, token: str, k: int, b: int, n_slots: int, with_prior: bool = False,
+               untrack: bool = True) -> BatchSlots:
+        """Open a learner's segment; ValueError/OSError if it is not the one described.
+        untrack=False in a child the creator spawned: it shares the creator's resource tracker."""
         shm = shared_memory.SharedMemory(name=name)
-        if name not in _CREATED:
+        if untrack and name not in _CREATED:
             # Python 3.11 registers attached segments too; the creator owns the lifetime, so keep
             # this process's resource tracker from unlinking it at exit
             resource_tracker.unregister(shm._name, "shared_memory")  # noqa: SLF001

@@ -207,6 +207,10 @@ class BatchIterator:
         self.consumed = 0
         self.rejected = 0
         self.last: SampledBatchMsg | None = None      # counters of the latest batch
+        self.last_slot: int | None = None             # its shared-memory slot (None: came over Zenoh)
+        # called as on_slot(slot, batch_seq) on the Zenoh thread when a batch is announced in a slot
+        # (the learner's target helper starts on it: learner/target_helper.py)
+        self.on_slot: Callable[[int, int], None] | None = None
         self.wait_s_total = 0.0
         self._waits: collections.deque[float] = collections.deque(maxlen=10_000)
         self._closed = threading.Event()
@@ -227,6 +231,8 @@ class BatchIterator:
                 if self._slots is None or msg.slot >= self._slots.n_slots:
                     raise WireError("value_range", f"slot {msg.slot} but this learner has "
                                     f"{self._slots.n_slots if self._slots else 0} slots")
+                if self.on_slot is not None:
+                    self.on_slot(msg.slot, msg.batch_seq)
                 if self._zero_copy:
                     self.via["shm"] += 1
                     with self._cv:                                   # read in next(), in place
@@ -256,6 +262,11 @@ class BatchIterator:
             self._ready.append(msg)
             self._cv.notify_all()
 
+    @property
+    def slots(self) -> BatchSlots | None:
+        """The shared-memory slots this learner offers (None: batches over Zenoh only)."""
+        return self._slots
+
     def _send_credit(self) -> None:
         sl = self._slots
         self._credit_pub.put(encode(SampleCreditMsg(
@@ -284,7 +295,9 @@ class BatchIterator:
                 msg = self._ready.popleft()
                 self.consumed += 1
                 starving = not self._ready
+            slot = None
             if isinstance(msg, SampledSlotMsg):
+                slot = msg.slot
                 msg = self._slot_batch(msg)
                 if msg is None:
                     continue
@@ -294,7 +307,7 @@ class BatchIterator:
         self._waits.append(waited)
         if starving or self.consumed % self._credit_every == 0:   # fewer messages, same slack
             self._send_credit()
-        self.last = msg
+        self.last, self.last_slot = msg, slot
         return msg.batch
 
     def _slot_batch(self, msg: SampledSlotMsg) -> SampledBatchMsg | None:

@@ -119,6 +119,7 @@ def test_rpf_run_survives_actor_sigkill_and_resumes(tmp_path):
     assert st["transitions"] >= 4000 and st["updates"] > first["updates"]     # training went on
     assert st["weight_version"] > 0 and st["broadcasts"] > 1
     assert st["prior_given_updates"] > 0 and st["prior_computed_updates"] == 0   # the actors sent them
+    assert st["target_given_updates"] > 0, st                   # the learner's target helper ran the pass
 
     with open(run_dir / "episodes.csv") as f:
         rows = list(csv.DictReader(f))

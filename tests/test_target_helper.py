@@ -1,0 +1,126 @@
+"""The target helper (learner/target_helper.py): a real spawned helper process on real
+shared-memory batch slots computes the same target outputs as the learner's own pass, and the
+learner never uses an output for another batch, for older target weights, or from a dead helper."""
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from learner_helpers import make_batch
+from rpf.common.config import AgentConfig
+from rpf.learner.agent import EnsembleAgent
+from rpf.learner.process import init_learner_process
+from rpf.learner.target_helper import TargetHelper, supported
+from rpf.replay.batch_slots import BatchSlots
+
+pytestmark = pytest.mark.skipif(not supported(), reason="the helper runs on x86-64 only")
+K, B, SLOTS = 3, 8, 4
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _process():
+    init_learner_process(AgentConfig(torch_threads=1))      # the settings the helper uses too
+
+
+def put(slots: BatchSlots, seq: int, seed: int):
+    """Write batch `seq` into its slot, as the replay service does; returns the batch."""
+    batch = make_batch(K, B, seed)
+    v = slots.views(seq % SLOTS)
+    for name in ("obs", "next_obs", "action", "reward", "terminated", "weight_version", "index"):
+        v[name][...] = getattr(batch, name)
+    v["counters"][:] = (seq, 0, 0, 0, 1)
+    return batch
+
+
+def wait_given(helper: TargetHelper, slot: int, seq: int, timeout: float = 60.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if helper.share.outputs_for(slot, seq, helper._version) is not None:   # noqa: SLF001
+            out = helper.outputs(slot, seq)
+            assert out is not None
+            return out
+        time.sleep(0.01)
+    raise AssertionError(f"the helper gave no outputs for batch {seq} in {timeout} s")
+
+
+@pytest.fixture
+def setup():
+    agent = EnsembleAgent(AgentConfig(algo="rpf", n_members=K, target_update_period=3), seed=1)
+    slots = BatchSlots.create(K, B, SLOTS)
+    helper = TargetHelper(agent, slots)
+    yield agent, slots, helper
+    helper.close()
+    slots.close()
+
+
+def test_helper_outputs_equal_the_learners_own_pass_and_updates_stay_identical(setup):
+    """The same updates with and without the helper: bitwise the same weights, through target
+    syncs (every 3 updates here), each given output equal to the pass the learner would run."""
+    agent, slots, helper = setup
+    alone = EnsembleAgent(AgentConfig(algo="rpf", n_members=K, target_update_period=3), seed=1)
+    for seq in range(1, 9):
+        batch = put(slots, seq, seed=seq)
+        helper.notify(seq % SLOTS, seq)
+        given = wait_given(helper, seq % SLOTS, seq)
+        own = alone._passes_for(B)["target"].forward(alone._target_views, torch.from_numpy(batch.next_obs))  # noqa: SLF001
+        assert torch.equal(given, own)
+        s1, s2 = agent.update(batch, target_outputs=given), alone.update(batch)
+        assert np.array_equal(s1.td_target, s2.td_target) and s1.target_synced == s2.target_synced
+        helper.sync()                                       # as the learner does after each update
+    assert torch.equal(agent.online.detach(), alone.online.detach())
+    assert torch.equal(agent.target, alone.target)
+    assert agent.target_given == 8 and alone.target_computed == 8
+
+
+def test_no_output_for_another_batch_or_older_target_weights(setup):
+    agent, slots, helper = setup
+    put(slots, 5, seed=5)
+    helper.notify(5 % SLOTS, 5)
+    wait_given(helper, 1, 5)
+    assert helper.outputs(1, 9) is None                     # batch 9 in the same slot: not computed
+    assert helper.outputs(None, 5) is None                  # a batch that came over Zenoh
+    agent.sync_target()                                     # new target weights
+    helper.sync()
+    assert helper.outputs(1, 5) is None                     # computed with the old ones
+    helper.notify(1, 5)                                     # announced again: recomputed on the new
+    assert torch.equal(wait_given(helper, 1, 5),
+                       agent._passes_for(B)["target"].forward(agent._target_views,  # noqa: SLF001
+                                                              torch.from_numpy(slots.views(1)["next_obs"].copy())))
+
+
+def test_a_batch_rewritten_before_the_helper_reads_it_is_not_stamped(setup):
+    _, slots, helper = setup
+    put(slots, 6, seed=6)
+    put(slots, 10, seed=10)                                 # the same slot holds batch 10 by now
+    helper.notify(2, 6)
+    helper.notify(2, 10)
+    wait_given(helper, 2, 10)
+    assert helper.share.outputs_for(2, 6, helper._version) is None   # noqa: SLF001
+
+
+def test_a_killed_helper_leaves_the_learner_computing_the_pass(setup):
+    _, slots, helper = setup
+    put(slots, 1, seed=1)
+    helper.notify(1, 1)
+    wait_given(helper, 1, 1)
+    os.kill(helper.proc.pid, signal.SIGKILL)
+    helper.proc.join(10)
+    assert not helper.alive
+    put(slots, 2, seed=2)
+    for _ in range(3):                      # the pipe's broken end shows on a write
+        helper.notify(2, 2)
+    assert helper.outputs(2, 2) is None and helper.computed >= 1
+
+
+def test_the_helper_exits_when_the_learner_closes_its_pipe(setup):
+    _, _, helper = setup
+    pid = helper.proc.pid
+    helper.close()
+    assert helper.proc.exitcode == 0
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)
