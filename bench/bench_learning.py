@@ -6,7 +6,7 @@ Runs rpf-train (replay, learner, 2 actors, periodic evaluator) for --transitions
 100 test episodes.  Prints the random policy's figures on the same test episodes, the
 evaluation curve (eval/history.csv) and the training-episode curve (episodes.csv) per window.
 
-Usage: python bench/bench_learning.py [--transitions 100000] [--run-dir runs/bench_learning]
+Usage: python bench/bench_learning.py [--transitions 100000] [--run-dir runs/bench_learning] [--set KEY=VALUE]
 """
 from __future__ import annotations
 
@@ -55,6 +55,8 @@ def main() -> int:
     p.add_argument("--eval-every", type=int, default=20_000)
     p.add_argument("--run-dir", default="runs/bench_learning")
     p.add_argument("--algo", default="rpf", choices=ALGOS)
+    p.add_argument("--set", dest="extra", action="append", default=[], metavar="KEY=VALUE",
+                   help="a further config override for the run, e.g. learner.target_helper=false")
     a = p.parse_args()
     run_dir = Path(a.run_dir)
     layout = RunDir(run_dir)
@@ -69,6 +71,8 @@ def main() -> int:
            "--set", f"learner.total_transitions={a.transitions}",
            "--set", f"learner.checkpoint_every={a.eval_every}",
            "--set", f"replay.learning_starts={a.learning_starts}"]
+    for item in a.extra:
+        cmd += ["--set", item]
     code = subprocess.call(cmd)
     if code != 0:
         print(f"rpf-train exited with {code}")

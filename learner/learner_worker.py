@@ -133,7 +133,11 @@ class LearnerWorker:
         if self.batches.slots is None or not target_helper_supported():
             log.info("no target helper: it needs shared-memory batches on x86-64; the learner runs the target pass")
             return None
-        helper = TargetHelper(self.agent, self.batches.slots, self.cfg.agent.torch_threads)
+        try:
+            helper = TargetHelper(self.agent, self.batches.slots, self.cfg.agent.torch_threads)
+        except OSError as e:                    # no shared memory or no process to spare: run without it
+            log.warning("no target helper (%s): the learner runs the target pass", e)
+            return None
         self.batches.on_slot = helper.notify
         return helper
 

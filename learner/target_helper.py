@@ -15,7 +15,8 @@ The helper runs the same code (fast_pass.MemberPass) with the same process setti
 
 One shared segment (TargetShare), made by the learner:
   header      magic, k, b, n_slots, n_params; the target version at byte 64 (a seqlock: odd
-              while the learner copies new weights, even when they are complete)
+              while the learner copies new weights, even when they are complete); at byte 72
+              the batch_seq the learner took last (a helper behind skips what is already taken)
   stamps      int64 [n_slots, 2] = (batch_seq, version) of each slot's outputs, seq written last
   weights     float32 [n_params], EnsembleAgent.target's flat layout
   outputs     float32 [n_slots, K, B, 11], the target's head outputs on the slot's s'
@@ -70,6 +71,7 @@ class TargetShare:
         self.name = shm.name
         buf = shm.buf
         self._version = np.ndarray((1,), np.int64, buf, 64)
+        self._taken = np.ndarray((1,), np.int64, buf, 72)
         self.stamps = np.ndarray((n_slots, 2), np.int64, buf, _HEADER)
         off = _HEADER + _aligned(n_slots * 16)
         self.weights = np.ndarray((n_params,), np.float32, buf, off)
@@ -86,7 +88,7 @@ class TargetShare:
         np.ndarray((5,), np.int64, shm.buf, 0)[:] = (_MAGIC, k, b, n_slots, n_params)
         share = cls(shm, k, b, n_slots, n_params, owner=True)
         share.stamps[:] = -1
-        share._version[0] = 0
+        share._version[0] = share._taken[0] = 0
         return share
 
     @classmethod
@@ -112,6 +114,10 @@ class TargetShare:
         self._version[0] = v + 2
         return v + 2
 
+    def note_taken(self, batch_seq: int) -> None:
+        """The learner took this batch: a helper behind need not compute it or earlier ones."""
+        self._taken[0] = batch_seq
+
     def outputs_for(self, slot: int, batch_seq: int, version: int) -> np.ndarray | None:
         """The slot's outputs if computed for this batch with these weights, else None."""
         if self.stamps[slot, 0] != batch_seq or self.stamps[slot, 1] != version:
@@ -123,7 +129,7 @@ class TargetShare:
         nor the weights changed meanwhile.  True when stored."""
         counters = slot_views["counters"]
         v0 = self.version
-        if counters[0] != batch_seq or v0 % 2:
+        if counters[0] != batch_seq or v0 % 2 or batch_seq <= self._taken[0]:
             return False
         out = mp.forward(views, torch.from_numpy(slot_views["next_obs"]))
         if counters[0] != batch_seq or self.version != v0:
@@ -135,8 +141,11 @@ class TargetShare:
         return True
 
     def close(self) -> None:
-        self._version = self.stamps = self.weights = self.outputs = None   # no views into the mapping
-        self._shm.close()
+        self._version = self._taken = self.stamps = self.weights = self.outputs = None   # drop our views
+        try:
+            self._shm.close()
+        except BufferError:        # a caller still holds an output view: the mapping goes with the process
+            log.debug("target share %s: views still held, not unmapped", self.name)
         if self.owner:
             try:
                 self._shm.unlink()
@@ -217,7 +226,10 @@ class TargetHelper:
     def outputs(self, slot: int | None, batch_seq: int) -> torch.Tensor | None:
         """[K, B, 11] target outputs of the batch in `slot`, or None (compute them)."""
         self.sync()
-        out = None if slot is None else self.share.outputs_for(slot, batch_seq, self._version)
+        out = None
+        if slot is not None:
+            self.share.note_taken(batch_seq)
+            out = self.share.outputs_for(slot, batch_seq, self._version)
         if out is None:
             self.computed += 1
             return None

@@ -37,10 +37,13 @@ def put(slots: BatchSlots, seq: int, seed: int):
     return batch
 
 
-def wait_given(helper: TargetHelper, slot: int, seq: int, timeout: float = 60.0):
+def wait_given(helper: TargetHelper, slot: int, seq: int, timeout: float = 60.0, take: bool = True):
+    """Wait until the helper stored batch seq's outputs; then take them as the learner does."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if helper.share.outputs_for(slot, seq, helper._version) is not None:   # noqa: SLF001
+            if not take:
+                return None
             out = helper.outputs(slot, seq)
             assert out is not None
             return out
@@ -81,16 +84,23 @@ def test_no_output_for_another_batch_or_older_target_weights(setup):
     agent, slots, helper = setup
     put(slots, 5, seed=5)
     helper.notify(5 % SLOTS, 5)
-    wait_given(helper, 1, 5)
-    assert helper.outputs(1, 9) is None                     # batch 9 in the same slot: not computed
+    wait_given(helper, 1, 5, take=False)
+    assert helper.share.outputs_for(1, 9, helper._version) is None   # noqa: SLF001 - batch 9, same slot
     assert helper.outputs(None, 5) is None                  # a batch that came over Zenoh
     agent.sync_target()                                     # new target weights
     helper.sync()
-    assert helper.outputs(1, 5) is None                     # computed with the old ones
+    assert helper.share.outputs_for(1, 5, helper._version) is None   # noqa: SLF001 - the old weights'
     helper.notify(1, 5)                                     # announced again: recomputed on the new
     assert torch.equal(wait_given(helper, 1, 5),
                        agent._passes_for(B)["target"].forward(agent._target_views,  # noqa: SLF001
                                                               torch.from_numpy(slots.views(1)["next_obs"].copy())))
+    put(slots, 13, seed=13)                                 # a batch the learner took already: not computed
+    helper.share.note_taken(13)
+    helper.notify(1, 13)
+    put(slots, 18, seed=18)                                 # the next note, in another slot
+    helper.notify(2, 18)
+    wait_given(helper, 2, 18, take=False)                   # notes are handled in order: 13 was skipped
+    assert helper.share.stamps[1, 0] == 5
 
 
 def test_a_batch_rewritten_before_the_helper_reads_it_is_not_stamped(setup):
@@ -118,9 +128,37 @@ def test_a_killed_helper_leaves_the_learner_computing_the_pass(setup):
 
 
 def test_the_helper_exits_when_the_learner_closes_its_pipe(setup):
-    _, _, helper = setup
+    _, slots, helper = setup
+    put(slots, 1, seed=1)
+    helper.notify(1, 1)
+    wait_given(helper, 1, 1)                                # up and serving
     pid = helper.proc.pid
     helper.close()
     assert helper.proc.exitcode == 0
     with pytest.raises(ProcessLookupError):
         os.kill(pid, 0)
+
+
+def test_the_learner_worker_starts_the_helper_unless_configured_off(tmp_path):
+    """learner.target_helper: on, the worker's helper serves its own batch slots; off, none runs."""
+    from rpf.common.config import load_config
+    from rpf.common.shutdown import ShutdownFlag
+    from rpf.common.transport import free_tcp_port
+    from rpf.learner.learner_worker import LearnerWorker
+
+    for on in (True, False):
+        port = free_tcp_port()
+        cfg = load_config(None, [f"run_dir={tmp_path / str(on)}", f"transport.replay_listen=tcp/127.0.0.1:{port}",
+                                 f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}",
+                                 f"transport.namespace=h{port}", "agent.n_members=3",
+                                 f"learner.target_helper={str(on).lower()}"])
+        w = LearnerWorker(cfg, ShutdownFlag(install=False), resume=False)
+        try:
+            assert (w.target_helper is not None) is on
+            assert w.status()["target_helper_alive"] is on
+            if on:
+                assert w.batches.on_slot == w.target_helper.notify
+        finally:
+            w.close()
+        if on:
+            assert not w.target_helper.alive
