@@ -120,7 +120,8 @@ class ReplayConfig:
     learning_starts: int = 50_000
     samples_per_insert: float = 1.0        # K-member updates per inserted transition; <=0: no limit
     error_buffer: float = 1000.0           # Reverb-style slack around the ratio
-    prefetch: int = 8                      # batches in flight or ready for the learner
+    prefetch: int = 32                     # batches in flight or ready for the learner; 8 left the
+                                           # learner waiting 8.7% vs 3.9% at 32 (bench_system, 2 cores)
     max_message_bytes: int = 16 * 1024 * 1024
     snapshot_interval_s: float = 600.0
     wal: bool = True                       # write-ahead log: an insert is acknowledged once logged (replay/wal.py)
