@@ -20,7 +20,8 @@ One shared segment (TargetShare), made by the learner:
   stamps      int64 [n_slots, 2] = (batch_seq, version) of each slot's outputs, seq written last
   weights     float32 [n_params], EnsembleAgent.target's flat layout
   outputs     float32 [n_slots, K, B, 11], the target's head outputs on the slot's s'
-The learner writes each slot announcement (slot, batch_seq) into a pipe the helper reads.  A
+The learner writes each slot announcement (slot, batch_seq) into a pipe the helper reads (replay
+announces a batch once, so a batch's outputs are written at most once per target version).  A
 slot's outputs are rewritten only for a later batch in that slot, which replay writes only
 after the learner has taken the batch after the one in use (the batch slots' credit rule).
 The ordering of plain stores that the seqlock and the stamps rely on is x86-64's (TSO): on
@@ -37,6 +38,7 @@ import struct
 import threading
 from multiprocessing import shared_memory
 from multiprocessing.connection import Connection
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -46,6 +48,9 @@ from rpf.learner import network as net
 from rpf.learner.fast_pass import MemberPass
 from rpf.learner.process import init_learner_process
 from rpf.replay.client import BatchSlots  # the slots a learner offers (replay/batch_slots.py)
+
+if TYPE_CHECKING:
+    from rpf.learner.agent import EnsembleAgent
 
 log = logging.getLogger("rpf.learner")
 
@@ -182,7 +187,7 @@ class TargetHelper:
     `outputs(slot, batch_seq)` first publishes the agent's target weights if they changed since
     (agent.target_version: a sync or a checkpoint load), so no stale output can be used."""
 
-    def __init__(self, agent, slots: BatchSlots, torch_threads: int = 1):
+    def __init__(self, agent: EnsembleAgent, slots: BatchSlots, torch_threads: int = 1):
         self.agent = agent
         n_params = agent.target.numel()
         self.share = TargetShare.create(agent.k, slots.b, slots.n_slots, n_params)
