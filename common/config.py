@@ -150,7 +150,8 @@ class LearnerConfig:
     broadcast_every: int = 100              # updates between weight broadcasts
     checkpoint_every: int = 50_000          # transitions between checkpoints
     target_helper: bool = True              # a helper process runs the target pass ahead (needs the
-                                            # shared-memory batches of a co-located replay, x86-64)
+                                            # shared-memory batches of a co-located replay, x86-64,
+                                            # and agent.torch_threads = 1)
 
 
 @dataclass

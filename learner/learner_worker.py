@@ -133,8 +133,14 @@ class LearnerWorker:
         if self.batches.slots is None or not target_helper_supported():
             log.info("no target helper: it needs shared-memory batches on x86-64; the learner runs the target pass")
             return None
+        if self.cfg.agent.torch_threads != 1:
+            # a multi-threaded learner already spreads over the cores; beside it the helper's threads
+            # only contend (bench_system: 84 vs 598 transitions/s with agent.torch_threads=2 on 2 cores)
+            log.info("no target helper with agent.torch_threads=%d: the learner runs the target pass",
+                     self.cfg.agent.torch_threads)
+            return None
         try:
-            helper = TargetHelper(self.agent, self.batches.slots, self.cfg.agent.torch_threads)
+            helper = TargetHelper(self.agent, self.batches.slots)
         except OSError as e:                    # no shared memory or no process to spare: run without it
             log.warning("no target helper (%s): the learner runs the target pass", e)
             return None

@@ -159,12 +159,13 @@ class TargetShare:
 
 
 def helper_main(share_name: str, slots_name: str, slots_token: str, k: int, b: int, n_slots: int,
-                with_prior: bool, n_params: int, torch_threads: int, conn: Connection) -> None:
+                with_prior: bool, n_params: int, conn: Connection) -> None:
     """The helper process: target passes for every announced slot until the pipe closes (the
-    learner closed it, or died).  Signals are the learner's to handle: it closes the pipe."""
+    learner closed it, or died).  Signals are the learner's to handle: it closes the pipe.
+    One torch thread, as the 1-thread learner beside it (the same arithmetic, bit for bit)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    init_learner_process(AgentConfig(torch_threads=torch_threads))
+    init_learner_process(AgentConfig(torch_threads=1))
     share = TargetShare.attach(share_name, k, b, n_slots, n_params)
     slots = BatchSlots.attach(slots_name, slots_token, k, b, n_slots, with_prior, untrack=False)
     views = net.views(torch.from_numpy(share.weights), k)
@@ -187,7 +188,7 @@ class TargetHelper:
     `outputs(slot, batch_seq)` first publishes the agent's target weights if they changed since
     (agent.target_version: a sync or a checkpoint load), so no stale output can be used."""
 
-    def __init__(self, agent: EnsembleAgent, slots: BatchSlots, torch_threads: int = 1):
+    def __init__(self, agent: EnsembleAgent, slots: BatchSlots):
         self.agent = agent
         n_params = agent.target.numel()
         self.share = TargetShare.create(agent.k, slots.b, slots.n_slots, n_params)
@@ -198,7 +199,7 @@ class TargetHelper:
         recv, send = ctx.Pipe(duplex=False)
         self.proc = ctx.Process(target=helper_main, name="rpf-learner-target", daemon=True,
                                 args=(self.share.name, slots.name, slots.token, agent.k, slots.b, slots.n_slots,
-                                      slots.with_prior, n_params, torch_threads, recv))
+                                      slots.with_prior, n_params, recv))
         self.proc.start()
         recv.close()
         os.set_blocking(send.fileno(), False)   # a stalled helper must never block the Zenoh thread

@@ -140,18 +140,19 @@ def test_the_helper_exits_when_the_learner_closes_its_pipe(setup):
 
 
 def test_the_learner_worker_starts_the_helper_unless_configured_off(tmp_path):
-    """learner.target_helper: on, the worker's helper serves its own batch slots; off, none runs."""
+    """learner.target_helper: on, the worker's helper serves its own batch slots; off, none runs;
+    none beside a multi-threaded learner either (their threads would contend for the cores)."""
     from rpf.common.config import load_config
     from rpf.common.shutdown import ShutdownFlag
     from rpf.common.transport import free_tcp_port
     from rpf.learner.learner_worker import LearnerWorker
 
-    for on in (True, False):
+    for i, (wanted, threads, on) in enumerate(((True, 1, True), (False, 1, False), (True, 2, False))):
         port = free_tcp_port()
-        cfg = load_config(None, [f"run_dir={tmp_path / str(on)}", f"transport.replay_listen=tcp/127.0.0.1:{port}",
+        cfg = load_config(None, [f"run_dir={tmp_path / str(i)}", f"transport.replay_listen=tcp/127.0.0.1:{port}",
                                  f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}",
                                  f"transport.namespace=h{port}", "agent.n_members=3",
-                                 f"learner.target_helper={str(on).lower()}"])
+                                 f"learner.target_helper={str(wanted).lower()}", f"agent.torch_threads={threads}"])
         w = LearnerWorker(cfg, ShutdownFlag(install=False), resume=False)
         try:
             assert (w.target_helper is not None) is on
