@@ -258,8 +258,6 @@ class LearnerWorker:
                 target = (self.target_helper.outputs(self.batches.last_slot, self.batches.last.batch_seq)
                           if self.target_helper is not None else None)
                 stats = self.agent.update(batch, target_outputs=target)
-                if self.target_helper is not None:
-                    self.target_helper.sync()          # after a target sync: the new weights to the helper
                 t2 = time.perf_counter()
                 self.c.updates = stats.updates
                 self.c.update_s += t2 - t1

@@ -209,8 +209,8 @@ class TargetHelper:
         log.info("target helper pid %d computes the target pass (%d slots)", self.proc.pid, slots.n_slots)
 
     def sync(self) -> None:
-        """Publish the agent's target weights if they changed (the learner calls it after each
-        update, so batches announced from then on are computed with the new ones)."""
+        """Publish the agent's target weights if they changed (a sync or a checkpoint load);
+        `outputs` calls it first, so the outputs of the old weights are never handed out."""
         if self.agent.target_version != self._published:
             self._version = self.share.publish(self.agent.target.numpy())
             self._published = self.agent.target_version

@@ -74,7 +74,7 @@ def test_helper_outputs_equal_the_learners_own_pass_and_updates_stay_identical(s
         assert torch.equal(given, own)
         s1, s2 = agent.update(batch, target_outputs=given), alone.update(batch)
         assert np.array_equal(s1.td_target, s2.td_target) and s1.target_synced == s2.target_synced
-        helper.sync()                                       # as the learner does after each update
+        helper.sync()                                       # new target weights to the helper now
     assert torch.equal(agent.online.detach(), alone.online.detach())
     assert torch.equal(agent.target, alone.target)
     assert agent.target_given == 8 and alone.target_computed == 8
