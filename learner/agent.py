@@ -35,7 +35,7 @@ from rpf.common.batches import BatchError, SampledBatch
 from rpf.common.config import ALGOS, AgentConfig
 from rpf.learner import adam_step, losses
 from rpf.learner import network as net
-from rpf.learner.fast_pass import MemberPass
+from rpf.learner.fast_pass import MemberPass, Weights
 
 
 @dataclass
@@ -67,11 +67,12 @@ class EnsembleAgent:
         self.prior = net.init_flat(k, gen) if self.has_prior else None
         # Views stay valid: Adam steps the online weights in place, and a target sync or a
         # checkpoint load copies into the target (and the prior) in place.
-        self._online_views = net.views(self.online.detach(), k)
-        self._target_views = net.views(self.target, k)
-        self._prior_views = net.views(self.prior, k) if self.has_prior else None
+        # (fast_pass.Weights: their torch, numpy and transposed views, made once.)
+        self._online_views = Weights(net.views(self.online.detach(), k))
+        self._target_views = Weights(net.views(self.target, k))
+        self._prior_views = Weights(net.views(self.prior, k)) if self.has_prior else None
         self.online.grad = torch.zeros_like(self.online)
-        self._grads = net.views(self.online.grad, k)
+        self._grads = Weights(net.views(self.online.grad, k))
         self.optimizer = torch.optim.Adam([self.online], lr=cfg.lr, fused=True)
         self._compiled_adam = adam_step.supports(self.optimizer)    # the reference: optimizer.step()
         self.updates = 0
@@ -119,7 +120,8 @@ class EnsembleAgent:
             if p.dtype != np.float32 or p.shape != (self.k, b, 2, net.N_ACTIONS):
                 raise BatchError(f"field 'prior': {p.dtype} {p.shape}, "
                                  f"expected float32 {(self.k, b, 2, net.N_ACTIONS)}")
-            prior = torch.from_numpy(p[:, :, 0]), torch.from_numpy(p[:, :, 1])
+            prior = (torch.from_numpy(np.ascontiguousarray(p[:, :, 0])),     # numpy's copy: ~5x cheaper here
+                     torch.from_numpy(np.ascontiguousarray(p[:, :, 1])))
         if target_outputs is not None and (target_outputs.dtype != torch.float32
                                            or tuple(target_outputs.shape) != (self.k, b, net.N_HEAD)):
             raise BatchError(f"target outputs: {target_outputs.dtype} {tuple(target_outputs.shape)}, "

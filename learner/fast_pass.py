@@ -11,6 +11,11 @@ weights are read straight from the name-major flat tensors' views (network.views
 is copied per update.  Tested against autograd on network.forward_members
 (tests/test_fast_pass.py).
 
+A `Weights` holds one stacked network's views as the pass uses them: torch, numpy and the
+transposes the backward multiplies by, made once (each `.numpy()`, `.view` or `.transpose`
+costs 2-5 us here, and an update made ~60 of them).  The views stay valid: the learner
+updates its weights in place.
+
 A `MemberPass` owns the buffers of one pass (reused every update: fresh MB-sized tensors
 cost page faults), so the activations of its last `forward` stay valid for `backward` until
 its next `forward`.  The learner runs two: target on s', and online on [s' | s] (one pass,
@@ -32,71 +37,109 @@ HV = net.HIDDEN_VEHICLE
 _warmed_up = False
 
 
+class Weights:
+    """One stacked network's name -> [K, ...] views (network.views) as torch tensors (`t`),
+    numpy arrays of the same memory (`np`) and the backward's transposed weights (`tr`)."""
+
+    def __init__(self, views: dict[str, torch.Tensor]):
+        self.t = views
+        self.np = {name: v.numpy() for name, v in views.items()}
+        self.tr = {name: views[name].transpose(1, 2) for name in ("w2", "w4", "w5")}
+        self.tr["w3z"] = views["w3"][:, :HV].transpose(1, 2)      # w3's rows for the pooled part
+
+
+def _weights(p: Weights | dict[str, torch.Tensor]) -> Weights:
+    return p if isinstance(p, Weights) else Weights(p)
+
+
+class _Rows:
+    """A flat float32 buffer seen as [K, r, H] for the r of each call, in torch and numpy."""
+
+    def __init__(self, k: int, rows: int, h: int):
+        self.k, self.h = k, h
+        self.t = torch.empty(k * rows * h)
+        self.np = self.t.numpy()
+
+    def __call__(self, r: int) -> tuple[torch.Tensor, np.ndarray]:
+        n = self.k * r * self.h
+        return self.t[:n].view(self.k, r, self.h), self.np[:n].reshape(self.k, r, self.h)
+
+
 class MemberPass:
     """One stacked network's pass over states [K, n, 128] (member k on its own n states)."""
 
     def __init__(self, k: int, n: int):
         self.k, self.n = k, n
-        rows = k * n * N_SLOTS * HV
-        self._h1, self._h2, self._d2, self._h1c, self._dh1 = (torch.empty(rows) for _ in range(5))
-        self._xc = np.empty(k * n * N_SLOTS * N_VEHICLE_FEATURES, np.float32)
+        rows = n * N_SLOTS
+        self._h1, self._h2, self._dh1 = _Rows(k, rows, HV), _Rows(k, rows, HV), _Rows(k, rows, HV)
+        self._d2, self._h1c = torch.empty(k, rows, HV), torch.empty(k, rows, HV)
+        self._xc = np.empty((k, rows, N_VEHICLE_FEATURES), np.float32)
         self.starts = np.empty((k, n + 1), np.int64)
         self.z = torch.empty(k, n, HV + net.N_EGO_FEATURES)
+        self.m2 = torch.empty(k, n, HV)          # layer 2's bias-free channel maxima (kernels.pool)
         self.h3, self.h4 = torch.empty(k, n, net.HIDDEN), torch.empty(k, n, net.HIDDEN)
         self.o = torch.empty(k, n, net.N_HEAD)
-        self._g_z = torch.empty(k * n * HV)
+        self._np = {name: getattr(self, name).numpy() for name in ("z", "m2", "h3", "h4", "o")}
+        self._np.update(d2=self._d2.numpy(), h1c=self._h1c.numpy())
+        self._g_z, self._g_h = _Rows(k, n, HV), {i: _Rows(k, n, net.HIDDEN) for i in (4, 5)}
         self._saved: tuple | None = None
 
-    def _rows(self, flat: torch.Tensor, r: int) -> torch.Tensor:
-        return flat[:self.k * r * HV].view(self.k, r, HV)
-
-    def forward(self, p: dict[str, torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
-        """Head outputs [K, n, 11] = (V, A_0..A_9) of the members `p` (network.views) on obs;
-        a view of this pass's buffer, overwritten by its next forward."""
+    def forward(self, p: Weights | dict[str, torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
+        """Head outputs [K, n, 11] = (V, A_0..A_9) of the members `p` (a Weights, or
+        network.views) on obs; a view of this pass's buffer, overwritten by its next forward."""
         if obs.shape != (self.k, self.n, OBS_DIM) or obs.dtype != torch.float32:
             raise ValueError(f"obs {obs.dtype} {tuple(obs.shape)} does not fit a pass of "
                              f"[{self.k}, {self.n}, {OBS_DIM}] float32")
+        w, b = _weights(p), self._np
         x = obs.contiguous().numpy()
         r = max(kernels.row_starts(x, self.starts), 1)
-        h1 = self._rows(self._h1, r)
-        kernels.layer1(x, p["w1"].numpy(), p["b1"].numpy(), h1.numpy())
-        h2 = torch.baddbmm(p["b2"], h1, p["w2"], out=self._rows(self._h2, r))   # layer-2 pre-activations
-        kernels.pool(h2.numpy(), self.starts, x, self.z.numpy())
-        h3 = torch.baddbmm(p["b3"], self.z, p["w3"], out=self.h3).relu_()
-        h4 = torch.baddbmm(p["b4"], h3, p["w4"], out=self.h4).relu_()
-        self._saved = (x, h1, h2)
-        return torch.baddbmm(p["b5"], h4, p["w5"], out=self.o)
+        h1, h1_np = self._h1(r)
+        kernels.layer1(x, w.np["w1"], w.np["b1"], h1_np)
+        # Layer 2 without its bias (the pool adds it after the max): bmm, not baddbmm, whose
+        # bias pass cost a third of the matmul.  Likewise the head: bmm, then bias (+ ReLU).
+        h2, h2_np = self._h2(r)
+        torch.bmm(h1, w.t["w2"], out=h2)
+        kernels.pool(h2_np, w.np["b2"], self.starts, x, b["m2"], b["z"])
+        for i, inp, out in ((3, self.z, "h3"), (4, self.h3, "h4"), (5, self.h4, "o")):
+            torch.bmm(inp, w.t[f"w{i}"], out=getattr(self, out))
+            kernels.bias_relu(b[out], w.np[f"b{i}"], i != 5)
+        self._saved = (x, h1_np, h2_np)
+        return self.o
 
-    def backward(self, p: dict[str, torch.Tensor], g_o: torch.Tensor, grads: dict[str, torch.Tensor],
-                 first: int = 0) -> None:
+    def backward(self, p: Weights | dict[str, torch.Tensor], g_o: torch.Tensor,
+                 grads: Weights | dict[str, torch.Tensor], first: int = 0) -> None:
         """Given g_o [K, n - first, 11] = dLoss/d(last forward's head outputs on states first..),
         WRITE the weight gradients of the members `p` into `grads` (network.views shapes, e.g.
         of Adam's flat .grad); states before `first` get no gradient (the learner's online
-        pass runs s' and s together and trains on s only).  ReLU' = sign(h) as h >= 0."""
+        pass runs s' and s together and trains on s only).  ReLU' = 1 where h > 0."""
         if self._saved is None:
             raise RuntimeError("backward before forward")
-        if g_o.shape != (self.k, self.n - first, net.N_HEAD):
-            raise ValueError(f"g_o shape {tuple(g_o.shape)}, expected {(self.k, self.n - first, net.N_HEAD)}")
+        m = self.n - first
+        if g_o.shape != (self.k, m, net.N_HEAD):
+            raise ValueError(f"g_o shape {tuple(g_o.shape)}, expected {(self.k, m, net.N_HEAD)}")
+        w, gr = _weights(p), _weights(grads)
         x, h1, h2 = self._saved
-        g = g_o
-        for i, inp in ((5, self.h4[:, first:]), (4, self.h3[:, first:]), (3, self.z[:, first:])):
-            torch.bmm(inp.transpose(1, 2), g, out=grads[f"w{i}"])
-            torch.sum(g, dim=1, keepdim=True, out=grads[f"b{i}"])
-            if i == 3:
-                g_z = self._g_z[:self.k * (self.n - first) * HV].view(self.k, self.n - first, HV)
-                g = torch.bmm(g, p["w3"][:, :HV].transpose(1, 2), out=g_z)                 # dLoss / d pooled
-            else:
-                g = torch.bmm(g, p[f"w{i}"].transpose(1, 2)).mul_(torch.sign(inp))
+        g = g_o.contiguous()
+        kernels.bias_grad(g.numpy(), gr.np["b5"])
+        for i, name in ((5, "h4"), (4, "h3"), (3, "z")):              # layer i's input
+            torch.bmm(getattr(self, name)[:, first:].transpose(1, 2), g, out=gr.t[f"w{i}"])
+            if i == 3:                                                # dLoss / d pooled
+                g_z, g_np = self._g_z(m)
+                torch.bmm(g, w.tr["w3z"], out=g_z)
+            else:       # dLoss / d(layer i-1's output), masked by its ReLU; its bias gradient
+                g_in, g_in_np = self._g_h[i](m)
+                torch.bmm(g, w.tr[f"w{i}"], out=g_in)
+                kernels.relu_backward(g_in_np, self._np[name], first, gr.np[f"b{i - 1}"])
+                g = g_in
         # The pool's backward compacts the rows that won a channel (they alone have a gradient).
         # Buffers sized for every row; member k's compact rows start at k * n * 25.
-        rows = self.n * N_SLOTS
-        d2c, h1c = self._d2.view(self.k, rows, HV), self._h1c.view(self.k, rows, HV)
-        xc = self._xc.reshape(self.k, rows, N_VEHICLE_FEATURES)
-        r = kernels.pool_backward(x, h1.numpy(), h2.numpy(), self.starts, self.z.numpy(), first, g.numpy(),
-                                  grads["b2"].numpy(), d2c.numpy(), h1c.numpy(), xc)
-        torch.bmm(h1c[:, :r].transpose(1, 2), d2c[:, :r], out=grads["w2"])
-        dh1c = torch.bmm(d2c[:, :r], p["w2"].transpose(1, 2), out=self._rows(self._dh1, r))
-        kernels.layer1_backward(xc, h1c.numpy(), dh1c.numpy(), r, grads["w1"].numpy(), grads["b1"].numpy())
+        r = kernels.pool_backward(x, h1, h2, self._np["m2"], self.starts, self._np["z"], first, g_np,
+                                  gr.np["b2"], self._np["d2"], self._np["h1c"], self._xc)
+        d2c, h1c = self._d2[:, :r], self._h1c[:, :r]
+        torch.bmm(h1c.transpose(1, 2), d2c, out=gr.t["w2"])
+        dh1c, dh1c_np = self._dh1(r)
+        torch.bmm(d2c, w.tr["w2"], out=dh1c)
+        kernels.layer1_backward(self._xc, self._np["h1c"], dh1c_np, r, gr.np["w1"], gr.np["b1"])
 
 
 def self_check() -> None:
@@ -106,8 +149,9 @@ def self_check() -> None:
     obs = torch.zeros(k, n, OBS_DIM)
     obs[0, 0, net.MASK.start] = 1.0
     mp = MemberPass(k, n)
-    o = mp.forward(net.views(flat, k), obs)
-    mp.backward(net.views(flat, k), torch.ones_like(o), net.views(torch.empty_like(flat), k))
+    for first in (0, 1):        # all states, and the learner's s half
+        o = mp.forward(net.views(flat, k), obs)
+        mp.backward(net.views(flat, k), torch.ones_like(o[:, first:]), net.views(torch.empty_like(flat), k), first)
 
 
 def warm_up() -> None:

@@ -73,28 +73,77 @@ def layer1(obs, w1, b1, h1):    # pragma: no cover - compiled
 
 
 @numba.jit(**JIT_FAST)
-def pool(h2, starts, obs, z):    # pragma: no cover - compiled
-    """z[k, b] <- [relu(max of state b's layer-2 rows of h2[k]), ego features of obs[k, b]]:
-    0 where a state has no vehicle (ReLU after the max equals ReLU before it)."""
+def pool(h2, b2, starts, obs, m2, z):    # pragma: no cover - compiled
+    """m2[k, b] <- the channel maxima of state b's layer-2 rows of h2[k], which holds the layer-2
+    products WITHOUT the bias (0 where a state has no vehicle); z[k, b] <- [relu(m2 + b2[k]),
+    ego features of obs[k, b]].  Adding the bias after the max is exact (rounding is monotonic:
+    fl(max h + b) = max fl(h + b)) and saves baddbmm's extra pass over h2; pool_backward finds
+    the winning rows by comparing h2 with m2."""
     hidden = h2.shape[2]
     for k in range(obs.shape[0]):
         for b in range(obs.shape[1]):
-            zb = b
-            for j in range(hidden):
-                z[k, zb, j] = 0.0
-            for r in range(starts[k, b], starts[k, b + 1]):
+            lo, hi = starts[k, b], starts[k, b + 1]
+            if hi > lo:
                 for j in range(hidden):
-                    if h2[k, r, j] > z[k, zb, j]:
-                        z[k, zb, j] = h2[k, r, j]
+                    m2[k, b, j] = h2[k, lo, j]
+                for r in range(lo + 1, hi):
+                    for j in range(hidden):
+                        if h2[k, r, j] > m2[k, b, j]:
+                            m2[k, b, j] = h2[k, r, j]
+                for j in range(hidden):
+                    t = m2[k, b, j] + b2[k, 0, j]
+                    z[k, b, j] = t if t > 0.0 else 0.0
+            else:
+                for j in range(hidden):
+                    m2[k, b, j] = 0.0
+                    z[k, b, j] = 0.0
             for e in range(N_EGO):
-                z[k, zb, hidden + e] = obs[k, b, e]
+                z[k, b, hidden + e] = obs[k, b, e]
 
 
 @numba.jit(**JIT_FAST)
-def pool_backward(obs, h1, h2, starts, z, first, g_z, g_b2, d2c, h1c, xc):    # pragma: no cover - compiled
+def bias_relu(h, bias, relu):    # pragma: no cover - compiled
+    """h [K, n, H] += bias [K, 1, H], then ReLU in place when `relu` (a head layer after its
+    bmm: one call instead of baddbmm's bias pass plus relu_)."""
+    for k in range(h.shape[0]):
+        for b in range(h.shape[1]):
+            for j in range(h.shape[2]):
+                t = h[k, b, j] + bias[k, 0, j]
+                h[k, b, j] = t if (t > 0.0 or not relu) else 0.0
+
+
+@numba.jit(**JIT_FAST)
+def bias_grad(g, g_b):    # pragma: no cover - compiled
+    """g_b [K, 1, H] <- the sum over rows of g [K, n, H] (a layer's bias gradient)."""
+    for k in range(g.shape[0]):
+        for j in range(g.shape[2]):
+            g_b[k, 0, j] = 0.0
+        for b in range(g.shape[1]):
+            for j in range(g.shape[2]):
+                g_b[k, 0, j] += g[k, b, j]
+
+
+@numba.jit(**JIT_FAST)
+def relu_backward(g, h, first, g_b):    # pragma: no cover - compiled
+    """g [K, m, H] <- g * ReLU'(h[:, first:]) in place (h [K, first + m, H] the layer's ReLU
+    output, whole: a C-contiguous array keeps this loop vectorised; ReLU' = 1 where h > 0),
+    and g_b [K, 1, H] <- its sum over rows: the bias gradient of the layer that made h."""
+    for k in range(g.shape[0]):
+        for j in range(g.shape[2]):
+            g_b[k, 0, j] = 0.0
+        for b in range(g.shape[1]):
+            for j in range(g.shape[2]):
+                t = g[k, b, j] if h[k, first + b, j] > 0.0 else np.float32(0.0)
+                g[k, b, j] = t
+                g_b[k, 0, j] += t
+
+
+@numba.jit(**JIT_FAST)
+def pool_backward(obs, h1, h2, m2, starts, z, first, g_z, g_b2, d2c, h1c, xc):    # pragma: no cover - compiled
     """The max-pool's backward for states first.. of each member, g_z [K, n - first, 32] =
     dLoss/d pooled, as autograd's amax: a channel's gradient goes to the rows equal to its
-    max, split evenly between ties, and nowhere where the pooled value is 0 (ReLU' = 0).
+    max (`pool`'s m2, bias-free like h2), split evenly between ties, and nowhere where the
+    pooled value z is 0 (ReLU' = 0).
 
     Only rows that won some channel have a gradient (~40% of them): those are COMPACTED,
     per member, into d2c [K, Rh, 32] (dLoss/d layer-2 pre-activation), h1c (their layer-1
@@ -115,7 +164,7 @@ def pool_backward(obs, h1, h2, starts, z, first, g_z, g_b2, d2c, h1c, xc):    # 
                 cnt[j] = 0.0
             for r in range(lo, hi):
                 for j in range(hidden):
-                    cnt[j] += np.float32(1.0) if h2[k, r, j] == z[k, b, j] else np.float32(0.0)
+                    cnt[j] += np.float32(1.0) if h2[k, r, j] == m2[k, b, j] else np.float32(0.0)
             for j in range(hidden):
                 live = z[k, b, j] > 0.0 and cnt[j] > 0.0
                 share[j] = g_z[k, gb, j] / cnt[j] if live else np.float32(0.0)
@@ -126,7 +175,7 @@ def pool_backward(obs, h1, h2, starts, z, first, g_z, g_b2, d2c, h1c, xc):    # 
                     continue
                 won = False
                 for j in range(hidden):
-                    d[j] = share[j] if h2[k, r, j] == z[k, b, j] else np.float32(0.0)
+                    d[j] = share[j] if h2[k, r, j] == m2[k, b, j] else np.float32(0.0)
                     won |= d[j] != 0.0
                 if won:
                     for j in range(hidden):

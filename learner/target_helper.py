@@ -45,7 +45,7 @@ import torch
 
 from rpf.common.config import AgentConfig
 from rpf.learner import network as net
-from rpf.learner.fast_pass import MemberPass
+from rpf.learner.fast_pass import MemberPass, Weights
 from rpf.learner.process import init_learner_process
 from rpf.replay.client import BatchSlots  # the slots a learner offers (replay/batch_slots.py)
 
@@ -168,7 +168,7 @@ def helper_main(share_name: str, slots_name: str, slots_token: str, k: int, b: i
     init_learner_process(AgentConfig(torch_threads=1))
     share = TargetShare.attach(share_name, k, b, n_slots, n_params)
     slots = BatchSlots.attach(slots_name, slots_token, k, b, n_slots, with_prior, untrack=False)
-    views = net.views(torch.from_numpy(share.weights), k)
+    views = Weights(net.views(torch.from_numpy(share.weights), k))
     mp = MemberPass(k, b)
     while True:
         try:

@@ -193,15 +193,19 @@ class ReplayBuffer:
         """The rows at idx [K, B] as a SampledBatch; with `out` (arrays shaped like the batch,
         e.g. a shared-memory slot) the rows are written there and those arrays returned."""
         flat = idx.reshape(-1)
+        if flat.size and not (0 <= int(flat.min()) and int(flat.max()) < self.size):
+            raise IndexError(f"sample indices outside the buffer's {self.size} filled slots")
         lead = idx.shape
         cols: dict[str, np.ndarray] = {}
         for name in ("obs", "next_obs", "reward", "terminated", "weight_version"):
             src = getattr(self, name)
+            # mode="clip" (the indices are checked above) lets take write into `out` directly:
+            # the default mode="raise" gathers into a temporary first (2x the time of a copy).
             if out is None:
-                cols[name] = np.take(src, flat, axis=0).reshape(*lead, *src.shape[1:])
+                cols[name] = np.take(src, flat, axis=0, mode="clip").reshape(*lead, *src.shape[1:])
             else:
                 cols[name] = out[name]
-                np.take(src, flat, axis=0, out=out[name].reshape(flat.size, *src.shape[1:]))
+                np.take(src, flat, axis=0, out=out[name].reshape(flat.size, *src.shape[1:]), mode="clip")
         if self.prior is not None:
             own = self.prior[idx, self._members[:idx.shape[0]]]          # member k's own [K, B, 2, 10]
             if out is None:
