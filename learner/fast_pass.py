@@ -5,10 +5,11 @@ Why: an update runs the network on three state blocks (target on s', online on s
 and back-propagates through one.  Done as torch ops over all 25 vehicle slots, most of its
 time went to absent slots and to elementwise passes over MB-sized tensors.  Here the
 vehicle branch runs on RAGGED rows, only the present vehicles (learner/kernels.py), so
-layer 2, the one real matmul of the vehicle branch, is a [K, R, 32] x [K, 32, 32] baddbmm
-over R ~ 13 x B rows instead of 25 x B; the head is three baddbmm over [K, B, ...].  The
-weights are read straight from the name-major flat tensors' views (network.views): nothing
-is copied per update.  Tested against autograd on network.forward_members
+layer 2, the one real matmul of the vehicle branch, is a [K, R, 32] x [K, 32, 32] bmm over
+R ~ 13 x B rows instead of 25 x B; the head is three bmm over [K, B, ...].  Biases are added
+by the kernels that follow (layer 2's after the max-pool): baddbmm's own bias pass cost a
+third of layer 2's matmul.  The weights are read straight from the name-major flat tensors'
+views (network.views): nothing is copied per update.  Tested against autograd on network.forward_members
 (tests/test_fast_pass.py).
 
 A `Weights` holds one stacked network's views as the pass uses them: torch, numpy and the
@@ -53,16 +54,21 @@ def _weights(p: Weights | dict[str, torch.Tensor]) -> Weights:
 
 
 class _Rows:
-    """A flat float32 buffer seen as [K, r, H] for the r of each call, in torch and numpy."""
+    """A flat float32 buffer seen as [K, r, H] for the r of each call, in torch and numpy;
+    the views are kept per r (at most rows + 1 of them, a few hundred bytes each)."""
 
     def __init__(self, k: int, rows: int, h: int):
         self.k, self.h = k, h
         self.t = torch.empty(k * rows * h)
         self.np = self.t.numpy()
+        self._views: dict[int, tuple[torch.Tensor, np.ndarray]] = {}
 
     def __call__(self, r: int) -> tuple[torch.Tensor, np.ndarray]:
-        n = self.k * r * self.h
-        return self.t[:n].view(self.k, r, self.h), self.np[:n].reshape(self.k, r, self.h)
+        v = self._views.get(r)
+        if v is None:
+            n = self.k * r * self.h
+            v = self._views[r] = self.t[:n].view(self.k, r, self.h), self.np[:n].reshape(self.k, r, self.h)
+        return v
 
 
 class MemberPass:
@@ -82,6 +88,7 @@ class MemberPass:
         self._np = {name: getattr(self, name).numpy() for name in ("z", "m2", "h3", "h4", "o")}
         self._np.update(d2=self._d2.numpy(), h1c=self._h1c.numpy())
         self._g_z, self._g_h = _Rows(k, n, HV), {i: _Rows(k, n, net.HIDDEN) for i in (4, 5)}
+        self._inputs_t: dict[int, dict[int, torch.Tensor]] = {}
         self._saved: tuple | None = None
 
     def forward(self, p: Weights | dict[str, torch.Tensor], obs: torch.Tensor) -> torch.Tensor:
@@ -121,8 +128,12 @@ class MemberPass:
         x, h1, h2 = self._saved
         g = g_o.contiguous()
         kernels.bias_grad(g.numpy(), gr.np["b5"])
+        inputs_t = self._inputs_t.get(first)
+        if inputs_t is None:     # layer i's input on states first.., transposed (views, kept per first)
+            inputs_t = self._inputs_t[first] = {i: getattr(self, name)[:, first:].transpose(1, 2)
+                                                for i, name in ((5, "h4"), (4, "h3"), (3, "z"))}
         for i, name in ((5, "h4"), (4, "h3"), (3, "z")):              # layer i's input
-            torch.bmm(getattr(self, name)[:, first:].transpose(1, 2), g, out=gr.t[f"w{i}"])
+            torch.bmm(inputs_t[i], g, out=gr.t[f"w{i}"])
             if i == 3:                                                # dLoss / d pooled
                 g_z, g_np = self._g_z(m)
                 torch.bmm(g, w.tr["w3z"], out=g_z)
