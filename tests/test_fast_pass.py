@@ -95,3 +95,21 @@ def test_bad_input_is_named():
         mp.forward(p, torch.zeros(K, B, OBS_DIM, dtype=torch.float64))
     with pytest.raises(RuntimeError, match="before forward"):
         MemberPass(K, B).backward(p, torch.zeros(K, B, net.N_HEAD), p)
+
+
+def test_the_pool_adds_layer_2s_bias_after_the_max_exactly():
+    """kernels.pool adds b2 after the max (so layer 2 is a bmm, not a baddbmm): equal BIT FOR
+    BIT to the max of h2 + b2 per row (rounding is monotonic), ReLU'd, on every state."""
+    flat, obs = stacked(K), random_obs((K, B), seed=21)
+    p = net.views(flat.detach(), K)
+    p["b2"].copy_(torch.randn(K, 1, net.HIDDEN_VEHICLE, generator=torch.Generator().manual_seed(22)))
+    mp = MemberPass(K, B)
+    mp.forward(p, obs)
+    x, _h1, h2 = mp._saved                                             # noqa: SLF001
+    b2 = p["b2"].numpy()
+    for k in range(K):
+        for b in range(B):
+            rows = h2[k, mp.starts[k, b]:mp.starts[k, b + 1]]
+            want = np.maximum((rows + b2[k, 0]).max(0), 0) if len(rows) else np.zeros(net.HIDDEN_VEHICLE)
+            assert np.array_equal(mp.z[k, b, :net.HIDDEN_VEHICLE].numpy(), want.astype(np.float32)), (k, b)
+    assert (mp.starts[:, 1:] > mp.starts[:, :-1]).any() and (mp.starts[:, 1:] == mp.starts[:, :-1]).any()
