@@ -6,16 +6,17 @@ each could update in parallel, one per core.  Measured here, side by side in one
 real updates (prior outputs from the batch, target pass computed in the update):
 
   1. one process, K=10                      -> K=10 updates/s
-  2. two processes at once, K=5 each        -> K=10 updates/s = the slower process's K=5 rate
+  2. two processes at once, K=5 each        -> K=10 updates/s = the slower process's update rate
   3. and 4.: the same two with a background load on the machine that stands for the rest of a
      run (actors, replay, evaluator: --load of a core, a busy/sleep loop in its own process).
 
 Each process is spawned, runs init_learner_process (1 torch thread), warms up, then all start
 together at a barrier and count updates for --seconds.  Rounds alternate 1 and 2 so that
 drift in the host's speed hits both.  The closing line sets the split against what bounds a
-whole run: the CPU per transition that bench_system.py prints (--cpu-ms), over 2 cores.
+whole run: the CPU per transition that bench_system.py prints (--cpu-ms, and --rest-ms for the
+roles other than the learner and its helper), over 2 cores.
 
-    python bench/bench_member_split.py [--seconds 6] [--rounds 2] [--load 0.6] [--cpu-ms 2.68]
+    python bench/bench_member_split.py [--seconds 6] [--rounds 3] [--load 0.6] [--cpu-ms 2.55] [--rest-ms 0.89]
 """
 from __future__ import annotations
 
@@ -59,8 +60,10 @@ def _load(duty: float, stop) -> None:
 
 
 def measure(ks: list[int], seconds: float, load: float) -> float:
-    """K=10 updates/s of processes with `ks` members each, running at once (the slowest sets
-    the pace), with a background process busy `load` of a core (0: none)."""
+    """K=10 updates/s of processes with `ks` members each (summing to 10), running at once,
+    with a background process busy `load` of a core (0: none)."""
+    if sum(ks) != 10:
+        raise ValueError(f"members {ks} do not make a K=10 ensemble")
     ctx = mp.get_context("spawn")
     with ctx.Manager() as manager:
         results, ready, stop = manager.dict(), ctx.Barrier(len(ks) + 1), ctx.Event()
@@ -77,7 +80,9 @@ def measure(ks: list[int], seconds: float, load: float) -> float:
             p.join(5)
         if len(results) != len(ks):
             raise RuntimeError(f"an updater failed: results {dict(results)}")
-        return min(results[f"p{i}"] * ks[i] / 10 for i in range(len(ks)))
+        # Together the processes make one K=10 update when each has made one of its own:
+        # the slowest process sets the K=10 rate.
+        return min(results[f"p{i}"] for i in range(len(ks)))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -86,9 +91,11 @@ def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))   # bench_learner; spawn passes sys.path on
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=6.0)
-    p.add_argument("--rounds", type=int, default=2)
+    p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--load", type=float, default=0.6, help="background load, share of a core")
-    p.add_argument("--cpu-ms", type=float, default=2.68, help="CPU ms per transition of a whole run (bench_system)")
+    p.add_argument("--cpu-ms", type=float, default=2.55, help="CPU ms per transition of a whole run (bench_system)")
+    p.add_argument("--rest-ms", type=float, default=0.89,
+                   help="CPU ms per transition of a run's roles other than the learner and its helper (bench_system)")
     args = p.parse_args(argv)
     print(f"cpus: {os.cpu_count()}")
     systems = {"1 process, K=10": ([10], 0.0), "2 processes, K=5 each": ([5, 5], 0.0),
@@ -107,7 +114,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nsplit / one process: {med[names[1]] / med[names[0]]:.2f}x alone, "
           f"{med[names[3]] / med[names[2]]:.2f}x with the {args.load:.0%} load")
     print(f"a whole run needs {args.cpu_ms:.2f} ms of CPU per transition (bench_system), so 2 cores carry at most "
-          f"{2000 / args.cpu_ms:,.0f} transitions/s whatever the split (the goal: 1,000/s, i.e. <= 2.00 ms)")
+          f"{2000 / args.cpu_ms:,.0f} transitions/s as it is (the goal: 1,000/s, i.e. <= 2.00 ms)")
+    split_cpu = 2000 / med[names[1]]          # both cores busy for the split's K=10 updates, ms per update
+    one_cpu = 1000 / med[names[0]]
+    ceiling = 2000 / (args.rest_ms + split_cpu)
+    verdict = "reachable" if ceiling >= 1000 else "NOT reachable"
+    print(f"the update's CPU: {one_cpu:.2f} ms in one process, {split_cpu:.2f} ms split (each K=5 process pays the "
+          f"fixed per-update cost); with the rest of a run at {args.rest_ms:.2f} ms per transition (actors, replay: "
+          f"bench_system), a split run would need {args.rest_ms + split_cpu:.2f} ms per transition: at most "
+          f"{ceiling:,.0f} transitions/s on 2 cores [the goal 1,000/s: {verdict}]")
     return 0
 
 
