@@ -59,6 +59,23 @@ def test_gathered_batch_matches_the_stored_rows():
     b.validate()
 
 
+def test_gather_refuses_indices_outside_the_filled_slots_before_writing_anything():
+    """gather checks its indices once, then takes rows with mode="clip" (no temporary): an index
+    at or past the filled size must raise, not be clipped to the last row."""
+    buf = filled(300, 100, k=3, chunk=50)
+    out = {name: np.full((3, 4, *getattr(buf, name).shape[1:]), 7, getattr(buf, name).dtype)
+           for name in ("obs", "next_obs", "reward", "terminated", "weight_version")}
+    before = {name: v.copy() for name, v in out.items()}
+    for bad in (100, 299, -1):
+        idx = np.zeros((3, 4), np.int64)
+        idx[1, 2] = bad
+        with pytest.raises(IndexError, match="outside"):
+            buf.gather(idx, out)
+        assert all(np.array_equal(v, before[name]) for name, v in out.items())
+    good = np.arange(12, dtype=np.int64).reshape(3, 4) * 8
+    assert np.array_equal(buf.gather(good).obs.reshape(-1, 128), buf.obs[good.reshape(-1)])
+
+
 def test_small_p_add_uses_the_exact_scan():
     buf = filled(5000, 5000, k=3, p_add=0.01)
     b = buf.sample(32)
