@@ -29,7 +29,6 @@ import numpy as np
 
 def _updater(k: int, seconds: float, ready, results, name: str) -> None:
     import bench_learner
-    import torch
 
     from rpf.common.config import AgentConfig
     from rpf.learner.agent import EnsembleAgent
@@ -43,10 +42,9 @@ def _updater(k: int, seconds: float, ready, results, name: str) -> None:
         agent.update(batches[i % len(batches)])
     ready.wait()                     # every updater warm: all start together
     n, t0 = 0, time.perf_counter()
-    with torch.no_grad():
-        while time.perf_counter() - t0 < seconds:
-            agent.update(batches[n % len(batches)])
-            n += 1
+    while time.perf_counter() - t0 < seconds:          # EnsembleAgent.update runs under no_grad itself
+        agent.update(batches[n % len(batches)])
+        n += 1
     results[name] = n / (time.perf_counter() - t0)
 
 
