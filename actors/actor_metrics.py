@@ -1,5 +1,4 @@
-"""What a training actor and the periodic evaluator export to Prometheus (names and meaning:
-common/metric_names.py ACTOR and EVAL).
+"""What a training actor exports to Prometheus (names and meaning: common/metric_names.py ACTOR).
 
 Why per episode: the actor runs ~4,000 env steps/s, so nothing here runs per step.  At each
 episode end `ActorMetrics.on_episode` adds the EpisodeResult's tallies to plain lists indexed
@@ -19,11 +18,8 @@ from typing import Any
 import numpy as np
 
 from rpf.actors.environment_loop import EpisodeResult
-from rpf.actors.eval_watch import read_history
-from rpf.common.config import RunConfig
-from rpf.common.metric_names import ACTOR, EVAL, NEAR_REASONS, Metric
+from rpf.common.metric_names import ACTOR, NEAR_REASONS, Metric
 from rpf.common.metrics import BulkHistogram, ProcessMetrics
-from rpf.common.run_dir import RunDir
 
 log = logging.getLogger(__name__)
 RATE_WINDOW_S = 10.0
@@ -93,61 +89,3 @@ class ActorMetrics:
         c.update(returns=self.returns, lengths=self.lengths, cv=self.cv,
                  recent_steps_per_s=self.recent_steps_per_s())
         return c
-
-
-EVAL_FIELDS = ("collision_free_share", "normalised_return", "cv_mean", "cv_p1", "cv_p99", "fallback_share",
-               "transitions", "wall_s")
-
-
-class EvalMetrics:
-    """The figures of the newest evaluation per policy rule ("greedy", "safe": bounded), from
-    the summaries CheckpointEvaluator returns or, after a restart, history.csv's last row."""
-
-    def __init__(self, metrics: ProcessMetrics, rules: tuple[str, ...] = ("greedy",)):
-        self._lock = threading.Lock()
-        self.last: dict[str, dict[str, float]] = {}
-        self.evaluations = {r: 0 for r in rules}
-        metrics.add(self.read, EVAL)
-
-    def on_summary(self, summary: dict[str, Any]) -> None:
-        """A finished evaluation (CheckpointEvaluator.evaluate's summary)."""
-        self._set(summary)
-        with self._lock:
-            self.evaluations[summary["policy"]] = self.evaluations.get(summary["policy"], 0) + 1
-
-    def on_history_row(self, row: dict[str, str]) -> None:
-        """A row of eval/history.csv (strings): what a restarted evaluator showed last."""
-        self._set({"policy": row["policy"], **{f: row.get(f, "") for f in EVAL_FIELDS}})
-
-    def _set(self, summary: dict[str, Any]) -> None:
-        values = {f: _number(summary.get(f)) for f in EVAL_FIELDS}
-        with self._lock:
-            self.last[str(summary["policy"])] = values
-
-    def read(self) -> dict[str, Any]:
-        with self._lock:
-            out: dict[str, Any] = {f: {p: v[f] for p, v in self.last.items()} for f in EVAL_FIELDS}
-            out["evaluations"] = dict(self.evaluations)
-        return out
-
-
-def serve_eval_metrics(cfg: RunConfig, run_dir: RunDir, rule: str) -> tuple[ProcessMetrics, EvalMetrics]:
-    """rpf-eval --watch's endpoint (metrics.port; 0: none), showing history.csv's newest row
-    for `rule` until the first evaluation of this process.  Raises MetricsError."""
-    metrics = ProcessMetrics("eval", cfg.metrics)
-    ev = EvalMetrics(metrics, (rule,))
-    rows = [r for r in read_history(run_dir.eval_history) if r.get("policy") == rule]
-    if rows:
-        try:
-            ev.on_history_row(rows[-1])
-        except ValueError as e:                 # shown from the next evaluation on instead
-            log.warning("%s: newest %s row not shown as metrics: %s", run_dir.eval_history, rule, e)
-    metrics.serve()
-    return metrics, ev
-
-
-def _number(v: Any) -> float | None:
-    """A summary or CSV value as a float (NaN stays NaN: c_v of a K=1 checkpoint); None if absent."""
-    if v is None or v == "":
-        return None
-    return float(v)

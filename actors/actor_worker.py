@@ -20,7 +20,6 @@ import numpy as np
 
 from rpf.actors.actor_metrics import ActorMetrics
 from rpf.actors.environment_loop import EpisodeResult, run_episode
-from rpf.actors.highway_env import HighwayEnv
 from rpf.actors.policy_actor import PolicyActor
 from rpf.common.audit import AckAudit
 from rpf.common.batches import Transitions
@@ -34,6 +33,7 @@ from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
 from rpf.common.transport import Transport
 from rpf.common.wire import EpisodeStatsMsg, StatusMsg, WeightsMsg, WireError, bind_run, decode, encode
+from rpf.highway.env import HighwayEnv
 from rpf.replay.adder import TransitionAdder
 from rpf.replay.client import ReplayWriter
 

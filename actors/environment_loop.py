@@ -19,12 +19,12 @@ from typing import Any
 
 import numpy as np
 
-from rpf.actors.highway_env import HighwayEnv
-from rpf.actors.scenario import Scenario
-from rpf.actors.trajectory import ego_gaps, read_frame
 from rpf.common.acting import confidence, ensemble_stats
 from rpf.common.core import Actor
 from rpf.common.shutdown import ShutdownFlag
+from rpf.highway.env import HighwayEnv
+from rpf.highway.scenario import Scenario
+from rpf.highway.trajectory import ego_gaps, read_frame
 
 
 @dataclass(slots=True)

@@ -45,7 +45,7 @@ from rpf.replay.service import ReplayService
 
 ROLES = ("actor", "replay", "learner", "eval")
 MODULES = {"actor": "rpf.actors.actor_worker", "replay": "rpf.replay.service",
-           "learner": "rpf.learner.learner_worker", "eval": "rpf.actors.eval_main"}
+           "learner": "rpf.learner.learner_worker", "eval": "rpf.evaluation.main"}
 RECOVERY_TIMEOUT_S = 300.0
 
 

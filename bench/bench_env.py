@@ -6,7 +6,7 @@ over full 100-step episodes (SUMO-driver mode) and env.step alone, reset median 
 by per-value getters vs subscriptions (3 values per vehicle), the env's state read (2 values
 per vehicle) by the public getters vs the compiled functions it calls (sumo_net.FastVehicleCalls),
 reset by remove/re-add vs simulation.load, and the TraCI backend (the `sumo` program over a
-socket, actors/sumo_traci.py) next to libsumo in the same run: env steps/s and reset, and the
+socket, highway/sumo_traci.py) next to libsumo in the same run: env steps/s and reset, and the
 same steps with the state read by per-value getters instead of subscriptions.  Bounded: about 45 s.
 
     python bench/bench_env.py [--seconds 4]
@@ -19,10 +19,10 @@ import time
 import libsumo
 import numpy as np
 
-from rpf.actors.highway_env import HighwayEnv
-from rpf.actors.scenario import generate_training_scenario, insert_scenario
-from rpf.actors.sumo_net import network_path, sumo_options
 from rpf.common.config import EnvConfig
+from rpf.highway.env import HighwayEnv
+from rpf.highway.scenario import generate_training_scenario, insert_scenario
+from rpf.highway.sumo_net import network_path, sumo_options
 
 C = libsumo.constants
 

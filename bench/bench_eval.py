@@ -12,12 +12,12 @@ import tempfile
 import time
 from pathlib import Path
 
-from rpf.actors.eval_outputs import sumo_driver_returns
-from rpf.actors.eval_watch import CheckpointEvaluator
-from rpf.actors.ood_scenarios import run_ood_suite
 from rpf.common.config import ALGOS, AgentConfig, RunConfig
 from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.common.run_dir import RunDir
+from rpf.evaluation.ood_suite import run_ood_suite
+from rpf.evaluation.outputs import sumo_driver_returns
+from rpf.evaluation.watch import CheckpointEvaluator
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.checkpoint import save_checkpoint
 

@@ -20,9 +20,6 @@ from pathlib import Path
 import numpy as np
 
 from rpf.actors.environment_loop import run_test_episodes
-from rpf.actors.eval_outputs import sumo_driver_returns
-from rpf.actors.evaluation import summarise
-from rpf.actors.highway_env import HighwayEnv
 from rpf.actors.policy_actor import FunctionActor
 from rpf.common.config import ALGOS, EnvConfig
 from rpf.common.episode_seeds import TEST_SEEDS
@@ -30,6 +27,9 @@ from rpf.common.metrics import free_base_port
 from rpf.common.run_dir import RunDir
 from rpf.common.spaces import N_ACTIONS
 from rpf.common.transport import free_tcp_port
+from rpf.evaluation.outputs import sumo_driver_returns
+from rpf.evaluation.summaries import summarise
+from rpf.highway.env import HighwayEnv
 from rpf.learner.episode_log import training_curve
 
 
@@ -77,7 +77,7 @@ def main() -> int:
     if code != 0:
         print(f"rpf-train exited with {code}")
         return code
-    subprocess.call([sys.executable, "-m", "rpf.actors.eval_main", "--watch", str(run_dir), "--once"],
+    subprocess.call([sys.executable, "-m", "rpf.evaluation.main", "--watch", str(run_dir), "--once"],
                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)   # any checkpoint not yet evaluated
     print(f"\nrandom policy on the 100 test episodes: collision-free {base['collision_free_share']:.2f}, "
           f"normalised return {base['normalised_return']:.3f} (SUMO driver mean return {base['sumo_mean_return']:.2f})")

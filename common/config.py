@@ -49,7 +49,7 @@ class EnvConfig:
     r_col: float = -10.0
     r_near: float = -10.0
     r_lc: float = -1.0
-    # Vehicle types (actors/sumo_net.py writes them as SUMO vTypes).  The SUMO driver's
+    # Vehicle types (highway/sumo_net.py writes them as SUMO vTypes).  The SUMO driver's
     # headway tau is t_gap.  The ego's accel/decel match the agent's actions (+1, -4 m/s^2).
     car_width: float = 1.8
     min_gap: float = 2.5

@@ -40,7 +40,9 @@ RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml
 COPY common/ common/
 COPY replay/ replay/
 COPY learner/ learner/
+COPY highway/ highway/
 COPY actors/ actors/
+COPY evaluation/ evaluation/
 COPY deploy/ deploy/
 # Compile the learner's numba kernels once here (~5 s) rather than in every new container;
 # NUMBA_CACHE_DIR is handed to the unprivileged user, so a CPU that needs other code can add its own.

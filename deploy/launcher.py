@@ -25,7 +25,6 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from rpf.actors.eval_outputs import read_history
 from rpf.common.cli import EXIT_BAD_CONFIG, config_error, config_parser, parse_config
 from rpf.common.config import ALGOS, ConfigError, RunConfig, save_config
 from rpf.common.logs import setup_logging
@@ -36,6 +35,7 @@ from rpf.common.shutdown import ShutdownFlag
 from rpf.deploy.metrics_ports import check_free, check_listen_free, describe, metrics_ports
 from rpf.deploy.readiness import NotReadyError, wait_ready
 from rpf.deploy.supervisor import ChildSpec, Supervisor
+from rpf.evaluation.outputs import read_history
 
 log = logging.getLogger(__name__)
 PROGRESS_LOG_S = 30.0
@@ -58,7 +58,7 @@ def child_specs(cfg: RunConfig, config_path: Path, n_actors: int, with_eval: boo
     specs += [ChildSpec(f"actor-{i}", [py, "-m", "rpf.actors.actor_worker", *conf, "--actor-id", str(i)])
               for i in range(n_actors)]
     if with_eval:
-        specs.append(ChildSpec("eval", [py, "-m", "rpf.actors.eval_main", *conf, "--watch", cfg.run_dir]))
+        specs.append(ChildSpec("eval", [py, "-m", "rpf.evaluation.main", *conf, "--watch", cfg.run_dir]))
     for s in specs:
         if s.name in (ports or {}):
             s.argv += ["--set", f"metrics.port={ports[s.name]}"]

@@ -7,7 +7,7 @@ import argparse
 from stable_baselines3 import DQN
 from stable_baselines3.common.env_util import make_vec_env
 
-import rpf.actors.highway_env  # noqa: F401  (registers rpf/Highway-v0)
+import rpf.highway.env  # noqa: F401  (registers rpf/Highway-v0)
 
 parser = argparse.ArgumentParser(description="SB3 DQN on rpf/Highway-v0, two envs in one process")
 parser.add_argument("--timesteps", type=int, default=100_000)

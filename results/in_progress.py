@@ -14,9 +14,9 @@ import shutil
 import sys
 from pathlib import Path
 
-from rpf.actors.eval_outputs import write_csv
-from rpf.actors.eval_watch import read_history
 from rpf.common.run_dir import RunDir
+from rpf.evaluation.outputs import write_csv
+from rpf.evaluation.watch import read_history
 from rpf.learner.episode_log import training_curve
 
 RESULTS = Path(__file__).resolve().parent

@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 
 from rpf.actors.environment_loop import run_test_episodes
-from rpf.actors.eval_watch import CheckpointEvaluator
-from rpf.actors.evaluation import summarise
 from rpf.actors.policy_actor import PolicyActor
 from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import load_config
+from rpf.evaluation.summaries import summarise
+from rpf.evaluation.watch import CheckpointEvaluator
 
 RESULTS = Path(__file__).resolve().parent
 

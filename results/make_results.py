@@ -8,7 +8,7 @@ episodes.csv is summarised per 10,000 transitions (training_curve.csv).  Then, w
 RPF and DQN runs: the safe policy on the 100 test episodes over a range of thresholds
 (threshold_sweep.csv), the OOD suite with DQN, RPF greedy and RPF safe at the chosen c_v_safe
 (results/ood/), the figures (results/figures/), and the fingerprint the reproduction test
-checks (results/expected.json, actors/reproduce.py).  Prints the tables RESULTS.md quotes.
+checks (results/expected.json, evaluation/reproduce.py).  Prints the tables RESULTS.md quotes.
 
 c_v_safe is chosen the paper's way, from the in-distribution c_v of the chosen action at the
 final checkpoint: twice its mean on the test episodes (the paper: settled near 0.01 -> 0.02),
@@ -22,14 +22,14 @@ import shutil
 import sys
 from pathlib import Path
 
-from rpf.actors.eval_outputs import json_ready, write_csv
-from rpf.actors.eval_watch import CheckpointEvaluator, read_history
-from rpf.actors.figures import make_figures
-from rpf.actors.ood_scenarios import run_ood_suite
-from rpf.actors.reproduce import fingerprint
 from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import load_config
 from rpf.common.run_dir import RunDir
+from rpf.evaluation.figures import make_figures
+from rpf.evaluation.ood_suite import run_ood_suite
+from rpf.evaluation.outputs import json_ready, write_csv
+from rpf.evaluation.reproduce import fingerprint
+from rpf.evaluation.watch import CheckpointEvaluator, read_history
 from rpf.learner.episode_log import training_curve
 
 RESULTS = Path(__file__).resolve().parent

@@ -17,10 +17,10 @@ import csv
 import sys
 from pathlib import Path
 
-from rpf.actors.eval_outputs import write_csv
-from rpf.actors.ood_scenarios import run_ood_suite
 from rpf.common.config import load_config
 from rpf.common.run_dir import RunDir
+from rpf.evaluation.ood_suite import run_ood_suite
+from rpf.evaluation.outputs import write_csv
 
 RESULTS = Path(__file__).resolve().parent
 

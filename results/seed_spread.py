@@ -4,7 +4,7 @@
         --dqn runs/dqn5m_s0 --dqn runs/dqn5m_s1 [--from 1500000] [--every 500000]
 
 The paper's Fig. 3 shows the mean and std band over seeds; "more stable" means a narrower
-band.  The band of the learning curves (actors/figures.py) is the std over runs at each
+band.  The band of the learning curves (evaluation/figures.py) is the std over runs at each
 evaluation point, here printed as numbers: per algorithm, a table of each seed's collision-free
 share and normalised return with the std over seeds, then over the evaluation points from
 --from on (where all seeds have one), the mean std over seeds (the band's mean width), the
@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rpf.actors.eval_outputs import to_float
-from rpf.actors.figures import collect_histories
+from rpf.evaluation.figures import collect_histories
+from rpf.evaluation.outputs import to_float
 
 COLUMNS = ("collision_free_share", "normalised_return")
 

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rpf.actors.highway_env import HighwayEnv
 from rpf.common.config import AgentConfig, load_config, save_config
 from rpf.common.run_dir import RunDir
 from rpf.common.spaces import N_ACTIONS
+from rpf.highway.env import HighwayEnv
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.checkpoint import save_checkpoint
 

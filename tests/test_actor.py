@@ -7,9 +7,9 @@ import pytest
 
 from rpf.actors.actor_worker import WeightsClient, episode_stats, next_training_seed, training_actor
 from rpf.actors.environment_loop import run_episode
-from rpf.actors.highway_env import HighwayEnv
 from rpf.common.config import RunConfig
 from rpf.common.wire import WeightsMsg
+from rpf.highway.env import HighwayEnv
 from rpf.learner.agent import EnsembleAgent
 from rpf.replay.adder import TransitionAdder
 

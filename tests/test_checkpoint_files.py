@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from eval_helpers import new_agent, save_run_checkpoint
-from rpf.actors.eval_main import main
 from rpf.common.checkpoint_file import FORMAT, CheckpointError, read_acting_checkpoint, read_checkpoint
+from rpf.evaluation.main import main
 
 
 class _RunsCode:

@@ -10,9 +10,12 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from rpf.actors import sumo_net
-from rpf.actors.highway_env import ENV_ID, HighwayEnv, SimulationError, build_observation
-from rpf.actors.scenario import (
+from rpf.common.config import EnvConfig
+from rpf.common.episode_seeds import TEST_SEEDS, TRAINING_SEED_LIMIT, check_training_seed
+from rpf.common.spaces import EGO, MASK, N_SLOTS, OBS_DIM, VEHICLES
+from rpf.highway import sumo_net
+from rpf.highway.env import ENV_ID, HighwayEnv, SimulationError, build_observation
+from rpf.highway.scenario import (
     EgoSpec,
     Scenario,
     ScenarioError,
@@ -20,9 +23,6 @@ from rpf.actors.scenario import (
     generate_training_scenario,
     validate_scenario,
 )
-from rpf.common.config import EnvConfig
-from rpf.common.episode_seeds import TEST_SEEDS, TRAINING_SEED_LIMIT, check_training_seed
-from rpf.common.spaces import EGO, MASK, N_SLOTS, OBS_DIM, VEHICLES
 
 CFG = EnvConfig()
 LANE0_Y = -8.0   # world y of forward lane 0's centre in the shipped network
@@ -403,7 +403,7 @@ def test_generated_vehicles_are_ordinary_specs():
     safe_follow_speed: both must give exactly what the plain code gives."""
     import dataclasses
 
-    from rpf.actors.scenario import INSERTION_SPEED_MARGIN, safe_follow_speed
+    from rpf.highway.scenario import INSERTION_SPEED_MARGIN, safe_follow_speed
     for seed in range(30):
         sc = generate_training_scenario(seed, CFG)
         for v in sc.vehicles:

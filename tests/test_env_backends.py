@@ -9,12 +9,12 @@ import sys
 import numpy as np
 import pytest
 
-from rpf.actors import sumo_net
-from rpf.actors.highway_env import HighwayEnv, SimulationError
-from rpf.actors.ood_scenarios import CASES, keep_lanes
-from rpf.actors.scenario import EgoSpec, Scenario, VehicleSpec
-from rpf.actors.trajectory import read_frame
 from rpf.common.config import EnvConfig
+from rpf.evaluation.ood_suite import CASES, keep_lanes
+from rpf.highway import sumo_net
+from rpf.highway.env import HighwayEnv, SimulationError
+from rpf.highway.scenario import EgoSpec, Scenario, VehicleSpec
+from rpf.highway.trajectory import read_frame
 
 CFG = EnvConfig()
 
@@ -101,7 +101,7 @@ def test_traci_env_ends_its_sumo_process_and_files():
 
 FORKED_CHILD_CLOSES = """
 import multiprocessing, os
-from rpf.actors.highway_env import HighwayEnv
+from rpf.highway.env import HighwayEnv
 envs = [HighwayEnv(backend="libsumo"), HighwayEnv(backend="traci")]
 for env in envs:
     env.reset(seed=5)
@@ -148,7 +148,7 @@ def test_bad_backend_and_impossible_backends_are_clear(monkeypatch, tmp_path):
         HighwayEnv(CFG, backend="traci")
     monkeypatch.undo()
     monkeypatch.setitem(sys.modules, "traci", None)                    # no traci package
-    monkeypatch.delitem(sys.modules, "rpf.actors.sumo_traci")
+    monkeypatch.delitem(sys.modules, "rpf.highway.sumo_traci")
     with pytest.raises(sumo_net.SumoStartError, match="TraCI backend cannot be loaded.*pip install eclipse-sumo"):
         HighwayEnv(CFG, backend="traci")
     monkeypatch.undo()

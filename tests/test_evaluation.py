@@ -15,15 +15,15 @@ import pytest
 
 from eval_helpers import new_agent, save_run_checkpoint, write_run_config
 from rpf.actors.environment_loop import EpisodeResult, run_episode, run_test_episodes
-from rpf.actors.eval_main import main
-from rpf.actors.eval_outputs import read_csv, sumo_driver_returns
-from rpf.actors.eval_watch import CheckpointEvaluator, append_history, read_history
-from rpf.actors.evaluation import cv_stats, summarise
-from rpf.actors.highway_env import HighwayEnv
 from rpf.actors.policy_actor import PolicyActor, SumoDriverActor
 from rpf.common.config import EnvConfig, load_config
 from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.common.spaces import N_ACTIONS, SAFE_ACTION
+from rpf.evaluation.main import main
+from rpf.evaluation.outputs import read_csv, sumo_driver_returns
+from rpf.evaluation.summaries import cv_stats, summarise
+from rpf.evaluation.watch import CheckpointEvaluator, append_history, read_history
+from rpf.highway.env import HighwayEnv
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -81,7 +81,7 @@ def test_sumo_driver_returns_are_cached_by_config_and_seeds(tmp_path, monkeypatc
 
     def must_not_run(*a, **k):
         raise AssertionError("the cache was not used")
-    monkeypatch.setattr("rpf.actors.sumo_driver.run_sumo_driver_episodes", must_not_run)
+    monkeypatch.setattr("rpf.evaluation.sumo_driver.run_sumo_driver_episodes", must_not_run)
     assert sumo_driver_returns(EnvConfig(), seeds, tmp_path) == first
     monkeypatch.undo()
     other = sumo_driver_returns(EnvConfig(t_gap=2.0), seeds, tmp_path)       # another config: another file
@@ -189,7 +189,7 @@ def test_bad_inputs_give_clear_errors_and_nonzero_exit(run_dir, tmp_path, capsys
     assert main(["--checkpoint", str(dqn), "--policy", "safe", "--out", str(tmp_path / "o")]) == 1
     assert "K=1" in capsys.readouterr().err
     # the real entry point's exit status
-    proc = subprocess.run([sys.executable, "-m", "rpf.actors.eval_main", "--checkpoint", str(corrupt)],
+    proc = subprocess.run([sys.executable, "-m", "rpf.evaluation.main", "--checkpoint", str(corrupt)],
                           capture_output=True, text=True, timeout=120, cwd=REPO)
     assert proc.returncode == 1 and "corrupt" in proc.stderr
 
@@ -211,7 +211,7 @@ def test_watch_picks_up_new_checkpoints_and_restarts_without_duplicates(tmp_path
     write_run_config(run, ["eval.n_episodes=2", "eval.poll_s=0.2"])
     save_run_checkpoint(run, new_agent("rpf", seed=3), 50_000)
     history = run / "eval" / "history.csv"
-    cmd = [sys.executable, "-m", "rpf.actors.eval_main", "--watch", str(run)]
+    cmd = [sys.executable, "-m", "rpf.evaluation.main", "--watch", str(run)]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, cwd=REPO)
     try:
         _wait_rows(history, 1, proc)

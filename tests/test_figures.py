@@ -7,13 +7,13 @@ import pytest
 from PIL import Image
 
 from eval_helpers import collect_random_transitions, short_real_run
-from rpf.actors import render
-from rpf.actors.eval_main import main
-from rpf.actors.eval_watch import CheckpointEvaluator, read_history, watch
-from rpf.actors.figures import across_runs, collect_histories
-from rpf.actors.ood_scenarios import run_ood_suite
 from rpf.common.config import EnvConfig, load_config
 from rpf.common.shutdown import ShutdownFlag
+from rpf.evaluation.figures import across_runs, collect_histories
+from rpf.evaluation.main import main
+from rpf.evaluation.ood_suite import run_ood_suite
+from rpf.evaluation.watch import CheckpointEvaluator, read_history, watch
+from rpf.highway import render
 
 
 def _evaluate_run(run_dir, cache):

@@ -17,10 +17,8 @@ import numpy as np
 import pytest
 from metrics_helpers import GET_PROMTOOL, PROMTOOL, promtool_check_metrics, samples
 
-from rpf.actors.actor_metrics import ActorMetrics, EvalMetrics
+from rpf.actors.actor_metrics import ActorMetrics
 from rpf.actors.environment_loop import EpisodeResult, StepRecord
-from rpf.actors.eval_watch import append_history, read_history
-from rpf.actors.evaluation import summarise
 from rpf.common.batches import Transitions
 from rpf.common.config import ConfigError, load_config
 from rpf.common.metric_names import COUNTER, CV_BUCKETS, HISTOGRAM, REPLAY, ROLES, SUPERVISOR
@@ -30,6 +28,9 @@ from rpf.common.wire import TransitionsMsg, encode
 from rpf.deploy.launcher import child_specs
 from rpf.deploy.metrics_ports import check_free, metrics_ports
 from rpf.deploy.supervisor import ChildSpec, Supervisor
+from rpf.evaluation.metrics import EvalMetrics
+from rpf.evaluation.summaries import summarise
+from rpf.evaluation.watch import append_history, read_history
 from rpf.replay.service import ReplayService
 
 REPO = Path(__file__).resolve().parents[1]

@@ -10,15 +10,15 @@ import pytest
 
 from eval_helpers import new_agent, save_run_checkpoint
 from rpf.actors.environment_loop import run_episode
-from rpf.actors.eval_outputs import read_csv
-from rpf.actors.highway_env import HighwayEnv
-from rpf.actors.ood_scenarios import CASES, keep_lanes, run_ood_suite
 from rpf.actors.policy_actor import FunctionActor
-from rpf.actors.scenario import ONCOMING
-from rpf.actors.sumo_net import ROAD_SPEED_LIMIT
-from rpf.actors.trajectory import read_frame, road_layout, sumo_lane_centres
 from rpf.common.config import RunConfig
 from rpf.common.spaces import MASK, VEHICLES
+from rpf.evaluation.ood_suite import CASES, keep_lanes, run_ood_suite
+from rpf.evaluation.outputs import read_csv
+from rpf.highway.env import HighwayEnv
+from rpf.highway.scenario import ONCOMING
+from rpf.highway.sumo_net import ROAD_SPEED_LIMIT
+from rpf.highway.trajectory import read_frame, road_layout, sumo_lane_centres
 
 CFG = RunConfig()
 

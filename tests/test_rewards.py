@@ -4,9 +4,9 @@ from __future__ import annotations
 import libsumo
 import pytest
 
-from rpf.actors.highway_env import HighwayEnv
-from rpf.actors.scenario import EgoSpec, Scenario, VehicleSpec
 from rpf.common.config import EnvConfig
+from rpf.highway.env import HighwayEnv
+from rpf.highway.scenario import EgoSpec, Scenario, VehicleSpec
 
 CFG = EnvConfig()
 KEEP, ACCEL, BRAKE, HARD_BRAKE, LEFT, RIGHT = 0, 1, 2, 3, 4, 7

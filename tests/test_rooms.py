@@ -1,10 +1,14 @@
 """Rooms are roles: which top-level folder may import which, and acting needs no torch.
 
-    common/   shared definitions (layouts, wire, config, the acting model); imports no role
-    actors/   acting and evaluation: common/ and replay's public client only
-    replay/   the replay service and its clients: common/ only
-    learner/  the update: common/ and replay's public client
-    deploy/   starts the roles together: anything
+    common/      shared definitions (layouts, wire, config, the acting model); imports no role
+    highway/     the Gymnasium env and its SUMO world: common/ only (usable without the system)
+    actors/      what an actor process is (the episode loop, the policy actor, the worker):
+                 common/, highway/ and replay's public client only
+    evaluation/  test episodes, OOD cases, figures, calibration: common/, highway/ and the
+                 actors' episode loop and policy actor (evaluation is an actor without an adder)
+    replay/      the replay service and its clients: common/ only
+    learner/     the update: common/ and replay's public client
+    deploy/      starts the roles together: anything
 Checked on the source (every import statement, also those inside functions) and by
 importing the acting modules in a fresh interpreter.
 """
@@ -20,10 +24,12 @@ import pytest
 from eval_helpers import new_agent, save_run_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
-ROOMS = ("common", "actors", "replay", "learner", "deploy")
+ROOMS = ("common", "highway", "actors", "evaluation", "replay", "learner", "deploy")
 ALLOWED = {
     "common": {"common"},
-    "actors": {"common", "actors", "replay.client", "replay.adder"},
+    "highway": {"common", "highway"},
+    "actors": {"common", "highway", "actors", "replay.client", "replay.adder"},
+    "evaluation": {"common", "highway", "actors.environment_loop", "actors.policy_actor", "evaluation"},
     "replay": {"common", "replay"},
     "learner": {"common", "learner", "replay.client"},
     "deploy": set(ROOMS),
@@ -68,11 +74,15 @@ def test_the_checker_sees_a_forbidden_import(tmp_path):
     p.write_text("def f():\n    from rpf.learner.agent import EnsembleAgent\n")
     assert _rpf_imports(p) == [(2, "learner.agent"), (2, "learner.agent.EnsembleAgent")]
     assert not _allowed("learner.agent", "actors") and _allowed("replay.client", "actors")
+    assert not _allowed("actors.actor_worker", "evaluation") and _allowed("actors.policy_actor", "evaluation")
+    assert not _allowed("actors.environment_loop", "highway")
 
 
-ACTING_MODULES = ["rpf.actors.actor_worker", "rpf.actors.eval_main", "rpf.actors.eval_watch",
-                  "rpf.actors.evaluation", "rpf.actors.eval_outputs", "rpf.actors.ood_scenarios",
-                  "rpf.actors.environment_loop", "rpf.actors.policy_actor", "rpf.common.checkpoint_file"]
+ACTING_MODULES = ["rpf.actors.actor_worker", "rpf.evaluation.main", "rpf.evaluation.watch",
+                  "rpf.evaluation.summaries", "rpf.evaluation.outputs", "rpf.evaluation.ood_suite",
+                  "rpf.evaluation.metrics", "rpf.evaluation.reproduce", "rpf.evaluation.sumo_driver",
+                  "rpf.actors.environment_loop", "rpf.actors.policy_actor", "rpf.highway.env",
+                  "rpf.common.checkpoint_file"]
 
 
 def _fresh(code: str) -> str:

@@ -15,7 +15,7 @@ sb3 = pytest.importorskip("stable_baselines3", reason="the sb3 extra is not inst
 from stable_baselines3.common.env_checker import check_env  # noqa: E402
 from stable_baselines3.common.env_util import make_vec_env  # noqa: E402
 
-from rpf.actors.highway_env import ENV_ID  # noqa: E402
+from rpf.highway.env import ENV_ID  # noqa: E402
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "train_sb3.py"
 

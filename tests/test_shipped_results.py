@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from rpf.actors.eval_outputs import json_ready
-from rpf.actors.reproduce import fingerprint
 from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import load_config
+from rpf.evaluation.outputs import json_ready
+from rpf.evaluation.reproduce import fingerprint
 
 REPO = Path(__file__).resolve().parents[1]
 EXPECTED = REPO / "results" / "expected.json"

@@ -14,8 +14,8 @@ import sys
 import gymnasium as gym
 import numpy as np
 
-from rpf.actors.highway_env import ENV_ID, HighwayEnv
 from rpf.common.config import EnvConfig
+from rpf.highway.env import ENV_ID, HighwayEnv
 
 STEPS, SEED = 40, 11
 

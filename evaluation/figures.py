@@ -22,14 +22,14 @@ from typing import Any
 
 import numpy as np
 
-from rpf.actors import render
-from rpf.actors.eval_outputs import read_csv, to_float
-from rpf.actors.eval_watch import read_history
 from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import LearnerConfig, RunConfig, load_config
 from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.common.run_dir import RunDir, nominal_transitions
 from rpf.common.spaces import ACTION_NAMES
+from rpf.evaluation.outputs import read_csv, to_float
+from rpf.evaluation.watch import read_history
+from rpf.highway import render
 
 plt = render.plt
 log = logging.getLogger(__name__)
@@ -185,10 +185,10 @@ def episode_figures(run_dirs: list[Path], out_dir: Path, cfg: RunConfig, seed: i
     """Initial state of a test episode (no SUMO) and, with a checkpoint in the runs, a GIF of
     the episode driven greedily by the newest one (RPF preferred)."""
     from rpf.actors.environment_loop import run_episode
-    from rpf.actors.highway_env import HighwayEnv
     from rpf.actors.policy_actor import PolicyActor
-    from rpf.actors.scenario import generate_training_scenario
-    from rpf.actors.trajectory import road_layout, scenario_frame
+    from rpf.highway.env import HighwayEnv
+    from rpf.highway.scenario import generate_training_scenario
+    from rpf.highway.trajectory import road_layout, scenario_frame
 
     road = road_layout(cfg.env, "oneway")
     sc = generate_training_scenario(seed, cfg.env)

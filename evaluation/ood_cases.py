@@ -2,7 +2,7 @@
 
 Why data: a user who trained an agent wants to probe it in situations of their own, without
 writing Python; `rpf-eval --ood --cases-file my_cases.toml` runs such a file exactly like the
-built-in cases, which are themselves such a file (actors/data/ood_cases.toml, whose header
+built-in cases, which are themselves such a file (evaluation/data/ood_cases.toml, whose header
 comment is the format's reference).  One table per case:
 
     [cut_in]
@@ -27,10 +27,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rpf.actors.scenario import DIRECTIONS, FORWARD, EgoSpec, Scenario, ScenarioError, VehicleSpec, validate_scenario
-from rpf.actors.sumo_net import NETWORKS
 from rpf.common.config import EnvConfig
 from rpf.common.spaces import N_ACTIONS
+from rpf.highway.scenario import DIRECTIONS, FORWARD, EgoSpec, Scenario, ScenarioError, VehicleSpec, validate_scenario
+from rpf.highway.sumo_net import NETWORKS
 
 BUILTIN_CASES_FILE = Path(__file__).resolve().parent / "data" / "ood_cases.toml"
 CASE_NAME = re.compile(r"[A-Za-z0-9_-]+")

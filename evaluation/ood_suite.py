@@ -1,7 +1,7 @@
 """The out-of-distribution cases of SPEC §4 and the runner that reports them.
 
-The cases are data (actors/ood_cases.py): the built-in standstill, speeding and oncoming are
-actors/data/ood_cases.toml (positions as in the authors' public code, run_trained_agent.py;
+The cases are data (evaluation/ood_cases.py): the built-in standstill, speeding and oncoming are
+evaluation/data/ood_cases.toml (positions as in the authors' public code, run_trained_agent.py;
 that file says why each vehicle is where it is), and `cases_file` runs a user's file the
 same way.  Each case runs with each agent: DQN (greedy), RPF greedy on the mean, RPF with the
 safe policy; reported: collision or not, minimum gaps, c_v (and mean Q) of every action per
@@ -17,14 +17,14 @@ from pathlib import Path
 from typing import Any
 
 from rpf.actors.environment_loop import EpisodeResult, run_episode
-from rpf.actors.eval_outputs import write_csv, write_json
-from rpf.actors.highway_env import HighwayEnv
-from rpf.actors.ood_cases import OODCase, builtin_cases, check_cases, load_cases
 from rpf.actors.policy_actor import PolicyActor
-from rpf.actors.trajectory import ego_gaps, road_layout
 from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import RunConfig
 from rpf.common.spaces import ACTION_NAMES, N_ACTIONS
+from rpf.evaluation.ood_cases import OODCase, builtin_cases, check_cases, load_cases
+from rpf.evaluation.outputs import write_csv, write_json
+from rpf.highway.env import HighwayEnv
+from rpf.highway.trajectory import ego_gaps, road_layout
 
 log = logging.getLogger(__name__)
 CASES: dict[str, OODCase] = builtin_cases()
@@ -103,7 +103,7 @@ def run_ood_suite(cfg: RunConfig, rpf_path: Path, dqn_path: Path | None, out_dir
                   cases: list[str] | None = None, c_v_safe: float | None = None,
                   steps: int | None = None, cases_file: Path | None = None) -> list[dict[str, Any]]:
     """Every case x agent; writes out_dir/<case>_<agent>.{json,csv} and out_dir/summary.json.
-    `cases_file`: a TOML file of cases (actors/ood_cases.py) instead of the built-in ones;
+    `cases_file`: a TOML file of cases (evaluation/ood_cases.py) instead of the built-in ones;
     `cases` picks some of them by name."""
     c_v_safe = cfg.agent.c_v_safe if c_v_safe is None else c_v_safe
     chosen = select_cases(cfg, cases, cases_file)

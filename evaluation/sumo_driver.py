@@ -4,7 +4,7 @@ Same episodes (same seeds, same scenario generator), same vehicle type except th
 tau = t_gap, and the same reward code: it is `HighwayEnv(ego_driver="sumo")`, whose step
 ignores the action.  Its mean return on the test episodes normalises the agents' returns.
 
-`python -m rpf.actors.sumo_driver [--episodes N]` runs it on the first N test episodes
+`python -m rpf.evaluation.sumo_driver [--episodes N]` runs it on the first N test episodes
 (default all 100) and prints each return and the mean.
 """
 from __future__ import annotations
@@ -15,13 +15,13 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 from rpf.actors import environment_loop
-from rpf.actors.highway_env import HighwayEnv
 from rpf.actors.policy_actor import SumoDriverActor
 from rpf.common.cli import EXIT_BAD_CONFIG, config_parser, parse_config
 from rpf.common.config import EnvConfig
 from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.common.logs import setup_logging
 from rpf.common.shutdown import ShutdownFlag
+from rpf.highway.env import HighwayEnv
 
 log = logging.getLogger(__name__)
 

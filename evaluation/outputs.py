@@ -22,7 +22,8 @@ log = logging.getLogger(__name__)
 CACHE_VERSION = 1
 # The modules whose code decides the SUMO driver's returns: a change to any of them
 # invalidates the cache (the digest covers their text).
-_RETURN_SOURCES = ("highway_env.py", "highway_geometry.py", "scenario.py", "sumo_net.py", "sumo_driver.py")
+_RETURN_SOURCES = ("highway/env.py", "highway/observation.py", "highway/scenario.py", "highway/sumo_net.py",
+                   "evaluation/sumo_driver.py")
 
 
 def resolve_config(run_dir: RunDir | None, config_path: str | None, overrides: list[str]) -> RunConfig:
@@ -38,9 +39,9 @@ def resolve_config(run_dir: RunDir | None, config_path: str | None, overrides: l
 # ------------------------------------------------------------------ SUMO-driver cache
 def _code_digest() -> str:
     h = hashlib.sha256()
-    here = Path(__file__).resolve().parent
+    top = Path(__file__).resolve().parents[1]           # the folder holding the rooms
     for name in _RETURN_SOURCES:
-        h.update((here / name).read_bytes())
+        h.update((top / name).read_bytes())
     return h.hexdigest()
 
 
@@ -54,7 +55,7 @@ def sumo_driver_returns(env_cfg: EnvConfig, seeds: Iterable[int], cache_dir: Pat
                         progress: bool = False) -> dict[int, float]:
     """The SUMO driver's return on each seed, computed once and cached as JSON in `cache_dir`.
     Opens its own env: call it while no other HighwayEnv is open in this process."""
-    from rpf.actors.sumo_driver import run_sumo_driver_episodes
+    from rpf.evaluation.sumo_driver import run_sumo_driver_episodes
 
     seeds = [int(s) for s in seeds]
     path = Path(cache_dir) / f"sumo_driver_{sumo_cache_key(env_cfg, seeds)}.json"

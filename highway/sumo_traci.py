@@ -30,7 +30,7 @@ from typing import Any
 import traci
 import traci.constants as tc
 
-from rpf.actors.sumo_net import SumoStartError
+from rpf.highway.sumo_net import SumoStartError
 
 START_TIMEOUT_S = 30.0
 PORT_TRIES = 3

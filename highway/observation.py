@@ -1,8 +1,8 @@
 """The env's per-step geometry: pure functions on plain lists (ego first), no SUMO.
 
 Why lists: with 26 vehicles the same logic in numpy on arrays this small measured about 4x
-slower (actors/highway_env.py calls these every step).  Why a module of their own: the
-trajectory pictures and OOD gaps (actors/trajectory.py) use the same lane rule.
+slower (highway/env.py calls these every step).  Why a module of their own: the
+trajectory pictures and OOD gaps (highway/trajectory.py) use the same lane rule.
 """
 from __future__ import annotations
 

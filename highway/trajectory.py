@@ -15,10 +15,10 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from rpf.actors.highway_geometry import lane_span, py_overlaps
-from rpf.actors.scenario import EGO_ID, ONCOMING, Scenario
-from rpf.actors.sumo_net import FORWARD_EDGE, ONCOMING_EDGE, ONCOMING_LANES, ROAD_SPEED_LIMIT
 from rpf.common.config import EnvConfig
+from rpf.highway.observation import lane_span, py_overlaps
+from rpf.highway.scenario import EGO_ID, ONCOMING, Scenario
+from rpf.highway.sumo_net import FORWARD_EDGE, ONCOMING_EDGE, ONCOMING_LANES, ROAD_SPEED_LIMIT
 
 
 def road_layout(cfg: EnvConfig, network: str) -> dict[str, Any]:
@@ -26,7 +26,7 @@ def road_layout(cfg: EnvConfig, network: str) -> dict[str, Any]:
     lanes = [{"y": i * cfg.lane_width, "direction": 1} for i in range(cfg.n_lanes)]
     if network == "twoway":
         # the oncoming edge lies left of the forward lanes, its lane 0 nearest to them
-        # (actors/sumo_net.py; checked against SUMO's lane shapes in tests/test_ood.py)
+        # (highway/sumo_net.py; checked against SUMO's lane shapes in tests/test_ood.py)
         lanes += [{"y": (cfg.n_lanes + i) * cfg.lane_width, "direction": -1} for i in range(ONCOMING_LANES)]
     return {"lane_width": cfg.lane_width, "lanes": lanes, "network": network}
 

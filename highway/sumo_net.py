@@ -1,7 +1,7 @@
 """The SUMO road networks: generated once with `netconvert`, shipped as data.
 
 libsumo has no `netconvert`, so the `.net.xml` files for the default geometry are generated
-by `main()` here (with eclipse-sumo's `netconvert`) and shipped in `actors/data/`; runtime
+by `main()` here (with eclipse-sumo's `netconvert`) and shipped in `highway/data/`; runtime
 never needs netconvert for the default config.  A config with another geometry (lanes,
 lane width, length) is generated on first use into a cache folder, which does need
 eclipse-sumo; without it the error says how to get it.
@@ -10,12 +10,12 @@ Two networks, both a straight road along +x starting at x = 0:
   - "oneway": edge `highway`, `n_lanes` lanes (training, SPEC §1);
   - "twoway": the same plus edge `oncoming` (x from road_length to 0) with one lane,
     on the left of the forward lanes (the out-of-distribution 'oncoming' case, SPEC §4).
-Lane 0 is the rightmost lane of each edge.  Run `python -m rpf.actors.sumo_net` to
+Lane 0 is the rightmost lane of each edge.  Run `python -m rpf.highway.sumo_net` to
 regenerate the shipped files.
 
 `SumoSimulation` starts SUMO with every option of SPEC §1, on one of two backends that give
 the same numbers: libsumo (SUMO in this process, a C++ singleton: one simulation per process)
-or TraCI (the eclipse-sumo wheel's `sumo` program as a child process, actors/sumo_traci.py).
+or TraCI (the eclipse-sumo wheel's `sumo` program as a child process, highway/sumo_traci.py).
 By default the first simulation of a process takes libsumo and every further one TraCI; asking
 for libsumo while another simulation holds it raises SimulationBusyError instead of silently
 sharing or corrupting the first.
@@ -199,7 +199,7 @@ def sumo_options(cfg: Any, net_file: Path, additional_file: Path) -> list[str]:
 class SumoSimulation:
     """One SUMO simulation on one of NETWORKS, with routes 'fwd' and 'onc', on a backend:
     "libsumo" (SUMO in this process: fastest, but one per process), "traci" (the eclipse-sumo
-    `sumo` program as a child process on a free loopback port: any number, actors/sumo_traci.py)
+    `sumo` program as a child process on a free loopback port: any number, highway/sumo_traci.py)
     or "auto" (libsumo while no other simulation holds it in this process, else TraCI).
     `ls` is the backend's API (the libsumo module or a traci Connection; the same calls),
     `errors` its exception types, `fast` its per-step calls."""
@@ -313,10 +313,10 @@ def _no_subscriptions(*_: Any) -> None:
 
 
 def import_traci_backend() -> Any:
-    """actors/sumo_traci.py, imported on first use: it imports traci and sumolib (~0.15 s),
+    """highway/sumo_traci.py, imported on first use: it imports traci and sumolib (~0.15 s),
     which a process on libsumo alone (a training actor) never needs."""
     try:
-        return importlib.import_module("rpf.actors.sumo_traci")
+        return importlib.import_module("rpf.highway.sumo_traci")
     except ImportError as e:
         raise SumoStartError(f"the TraCI backend cannot be loaded ({e}); install SUMO's Python "
                              f"packages with: {INSTALL_HINT}") from e

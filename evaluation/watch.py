@@ -19,15 +19,15 @@ from pathlib import Path
 from typing import Any
 
 from rpf.actors.environment_loop import run_test_episodes
-from rpf.actors.eval_outputs import read_history, sumo_driver_returns, write_csv, write_json
-from rpf.actors.evaluation import episode_rows, step_rows, summarise
-from rpf.actors.highway_env import HighwayEnv
 from rpf.actors.policy_actor import PolicyActor
 from rpf.common.checkpoint_file import CheckpointError, read_acting_checkpoint
 from rpf.common.config import RunConfig
 from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.common.run_dir import RunDir, nominal_transitions
 from rpf.common.shutdown import ShutdownFlag
+from rpf.evaluation.outputs import read_history, sumo_driver_returns, write_csv, write_json
+from rpf.evaluation.summaries import episode_rows, step_rows, summarise
+from rpf.highway.env import HighwayEnv
 
 log = logging.getLogger(__name__)
 HISTORY_COLUMNS = ["checkpoint", "transitions", "nominal_transitions", "updates", "algo", "seed", "k", "policy",

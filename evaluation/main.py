@@ -1,4 +1,4 @@
-"""`rpf-eval` (python -m rpf.actors.eval_main): evaluation, OOD cases and figures.
+"""`rpf-eval` (python -m rpf.evaluation.main): evaluation, OOD cases and figures.
 
     rpf-eval --checkpoint CKPT [--policy greedy|safe] [--c-v-safe 0.02] [--episodes N] [--out DIR]
     rpf-eval --sumo-driver [--episodes N] [--out DIR]        (the baseline through the same code)
@@ -74,11 +74,11 @@ def main(argv: list[str] | None = None) -> int:
         logger.error("--c-v-safe must be positive, got %r", args.c_v_safe)
         return 2
     # Imported here so --help and usage errors stay fast (SUMO, matplotlib).
-    from rpf.actors import eval_outputs as io
-    from rpf.actors.highway_env import SimulationError
-    from rpf.actors.scenario import ScenarioError
     from rpf.common.checkpoint_file import CheckpointError
     from rpf.common.metrics import MetricsError
+    from rpf.evaluation import outputs as io
+    from rpf.highway.env import SimulationError
+    from rpf.highway.scenario import ScenarioError
 
     stop = ShutdownFlag()
     try:
@@ -102,7 +102,7 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
     if args.figures:
         run_dirs = [Path(d) for d in args.figures]
         cfg = io.resolve_config(RunDir(run_dirs[0]) if run_dirs[0].is_dir() else None, args.config, args.overrides)
-        from rpf.actors.figures import make_figures
+        from rpf.evaluation.figures import make_figures
 
         made = make_figures(run_dirs, Path(args.out) if args.out else RunDir(run_dirs[0]).figures_dir, cfg,
                             gif=not args.no_gif)
@@ -114,8 +114,8 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
         if not run_dir.root.is_dir():
             raise FileNotFoundError(f"--watch {run_dir.root}: no such run directory")
         cfg = io.resolve_config(run_dir, args.config, args.overrides)
-        from rpf.actors.actor_metrics import serve_eval_metrics
-        from rpf.actors.eval_watch import CheckpointEvaluator, watch
+        from rpf.evaluation.metrics import serve_eval_metrics
+        from rpf.evaluation.watch import CheckpointEvaluator, watch
 
         rule = args.policy or cfg.eval.policy
         metrics, ev_metrics = serve_eval_metrics(cfg, run_dir, rule)      # metrics.port: --watch only
@@ -134,7 +134,7 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
     cfg = io.resolve_config(run_dir, args.config, args.overrides)
     base = run_dir or RunDir(ckpt.resolve().parent if ckpt else Path.cwd())
     if args.ood:
-        from rpf.actors.ood_scenarios import run_ood_suite
+        from rpf.evaluation.ood_suite import run_ood_suite
 
         cases = [c.strip() for c in args.cases.split(",") if c.strip()] if args.cases else None
         out = run_ood_suite(cfg, ckpt, Path(args.dqn_checkpoint) if args.dqn_checkpoint else None,
@@ -148,7 +148,7 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
     if args.sumo_driver:
         summary = _evaluate_sumo_driver(cfg, out_dir, args, stop, io)
     else:
-        from rpf.actors.eval_watch import CheckpointEvaluator
+        from rpf.evaluation.watch import CheckpointEvaluator
 
         evaluator = CheckpointEvaluator(cfg, _cache_dir(cfg, out_dir), args.episodes,
                                         progress=not args.no_progress, stop=stop)
@@ -170,10 +170,10 @@ def _cache_dir(cfg, default: Path) -> Path:
 def _evaluate_sumo_driver(cfg, out_dir: Path, args: argparse.Namespace, stop: ShutdownFlag, io) -> dict | None:
     """SUMO's driver through the agents' code path: its normalised return must be 1.0."""
     from rpf.actors.environment_loop import run_test_episodes
-    from rpf.actors.eval_watch import eval_seeds
-    from rpf.actors.evaluation import episode_rows, summarise
-    from rpf.actors.highway_env import HighwayEnv
     from rpf.actors.policy_actor import SumoDriverActor
+    from rpf.evaluation.summaries import episode_rows, summarise
+    from rpf.evaluation.watch import eval_seeds
+    from rpf.highway.env import HighwayEnv
 
     seeds = eval_seeds(args.episodes or cfg.eval.n_episodes)
     returns = io.sumo_driver_returns(cfg.env, seeds, _cache_dir(cfg, out_dir), progress=not args.no_progress)

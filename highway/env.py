@@ -10,7 +10,7 @@ and the action is ignored: the SUMO driver baseline, scored by the same reward c
 Observation: common/spaces.py layout, built by `build_observation` (x = front bumper x,
 y = lateral offset from the centre of forward lane 0, v = signed longitudinal velocity,
 lane-change state = sgn(lateral motion), 0 once a vehicle sits on a lane centre).
-The per-step geometry (observation, overlaps, near collisions) is actors/highway_geometry.py.
+The per-step geometry (observation, overlaps, near collisions) is highway/observation.py.
 Reward per step (info["reward_terms"]): v0/ego_v_max; r_col on collision or leaving the road
 (terminal); r_near at most once, not terminal (on a terminal step only r_col applies; the
 raw reasons still appear in info["near_collision"]); r_lc when a lane change starts
@@ -23,13 +23,13 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from rpf.actors.highway_geometry import build_observation, detect_near_collisions, ego_overlaps
-from rpf.actors.scenario import EGO_ID as EGO
-from rpf.actors.scenario import Scenario, ScenarioError, generate_training_scenario, insert_scenario, validate_scenario
-from rpf.actors.sumo_net import SumoSimulation
 from rpf.common.config import ConfigError, EnvConfig, env_config
 from rpf.common.episode_seeds import TRAINING_SEED_LIMIT
 from rpf.common.spaces import ACTIONS, N_ACTIONS, OBS_DIM
+from rpf.highway.observation import build_observation, detect_near_collisions, ego_overlaps
+from rpf.highway.scenario import EGO_ID as EGO
+from rpf.highway.scenario import Scenario, ScenarioError, generate_training_scenario, insert_scenario, validate_scenario
+from rpf.highway.sumo_net import SumoSimulation
 
 ENV_ID = "rpf/Highway-v0"
 EGO_DRIVERS = ("agent", "sumo")
@@ -66,8 +66,8 @@ class HighwayEnv(gymnasium.Env):
     (n_vehicles=10, v_max=30.0, sensor_range=150.0, ...) on top of `env_cfg` (default the
     paper's), read and refused exactly as the TOML [env] table (common/config.env_config).
     `backend`: "auto" (libsumo for the first env of a process, TraCI for every further one),
-    "libsumo" or "traci" (actors/sumo_net.py); both give the same numbers.  `render_mode`
-    "rgb_array": render() returns the top-down picture of the figures (actors/render.py)."""
+    "libsumo" or "traci" (highway/sumo_net.py); both give the same numbers.  `render_mode`
+    "rgb_array": render() returns the top-down picture of the figures (highway/render.py)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS}
 
@@ -262,7 +262,7 @@ class HighwayEnv(gymnasium.Env):
         return self._sim.ls
 
     def frame(self) -> dict[str, Any]:
-        """The world state in actors/trajectory.py's frame format (ego first), from the state
+        """The world state in highway/trajectory.py's frame format (ego first), from the state
         the env read this step: no SUMO call (tests compare it with trajectory.read_frame)."""
         return {"vehicles": [
             {"id": vid, "x": x, "y": y, "v": v, "desired": desired, "length": length, "width": width,
@@ -278,7 +278,7 @@ class HighwayEnv(gymnasium.Env):
                                f"gym.make({ENV_ID!r}, render_mode='rgb_array')")
         if self._renderer is None:
             # matplotlib is imported here, not at the top: a training actor never renders
-            from rpf.actors.render import FrameRenderer
+            from rpf.highway.render import FrameRenderer
             self._renderer = FrameRenderer(self.cfg)
         return self._renderer.draw(self.frame() if self._ids else {"vehicles": []}, self._sim.network or "oneway",
                                    f"t = {self._t} s")
@@ -292,4 +292,4 @@ class HighwayEnv(gymnasium.Env):
 
 
 if ENV_ID not in gymnasium.registry:
-    gymnasium.register(id=ENV_ID, entry_point="rpf.actors.highway_env:HighwayEnv")
+    gymnasium.register(id=ENV_ID, entry_point="rpf.highway.env:HighwayEnv")

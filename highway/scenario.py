@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from rpf.actors.sumo_net import ONCOMING_LANES, ROAD_SPEED_LIMIT
 from rpf.common.config import EnvConfig
+from rpf.highway.sumo_net import ONCOMING_LANES, ROAD_SPEED_LIMIT
 
 FORWARD, ONCOMING = "forward", "oncoming"
 DIRECTIONS = (FORWARD, ONCOMING)

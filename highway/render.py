@@ -4,7 +4,7 @@ To scale: x and y in metres with equal aspect, lanes lane_width wide, every vehi
 length and width.  Colours as in the paper: the ego green, other vehicles by speed from
 yellow (v_min = 15 m/s) to red (v_max = 35 m/s), a stopped vehicle (desired speed near 0)
 white, a speeding one (desired speed above v_max) purple.  Input is the frame dicts of
-actors/trajectory.py, so pictures need no SUMO.  Matplotlib's Agg backend: no display.
+highway/trajectory.py, so pictures need no SUMO.  Matplotlib's Agg backend: no display.
 `FrameRenderer` draws the same picture as an RGB array for HighwayEnv(render_mode="rgb_array").
 """
 from __future__ import annotations
@@ -24,8 +24,8 @@ from matplotlib.colors import LinearSegmentedColormap  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 
-from rpf.actors.trajectory import road_layout  # noqa: E402
 from rpf.common.config import EnvConfig  # noqa: E402
+from rpf.highway.trajectory import road_layout  # noqa: E402
 
 EGO_COLOUR, STOPPED_COLOUR, SPEEDING_COLOUR = "#2ca02c", "#ffffff", "#8c2bd6"
 ROAD_COLOUR, MARKING_COLOUR, SEPARATOR_COLOUR = "#5a5a5a", "#ffffff", "#f2c200"

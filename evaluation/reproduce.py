@@ -16,9 +16,9 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from rpf.actors.eval_watch import CheckpointEvaluator
-from rpf.actors.ood_scenarios import run_ood_suite
 from rpf.common.config import RunConfig
+from rpf.evaluation.ood_suite import run_ood_suite
+from rpf.evaluation.watch import CheckpointEvaluator
 
 N_EPISODES = 5
 OOD_CASE = "standstill"
