@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup train test lint clean deploy-test deploy-up deploy-clean
+.PHONY: setup train test test-fast lint clean deploy-test deploy-up deploy-clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -18,8 +18,15 @@ setup: $(STAMP)
 train: $(STAMP)
 	$(BIN)/rpf-train $(ARGS)
 
+# the whole suite; first the Debian tools its tests use, where root and apt allow (else they skip, named)
 test: $(STAMP)
+	tests/install_tools.sh
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# the edit-test loop: everything but the tests marked slow (multi-process runs, chaos, netns, outage,
+# end-to-end, the shipped results)
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

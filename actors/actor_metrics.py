@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from rpf.actors.environment_loop import EpisodeResult
+from rpf.common.c_v_safe import Threshold
 from rpf.common.metric_names import ACTOR, NEAR_REASONS, Metric
 from rpf.common.metrics import BulkHistogram, ProcessMetrics
 
@@ -47,15 +48,19 @@ class ActorMetrics:
         for h in (self.returns, self.lengths, self.cv):
             h.touch()
         self.cv_nonfinite = 0
+        self.cv_above_safe = 0                 # steps at or above the threshold in use (non-finite included)
+        self.threshold: Threshold | None = None
         self._ends: collections.deque[tuple[float, int]] = collections.deque()
         metrics.add(self.read, ACTOR, {"actor": actor_id})
 
-    def on_episode(self, member: int, res: EpisodeResult, env_steps: int) -> None:
-        """One finished episode acted on member `member`; `env_steps`: the actor's total now."""
+    def on_episode(self, member: int, res: EpisodeResult, env_steps: int, threshold: Threshold) -> None:
+        """One finished episode acted on member `member`; `env_steps`: the actor's total now;
+        `threshold`: the c_v_safe its steps count against."""
         t = self.tally
         failed = res.collision or res.off_road
         cv = res.cv_chosen
         finite = cv[np.isfinite(cv)]
+        defined = cv[~np.isnan(cv)]
         with self._lock:
             t["episodes"][member] += 1
             t["collisions"][member] += res.collision
@@ -65,6 +70,9 @@ class ActorMetrics:
             self.near[(member, "time_gap")] += res.near_time_gap
             self.near[(member, "emergency_brake")] += res.near_emergency_brake
             self.cv_nonfinite += int(np.isinf(cv).sum())       # NaN: c_v undefined (K=1), not counted
+            if defined.size:
+                self.cv_above_safe += int(np.count_nonzero(~(defined < threshold.value)))
+                self.threshold = threshold
             now = time.monotonic()
             self._ends.append((now, env_steps))
             while len(self._ends) > 2 and now - self._ends[1][0] >= RATE_WINDOW_S:
@@ -85,7 +93,9 @@ class ActorMetrics:
         c = dict(self._counters())
         with self._lock:
             c.update({name: list(v) for name, v in self.tally.items()})
-            c.update(near=dict(self.near), cv_nonfinite=self.cv_nonfinite)
+            c.update(near=dict(self.near), cv_nonfinite=self.cv_nonfinite, cv_above_safe=self.cv_above_safe,
+                     c_v_safe=None if self.threshold is None else self.threshold.value,
+                     c_v_safe_source=None if self.threshold is None else self.threshold.source)
         c.update(returns=self.returns, lengths=self.lengths, cv=self.cv,
                  recent_steps_per_s=self.recent_steps_per_s())
         return c

@@ -23,9 +23,10 @@ from rpf.actors.environment_loop import EpisodeResult, run_episode
 from rpf.actors.policy_actor import PolicyActor
 from rpf.common.audit import AckAudit
 from rpf.common.batches import Transitions
+from rpf.common.c_v_safe import Threshold
 from rpf.common.cli import EXIT_BAD_CONFIG, config_parser, parse_config
 from rpf.common.config import RunConfig, actor_entropy
-from rpf.common.episode_seeds import TRAINING_SEED_LIMIT
+from rpf.common.episode_seeds import TRAINING_SEED_LIMIT, check_training_seed
 from rpf.common.keys import Keys
 from rpf.common.logs import setup_logging
 from rpf.common.metrics import MetricsError, ProcessMetrics
@@ -50,14 +51,15 @@ def training_actor(cfg: RunConfig, actor_id: int, adder: TransitionAdder | None 
 
 def next_training_seed(actor: PolicyActor) -> int:
     """A training episode's seed, from the actor's stream (never one of the test seeds)."""
-    return int(actor.rng.integers(TRAINING_SEED_LIMIT))
+    return check_training_seed(int(actor.rng.integers(TRAINING_SEED_LIMIT)))
 
 
 def episode_stats(actor_id: int, episode: int, member: int, res: EpisodeResult, version: int,
                   env_steps: int, c_v_safe: float) -> EpisodeStatsMsg:
     median, above, nonfinite = res.cv_summary(c_v_safe)
     return EpisodeStatsMsg(actor_id, episode, res.seed, member, res.ret, res.length, res.collision, res.off_road,
-                           res.near_collisions, res.lane_changes, median, above, nonfinite, version, env_steps)
+                           res.near_collisions, res.lane_changes, median, above, nonfinite, version, env_steps,
+                           None if above is None else c_v_safe)
 
 
 class WeightsClient:
@@ -101,6 +103,11 @@ class WeightsClient:
                 log.info("weights from a new learner process (version %d)", msg.version)
             self.origin = msg.origin
             self._actor.global_steps = msg.transitions
+            current = self._actor.threshold
+            if msg.c_v_safe > 0 and (current.value, current.source) != (msg.c_v_safe, msg.c_v_safe_source):
+                # the run's threshold, which the learner follows (common/c_v_safe.RunThreshold)
+                self._actor.set_threshold(Threshold(msg.c_v_safe, msg.c_v_safe_source, "the run's, from the learner"))
+                log.info("counting c_v against c_v_safe %s", self._actor.threshold)
             if self._on_applied is not None:
                 self._on_applied(msg.origin, msg.version)
         except (WireError, ValueError) as e:
@@ -216,9 +223,9 @@ class ActorWorker:
                 self.env = HighwayEnv(self.cfg.env)             # a fresh simulation
                 continue
             failures = 0
-            self.metrics.on_episode(a.member, res, a.env_steps)
+            self.metrics.on_episode(a.member, res, a.env_steps, a.threshold)
             self._episodes_pub.put(encode(episode_stats(self.actor_id, self.episodes, a.member, res, a.version,
-                                                        a.env_steps, self.cfg.agent.c_v_safe)))
+                                                        a.env_steps, a.c_v_safe)))
             self.episodes += 1
             if time.monotonic() - last_log > 30:
                 last_log = time.monotonic()

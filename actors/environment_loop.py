@@ -7,8 +7,9 @@ hands each step to its adder in `observe`, an evaluating actor has none.
 
 Per step: actor.update() (new weights, if any), actor.select_action(obs), env.step,
 actor.observe(...), and a StepRecord of the decision: c_v of the chosen action and the
-continuous confidence 1 - (c_v - c_v_min)/(c_v_safe - c_v_min), NaN where undefined (K=1,
-SUMO driver), reported unclipped.
+continuous confidence 1 - (c_v - c_v_min)/(c_v_safe - c_v_min) with the actor's own c_v_min and
+c_v_safe (its threshold), NaN where undefined (K=1, SUMO driver, an actor without a threshold),
+reported unclipped.
 """
 from __future__ import annotations
 
@@ -91,7 +92,7 @@ def _check_env_fits(env: HighwayEnv, actor: Actor) -> None:
 
 
 def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scenario: Scenario | None = None,
-                c_v_min: float = 0.01, c_v_safe: float = 0.02, max_steps: int | None = None,
+                max_steps: int | None = None,
                 record_q: bool = False, record_frames: bool = False,
                 after_reset: Callable[[], None] | None = None) -> EpisodeResult:
     """One episode: test or training episode `seed`, or `scenario` placed exactly.  `after_reset`
@@ -106,6 +107,7 @@ def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scena
         after_reset()
     actor.observe_first(obs)
     cfg = env.cfg
+    c_v_min, c_v_safe = getattr(actor, "c_v_min", None), getattr(actor, "c_v_safe", None)
     frames = [read_frame(cfg, env.sumo)] if record_frames else None
     speed, t, done = float(info["ego_speed"]), 0, False
     res = EpisodeResult(seed=info["seed"], ret=0.0, length=0, collision=False, off_road=False,
@@ -118,7 +120,8 @@ def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scena
         if d.q is not None and d.q.shape[0] > 1:
             cv_all = ensemble_stats(d.q)[2]
             cv_chosen = float(cv_all[d.action])
-            conf = float(confidence(cv_chosen, c_v_min, c_v_safe))
+            if c_v_safe is not None and c_v_min is not None:
+                conf = float(confidence(cv_chosen, c_v_min, c_v_safe))
         next_obs, reward, terminated, truncated, info = env.step(d.action)
         actor.observe(obs, d, reward, next_obs, terminated, truncated)
         near = info["near_collision"]
@@ -147,8 +150,8 @@ def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scena
     return res
 
 
-def run_test_episodes(env: HighwayEnv, actor: Actor, seeds: Iterable[int], *, c_v_min: float = 0.01,
-                      c_v_safe: float = 0.02, progress: bool = False, stop: ShutdownFlag | None = None,
+def run_test_episodes(env: HighwayEnv, actor: Actor, seeds: Iterable[int], *,
+                      progress: bool = False, stop: ShutdownFlag | None = None,
                       desc: str = "evaluation") -> list[EpisodeResult]:
     """The episodes of `seeds` in order; `stop` ends early (the caller sees fewer results)."""
     seeds = list(seeds)
@@ -160,5 +163,5 @@ def run_test_episodes(env: HighwayEnv, actor: Actor, seeds: Iterable[int], *, c_
     for seed in it:
         if stop is not None and stop.requested:
             break
-        out.append(run_episode(env, actor, seed=seed, c_v_min=c_v_min, c_v_safe=c_v_safe))
+        out.append(run_episode(env, actor, seed=seed))
     return out

@@ -14,21 +14,29 @@ from collections.abc import Callable
 import numpy as np
 
 from rpf.common.acting import ActingNetwork, Decision, check_rule_fits, choose_action, epsilon
+from rpf.common.c_v_safe import Threshold, resolve
 from rpf.common.config import AgentConfig
 from rpf.common.core import Adder, VariableClient
 from rpf.common.spaces import SAFE_ACTION
 
 
 class PolicyActor:
-    """Chooses with `rule` on the ensemble `net`; stores through `adder` when it has one."""
+    """Chooses with `rule` on the ensemble `net`; stores through `adder` when it has one.
+
+    `c_v_safe`: the threshold of the safe rule and of the confidence and c_v statistics: a
+    Threshold (resolved by the caller: common/c_v_safe.resolve), a plain number (taken as an
+    override), or None (agent.c_v_safe if set, else the paper's 0.02)."""
 
     def __init__(self, net: ActingNetwork | None, rule: str, cfg: AgentConfig | None = None, *,
                  rng: np.random.Generator | None = None, adder: Adder | None = None,
-                 variable_client: VariableClient | None = None, c_v_safe: float | None = None, name: str = ""):
+                 variable_client: VariableClient | None = None, c_v_safe: float | Threshold | None = None,
+                 name: str = ""):
         self.expect = None if cfg is None else (cfg.k, float(np.float32(cfg.beta)))   # (K, beta) weights must have
         self.cfg = cfg or AgentConfig()
         self.rule = rule
-        self.c_v_safe = float(self.cfg.c_v_safe if c_v_safe is None else c_v_safe)
+        self.c_v_min = self.cfg.c_v_min
+        self.set_threshold(c_v_safe if isinstance(c_v_safe, Threshold) else
+                           resolve(self.cfg, c_v_safe, flag_name="PolicyActor(c_v_safe=...)"))
         if net is not None:
             check_rule_fits(rule, net.k, self.c_v_safe)
         if rule in ("member", "epsilon") and rng is None:
@@ -41,6 +49,10 @@ class PolicyActor:
         self.global_steps = 0      # transitions of the whole run, for the DQN epsilon schedule
         self._prior_s: np.ndarray | None = None    # p_k(s) [K, 10] of the state last chosen on
         self._next: tuple | None = None            # (version, next_obs, Q, p) computed in observe
+
+    def set_threshold(self, threshold: Threshold) -> None:
+        self.threshold = threshold
+        self.c_v_safe = threshold.value
 
     @property
     def k(self) -> int:

@@ -17,6 +17,7 @@ import time
 import numpy as np
 import torch
 
+from rpf.common import spaces
 from rpf.common.acting import ActingNetwork, ensemble_stats
 from rpf.common.batches import SampledBatch
 from rpf.common.config import AgentConfig
@@ -29,7 +30,7 @@ from rpf.learner.process import init_learner_process
 def realistic_obs(rng: np.random.Generator, n: int) -> np.ndarray:
     """States shaped like the highway's: lane centres, speeds 15-25 m/s, 3-25 vehicles filled
     nearest first, relative lanes in steps of 0.5, few lane changes."""
-    o = np.zeros((n, net.OBS_DIM), np.float32)
+    o = np.zeros((n, spaces.OBS_DIM), np.float32)
     o[:, 0] = rng.choice([-1.0, 0.0, 1.0], n)
     o[:, 1] = rng.uniform(0.2, 1.0, n)
     n_veh = rng.integers(3, 26, n)
@@ -199,7 +200,7 @@ def acting_timings(rng: np.random.Generator, rounds: int) -> dict[str, float]:
     agent = EnsembleAgent(AgentConfig())
     acting = ActingNetwork(agent.acting_state())
     states = realistic_obs(rng, 8)
-    both = {n: torch.cat((agent.online_params()[n], agent.prior_params()[n])) for n in net.LAYER_SHAPES}
+    both = {n: torch.cat((agent.online_params()[n], agent.prior_params()[n])) for n in spaces.LAYER_SHAPES}
     t_states = [torch.from_numpy(s)[None] for s in states]
 
     def torch_forward(s):
@@ -272,7 +273,7 @@ def time_split(rng: np.random.Generator, n: int = 300) -> dict[str, float]:
 
 
 def present_rows(obs: np.ndarray) -> int:
-    return int((obs[..., net.MASK] != 0).sum())
+    return int((obs[..., spaces.MASK] != 0).sum())
 
 
 def update_flops(b: SampledBatch) -> dict[str, float]:
@@ -280,9 +281,9 @@ def update_flops(b: SampledBatch) -> dict[str, float]:
     the dense layers on the present vehicles: target on s', online on s' and s, and the backward
     on s (weight and input gradients of every layer; dense-equivalent: the fast path's compaction
     skips the rows that won no channel).  Split by layer shape: the vehicle layers and the head."""
-    hv, hid, na = net.HIDDEN_VEHICLE, net.HIDDEN, net.N_HEAD
-    veh_row = 2 * (net.N_VEHICLE_FEATURES * hv + hv * hv)              # layer 1 + layer 2 per vehicle row
-    head_state = 2 * ((hv + net.N_EGO_FEATURES) * hid + hid * hid + hid * na)
+    hv, hid, na = spaces.HIDDEN_VEHICLE, spaces.HIDDEN, spaces.N_HEAD
+    veh_row = 2 * (spaces.N_VEHICLE_FEATURES * hv + hv * hv)              # layer 1 + layer 2 per vehicle row
+    head_state = 2 * ((hv + spaces.N_EGO_FEATURES) * hid + hid * hid + hid * na)
     r_s, r_next, states = present_rows(b.obs), present_rows(b.next_obs), b.obs.shape[0] * b.obs.shape[1]
     forward_veh = veh_row * (2 * r_next + r_s)                        # target + online on s'; online on s
     forward_head = head_state * 3 * states

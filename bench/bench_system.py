@@ -32,7 +32,7 @@ from rpf.common.run_dir import RunDir
 from rpf.common.transport import Transport, free_tcp_port
 from rpf.common.wire import StatusMsg, WeightsMsg, decode, encode
 from rpf.deploy.deploy_rates import cpu_seconds
-from rpf.deploy.readiness import NotReadyError, wait_ready
+from rpf.deploy.wait_ready import NotReadyError, wait_ready
 from rpf.learner.agent import EnsembleAgent
 
 

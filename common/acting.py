@@ -109,8 +109,8 @@ class Decision:
 
 
 def choose_action(q: np.ndarray, rule: str, *, member: int = 0, eps: float = 0.0,
-                  rng: np.random.Generator | None = None, c_v_safe: float = 0.02) -> Decision:
-    """The one place an action is chosen from Q [K, A] (rules: ACTION_RULES)."""
+                  rng: np.random.Generator | None = None, c_v_safe: float | None = None) -> Decision:
+    """The one place an action is chosen from Q [K, A] (rules: ACTION_RULES; "safe" needs c_v_safe)."""
     if rule == "member":
         if not 0 <= member < q.shape[0]:
             raise ValueError(f"member must be in 0..{q.shape[0] - 1}, got {member}")
@@ -122,6 +122,8 @@ def choose_action(q: np.ndarray, rule: str, *, member: int = 0, eps: float = 0.0
     if rule == "greedy":
         return Decision(greedy_action(q.mean(axis=0)), False, q)
     if rule == "safe":
+        if c_v_safe is None:
+            raise ValueError("the safe rule needs a threshold c_v_safe")
         action, fell_back = safe_action(q, c_v_safe)
         return Decision(action, fell_back, q)
     raise ValueError(f"action rule must be one of {ACTION_RULES}, got {rule!r}")

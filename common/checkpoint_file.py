@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from rpf.common.acting import ActingNetwork, WeightsError, acting_state
+from rpf.common.c_v_safe import Calibration, CalibrationError, read_calibration
 from rpf.common.config import ALGOS
 from rpf.common.run_dir import transitions_of_checkpoint
 from rpf.common.spaces import LAYER_SHAPES, flat_size
@@ -73,6 +74,7 @@ class ActingCheckpoint:
     updates: int
     seed: int | None
     extra: dict[str, Any] = field(default_factory=dict)
+    calibration: Calibration | None = None     # its c_v_safe, from CKPT_STEM.c_v_safe.json beside it
 
 
 def _flat(state: dict[str, Any], key: str, k: int, path: Path) -> np.ndarray:
@@ -109,7 +111,12 @@ def read_acting_checkpoint(path: str | Path) -> ActingCheckpoint:
     extra = data.get("extra") if isinstance(data.get("extra"), dict) else {}
     transitions = extra.get("transitions", transitions_of_checkpoint(path))
     seed = extra.get("seed")
+    try:
+        calibration = read_calibration(path)
+    except CalibrationError as e:
+        raise CheckpointError(str(e)) from None
     return ActingCheckpoint(path=path, net=net, algo=state["algo"], k=k, beta=beta,
                             transitions=None if transitions is None else int(transitions),
                             updates=int(extra.get("updates", state.get("updates", 0))),
-                            seed=seed if isinstance(seed, int) else None, extra=dict(extra))
+                            seed=seed if isinstance(seed, int) else None, extra=dict(extra),
+                            calibration=calibration)

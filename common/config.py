@@ -1,7 +1,7 @@
 """One typed config tree for every process: paper defaults, a TOML file, CLI overrides.
 
 Every process reads the same `RunConfig`; each uses the sections it needs.  Precedence:
-dataclass defaults (the paper's values, SPEC.md) < TOML file < `--set section.key=value`.
+dataclass defaults (the paper's values, docs/SPEC.md) < TOML file < `--set section.key=value`.
 Unknown keys and values of the wrong type are errors that name the key.
 """
 from __future__ import annotations
@@ -77,7 +77,9 @@ class AgentConfig:
     eps_start: float = 1.0
     eps_end: float = 0.05
     eps_decay_steps: int = 1_000_000
-    c_v_safe: float = 0.02
+    # The safe policy's threshold (common/c_v_safe.py).  0: the model's calibrated one (the run's
+    # newest during training), or the paper's 0.02 where nothing is calibrated; > 0: this value everywhere.
+    c_v_safe: float = 0.0
     c_v_min: float = 0.01
     torch_threads: int = 1
 
@@ -102,7 +104,7 @@ class TransportConfig:
     namespace: str = "rpf"                 # prefix of every key expression
     block_close_s: float = 5.0             # a BLOCK sender stuck this long closes its link
     query_timeout_s: float = 5.0           # default timeout of status queries
-    # Across hosts (README "Faults and security"): tls/HOST:PORT endpoints, checked against a CA
+    # Across hosts (docs/distributed.md): tls/HOST:PORT endpoints, checked against a CA
     # the operator makes; and Zenoh user/password authentication.  "" = off (loopback only).
     tls_root_ca: str = ""                  # PEM of the CA that signed the services' certificates
     tls_certificate: str = ""              # this process's certificate, for its tls/ listen endpoints
@@ -329,6 +331,9 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(f"replay.p_add must be in (0, 1], got {cfg.replay.p_add}")
     if cfg.replay.capacity < cfg.agent.batch_size:
         raise ConfigError(f"replay.capacity {cfg.replay.capacity} < batch size {cfg.agent.batch_size}")
+    if not (cfg.agent.c_v_safe >= 0 and cfg.agent.c_v_safe < float("inf")):
+        raise ConfigError(f"agent.c_v_safe must be 0 (the model's calibrated threshold) or a positive number, "
+                          f"got {cfg.agent.c_v_safe}")
     if cfg.eval.policy not in POLICY_RULES:
         raise ConfigError(f"eval.policy: expected one of {POLICY_RULES}, got {cfg.eval.policy!r}")
     for key in ("port", "base_port"):

@@ -3,7 +3,7 @@
     Actor           selects actions and observes what they did; pulls new weights on update()
     Adder           writes what an actor observed into replay (training actors only)
     VariableClient  brings the newest weights from the learner to an actor
-    Batches         the learner sees an iterator of SampledBatch ([K, B, ...] per member)
+    (the learner)   sees a stream of SampledBatch ([K, B, ...] per member): replay.client.BatchIterator
 
 One episode loop (actors/environment_loop.py) drives any Actor: a training actor has an
 adder and a variable client, an evaluating actor has neither.  These are Protocols: the
@@ -11,13 +11,11 @@ concrete classes live in their roles' rooms and only have to fit the shape.
 """
 from __future__ import annotations
 
-from collections.abc import Iterator
 from typing import Protocol
 
 import numpy as np
 
 from rpf.common.acting import Decision
-from rpf.common.batches import SampledBatch
 
 
 class Adder(Protocol):
@@ -59,5 +57,3 @@ class Actor(Protocol):
         """Between steps: take new weights if any (a no-op for a fixed evaluated network)."""
         ...
 
-
-Batches = Iterator[SampledBatch]     # what the learner iterates (replay.client.BatchIterator is one)

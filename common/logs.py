@@ -6,12 +6,34 @@ import sys
 import time
 
 
+class StderrHandler(logging.StreamHandler):
+    """Writes to whatever sys.stderr is when a record is emitted, not the stream of setup time.
+
+    Why: a handler bound to the sys.stderr of its setup keeps writing to that object after
+    someone replaces it.  pytest's capture replaces sys.stderr per test and closes the old one,
+    so a role's main() run inside a test left a handler that raised "I/O operation on closed
+    file" (--- Logging error ---) at every later log line of the session."""
+
+    def __init__(self):
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:       # logging.StreamHandler.__init__ assigns it
+        pass
+
+
 def setup_logging(role: str, level: str = "INFO", file: str | None = None) -> logging.Logger:
     """Configure the root logger once per process; every line names `role`."""
     fmt = logging.Formatter(f"%(asctime)s {role} %(levelname)s %(name)s: %(message)s")
     root = logging.getLogger()
+    for old in root.handlers:
+        old.close()
     root.handlers.clear()
-    handler: logging.Handler = logging.StreamHandler(sys.stderr)
+    handler: logging.Handler = StderrHandler()
     handler.setFormatter(fmt)
     root.addHandler(handler)
     if file:

@@ -1,7 +1,7 @@
 """Every Prometheus metric the system exports, per role: name, type, help, labels, source.
 
 Why one table and no prometheus_client here: the names are an interface (deploy/rules.yml,
-the compose stack's Prometheus, dashboards, README's "Metrics" section) and must stay stable,
+the compose stack's Prometheus, dashboards, docs/metrics.md) and must stay stable,
 so they are listed in one place that tests read; common/metrics.py turns a table plus a
 role's `read()` dict into exposition at scrape time, so nothing runs per step or per update
 unless a role observes a histogram.
@@ -25,8 +25,9 @@ from rpf.common.wire_fields import REASONS
 
 COUNTER, GAUGE, HISTOGRAM = "counter", "gauge", "histogram"
 
-# 1-2-5 per decade from 1e-3 to 1e2 (log-spaced): c_v_min 0.01 and c_v_safe 0.02 are bucket
-# edges, so the share of chosen actions the safe policy would not trust is read off exactly.
+# 1-2-5 per decade from 1e-3 to 1e2 (log-spaced).  The share of chosen actions at or above the
+# threshold is not read off a bucket: the threshold is the model's (common/c_v_safe.py), so the
+# actors count it themselves (rpf_actor_chosen_action_cv_above_safe_total).
 CV_BUCKETS = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0)
 RETURN_BUCKETS = (-100, -50, -20, -10, 0, 10, 20, 30, 40, 50, 60, 70, 80, 90, 95, 100)
 LENGTH_BUCKETS = (1, 2, 5, 10, 20, 30, 40, 50, 60, 70, 80, 90, 99, 100)     # 100: time-out (SPEC §2)
@@ -53,6 +54,12 @@ def _age(path_key: str) -> Callable[[dict], float]:
         except (FileNotFoundError, TypeError):
             return s["now"] - s["started"]
     return age
+
+
+def _threshold(s: dict) -> dict[str, float] | None:
+    """{source: value} of the c_v_safe in use (s["c_v_safe"], s["c_v_safe_source"]), None before one."""
+    value, source = s.get("c_v_safe"), s.get("c_v_safe_source")
+    return None if value is None or not source else {source: value}
 
 
 def _since(time_key: str) -> Callable[[dict], float]:
@@ -131,6 +138,8 @@ LEARNER = (
     M("rpf_learner_last_checkpoint_transitions", GAUGE, "Transitions at the newest checkpoint.",
       "last_checkpoint"),
     M("rpf_learner_episodes_total", COUNTER, "Episode statistics received from actors.", "episodes"),
+    M("rpf_learner_c_v_safe", GAUGE, "The run's c_v_safe the learner broadcasts with the weights (source "
+      "override, calibrated or paper).", _threshold, ("source",)),
     M("rpf_learner_prior_given_updates_total", COUNTER, "Updates whose batch carried the prior outputs "
       "(RPF: actors send them with each transition).", "prior_given_updates"),
     M("rpf_learner_prior_computed_updates_total", COUNTER, "Updates that computed the prior outputs "
@@ -157,6 +166,10 @@ ACTOR = (
       ("actor",), CV_BUCKETS),
     M("rpf_actor_chosen_action_cv_nonfinite_total", COUNTER, "Steps whose c_v was infinite (ensemble mean of "
       "exactly 0), left out of the histogram.", "cv_nonfinite", ("actor",)),
+    M("rpf_actor_chosen_action_cv_above_safe_total", COUNTER, "Steps whose c_v of the chosen action was at or "
+      "above the run's c_v_safe (rpf_actor_c_v_safe; non-finite ones included).", "cv_above_safe", ("actor",)),
+    M("rpf_actor_c_v_safe", GAUGE, "The c_v_safe the actor counts against (the learner broadcasts the run's: "
+      "source override, calibrated or paper).", _threshold, ("actor", "source")),
     M("rpf_actor_env_steps_total", COUNTER, "Environment steps.", "env_steps", ("actor",)),
     M("rpf_actor_env_steps_per_second", GAUGE, "Environment steps per second over the last ~10 s of episodes.",
       "recent_steps_per_s", ("actor",)),
@@ -188,6 +201,10 @@ EVAL = (
       "(0 for greedy).", "fallback_share", _BY_POLICY),
     M("rpf_eval_transitions", GAUGE, "Training transitions of the checkpoint evaluated last.", "transitions",
       _BY_POLICY),
+    M("rpf_eval_c_v_safe", GAUGE, "The c_v_safe of the last evaluation (the safe rule's threshold; source "
+      "override, calibrated or paper).", "c_v_safe", ("policy", "source")),
+    M("rpf_eval_c_v_safe_calibrated", GAUGE, "The last greedy evaluation's calibration: 2 x its mean c_v of the "
+      "chosen action, to 2 significant digits (common/c_v_safe.py).", "c_v_safe_calibrated"),
     M("rpf_eval_duration_seconds", GAUGE, "Wall time of the last evaluation.", "wall_s", _BY_POLICY),
     M("rpf_eval_evaluations_total", COUNTER, "Checkpoint evaluations done by this process.", "evaluations",
       _BY_POLICY),

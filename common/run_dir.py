@@ -12,6 +12,8 @@ a rename in one would silently break another.  All of them ask `RunDir`.
     RUN_DIR/episodes.csv                         every training episode (the learner writes it)
     RUN_DIR/status/<role>.json                   live counters (status/learner.json)
     RUN_DIR/status/<role>.ready                  written by a service once it serves (launcher's readiness check)
+    RUN_DIR/status/c_v_safe.json                 the run's newest c_v_safe calibration (common/c_v_safe.py)
+    RUN_DIR/checkpoints/<stem>.c_v_safe.json     a checkpoint's calibration, beside it
     RUN_DIR/eval/history.csv                     one row per evaluated checkpoint (rpf-eval --watch)
     RUN_DIR/eval/<checkpoint stem>/<policy>/     summary.json, episodes.csv, steps.csv
     RUN_DIR/eval/sumo_driver_<digest>.json       the SUMO driver's cached returns
@@ -104,6 +106,11 @@ class RunDir:
 
     def status(self, role: str) -> Path:
         return self.status_dir / f"{role}.json"
+
+    @property
+    def c_v_safe(self) -> Path:
+        """The run's newest c_v_safe calibration (written by the evaluator, broadcast by the learner)."""
+        return self.status_dir / "c_v_safe.json"
 
     def ready_marker(self, role: str) -> Path:
         return self.status_dir / f"{role}.ready"

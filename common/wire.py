@@ -22,6 +22,7 @@ import msgpack
 import numpy as np
 
 from rpf.common.batches import FIELD_DTYPES, PRIOR_DTYPE, BatchError, SampledBatch, Transitions
+from rpf.common.c_v_safe import SOURCES as THRESHOLD_SOURCES
 from rpf.common.config import ALGOS
 from rpf.common.spaces import N_ACTIONS, OBS_DIM
 from rpf.common.wire_fields import (
@@ -41,7 +42,7 @@ __all__ = ["REASONS", "WireError", "SCHEMA_VERSION", "DEFAULT_MAX_BYTES", "encod
            "MESSAGE_TYPES", "TransitionsMsg", "SampledBatchMsg", "WeightsMsg", "EpisodeStatsMsg",
            "StatusMsg", "InsertAckMsg", "SampleCreditMsg", "SampledSlotMsg", "ControlMsg", "bind_run", "bound_run"]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2        # 2: WeightsMsg carries the run's c_v_safe, EpisodeStatsMsg the one it counted against
 DEFAULT_MAX_BYTES = 64 * 1024 * 1024
 _run_id = ""          # this process's run (bind_run); "" for a process outside any named run
 
@@ -172,7 +173,9 @@ class WeightsMsg(Message):
     `origin` is the learner process's epoch (its start time in ns): versions compare only within
     one origin, since a learner resumed from a checkpoint counts again from that checkpoint's
     version; a newer origin supersedes an older one (a second learner, or an old one still
-    running, is then ignored by actors instead of their flipping between the two)."""
+    running, is then ignored by actors instead of their flipping between the two).
+    `c_v_safe`, `c_v_safe_source`: the run's threshold (common/c_v_safe.py) that actors count their
+    episodes' c_v against; 0 and "" where the sender has none (receivers then resolve their own)."""
     TYPE: ClassVar[str] = "weights"
     version: int
     algo: str
@@ -180,10 +183,12 @@ class WeightsMsg(Message):
     weights: dict[str, np.ndarray]
     transitions: int = 0
     origin: int = 0
+    c_v_safe: float = 0.0
+    c_v_safe_source: str = ""
 
     def _pack(self) -> dict:
         return {"version": self.version, "algo": self.algo, "k": self.k, "transitions": self.transitions,
-                "origin": self.origin,
+                "origin": self.origin, "c_v_safe": float(self.c_v_safe), "c_v_safe_source": self.c_v_safe_source,
                 "weights": {n: pack_array(np.asarray(a, dtype=np.float32)) for n, a in self.weights.items()}}
 
     @classmethod
@@ -195,8 +200,12 @@ class WeightsMsg(Message):
         if not isinstance(w, dict) or not all(isinstance(n, str) for n in w):
             raise WireError("malformed", "field 'weights': expected a map name -> array")
         arrays = {n: read_array(a, f"weights.{n}", np.dtype(np.float32)) for n, a in w.items()}
+        c_v_safe, source = get_float(d, "c_v_safe"), get_typed(d, "c_v_safe_source", str)
+        if c_v_safe < 0 or (c_v_safe > 0) != (source in THRESHOLD_SOURCES) or (c_v_safe == 0 and source):
+            raise WireError("value_range", f"fields 'c_v_safe', 'c_v_safe_source': {c_v_safe} from {source!r} is "
+                                           f"neither a threshold from one of {THRESHOLD_SOURCES} nor none (0, '')")
         return cls(get_int(d, "version"), algo, get_int(d, "k", 1, 1024), arrays, get_int(d, "transitions"),
-                   get_int(d, "origin"))
+                   get_int(d, "origin"), c_v_safe, source)
 
 
 @dataclass
@@ -223,10 +232,14 @@ class EpisodeStatsMsg(Message):
     cv_nonfinite: int
     weight_version: int
     env_steps: int
+    c_v_safe: float | None = None     # the threshold cv_above_safe counts against (None for K=1)
 
     @classmethod
     def _unpack(cls, d: dict) -> EpisodeStatsMsg:
         median, above = get_float(d, "cv_median", optional=True), get_float(d, "cv_above_safe", optional=True)
+        c_v_safe = get_float(d, "c_v_safe", optional=True)
+        if c_v_safe is not None and not c_v_safe > 0:
+            raise WireError("value_range", f"field 'c_v_safe': {c_v_safe} is not a positive threshold")
         if median is not None and median < 0:
             raise WireError("value_range", f"field 'cv_median': {median} < 0")
         if above is not None and not 0.0 <= above <= 1.0:
@@ -234,7 +247,8 @@ class EpisodeStatsMsg(Message):
         return cls(get_int(d, "actor_id"), get_int(d, "episode"), get_int(d, "seed"), get_int(d, "member", 0, 1023),
                    get_float(d, "ret"), get_int(d, "length"), get_typed(d, "collision", bool),
                    get_typed(d, "off_road", bool), get_int(d, "near_collisions"), get_int(d, "lane_changes"),
-                   median, above, get_int(d, "cv_nonfinite"), get_int(d, "weight_version", -1), get_int(d, "env_steps"))
+                   median, above, get_int(d, "cv_nonfinite"), get_int(d, "weight_version", -1), get_int(d, "env_steps"),
+                   c_v_safe)
 
 
 @dataclass

@@ -3,6 +3,8 @@
 #
 #   deploy/build_image.sh            build what is missing or out of date (podman's layer cache)
 #   deploy/build_image.sh --remove   remove the three images again
+#   deploy/build_image.sh --print-mirror   the Debian mirror it would debootstrap from (DEBIAN_MIRROR, else
+#                                    the bookworm URI of this machine's apt sources, APT_DIR=/etc/apt)
 #
 # 1. localhost/rpf-base:bookworm  a Debian bookworm root file system made by debootstrap
 #    (python3, python3-venv, ca-certificates; Debian's mirror is reachable where no image
@@ -12,7 +14,7 @@
 #    of download.pytorch.org.  The build uses the host's network (pip needs PyPI) and its CA
 #    bundle (CA_BUNDLE, default /etc/ssl/certs/ca-certificates.crt).
 # 3. localhost/rpf-prometheus:latest  deploy/Dockerfile.prometheus on the same base.
-# podman runs with deploy/containers.conf (runc, lowered ulimits: STACK_NOTES.md) unless
+# podman runs with deploy/containers.conf (runc, lowered ulimits: docs/deployment.md) unless
 # CONTAINERS_CONF already names one.  Needs root, podman, runc and debootstrap.
 set -euo pipefail
 here=$(cd "$(dirname "$0")" && pwd)
@@ -21,11 +23,30 @@ export CONTAINERS_CONF=${CONTAINERS_CONF:-$here/containers.conf}
 base=${RPF_BASE_IMAGE:-localhost/rpf-base:bookworm}
 image=${RPF_IMAGE:-localhost/rpf-highway:latest}
 prom=${RPF_PROMETHEUS_IMAGE:-localhost/rpf-prometheus:latest}
-mirror=${DEBIAN_MIRROR:-http://deb.debian.org/debian}
-wheels=${WHEELS:-/opt/wheels}
-
 log() { echo "build_image: $*" >&2; }
 need() { command -v "$1" >/dev/null 2>&1 || { log "needs $1 (apt-get install $2)"; exit 1; }; }
+# The Debian mirror: DEBIAN_MIRROR, else the one this machine's own apt uses for bookworm (its
+# sources), so no mirror host is written into the repository.
+apt_mirror() {
+  local f apt=${APT_DIR:-/etc/apt}
+  for f in "$apt"/sources.list.d/*.sources; do       # deb822: URIs: ... / Suites: bookworm ...
+    [ -r "$f" ] || continue
+    awk 'BEGIN{RS=""} /(^|\n)Types:[^\n]*deb/ && /(^|\n)Suites:[^\n]*bookworm([ \n]|$)/ && !/debian-security/ {
+           if (match($0, /URIs:[ \t]*[^ \t\n]+/)) { u = substr($0, RSTART, RLENGTH); sub(/URIs:[ \t]*/, "", u);
+             print u; exit } }' "$f"
+  done | head -n 1
+  for f in "$apt"/sources.list "$apt"/sources.list.d/*.list; do   # one-line: deb URI bookworm main
+    [ -r "$f" ] || continue
+    awk '$1 == "deb" { for (i = 2; i < NF; i++) if ($i ~ /^[a-z]+:\/\// && $(i + 1) == "bookworm") { print $i; exit } }' \
+      "$f"
+  done | head -n 1
+}
+mirror=${DEBIAN_MIRROR:-$(apt_mirror | head -n 1)}
+if [ "${1:-}" = "--print-mirror" ]; then                # what the debootstrap below would use
+  echo "$mirror"; [ -n "$mirror" ]; exit
+fi
+wheels=${WHEELS:-/opt/wheels}
+
 need podman podman
 need runc runc
 
@@ -42,6 +63,7 @@ fi
 if [ "${FORCE_BASE:-0}" = 1 ] || ! podman image exists "$base"; then
   need debootstrap debootstrap
   [ "$(id -u)" = 0 ] || { log "debootstrap needs root"; exit 1; }
+  [ -n "$mirror" ] || { log "no bookworm mirror in this machine's apt sources: set DEBIAN_MIRROR"; exit 1; }
   tmp=$(mktemp -d /var/tmp/rpf-rootfs.XXXXXX)
   trap 'rm -rf "$tmp"' EXIT
   log "debootstrap bookworm from $mirror (about a minute)"

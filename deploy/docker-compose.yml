@@ -1,7 +1,7 @@
 # The training stack on two cores: replay, learner, N actors, the periodic evaluator, Prometheus.
 #
 #   docker compose -f deploy/docker-compose.yml up -d --scale actor=2      (a Docker engine)
-#   make deploy-test                                                       (this machine: podman, see README)
+#   make deploy-test                                                       (this machine: podman, docs/deployment.md)
 #   docker compose -f deploy/docker-compose.yml down                       (SIGTERM: final checkpoint, snapshot)
 #
 # Every variable below is optional (its default after ":-"):
@@ -9,9 +9,11 @@
 #   RPF_PROMETHEUS_IMAGE, RPF_PROMETHEUS_BASE   the same for Prometheus (docker.io/prom/prometheus works too)
 #   RPF_REPLAY_LISTEN, RPF_LEARNER_LISTEN       Zenoh endpoints the two services listen on
 #   RPF_REPLAY_CONNECT, RPF_LEARNER_CONNECT     Zenoh endpoints the learner and actors connect to; on another
-#                                               host: tcp/SERVICE_HOST:7447 and :7448 (README "Actors on other hosts")
+#                                               host: tcp/SERVICE_HOST:7447 and :7448 (docs/distributed.md)
 #   RPF_CPUS_REPLAY, _LEARNER, _ACTOR, _EVAL, _PROMETHEUS   cpusets: the learner alone on core 1, the rest on 0
 #   RPF_PROMETHEUS_PORT          Prometheus's UI and API on the host, 127.0.0.1 only
+#   RPF_SUBNET                   the stack's own network "rpf" (default 198.19.1.0/24, in the 198.18.0.0/15
+#                                benchmarking range, so no traffic goes into a private range of someone else's)
 #   RPF_SET                      more options for every role, last so they win, e.g.
 #                                RPF_SET="--set learner.total_transitions=200000 --set agent.algo=dqn"
 # Metrics: each role serves /metrics on port 9400 of its container (metrics.host/port);
@@ -20,6 +22,7 @@
 x-role: &role
   image: ${RPF_IMAGE:-localhost/rpf-highway:latest}
   restart: unless-stopped
+  networks: [rpf]
   logging:
     driver: json-file
     options: {max-size: 20m, max-file: "3"}
@@ -104,6 +107,7 @@ services:
       args:
         BASE: ${RPF_PROMETHEUS_BASE:-docker.io/library/debian:bookworm-slim}
     restart: unless-stopped
+    networks: [rpf]
     cpuset: "${RPF_CPUS_PROMETHEUS:-0}"
     command: [--config.file=/etc/prometheus/prometheus.yml, --storage.tsdb.path=/prometheus,
               --web.listen-address=:9090]
@@ -112,6 +116,12 @@ services:
       - prometheus:/prometheus
     ports: ["127.0.0.1:${RPF_PROMETHEUS_PORT:-9090}:9090"]
     stop_grace_period: 30s
+
+networks:
+  rpf:                         # the stack's own bridge, not the engine's default (podman: 10.88/10.89.0.0/16)
+    ipam:
+      config:
+        - subnet: ${RPF_SUBNET:-198.19.1.0/24}
 
 volumes:
   run: {}                      # the run directory: checkpoints, replay snapshot, status, eval results

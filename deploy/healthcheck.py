@@ -8,7 +8,7 @@ was written after that process started; exit 1 otherwise, with the reason on std
 and podman keep the last outputs in `inspect`).
 
 Why the start-time check: in a container every service is PID 1, so the launcher's rule (a
-marker counts only with its child's pid, deploy/readiness.py) cannot tell a restarted service
+marker counts only with its child's pid, deploy/wait_ready.py) cannot tell a restarted service
 from the marker its SIGKILLed predecessor left behind on the named volume.  A marker older
 than the process is that predecessor's.  Imports nothing heavy: it runs every few seconds.
 """

@@ -6,7 +6,7 @@ on Ctrl-C (or SIGTERM) stops actors first, then the learner (final checkpoint) a
 (snapshot).  Everything goes under one run directory (rpf.common.run_dir.RunDir).
 
 Start order: replay, then the learner once replay is ready, then actors and the evaluator
-once the learner is ready.  Ready means the service wrote its marker (rpf.deploy.readiness)
+once the learner is ready.  Ready means the service wrote its marker (rpf.deploy.wait_ready)
 with the child's pid; a child that dies first, or is not ready within `--ready-timeout`,
 ends the run at once with exit code 1 instead of leaving actors to talk to nobody.
 """
@@ -33,8 +33,8 @@ from rpf.common.metrics import MetricsError, ProcessMetrics
 from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
 from rpf.deploy.metrics_ports import check_free, check_listen_free, describe, metrics_ports
-from rpf.deploy.readiness import NotReadyError, wait_ready
 from rpf.deploy.supervisor import ChildSpec, Supervisor
+from rpf.deploy.wait_ready import NotReadyError, wait_ready
 from rpf.evaluation.outputs import read_history
 
 log = logging.getLogger(__name__)
@@ -78,7 +78,8 @@ def _fmt(v: float | None, spec: str) -> str:
 
 def progress_fields(st: dict) -> dict[str, str]:
     """The live line: updates/s, stored transitions/s, env steps/s (episode-end granularity),
-    recent return, collision share, mean c_v."""
+    recent return, collision share, median c_v of the chosen actions, the share of steps at or
+    above the run's c_v_safe, and that threshold with its source (common/c_v_safe.py)."""
     return {"upd/s": _fmt(st.get("updates_per_s"), ".0f"),
             "tr/s": _fmt(st.get("transitions_per_s"), ".0f"),
             "env/s": _fmt(st.get("env_steps_per_s"), ".0f"),
@@ -86,6 +87,7 @@ def progress_fields(st: dict) -> dict[str, str]:
             "col": _fmt(st.get("recent_collision_share"), ".2f"),
             "cv": _fmt(st.get("recent_cv_median"), ".4f"),
             "cv>safe": _fmt(st.get("recent_cv_above_safe"), ".2f"),
+            "c_v_safe": "-" if st.get("c_v_safe") is None else f"{st['c_v_safe']:g} ({st.get('c_v_safe_source')})",
             "ep": str(st.get("episodes", 0))}
 
 

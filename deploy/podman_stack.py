@@ -6,7 +6,7 @@ Why docker-compose against podman's Docker-compatible API rather than podman-com
 podman-compose 1.0.3 silently drops `cpuset`, `stop_grace_period` and `--scale` (read in its
 source), so what ran would not be what the file says.  Debian's docker-compose 1.29 (the one CI
 validates the file with) honours all of them through `podman system service`.  Two gaps of
-podman 4.3 here are filled by `PodmanStack`: its settings (runc, lowered ulimits: STACK_NOTES.md)
+podman 4.3 here are filled by `PodmanStack`: its settings (runc, lowered ulimits: docs/deployment.md)
 come from deploy/containers.conf via CONTAINERS_CONF, and, with no systemd to schedule health
 checks, a thread runs `podman healthcheck run` on the project's containers every few seconds
 (so `depends_on: condition: service_healthy` works).  Restart policies need nothing: conmon and

@@ -1,4 +1,4 @@
-# Prometheus for a local `rpf-train` run on this machine (README "Metrics"):
+# Prometheus for a local `rpf-train` run on this machine (docs/metrics.md):
 #   prometheus --config.file=deploy/prometheus.yml --storage.tsdb.path=runs/prometheus \
 #              --web.listen-address=127.0.0.1:9090
 # The targets are the ports rpf-train gives its processes with the default

@@ -1,5 +1,5 @@
 # Recording and alert rules for an rpf-train run (metric names: common/metric_names.py,
-# README "Metrics").  Unit tests: deploy/rules_test.yml (promtool test rules).
+# docs/metrics.md).  Unit tests: deploy/rules_test.yml (promtool test rules).
 # Recorded series are named rpf:<metric>:<operation> (the whole run, summed over processes).
 groups:
   - name: rpf-recording
@@ -18,16 +18,17 @@ groups:
         expr: |
           sum(rate(rpf_learner_batch_wait_seconds_total[5m]))
           / (sum(rate(rpf_learner_batch_wait_seconds_total[5m])) + sum(rate(rpf_learner_update_duration_seconds_sum[5m])))
-      # c_v of the actions the training actors chose: median, 99th percentile, and the share
-      # above c_v_safe = 0.02 (a bucket edge): actions the safe policy would not have trusted.
+      # c_v of the actions the training actors chose: median, 99th percentile, and the share at or
+      # above the run's c_v_safe (the model's calibrated threshold the actors count against:
+      # rpf_actor_c_v_safe says which): actions the safe policy would not have trusted.
       - record: rpf:actor_chosen_action_cv:p50_rate5m
         expr: histogram_quantile(0.5, sum by (le) (rate(rpf_actor_chosen_action_cv_bucket[5m])))
       - record: rpf:actor_chosen_action_cv:p99_rate5m
         expr: histogram_quantile(0.99, sum by (le) (rate(rpf_actor_chosen_action_cv_bucket[5m])))
       - record: rpf:actor_chosen_action_cv_above_safe:ratio_rate5m
         expr: |
-          1 - sum(rate(rpf_actor_chosen_action_cv_bucket{le="0.02"}[5m]))
-              / sum(rate(rpf_actor_chosen_action_cv_count[5m]))
+          sum(rate(rpf_actor_chosen_action_cv_above_safe_total[5m]))
+          / (sum(rate(rpf_actor_chosen_action_cv_count[5m])) + sum(rate(rpf_actor_chosen_action_cv_nonfinite_total[5m])))
 
   - name: rpf-alerts
     rules:

@@ -11,10 +11,12 @@ tests:
         values: '0+10x60'
       - series: 'rpf_actor_failed_episodes_total{actor="0",member="3"}'
         values: '0+2x60'
-      - series: 'rpf_actor_chosen_action_cv_bucket{actor="0",le="0.02"}'
-        values: '0+600x60'
+      - series: 'rpf_actor_chosen_action_cv_above_safe_total{actor="0"}'
+        values: '0+300x60'
       - series: 'rpf_actor_chosen_action_cv_count{actor="0"}'
-        values: '0+1000x60'
+        values: '0+960x60'
+      - series: 'rpf_actor_chosen_action_cv_nonfinite_total{actor="0"}'
+        values: '0+40x60'
       - series: 'rpf_learner_batch_wait_seconds_total'
         values: '0+6x60'
       - series: 'rpf_learner_update_duration_seconds_sum'
@@ -29,7 +31,7 @@ tests:
         eval_time: 30m
         exp_samples:
           - labels: 'rpf:actor_chosen_action_cv_above_safe:ratio_rate5m'
-            value: 0.4
+            value: 0.3
       - expr: rpf:learner_batch_wait:ratio_rate5m
         eval_time: 30m
         exp_samples:

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from rpf.common.c_v_safe import Threshold, read_run_threshold, resolve
 from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import LearnerConfig, RunConfig, load_config
 from rpf.common.episode_seeds import TEST_SEEDS
@@ -87,7 +88,7 @@ def plot_learning_curves(groups: dict[str, list[dict[int, dict]]], path: Path) -
     return _save(fig, path)
 
 
-def plot_cv_evolution(groups: dict[str, list[dict[int, dict]]], path: Path, c_v_safe: float) -> Path:
+def plot_cv_evolution(groups: dict[str, list[dict[int, dict]]], path: Path, c_v_safe: Threshold) -> Path:
     fig, ax = plt.subplots(figsize=(7, 4))
     drawn = False
     for algo, runs in sorted(groups.items()):
@@ -103,7 +104,8 @@ def plot_cv_evolution(groups: dict[str, list[dict[int, dict]]], path: Path, c_v_
         ax.fill_between(x, low, m + sd, color=c, alpha=0.4, lw=0, label=f"{algo.upper()} mean ± std")
         ax.plot(x, m, color=c, label=f"{algo.upper()} mean c_v of the chosen action")
         drawn = True
-    ax.axhline(c_v_safe, color="black", ls="--", lw=0.8, label="$c_v^{safe}$")
+    ax.axhline(c_v_safe.value, color="black", ls="--", lw=0.8, label=f"$c_v^{{safe}}$ {c_v_safe.value:g} "
+               f"({c_v_safe.source})")
     if not drawn:
         ax.text(0.5, 0.5, "no ensemble run: c_v undefined", transform=ax.transAxes, ha="center")
     ax.set_xlabel("training transitions")
@@ -212,6 +214,16 @@ def episode_figures(run_dirs: list[Path], out_dir: Path, cfg: RunConfig, seed: i
     return made
 
 
+def run_threshold(cfg: RunConfig, run_dirs: list[Path]) -> Threshold:
+    """The c_v_safe line of the c_v figure: an override, else the first run's newest calibration
+    (status/c_v_safe.json), else the paper's."""
+    for d in run_dirs:
+        cal = read_run_threshold(RunDir(d).c_v_safe)
+        if cal is not None:
+            return resolve(cfg.agent, None, cal)
+    return resolve(cfg.agent)
+
+
 def make_figures(run_dirs: list[Path], out_dir: Path, cfg: RunConfig, gif: bool = True) -> list[Path]:
     """All figures the runs' files allow; returns the paths written.  Opens a HighwayEnv (for
     the test-episode GIF): call it while no other is open in this process."""
@@ -222,7 +234,7 @@ def make_figures(run_dirs: list[Path], out_dir: Path, cfg: RunConfig, gif: bool 
     made: list[Path] = []
     if groups:
         made.append(plot_learning_curves(groups, out_dir / "learning_curves.png"))
-        made.append(plot_cv_evolution(groups, out_dir / "cv_evolution.png", cfg.agent.c_v_safe))
+        made.append(plot_cv_evolution(groups, out_dir / "cv_evolution.png", run_threshold(cfg, run_dirs)))
     else:
         log.warning("no eval/history.csv rows in %s: no learning curves", [str(d) for d in run_dirs])
     for d in run_dirs:

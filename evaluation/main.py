@@ -1,17 +1,20 @@
 """`rpf-eval` (python -m rpf.evaluation.main): evaluation, OOD cases and figures.
 
-    rpf-eval --checkpoint CKPT [--policy greedy|safe] [--c-v-safe 0.02] [--episodes N] [--out DIR]
+    rpf-eval --checkpoint CKPT [--policy greedy|safe] [--c-v-safe X] [--episodes N] [--out DIR]
+    rpf-eval --calibrate --checkpoint CKPT [--episodes N]     (the model's c_v_safe, stored beside it)
     rpf-eval --sumo-driver [--episodes N] [--out DIR]        (the baseline through the same code)
     rpf-eval --watch RUN_DIR [--once] [--poll-s S]           (periodic evaluation during training)
     rpf-eval --ood --checkpoint RPF_CKPT [--dqn-checkpoint DQN_CKPT] [--cases standstill,speeding]
-             [--cases-file my_cases.toml]                    (your own cases: README, "Use the environment")
+             [--cases-file my_cases.toml]                    (your own cases: docs/evaluation.md)
     rpf-eval --figures RUN_DIR [RUN_DIR ...] [--out DIR] [--no-gif]
 
 The config is --config if given, else RUN_DIR/config.toml (RUN_DIR = the folder above a
 checkpoints/ folder, or --run-dir), else the defaults; --set overrides on top.  Outputs go to
 RUN_DIR/eval, RUN_DIR/ood and RUN_DIR/figures unless --out says otherwise (no RUN_DIR: next to
-the checkpoint).  Exit codes: 0 done, 1 failed (bad checkpoint, SUMO error, ...), 2 bad usage
-or config, 130 interrupted.
+the checkpoint).  The safe policy's threshold: --c-v-safe, else agent.c_v_safe when positive, else
+the model's calibration (CKPT_STEM.c_v_safe.json beside it: --calibrate, or the evaluator during
+training), else the paper's 0.02; the outputs say which (c_v_safe_source).  Exit codes: 0 done,
+1 failed (bad checkpoint, SUMO error, ...), 2 bad usage or config, 130 interrupted.
 """
 from __future__ import annotations
 
@@ -35,12 +38,16 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--ood", action="store_true", help="run the out-of-distribution cases")
     mode.add_argument("--figures", metavar="RUN_DIR", nargs="+", help="make the paper's figures")
     mode.add_argument("--sumo-driver", action="store_true", help="evaluate the SUMO driver as an agent")
+    mode.add_argument("--calibrate", action="store_true",
+                      help="calibrate --checkpoint's c_v_safe the paper's way (2 x the mean c_v of the chosen "
+                           "action, greedy, on the test episodes) and store it beside the checkpoint")
     p.add_argument("--checkpoint", help="checkpoint to evaluate (the RPF one with --ood)")
     p.add_argument("--dqn-checkpoint", help="with --ood: the DQN checkpoint to compare")
     p.add_argument("--run-dir", help="run directory (config.toml and default outputs)")
     p.add_argument("--out", help="output folder (default: RUN_DIR/eval, RUN_DIR/ood or RUN_DIR/figures)")
     p.add_argument("--policy", choices=POLICY_RULES, help="action rule (default eval.policy)")
-    p.add_argument("--c-v-safe", type=float, help="safe-policy threshold (default agent.c_v_safe)")
+    p.add_argument("--c-v-safe", type=float, help="safe-policy threshold (default: agent.c_v_safe if set, else "
+                                                  "the model's calibration, else the paper's 0.02)")
     p.add_argument("--episodes", type=int, help="first N of the 100 test episodes (default eval.n_episodes)")
     p.add_argument("--cases", help="with --ood: comma-separated subset of the cases (built-in: standstill,"
                                    "speeding,oncoming)")
@@ -59,10 +66,16 @@ def main(argv: list[str] | None = None) -> int:
     logger = setup_logging("eval")
     if not (args.watch or args.ood or args.figures or args.sumo_driver or args.checkpoint):
         parser.print_usage(sys.stderr)
-        logger.error("nothing to do: give --checkpoint, --sumo-driver, --watch, --ood or --figures")
+        logger.error("nothing to do: give --checkpoint, --calibrate, --sumo-driver, --watch, --ood or --figures")
         return 2
     if args.ood and not args.checkpoint:
         logger.error("--ood needs --checkpoint (the RPF checkpoint)")
+        return 2
+    if args.calibrate and not args.checkpoint:
+        logger.error("--calibrate needs --checkpoint (an RPF checkpoint)")
+        return 2
+    if args.calibrate and (args.c_v_safe is not None or args.policy):
+        logger.error("--calibrate measures the threshold greedily: it takes no --c-v-safe or --policy")
         return 2
     if args.cases_file and not args.ood:
         logger.error("--cases-file goes with --ood")
@@ -145,6 +158,8 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
             print(json.dumps(io.json_ready({k: row[k] for k in keys})))
         return 0
     out_dir = Path(args.out) if args.out else base.eval_dir
+    if args.calibrate:
+        return _calibrate(cfg, ckpt, out_dir, args, stop, logger)
     if args.sumo_driver:
         summary = _evaluate_sumo_driver(cfg, out_dir, args, stop, io)
     else:
@@ -160,6 +175,27 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
         logger.warning("interrupted by %s", stop.signal_name)
         return stop.exit_code(130)
     print(json.dumps(io.json_ready({k: v for k, v in summary.items() if k != "seeds"})))
+    return 0
+
+
+def _calibrate(cfg, ckpt: Path, out_dir: Path, args: argparse.Namespace, stop: ShutdownFlag, logger) -> int:
+    from dataclasses import asdict
+
+    from rpf.common.c_v_safe import calibration_path
+    from rpf.evaluation.watch import CheckpointEvaluator
+
+    evaluator = CheckpointEvaluator(cfg, _cache_dir(cfg, out_dir), args.episodes, progress=not args.no_progress,
+                                    stop=stop)
+    try:
+        cal = evaluator.calibrate(ckpt)
+    finally:
+        evaluator.close()
+    if cal is None:
+        logger.warning("interrupted by %s", stop.signal_name)
+        return stop.exit_code(130)
+    logger.info("c_v_safe %g (2 x c_v mean %.4f over %d test episodes) written to %s", cal.c_v_safe, cal.cv_mean,
+                cal.n_episodes, calibration_path(ckpt))
+    print(json.dumps(asdict(cal)))
     return 0
 
 

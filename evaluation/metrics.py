@@ -16,7 +16,7 @@ log = logging.getLogger(__name__)
 
 
 EVAL_FIELDS = ("collision_free_share", "normalised_return", "cv_mean", "cv_p1", "cv_p99", "fallback_share",
-               "transitions", "wall_s")
+               "transitions", "wall_s", "c_v_safe", "c_v_safe_calibrated")
 
 
 class EvalMetrics:
@@ -26,6 +26,8 @@ class EvalMetrics:
     def __init__(self, metrics: ProcessMetrics, rules: tuple[str, ...] = ("greedy",)):
         self._lock = threading.Lock()
         self.last: dict[str, dict[str, float]] = {}
+        self.sources: dict[str, str] = {}          # policy -> source of its c_v_safe (common/c_v_safe.SOURCES)
+        self.calibrated: float | None = None       # the newest greedy evaluation's calibration
         self.evaluations = {r: 0 for r in rules}
         metrics.add(self.read, EVAL)
 
@@ -37,16 +39,24 @@ class EvalMetrics:
 
     def on_history_row(self, row: dict[str, str]) -> None:
         """A row of eval/history.csv (strings): what a restarted evaluator showed last."""
-        self._set({"policy": row["policy"], **{f: row.get(f, "") for f in EVAL_FIELDS}})
+        self._set({"policy": row["policy"], "c_v_safe_source": row.get("c_v_safe_source", ""),
+                   **{f: row.get(f, "") for f in EVAL_FIELDS}})
 
     def _set(self, summary: dict[str, Any]) -> None:
         values = {f: _number(summary.get(f)) for f in EVAL_FIELDS}
+        policy = str(summary["policy"])
         with self._lock:
-            self.last[str(summary["policy"])] = values
+            self.last[policy] = values
+            self.sources[policy] = str(summary.get("c_v_safe_source") or "")
+            if values["c_v_safe_calibrated"] is not None:
+                self.calibrated = values["c_v_safe_calibrated"]
 
     def read(self) -> dict[str, Any]:
         with self._lock:
             out: dict[str, Any] = {f: {p: v[f] for p, v in self.last.items()} for f in EVAL_FIELDS}
+            out["c_v_safe"] = {(p, self.sources[p]): v["c_v_safe"] for p, v in self.last.items()
+                               if v["c_v_safe"] is not None and self.sources.get(p)}
+            out["c_v_safe_calibrated"] = self.calibrated
             out["evaluations"] = dict(self.evaluations)
         return out
 

@@ -18,6 +18,7 @@ from typing import Any
 
 from rpf.actors.environment_loop import EpisodeResult, run_episode
 from rpf.actors.policy_actor import PolicyActor
+from rpf.common.c_v_safe import Threshold, resolve
 from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import RunConfig
 from rpf.common.spaces import ACTION_NAMES, N_ACTIONS
@@ -40,13 +41,12 @@ def keep_lanes(ls: Any, indices: Iterable[int]) -> None:
 def run_case(env: HighwayEnv, case: OODCase, agent: PolicyActor, cfg: RunConfig,
              steps: int | None = None) -> EpisodeResult:
     """One OOD case with one agent, recording Q, c_v and the world state every step."""
-    return run_episode(env, agent, scenario=case.scenario, c_v_min=cfg.agent.c_v_min,
-                       c_v_safe=agent.c_v_safe, max_steps=steps or case.steps, record_q=True,
+    return run_episode(env, agent, scenario=case.scenario, max_steps=steps or case.steps, record_q=True,
                        record_frames=True, after_reset=lambda: keep_lanes(env.sumo, case.lane_changes_off))
 
 
 def case_report(case: OODCase, agent_name: str, res: EpisodeResult, cfg: RunConfig,
-                c_v_safe: float) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+                threshold: Threshold) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """(summary incl. frames for pictures, per-step rows for the CSV)."""
     rows = []
     for s in res.steps:
@@ -61,27 +61,29 @@ def case_report(case: OODCase, agent_name: str, res: EpisodeResult, cfg: RunConf
                "steps": res.length, "return": res.ret, "collision_step": res.length if res.collision else None,
                "min_gap_ahead": res.min_gap_ahead, "min_gap_behind": res.min_gap_behind,
                "min_gap": min(res.min_gap_ahead, res.min_gap_behind), "fallbacks": res.fallbacks,
-               "c_v_safe": c_v_safe, "picture_time": case.picture_time, "view": list(case.view),
+               **threshold.as_dict(), "picture_time": case.picture_time, "view": list(case.view),
                "plotted_actions": list(case.plotted_actions), "road": road_layout(cfg.env, case.scenario.network),
                "description": case.description, "frames": res.frames}
     return summary, rows
 
 
-def ood_agents(rpf_path: Path, dqn_path: Path | None, c_v_safe: float,
-               cfg: RunConfig | None = None) -> list[tuple[str, PolicyActor]]:
-    """DQN greedy (if given), RPF greedy on the mean, RPF with the safe policy."""
+def ood_agents(rpf_path: Path, dqn_path: Path | None, c_v_safe: float | None = None,
+               cfg: RunConfig | None = None) -> tuple[Threshold, list[tuple[str, PolicyActor]]]:
+    """The threshold (`c_v_safe` if given, else as common/c_v_safe.resolve finds it for the RPF
+    model) and the agents: DQN greedy (if given), RPF greedy on the mean, RPF with the safe policy."""
     rpf = read_acting_checkpoint(rpf_path)
     if rpf.k < 2:
         raise ValueError(f"--checkpoint {rpf_path} holds a K={rpf.k} ({rpf.algo}) network; the OOD runs need "
                          f"the RPF ensemble there (pass a DQN checkpoint as --dqn-checkpoint)")
     agent_cfg = (cfg or RunConfig()).agent
+    c_v_safe = resolve(agent_cfg, c_v_safe, rpf.calibration)
     agents = []
     if dqn_path is not None:
         dqn = read_acting_checkpoint(dqn_path)
         agents.append(("dqn", PolicyActor(dqn.net, "greedy", agent_cfg, c_v_safe=c_v_safe, name="dqn")))
     agents.append(("rpf_greedy", PolicyActor(rpf.net, "greedy", agent_cfg, c_v_safe=c_v_safe, name="rpf_greedy")))
     agents.append(("rpf_safe", PolicyActor(rpf.net, "safe", agent_cfg, c_v_safe=c_v_safe, name="rpf_safe")))
-    return agents
+    return c_v_safe, agents
 
 
 def select_cases(cfg: RunConfig, cases: list[str] | None = None,
@@ -104,17 +106,18 @@ def run_ood_suite(cfg: RunConfig, rpf_path: Path, dqn_path: Path | None, out_dir
                   steps: int | None = None, cases_file: Path | None = None) -> list[dict[str, Any]]:
     """Every case x agent; writes out_dir/<case>_<agent>.{json,csv} and out_dir/summary.json.
     `cases_file`: a TOML file of cases (evaluation/ood_cases.py) instead of the built-in ones;
-    `cases` picks some of them by name."""
-    c_v_safe = cfg.agent.c_v_safe if c_v_safe is None else c_v_safe
+    `cases` picks some of them by name.  `c_v_safe`: the threshold, else the RPF model's own
+    (common/c_v_safe.resolve); each report says which."""
     chosen = select_cases(cfg, cases, cases_file)
-    agents = ood_agents(rpf_path, dqn_path, c_v_safe, cfg)
+    threshold, agents = ood_agents(rpf_path, dqn_path, c_v_safe, cfg)
+    log.info("c_v_safe %s", threshold)
     env = HighwayEnv(cfg.env)
     out: list[dict[str, Any]] = []
     try:
         for name, case in chosen.items():
             for agent_name, agent in agents:
                 res = run_case(env, case, agent, cfg, steps)
-                summary, rows = case_report(case, agent_name, res, cfg, c_v_safe)
+                summary, rows = case_report(case, agent_name, res, cfg, threshold)
                 summary.update({"checkpoint": str(dqn_path if agent_name == "dqn" else rpf_path)})
                 write_json(out_dir / f"{name}_{agent_name}.json", summary)
                 write_csv(out_dir / f"{name}_{agent_name}.csv", rows)

@@ -20,7 +20,17 @@ from typing import Any
 
 from rpf.actors.environment_loop import run_test_episodes
 from rpf.actors.policy_actor import PolicyActor
-from rpf.common.checkpoint_file import CheckpointError, read_acting_checkpoint
+from rpf.common.c_v_safe import (
+    Calibration,
+    CalibrationError,
+    calibrated_value,
+    file_sha256,
+    read_run_threshold,
+    resolve,
+    write_calibration,
+    write_run_threshold,
+)
+from rpf.common.checkpoint_file import ActingCheckpoint, CheckpointError, read_acting_checkpoint
 from rpf.common.config import RunConfig
 from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.common.run_dir import RunDir, nominal_transitions
@@ -31,7 +41,7 @@ from rpf.highway.env import HighwayEnv
 
 log = logging.getLogger(__name__)
 HISTORY_COLUMNS = ["checkpoint", "transitions", "nominal_transitions", "updates", "algo", "seed", "k", "policy",
-                   "c_v_safe",
+                   "c_v_safe", "c_v_safe_source", "c_v_safe_calibrated",
                    "n_episodes", "collision_free_share", "normalised_return", "mean_return",
                    "sumo_mean_return", "cv_mean", "cv_std", "cv_p1", "cv_p99", "cv_max", "cv_nonfinite",
                    "fallback_share", "collisions", "off_road", "near_time_gap", "near_emergency_brake",
@@ -58,13 +68,18 @@ class CheckpointEvaluator:
     def evaluate(self, path: Path, rule: str = "greedy", c_v_safe: float | None = None,
                  out_dir: Path | None = None, write_steps: bool = True) -> dict[str, Any] | None:
         """Evaluate one checkpoint; write summary.json, episodes.csv (and steps.csv) under
-        out_dir/<checkpoint stem>/<rule>/.  None when interrupted by `stop`."""
-        c_v_safe = self.cfg.agent.c_v_safe if c_v_safe is None else c_v_safe
+        out_dir/<checkpoint stem>/<rule>/.  None when interrupted by `stop`.  The threshold:
+        `c_v_safe` if given, else as common/c_v_safe.resolve finds it for this model (the summary
+        says which); a greedy evaluation of an ensemble also gives the model's calibration
+        (summary key c_v_safe_calibrated; `calibration_of` makes it a Calibration)."""
         t0 = time.perf_counter()
         ck = read_acting_checkpoint(path)
-        actor = PolicyActor(ck.net, rule, self.cfg.agent, c_v_safe=c_v_safe, name=f"{ck.algo}_{rule}")
-        results = run_test_episodes(self.env, actor, self.seeds, c_v_min=self.cfg.agent.c_v_min,
-                                    c_v_safe=c_v_safe, progress=self.progress, stop=self.stop,
+        threshold = resolve(self.cfg.agent, c_v_safe, ck.calibration)
+        if rule == "safe" and threshold.source == "paper":
+            log.warning("%s has no c_v_safe calibration: the safe policy uses the paper's %g "
+                        "(rpf-eval --calibrate --checkpoint %s calibrates it)", Path(path).name, threshold.value, path)
+        actor = PolicyActor(ck.net, rule, self.cfg.agent, c_v_safe=threshold, name=f"{ck.algo}_{rule}")
+        results = run_test_episodes(self.env, actor, self.seeds, progress=self.progress, stop=self.stop,
                                     desc=f"{Path(path).name} {rule}")
         if len(results) < len(self.seeds):
             return None
@@ -72,9 +87,10 @@ class CheckpointEvaluator:
                                    "transitions": ck.transitions, "updates": ck.updates, "algo": ck.algo,
                                    "nominal_transitions": None if ck.transitions is None else
                                    nominal_transitions(ck.transitions, self.cfg.learner.checkpoint_every),
-                                   "seed": ck.seed, "k": ck.k, "policy": rule, "c_v_safe": c_v_safe,
+                                   "seed": ck.seed, "k": ck.k, "policy": rule, **threshold.as_dict(),
                                    "c_v_min": self.cfg.agent.c_v_min, "seeds": self.seeds}
         summary.update(summarise(results, self.sumo_returns))
+        summary["c_v_safe_calibrated"] = _calibrated(ck, rule, summary["cv_mean"])
         summary["wall_s"] = time.perf_counter() - t0
         summary["evaluated_at"] = time.strftime("%Y-%m-%dT%H:%M:%S")
         if out_dir is not None:
@@ -85,8 +101,50 @@ class CheckpointEvaluator:
                 write_csv(d / "steps.csv", step_rows(results))
         return summary
 
+    def calibrate(self, path: Path) -> Calibration | None:
+        """The model's c_v_safe the paper's way (a greedy evaluation on the test episodes),
+        written beside its checkpoint; None when interrupted."""
+        summary = self.evaluate(path, "greedy")
+        if summary is None:
+            return None
+        cal = calibration_of(summary, Path(path))
+        if cal is None:
+            raise ValueError(f"{Path(path).name} is a K={summary['k']} network: c_v, and so c_v_safe, needs "
+                             f"an ensemble")
+        write_calibration(Path(path), cal)
+        return cal
+
     def close(self) -> None:
         self.env.close()
+
+
+def _calibrated(ck: ActingCheckpoint, rule: str, cv_mean: float | None) -> float | None:
+    """What this evaluation calibrates c_v_safe to: greedy evaluations of ensembles only."""
+    if rule != "greedy" or ck.k < 2 or cv_mean is None or not (math.isfinite(cv_mean) and cv_mean > 0):
+        return None
+    return calibrated_value(cv_mean)
+
+
+def calibration_of(summary: dict[str, Any], path: Path) -> Calibration | None:
+    """The Calibration a greedy evaluation's summary gives the checkpoint at `path` (None: none)."""
+    if summary.get("c_v_safe_calibrated") is None:
+        return None
+    return Calibration(c_v_safe=summary["c_v_safe_calibrated"], cv_mean=float(summary["cv_mean"]),
+                       n_episodes=int(summary["n_episodes"]), checkpoint=Path(path).name,
+                       transitions=summary.get("transitions"), sha256=file_sha256(Path(path)))
+
+
+def record_calibration(run_dir: RunDir, cal: Calibration, path: Path) -> None:
+    """During training: the checkpoint's calibration beside it, and the run's threshold
+    (status/c_v_safe.json) when this checkpoint is the newest calibrated."""
+    write_calibration(path, cal)
+    try:
+        current = read_run_threshold(run_dir.c_v_safe)
+    except CalibrationError as e:
+        log.warning("replacing a damaged run threshold: %s", e)
+        current = None
+    if current is None or (cal.transitions or 0) >= (current.transitions or 0):
+        write_run_threshold(run_dir.c_v_safe, cal)
 
 
 # ------------------------------------------------------------------------- history
@@ -150,7 +208,10 @@ def watch(run_dir: str | Path, evaluator: CheckpointEvaluator, stop: ShutdownFla
             log.info("%d checkpoints pending; evaluating the newest (%s) first, older ones after",
                      len(pending), pending[-1].name)
         path = pending[-1]
+        cal = None
         try:
+            if rule == "safe" and evaluator.cfg.agent.c_v_safe <= 0 and not read_acting_checkpoint(path).calibration:
+                cal = evaluator.calibrate(path)     # a run's safe policy: each model's own threshold
             summary = evaluator.evaluate(path, rule=rule, out_dir=run_dir.eval_dir, write_steps=False)
         except CheckpointError as e:
             log.error("skipping %s: %s", path.name, e)
@@ -158,6 +219,9 @@ def watch(run_dir: str | Path, evaluator: CheckpointEvaluator, stop: ShutdownFla
             continue
         if summary is None:
             break                                   # interrupted: this one is not recorded
+        cal = cal or calibration_of(summary, path)
+        if cal is not None:
+            record_calibration(run_dir, cal, path)
         append_history(history, summary)
         if on_summary is not None:
             on_summary(summary)

@@ -20,6 +20,26 @@ half (tested against autograd) into a flat .grad that one compiled Adam loop ste
 batch (SampledBatch.prior: the actors computed them to act, common/batches.py); a batch
 without them gets a third pass, the prior on [s' | s].
 
+Each step: its fast code / its executable reference / the test that holds them equal (tests/):
+- target pass on s':        fast_pass.MemberPass.forward (target_helper.py may run it ahead)
+                            / network.head_outputs / test_fast_pass::test_forward_and_gradients_equal_autograd,
+        test_target_helper::test_helper_outputs_equal_the_learners_own_pass_and_updates_stay_identical
+- online pass on [s' | s]:  fast_pass.MemberPass.forward / network.head_outputs
+                            / test_fast_pass::test_forward_and_gradients_equal_autograd
+- prior on s and s':        SampledBatch.prior (the actors' common/acting.ActingNetwork), else a prior pass
+                            / network.forward_members
+                            / test_acting::test_acting_network_equals_the_torch_network_with_prior
+- target, loss, dL/dQ:      losses.double_dqn_loss_and_grad (numba) / losses.double_dqn_loss with autograd
+                            / test_losses::test_kernel_equals_the_torch_reference_and_its_autograd
+- backward, online pass:    fast_pass.MemberPass.backward / autograd through network.head_outputs
+                            / test_fast_pass::test_forward_and_gradients_equal_autograd
+- Adam step:                adam_step.adam_step (compiled) / torch.optim.Adam.step
+                            / test_adam_step::test_many_steps_agree_with_torch_adam_and_state_keeps_its_format
+- the whole update:         EnsembleAgent.update / reference.reference_step (all of the above in plain torch)
+                            / test_agent::test_update_gradient_and_step_equal_autograd_and_adam
+- the network:              network.py (K stacked members) / one nn.Linear network per member
+                            / test_network::test_stacked_equals_independent_modules_forward_and_gradients
+
 Process-wide settings (torch threads, glibc's allocator, flush-denormal, loading the
 kernels) are not made here: the process entry calls process.init_learner_process(cfg)
 once, before building an agent.
@@ -31,6 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from rpf.common import spaces
 from rpf.common.batches import BatchError, SampledBatch
 from rpf.common.config import ALGOS, AgentConfig
 from rpf.learner import adam_step, losses
@@ -108,7 +129,7 @@ class EnsembleAgent:
         if batch.k != self.k:
             raise BatchError(f"batch has K={batch.k} member minibatches, agent has K={self.k}")
         b = batch.batch_size
-        for name, want, tail in (("obs", np.float32, (net.OBS_DIM,)), ("next_obs", np.float32, (net.OBS_DIM,)),
+        for name, want, tail in (("obs", np.float32, (spaces.OBS_DIM,)), ("next_obs", np.float32, (spaces.OBS_DIM,)),
                                  ("action", np.int64, ()), ("reward", np.float32, ()), ("terminated", np.bool_, ())):
             arr = getattr(batch, name)
             if arr.dtype != want or arr.shape != (self.k, b, *tail):
@@ -117,15 +138,15 @@ class EnsembleAgent:
         prior = None
         if self.has_prior and batch.prior is not None:
             p = batch.prior
-            if p.dtype != np.float32 or p.shape != (self.k, b, 2, net.N_ACTIONS):
+            if p.dtype != np.float32 or p.shape != (self.k, b, 2, spaces.N_ACTIONS):
                 raise BatchError(f"field 'prior': {p.dtype} {p.shape}, "
-                                 f"expected float32 {(self.k, b, 2, net.N_ACTIONS)}")
+                                 f"expected float32 {(self.k, b, 2, spaces.N_ACTIONS)}")
             prior = (torch.from_numpy(np.ascontiguousarray(p[:, :, 0])),     # numpy's copy: ~5x cheaper here
                      torch.from_numpy(np.ascontiguousarray(p[:, :, 1])))
         if target_outputs is not None and (target_outputs.dtype != torch.float32
-                                           or tuple(target_outputs.shape) != (self.k, b, net.N_HEAD)):
+                                           or tuple(target_outputs.shape) != (self.k, b, spaces.N_HEAD)):
             raise BatchError(f"target outputs: {target_outputs.dtype} {tuple(target_outputs.shape)}, "
-                             f"expected float32 {(self.k, b, net.N_HEAD)}")
+                             f"expected float32 {(self.k, b, spaces.N_HEAD)}")
         return self.update_tensors(torch.from_numpy(batch.obs), torch.from_numpy(batch.action),
                                    torch.from_numpy(batch.reward), torch.from_numpy(batch.next_obs),
                                    torch.from_numpy(batch.terminated), prior_outputs=prior,
@@ -137,7 +158,7 @@ class EnsembleAgent:
             passes = self._passes[b] = {"target": MemberPass(self.k, b), "online": MemberPass(self.k, 2 * b)}
             if self.has_prior:
                 passes["prior"] = MemberPass(self.k, 2 * b)
-            self._both[b] = torch.empty(self.k, 2 * b, net.OBS_DIM)
+            self._both[b] = torch.empty(self.k, 2 * b, spaces.OBS_DIM)
         return passes
 
     def _prior_q(self, b: int, both: torch.Tensor,
@@ -145,7 +166,7 @@ class EnsembleAgent:
         """The fixed prior's Q (p(s), p(s')) [K, B, 10], contiguous: `given` (from the cache),
         computed on `both` = [s' | s], or zeros for the DQN baseline (beta = 0)."""
         if not self.has_prior:
-            zeros = torch.zeros(self.k, b, net.N_ACTIONS)
+            zeros = torch.zeros(self.k, b, spaces.N_ACTIONS)
             return zeros, zeros
         if given is not None:
             self.prior_given += 1
@@ -211,7 +232,7 @@ class EnsembleAgent:
     def state_dict(self) -> dict:
         """Everything the next update depends on, as tensors and plain values."""
         return {"algo": self.cfg.algo, "k": self.k, "beta": self.beta,
-                "layer_shapes": {n: list(s) for n, s in net.LAYER_SHAPES.items()},
+                "layer_shapes": {n: list(s) for n, s in spaces.LAYER_SHAPES.items()},
                 "online": self.online.detach().clone(), "target": self.target.clone(),
                 "prior": None if self.prior is None else self.prior.clone(),
                 "optimizer": self.optimizer.state_dict(), "updates": self.updates}

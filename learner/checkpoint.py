@@ -15,9 +15,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from rpf.common import spaces
 from rpf.common.atomic import atomic_write
 from rpf.common.checkpoint_file import FORMAT, CheckpointError, read_checkpoint
-from rpf.learner import network as net
 from rpf.learner.agent import EnsembleAgent
 
 __all__ = ["CheckpointError", "load_checkpoint", "read_checkpoint", "save_checkpoint"]
@@ -68,10 +68,10 @@ def _check_fits(path: Path, state: dict[str, Any], agent: EnsembleAgent) -> None
     for key, mine in (("algo", agent.cfg.algo), ("k", agent.k), ("beta", agent.beta)):
         if state.get(key) != mine:
             diffs.append(f"{key}: checkpoint {state.get(key)!r}, agent {mine!r}")
-    shapes = {n: list(s) for n, s in net.LAYER_SHAPES.items()}
+    shapes = {n: list(s) for n, s in spaces.LAYER_SHAPES.items()}
     if state.get("layer_shapes") != shapes:
         diffs.append(f"layer shapes: checkpoint {state.get('layer_shapes')}, agent {shapes}")
-    want = (net.flat_size(agent.k),)
+    want = (spaces.flat_size(agent.k),)
     for key in ("online", "target") + (("prior",) if agent.has_prior else ()):
         t = state.get(key)
         if not isinstance(t, torch.Tensor) or tuple(t.shape) != want or t.dtype != torch.float32:

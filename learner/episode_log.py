@@ -21,7 +21,7 @@ log = logging.getLogger(__name__)
 COLUMNS = ("actor_id", "episode", "seed", "member", "ret", "length", "collision", "off_road",
            "near_collisions", "lane_changes", "cv_median", "cv_above_safe", "cv_nonfinite", "weight_version",
            "env_steps",
-           "learner_version", "staleness")
+           "learner_version", "staleness", "c_v_safe")
 
 
 def _cell(value: float | None) -> str:
@@ -29,15 +29,20 @@ def _cell(value: float | None) -> str:
 
 
 class EpisodeLog:
-    """Thread-safe sink for EpisodeStatsMsg: CSV rows plus a window of recent episodes."""
+    """Thread-safe sink for EpisodeStatsMsg: CSV rows plus a window of recent episodes.  A
+    resumed run's file keeps its header: columns it lacks (from a later version) are left out."""
 
     def __init__(self, path: Path, window: int = 100):
         self.path = Path(path)
         new = not self.path.exists() or self.path.stat().st_size == 0
+        columns = list(COLUMNS)
+        if not new:
+            with open(self.path, newline="") as f:
+                columns = next(csv.reader(f), None) or columns
         self._file = open(self.path, "a", newline="")
-        self._csv = csv.writer(self._file)
+        self._csv = csv.DictWriter(self._file, fieldnames=columns, extrasaction="ignore")
         if new:
-            self._csv.writerow(COLUMNS)
+            self._csv.writeheader()
             self._file.flush()
         self._lock = threading.Lock()
         self._recent: collections.deque[EpisodeStatsMsg] = collections.deque(maxlen=window)
@@ -61,10 +66,11 @@ class EpisodeLog:
     def add(self, m: EpisodeStatsMsg) -> None:
         with self._lock:
             staleness = self.learner_version - m.weight_version
-            self._csv.writerow((m.actor_id, m.episode, m.seed, m.member, f"{m.ret:.4f}", m.length,
-                                int(m.collision), int(m.off_road), m.near_collisions, m.lane_changes,
-                                _cell(m.cv_median), _cell(m.cv_above_safe), m.cv_nonfinite, m.weight_version,
-                                m.env_steps, self.learner_version, staleness))
+            self._csv.writerow(dict(zip(COLUMNS, (
+                m.actor_id, m.episode, m.seed, m.member, f"{m.ret:.4f}", m.length, int(m.collision), int(m.off_road),
+                m.near_collisions, m.lane_changes, _cell(m.cv_median), _cell(m.cv_above_safe), m.cv_nonfinite,
+                m.weight_version, m.env_steps, self.learner_version, staleness,
+                "" if m.c_v_safe is None else f"{m.c_v_safe:g}"))))
             self._recent.append(m)
             self._staleness.append(staleness)
             self._env_steps[m.actor_id] = m.env_steps

@@ -30,11 +30,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from rpf.common import spaces
 from rpf.common.spaces import N_SLOTS, N_VEHICLE_FEATURES, OBS_DIM
 from rpf.learner import adam_step, kernels
 from rpf.learner import network as net
 
-HV = net.HIDDEN_VEHICLE
+HV = spaces.HIDDEN_VEHICLE
 _warmed_up = False
 
 
@@ -81,13 +82,13 @@ class MemberPass:
         self._d2, self._h1c = torch.empty(k, rows, HV), torch.empty(k, rows, HV)
         self._xc = np.empty((k, rows, N_VEHICLE_FEATURES), np.float32)
         self.starts = np.empty((k, n + 1), np.int64)
-        self.z = torch.empty(k, n, HV + net.N_EGO_FEATURES)
+        self.z = torch.empty(k, n, HV + spaces.N_EGO_FEATURES)
         self.m2 = torch.empty(k, n, HV)          # layer 2's bias-free channel maxima (kernels.pool)
-        self.h3, self.h4 = torch.empty(k, n, net.HIDDEN), torch.empty(k, n, net.HIDDEN)
-        self.o = torch.empty(k, n, net.N_HEAD)
+        self.h3, self.h4 = torch.empty(k, n, spaces.HIDDEN), torch.empty(k, n, spaces.HIDDEN)
+        self.o = torch.empty(k, n, spaces.N_HEAD)
         self._np = {name: getattr(self, name).numpy() for name in ("z", "m2", "h3", "h4", "o")}
         self._np.update(d2=self._d2.numpy(), h1c=self._h1c.numpy())
-        self._g_z, self._g_h = _Rows(k, n, HV), {i: _Rows(k, n, net.HIDDEN) for i in (4, 5)}
+        self._g_z, self._g_h = _Rows(k, n, HV), {i: _Rows(k, n, spaces.HIDDEN) for i in (4, 5)}
         self._inputs_t: dict[int, dict[int, torch.Tensor]] = {}
         self._saved: tuple | None = None
 
@@ -122,8 +123,8 @@ class MemberPass:
         if self._saved is None:
             raise RuntimeError("backward before forward")
         m = self.n - first
-        if g_o.shape != (self.k, m, net.N_HEAD):
-            raise ValueError(f"g_o shape {tuple(g_o.shape)}, expected {(self.k, m, net.N_HEAD)}")
+        if g_o.shape != (self.k, m, spaces.N_HEAD):
+            raise ValueError(f"g_o shape {tuple(g_o.shape)}, expected {(self.k, m, spaces.N_HEAD)}")
         w, gr = _weights(p), _weights(grads)
         x, h1, h2 = self._saved
         g = g_o.contiguous()
@@ -158,7 +159,7 @@ def self_check() -> None:
     k, n = 1, 2
     flat = net.init_flat(k, torch.Generator().manual_seed(0))
     obs = torch.zeros(k, n, OBS_DIM)
-    obs[0, 0, net.MASK.start] = 1.0
+    obs[0, 0, spaces.MASK.start] = 1.0
     mp = MemberPass(k, n)
     for first in (0, 1):        # all states, and the learner's s half
         o = mp.forward(net.views(flat, k), obs)

@@ -5,7 +5,7 @@ batches.  Here: the BatchIterator from replay, the weights publisher, the episod
 sink, checkpoints (every `learner.checkpoint_every` transitions and at shutdown, resumable
 with --resume) and the status the launcher shows (run_dir/status/learner.json, and a
 queryable over Zenoh).  Once it serves and replay answers it writes its readiness marker
-run_dir/status/learner.ready (pid, endpoints; the contract: deploy/readiness.py), which the
+run_dir/status/learner.ready (pid, endpoints; the contract: common/readiness.py), which the
 launcher waits for before starting actors.
 """
 from __future__ import annotations
@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from rpf.common.atomic import atomic_write
+from rpf.common.c_v_safe import RunThreshold
 from rpf.common.cli import EXIT_BAD_CONFIG, config_error, config_parser, parse_config
 from rpf.common.config import ALGOS, ConfigError, RunConfig, agent_seed
 from rpf.common.keys import Keys
@@ -48,7 +49,7 @@ STATUS_EVERY_S = 1.0
 
 @dataclass
 class LearnerCounters:
-    """Every counter of the learner in one place (status file, queries, later Prometheus)."""
+    """Every counter of the learner in one place (status file, queries, Prometheus)."""
     updates: int = 0
     transitions: int = 0           # inserted into replay, as the service last reported
     weight_version: int = 0
@@ -115,6 +116,7 @@ class LearnerWorker:
         self.batches = BatchIterator(self.transport, cfg, zero_copy=True, start_updates=self.agent.updates,
                                      epoch=self._origin)
         self.target_helper = self._start_target_helper()
+        self.c_v_safe = RunThreshold(cfg.agent, self.run_dir.c_v_safe)   # broadcast with the weights
         self._run_transitions = RunTransitions()
         self._started = time.monotonic()
         self._rate = (time.monotonic(), self.c.updates, self.c.transitions, 0)  # (t, updates, transitions, env steps)
@@ -164,8 +166,9 @@ class LearnerWorker:
     # --- the steps of the loop ------------------------------------------------------
     def broadcast(self) -> None:
         self.c.weight_version = self.c.updates       # monotonic, and continues on --resume
+        threshold = self.c_v_safe.current()
         msg = WeightsMsg(self.c.weight_version, self.cfg.agent.algo, self.agent.k, self.agent.acting_state(),
-                         self.c.transitions, self._origin)
+                         self.c.transitions, self._origin, threshold.value, threshold.source)
         self._weights_pub.put(encode(msg))
         self.episodes.learner_version = self.c.weight_version
         self.c.broadcasts += 1
@@ -197,6 +200,8 @@ class LearnerWorker:
     def status(self) -> dict:
         s = asdict(self.c)
         s.update(self.rates)
+        threshold = self.c_v_safe.current()
+        s.update(c_v_safe=threshold.value, c_v_safe_source=threshold.source, c_v_safe_detail=threshold.detail)
         s.update(self.episodes.summary())
         w = self.batches.wait_stats()
         s.update(batches_ready=w["ready"], batch_wait_mean_ms=1e3 * w["wait_mean_s"],

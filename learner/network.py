@@ -21,19 +21,14 @@ import numpy as np
 import torch
 
 from rpf.common.acting import named_arrays as _named_arrays
-from rpf.common.spaces import (  # noqa: F401
+from rpf.common.spaces import (
     EGO,
-    HIDDEN,
     HIDDEN_VEHICLE,
     LAYER_SHAPES,
     MASK,
-    N_ACTIONS,
-    N_EGO_FEATURES,
-    N_HEAD,
     N_SLOTS,
     N_VEHICLE_FEATURES,
     OBS_DIM,
-    PARAMS_PER_MEMBER,
     VEHICLES,
     flat_size,
 )

@@ -43,6 +43,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from rpf.common import spaces
 from rpf.common.config import AgentConfig
 from rpf.learner import network as net
 from rpf.learner.fast_pass import MemberPass, Weights
@@ -81,11 +82,11 @@ class TargetShare:
         off = _HEADER + _aligned(n_slots * 16)
         self.weights = np.ndarray((n_params,), np.float32, buf, off)
         off += _aligned(n_params * 4)
-        self.outputs = np.ndarray((n_slots, k, b, net.N_HEAD), np.float32, buf, off)
+        self.outputs = np.ndarray((n_slots, k, b, spaces.N_HEAD), np.float32, buf, off)
 
     @staticmethod
     def _size(k: int, b: int, n_slots: int, n_params: int) -> int:
-        return _HEADER + _aligned(n_slots * 16) + _aligned(n_params * 4) + n_slots * k * b * net.N_HEAD * 4
+        return _HEADER + _aligned(n_slots * 16) + _aligned(n_params * 4) + n_slots * k * b * spaces.N_HEAD * 4
 
     @classmethod
     def create(cls, k: int, b: int, n_slots: int, n_params: int) -> TargetShare:

@@ -25,7 +25,7 @@ log = logging.getLogger("rpf.replay")
 
 @dataclass
 class ReplayCounters:
-    """Every counter of the service in one place (status queries, later Prometheus)."""
+    """Every counter of the service in one place (status queries, Prometheus)."""
     messages_stored: int = 0
     batches_sent: int = 0
     duplicates: int = 0          # resent messages already received

@@ -10,7 +10,7 @@ on SIGTERM/SIGINT, and sends heartbeat acks.  Protocol details: replay/client.py
 insert is acknowledged once it is in the write-ahead log; snapshot and recovery:
 replay/persistence.py.
 Once it serves, the process writes its readiness marker run_dir/status/replay.ready (pid,
-endpoints; the contract: deploy/readiness.py) for the launcher, and removes it when it stops.
+endpoints; the contract: deploy/wait_ready.py) for the launcher, and removes it when it stops.
 """
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ from rpf.common.wire import (
     encode,
 )
 from rpf.replay.buffer import ReplayBuffer
-from rpf.replay.learners import LearnerRegistry
+from rpf.replay.learner_registry import LearnerRegistry
 from rpf.replay.persistence import DurableState, ReplayCounters, WriterState
 from rpf.replay.rate_limiter import RateLimiter
 from rpf.replay.snapshot import SnapshotError

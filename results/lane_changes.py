@@ -38,7 +38,7 @@ def main() -> int:
             ck = read_acting_checkpoint(models[algo])
             for rule in rules:
                 actor = PolicyActor(ck.net, rule, rng=np.random.default_rng(0), c_v_safe=c_v_safe)
-                res = run_test_episodes(ev.env, actor, ev.seeds, c_v_min=cfg.agent.c_v_min, c_v_safe=c_v_safe)
+                res = run_test_episodes(ev.env, actor, ev.seeds)
                 s = summarise(res, ev.sumo_returns)
                 print(f"| {models[algo].name} | {rule} | {s['collision_free_share']:.2f} | "
                       f"{s['normalised_return']:.3f} | {s['mean_return']:.1f} | {s['lane_changes'] / len(res):.2f} |")

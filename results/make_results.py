@@ -10,9 +10,10 @@ RPF and DQN runs: the safe policy on the 100 test episodes over a range of thres
 (results/ood/), the figures (results/figures/), and the fingerprint the reproduction test
 checks (results/expected.json, evaluation/reproduce.py).  Prints the tables RESULTS.md quotes.
 
-c_v_safe is chosen the paper's way, from the in-distribution c_v of the chosen action at the
-final checkpoint: twice its mean on the test episodes (the paper: settled near 0.01 -> 0.02),
-unless --c-v-safe gives one.
+Every shipped RPF model is calibrated the paper's way (common/c_v_safe.py: twice the mean c_v of
+the chosen action on the test episodes, the paper: settled near 0.01 -> 0.02) and carries its
+threshold beside it (models/<name>.c_v_safe.json); the OOD suite and the fingerprint use the first
+RPF model's, unless --c-v-safe gives one.
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ import shutil
 import sys
 from pathlib import Path
 
+from rpf.common.c_v_safe import Calibration
 from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import load_config
 from rpf.common.run_dir import RunDir
@@ -66,17 +68,25 @@ def history_table(name: str, run: Path) -> None:
               f"{float(r['normalised_return']):.3f} | {float(r['cv_mean']):.4f} | {float(r['cv_p99']):.4f} |")
 
 
-def threshold_sweep(rpf: Path, cfg) -> tuple[float, list[dict]]:
-    """Greedy c_v at the final checkpoint, then the safe policy at each threshold."""
+def calibrate(models: list[Path], cfg) -> dict[Path, Calibration]:
+    """Each shipped RPF model's c_v_safe, the paper's way, stored beside it (common/c_v_safe.py)."""
     ev = CheckpointEvaluator(cfg, RESULTS / "cache")
     try:
-        greedy = ev.evaluate(rpf, "greedy")
-        rows = [{"policy": "greedy", "c_v_safe": "", **_brief(greedy)}]
+        return {m: ev.calibrate(m) for m in models}
+    finally:
+        ev.close()
+
+
+def threshold_sweep(rpf: Path, cfg) -> list[dict]:
+    """The greedy policy at the final checkpoint, then the safe policy at each threshold."""
+    ev = CheckpointEvaluator(cfg, RESULTS / "cache")
+    try:
+        rows = [{"policy": "greedy", "c_v_safe": "", **_brief(ev.evaluate(rpf, "greedy"))}]
         for t in THRESHOLDS:
             rows.append({"policy": "safe", "c_v_safe": t, **_brief(ev.evaluate(rpf, "safe", t))})
     finally:
         ev.close()
-    return float(greedy["cv_mean"]), rows
+    return rows
 
 
 def _brief(s: dict) -> dict:
@@ -98,10 +108,12 @@ def main() -> int:
         history_table(name, Path(run))
     rpf_ckpt, dqn_ckpt = (shipped[next(n for n in shipped if n.startswith(algo))] for algo in ("rpf", "dqn"))
     cfg = load_config(RunDir(a.rpf[0]).config)
-    cv_mean, sweep = threshold_sweep(rpf_ckpt, cfg)
-    c_v_safe = a.c_v_safe or float(f"{2 * cv_mean:.2g}")
+    calibrations = calibrate([p for n, p in shipped.items() if n.startswith("rpf")], cfg)
+    for model, cal in calibrations.items():
+        print(f"{model.name}: c_v of the chosen action, mean {cal.cv_mean:.4f} -> c_v_safe {cal.c_v_safe:g}")
+    c_v_safe = a.c_v_safe or calibrations[rpf_ckpt].c_v_safe
+    sweep = threshold_sweep(rpf_ckpt, cfg)
     write_csv(RESULTS / "threshold_sweep.csv", sweep)
-    print(f"\nc_v of the chosen action at the final RPF checkpoint: mean {cv_mean:.4f} -> c_v_safe {c_v_safe:g}")
     print("| policy | c_v_safe | collision-free | normalised return | fallback share |")
     print("| --- | --- | --- | --- | --- |")
     for r in sweep:
@@ -118,7 +130,7 @@ def main() -> int:
     made = make_figures([*(Path(r) for r in [*a.rpf, *a.dqn]), RESULTS], RESULTS / "figures", cfg,
                         gif=not a.no_gif)
     print(f"\n{len(made)} figures in {RESULTS / 'figures'}")
-    expected = fingerprint(rpf_ckpt, dqn_ckpt, cfg, c_v_safe)
+    expected = fingerprint(rpf_ckpt, dqn_ckpt, cfg)
     expected["models"] = {"rpf": str(rpf_ckpt.relative_to(RESULTS.parent)),
                           "dqn": str(dqn_ckpt.relative_to(RESULTS.parent))}
     (RESULTS / "expected.json").write_text(json.dumps(json_ready(expected), indent=1, allow_nan=False) + "\n")

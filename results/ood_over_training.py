@@ -43,13 +43,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rpf", required=True, help="the RPF run directory")
     p.add_argument("--dqn", help="a DQN run directory (its checkpoint nearest each count)")
     p.add_argument("--at", help="comma-separated transition counts (default: every 1M and the newest)")
-    p.add_argument("--c-v-safe", type=float, help="the safe policy's threshold (default: the run's agent.c_v_safe)")
+    p.add_argument("--c-v-safe", type=float,
+                   help="the safe policy's threshold (default: each checkpoint's calibration, else agent.c_v_safe "
+                        "or the paper's 0.02: common/c_v_safe.py)")
     a = p.parse_args(argv)
     rpf = RunDir(a.rpf)
     cfg = load_config(rpf.config)
     newest = rpf.list_checkpoints()[-1][0] if rpf.list_checkpoints() else 0
     counts = [int(x) for x in a.at.split(",")] if a.at else [*range(1_000_000, newest, 1_000_000), newest]
-    c_v_safe = a.c_v_safe if a.c_v_safe is not None else cfg.agent.c_v_safe
     rows, done = [], set()
     for want in counts:
         t, ckpt = nearest(rpf, want)
@@ -58,19 +59,21 @@ def main(argv: list[str] | None = None) -> int:
         done.add(t)
         dqn = nearest(RunDir(a.dqn), want) if a.dqn else None
         out = RESULTS / "ood_over_training" / rpf.root.name / str(t)
-        for r in run_ood_suite(cfg, ckpt, dqn[1] if dqn else None, out, None, c_v_safe):
+        for r in run_ood_suite(cfg, ckpt, dqn[1] if dqn else None, out, None, a.c_v_safe):
             cv_max, cv_mean = cv_over_case(out / f"{r['case']}_{r['agent']}.csv")
             rows.append({"rpf_transitions": t, "dqn_transitions": dqn[0] if dqn else "", "case": r["case"],
                          "agent": r["agent"], "collision": int(r["collision"]), "off_road": int(r["off_road"]),
                          "steps": r["steps"], "min_gap": round(r["min_gap"], 2), "fallbacks": r["fallbacks"],
-                         "c_v_safe": c_v_safe, "cv_chosen_max": cv_max, "cv_chosen_mean": cv_mean})
+                         "c_v_safe": r["c_v_safe"], "c_v_safe_source": r["c_v_safe_source"],
+                         "cv_chosen_max": cv_max, "cv_chosen_mean": cv_mean})
     write_csv(RESULTS / "ood_over_training" / f"{rpf.root.name}.csv", rows)
-    print(f"OOD cases along {rpf.root} (c_v_safe {c_v_safe:g}; DQN: {a.dqn or 'none'})")
-    print("| RPF transitions | case | agent | collision | min gap (m) | fallbacks | c_v chosen max / mean |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+    print(f"OOD cases along {rpf.root} (DQN: {a.dqn or 'none'})")
+    print("| RPF transitions | c_v_safe | case | agent | collision | min gap (m) | fallbacks | c_v chosen max / mean |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         cv = "-" if r["agent"] == "dqn" else f"{r['cv_chosen_max']:.3f} / {r['cv_chosen_mean']:.3f}"
-        print(f"| {r['rpf_transitions']:,} | {r['case']} | {r['agent']} | {'yes' if r['collision'] else 'no'} | "
+        print(f"| {r['rpf_transitions']:,} | {r['c_v_safe']:g} ({r['c_v_safe_source']}) | {r['case']} | {r['agent']} | "
+              f"{'yes' if r['collision'] else 'no'} | "
               f"{r['min_gap']:.1f} | {r['fallbacks']} | {cv} |")
     return 0
 

@@ -1,5 +1,5 @@
 """Certificates and credentials for the transport security tests (not a test module): what
-README "Faults and security" tells an operator to run, with the openssl CLI."""
+docs/distributed.md tells an operator to run, with the openssl CLI."""
 from __future__ import annotations
 
 import subprocess

@@ -11,7 +11,7 @@ from rpf.actors.actor_worker import WeightsClient, training_actor
 from rpf.common.config import load_config
 from rpf.common.keys import Keys
 from rpf.common.transport import Transport
-from rpf.common.wire import WeightsMsg, encode
+from rpf.common.wire import SCHEMA_VERSION, WeightsMsg, encode
 from rpf.learner.agent import EnsembleAgent
 
 N_BAD = 10_000
@@ -51,13 +51,16 @@ def _mutations(rng: np.random.Generator, kind: int, template: dict, good_raw: by
     elif kind == 7:
         del w[name]                                                                 # missing array
     elif kind == 8:
-        d["v"] = int(rng.integers(2, 100))                                          # schema version
+        d["v"] = [0, 1, SCHEMA_VERSION + 1, 99][int(rng.integers(4))]               # another schema version
     elif kind == 9:
         d[["version", "k", "transitions", "origin"][int(rng.integers(4))]] = ["x", -5, 1.5, None][int(rng.integers(4))]
     elif kind == 10:
         d["algo"] = ["ppo", "", 7][int(rng.integers(3))]
     elif kind == 11:
         d["run"] = ["otherrun", 3, None][int(rng.integers(3))]                        # another run's learner
+    elif kind == 12:                                                                # not a threshold
+        d["c_v_safe"], d["c_v_safe_source"] = [(-0.1, "calibrated"), (0.1, "guessed"), (0.0, "paper"),
+                                               (0.1, ""), ("0.1", "override")][int(rng.integers(5))]
     else:
         w[name] = [w[name][0], [2**40, 32], w[name][2]]                              # huge claimed shape
     return msgpack.packb(d, use_bin_type=True)
@@ -78,17 +81,20 @@ def test_weights_fuzz_rejects_everything_bad_and_takes_every_good_message():
             if i % 50 == 0:                                   # a good, newer message now and then
                 version += 1
                 state = agents[version % 3].acting_state()
-                good_raw = encode(WeightsMsg(version, "rpf", 2, state, transitions=version, origin=7))
+                good_raw = encode(WeightsMsg(version, "rpf", 2, state, transitions=version, origin=7,
+                                             c_v_safe=0.05 + version / 1000, c_v_safe_source="calibrated"))
                 assert client.apply(good_raw), version
+                assert (actor.c_v_safe, actor.threshold.source) == (0.05 + version / 1000, "calibrated")
                 accepted += 1
                 last_good = {n: a.copy() for n, a in state.items()}
                 template = msgpack.unpackb(good_raw, raw=False)
                 template["version"] = version + 1000          # would be newer: only its damage stops it
-            kind = int(rng.integers(13))
+            kind = int(rng.integers(14))
             flips += kind == 1
             bad = _mutations(rng, kind, template, good_raw, other_k)
             assert not client.apply(bad)
             assert actor.version == version                  # state unchanged
+            assert actor.c_v_safe == 0.05 + version / 1000
         assert accepted == N_BAD // 50 and client.rejected + client.stale == N_BAD
         assert client.stale <= flips                          # only a bit flip can leave a valid message
         q = actor.net.q_values(np.zeros(128, np.float32))
@@ -96,7 +102,8 @@ def test_weights_fuzz_rejects_everything_bad_and_takes_every_good_message():
         ref = training_actor(cfg, 1)
         ref.set_weights(version, last_good)
         assert np.array_equal(ref.net.q_values(np.zeros(128, np.float32)), q)      # the last good weights
-        assert set(client.rejected_by_reason) >= {"malformed", "non_finite", "shape", "dtype", "weights", "wrong_run"}
+        assert set(client.rejected_by_reason) >= {"malformed", "non_finite", "shape", "dtype", "weights", "wrong_run",
+                                                  "value_range", "version"}
         client.close()
 
 

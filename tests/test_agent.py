@@ -8,32 +8,15 @@ import pytest
 import torch
 
 from learner_helpers import make_batch
+from rpf.common import spaces
 from rpf.common.acting import ActingNetwork, ensemble_stats
 from rpf.common.batches import BatchError, SampledBatch
 from rpf.common.config import AgentConfig
 from rpf.common.spaces import MASK, OBS_DIM
-from rpf.learner import losses
 from rpf.learner import network as net
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.process import init_learner_process
-
-
-def reference_loss(agent: EnsembleAgent, online: torch.Tensor, batch: SampledBatch) -> torch.Tensor:
-    """The whole update's loss with autograd: network.head_outputs (the reference network)
-    into losses.double_dqn_loss (the reference loss), summed over members."""
-    cfg, k = agent.cfg, agent.k
-    t = {f: torch.from_numpy(getattr(batch, f)) for f in ("obs", "action", "reward", "next_obs", "terminated")}
-    with torch.no_grad():
-        target_next = net.head_outputs(agent.target_params(), t["next_obs"])
-        if agent.has_prior:
-            prior_next, prior_s = (net.forward_members(agent.prior_params(), t[f]) for f in ("next_obs", "obs"))
-        else:
-            prior_next = prior_s = torch.zeros(k, batch.batch_size, net.N_ACTIONS)
-    po = net.views(online, k)
-    terms = losses.double_dqn_loss(target_next, net.head_outputs(po, t["next_obs"]), net.head_outputs(po, t["obs"]),
-                                   prior_next, prior_s, agent.beta, t["action"], t["reward"], t["terminated"],
-                                   cfg.gamma, cfg.huber_delta)
-    return terms.loss.sum()
+from rpf.learner.reference import reference_step
 
 
 @pytest.mark.parametrize("algo,given", [("rpf", True), ("rpf", False), ("dqn", False)])
@@ -43,18 +26,14 @@ def test_update_gradient_and_step_equal_autograd_and_adam(algo, given):
     agent.target.add_(0.01)                       # target != online, to see who evaluates
     agent.load_state_dict(agent.state_dict())
     batch = make_batch(agent.k, 16, seed=2)
-    ref = agent.online.detach().clone().requires_grad_(True)
-    loss = reference_loss(agent, ref, batch)
-    loss.backward()
+    ref = reference_step(agent, batch)              # learner/reference.py: the step with autograd
     if given:
         batch = dataclasses.replace(batch, prior=_prior_of(agent, batch))
     stats = agent.update(batch)
     assert stats.loss.shape == (agent.k,)
-    assert np.isclose(stats.loss.sum(), loss.item(), rtol=1e-5)
+    assert np.isclose(stats.loss.sum(), ref.loss, rtol=1e-5)
     torch.testing.assert_close(agent.online.grad, ref.grad, atol=1e-5, rtol=1e-5)
-    opt = torch.optim.Adam([ref], lr=cfg.lr)
-    opt.step()
-    torch.testing.assert_close(agent.online.detach(), ref.detach(), atol=1e-6, rtol=0)
+    torch.testing.assert_close(agent.online.detach(), ref.online, atol=1e-6, rtol=0)
 
 
 def test_member_gradient_depends_only_on_its_own_batch():
@@ -68,7 +47,7 @@ def test_member_gradient_depends_only_on_its_own_batch():
     changed.reward[2] += 1.0
     agent.update(changed)
     after = net.views(agent.online.grad, 4)
-    for name in net.LAYER_SHAPES:
+    for name in spaces.LAYER_SHAPES:
         for k in (0, 1, 3):
             assert torch.equal(before[name][k], after[name][k]), (name, k)
         assert not torch.equal(before[name][2], after[name][2]), name
@@ -169,6 +148,7 @@ def _cluster(rng: np.random.Generator, n: int, centre: float) -> np.ndarray:
     return np.clip(o, -1, 1)
 
 
+@pytest.mark.slow
 def test_ensemble_learns_known_values_and_is_uncertain_off_its_data():
     """One-step MDP: every transition is terminal with reward 5 + a, so Q(s, a) = 5 + a.
     Each member trains on its own disjoint set of states from one cluster; afterwards Q fits

@@ -5,6 +5,7 @@ The stack itself runs under podman in `make deploy-test` (deploy/deploy_check.py
 """
 from __future__ import annotations
 
+import ipaddress
 import json
 import os
 import re
@@ -62,11 +63,17 @@ def test_compose_file_is_valid_and_complete():
     for name in ("replay", "learner", "actor", "eval"):      # Prometheus reaches every role
         assert "metrics.host=0.0.0.0" in services[name] and "metrics.port=9400" in services[name]
     assert "run:/data/run" in services["learner"] and "run:/data/run" in services["replay"]
+    for name, block in services.items():                     # every container on the stack's own network
+        assert re.search(r"^    networks:\n      rpf: (null|\{\})$", block, re.M), f"{name}: {block}"
+    subnet = re.search(r"^networks:\n  rpf:\n(?:    .*\n)*?\s+- subnet: (\S+)$", res.stdout, re.M)
+    assert subnet and ipaddress.ip_network(subnet.group(1)).subnet_of(ipaddress.ip_network("198.18.0.0/15")), \
+        res.stdout
 
 
 @needs_compose
 def test_compose_endpoints_come_from_the_environment():
-    env = {**os.environ, "RPF_REPLAY_CONNECT": "tcp/198.18.0.1:7447", "RPF_CPUS_ACTOR": "1"}
+    env = {**os.environ, "RPF_REPLAY_CONNECT": "tcp/198.18.0.1:7447", "RPF_CPUS_ACTOR": "1",
+           "RPF_SUBNET": "198.18.7.0/24"}
     res = subprocess.run(["docker-compose", "-f", str(COMPOSE), "config"], capture_output=True, text=True,
                          env=env, timeout=60)
     assert res.returncode == 0, res.stderr
@@ -74,6 +81,7 @@ def test_compose_endpoints_come_from_the_environment():
     assert "transport.replay_listen=tcp/198.18.0.1:7447" in services["actor"]
     assert "transport.replay_listen=tcp/198.18.0.1:7447" in services["learner"]
     assert "cpuset: '1'" in services["actor"]
+    assert "- subnet: 198.18.7.0/24" in res.stdout
 
 
 BREAKAGES = {
@@ -157,3 +165,26 @@ def test_healthcheck_command_exit_codes(tmp_path, sleeper):
     _marker(RunDir(tmp_path), "learner", sleeper.pid)
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert res.returncode == 0 and "serving" in res.stdout, res.stdout + res.stderr
+
+
+def test_the_image_build_takes_its_debian_mirror_from_the_machines_apt_sources(tmp_path):
+    """deploy/build_image.sh debootstraps from the bookworm mirror apt itself uses (deb822 .sources
+    or one-line .list files; the security archive is not a mirror), or DEBIAN_MIRROR."""
+    def mirror(apt: Path, **env: str) -> subprocess.CompletedProcess:
+        clean = {k: v for k, v in os.environ.items() if k != "DEBIAN_MIRROR"}
+        return subprocess.run([str(DEPLOY / "build_image.sh"), "--print-mirror"], capture_output=True, text=True,
+                              env={**clean, "APT_DIR": str(apt), **env}, timeout=30)
+
+    deb822, one_line, empty = (tmp_path / n for n in ("deb822", "one_line", "empty"))
+    for d in (deb822, one_line, empty):
+        (d / "sources.list.d").mkdir(parents=True)
+    (deb822 / "sources.list.d" / "debian.sources").write_text(
+        "Types: deb\nURIs: http://security.example/debian-security\nSuites: bookworm-security\nComponents: main\n\n"
+        "Types: deb\nURIs: http://mirror.example/debian\nSuites: bookworm bookworm-updates\nComponents: main\n")
+    (one_line / "sources.list").write_text("deb http://security.example/debian-security bookworm-security main\n"
+                                           "deb [arch=amd64] http://other.example/debian bookworm main\n")
+    assert mirror(deb822).stdout.strip() == "http://mirror.example/debian"
+    assert mirror(one_line).stdout.strip() == "http://other.example/debian"
+    assert mirror(empty).returncode != 0
+    assert mirror(empty, DEBIAN_MIRROR="http://given.example/debian").stdout.strip() == "http://given.example/debian"
+    assert "deb.debian.org" not in (DEPLOY / "build_image.sh").read_text()

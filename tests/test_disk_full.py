@@ -24,6 +24,8 @@ from rpf.learner.learner_worker import LearnerWorker
 from rpf.replay.client import ReplayWriter
 from rpf.replay.service import ReplayService
 
+pytestmark = pytest.mark.slow      # real processes (make test-fast leaves them out)
+
 
 @pytest.fixture
 def small_fs(tmp_path):

@@ -16,6 +16,7 @@ import pytest
 from eval_helpers import new_agent, save_run_checkpoint, write_run_config
 from rpf.actors.environment_loop import EpisodeResult, run_episode, run_test_episodes
 from rpf.actors.policy_actor import PolicyActor, SumoDriverActor
+from rpf.common.c_v_safe import calibrated_value, calibration_path, read_calibration, read_run_threshold
 from rpf.common.config import EnvConfig, load_config
 from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.common.spaces import N_ACTIONS, SAFE_ACTION
@@ -194,6 +195,34 @@ def test_bad_inputs_give_clear_errors_and_nonzero_exit(run_dir, tmp_path, capsys
     assert proc.returncode == 1 and "corrupt" in proc.stderr
 
 
+def test_calibrate_stores_the_models_c_v_safe_and_the_safe_policy_uses_it(run_dir, tmp_path, capsys):
+    """rpf-eval --calibrate: 2 x the greedy mean c_v over the test episodes, beside the checkpoint;
+    then --policy safe takes it by itself (and says so), --c-v-safe still overrides."""
+    src = run_dir / "checkpoints" / "ckpt_0000050000.pt"
+    run = tmp_path / "run"
+    write_run_config(run, ["eval.n_episodes=3"])
+    ckpt = run / "checkpoints" / src.name
+    ckpt.parent.mkdir(parents=True)
+    ckpt.write_bytes(src.read_bytes())
+    assert main(["--checkpoint", str(ckpt), "--no-progress"]) == 0
+    greedy = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert (greedy["c_v_safe"], greedy["c_v_safe_source"]) == (0.02, "paper")        # nothing calibrated yet
+    assert greedy["c_v_safe_calibrated"] == calibrated_value(greedy["cv_mean"])
+    assert main(["--calibrate", "--checkpoint", str(ckpt), "--no-progress"]) == 0
+    cal = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert cal["c_v_safe"] == greedy["c_v_safe_calibrated"] and cal["n_episodes"] == 3
+    assert read_calibration(ckpt).c_v_safe == cal["c_v_safe"] and calibration_path(ckpt).is_file()
+    assert main(["--checkpoint", str(ckpt), "--policy", "safe", "--no-progress"]) == 0
+    safe = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert (safe["c_v_safe"], safe["c_v_safe_source"]) == (cal["c_v_safe"], "calibrated")
+    assert main(["--checkpoint", str(ckpt), "--policy", "safe", "--c-v-safe", "0.5", "--no-progress"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["c_v_safe_source"] == "override"
+    dqn = run_dir / "checkpoints" / "ckpt_0000100000.pt"
+    assert main(["--calibrate", "--checkpoint", str(dqn), "--out", str(tmp_path / "o")]) == 1
+    assert "needs an ensemble" in capsys.readouterr().err
+    assert main(["--calibrate"]) == 2 and main(["--calibrate", "--checkpoint", str(ckpt), "--c-v-safe", "1"]) == 2
+
+
 def _wait_rows(history: Path, n: int, proc: subprocess.Popen, timeout: float = 90.0) -> list[dict]:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -206,6 +235,7 @@ def _wait_rows(history: Path, n: int, proc: subprocess.Popen, timeout: float = 9
     raise AssertionError(f"history.csv has {len(read_history(history))} rows, waited for {n}")
 
 
+@pytest.mark.slow
 def test_watch_picks_up_new_checkpoints_and_restarts_without_duplicates(tmp_path):
     run = tmp_path / "run"
     write_run_config(run, ["eval.n_episodes=2", "eval.poll_s=0.2"])
@@ -233,3 +263,8 @@ def test_watch_picks_up_new_checkpoints_and_restarts_without_duplicates(tmp_path
     assert [r["checkpoint"] for r in read_history(history)] == ["ckpt_0000050000.pt", "ckpt_0000100000.pt"]
     assert "2 checkpoint evaluations already in" in again.stderr
     assert os.path.exists(run / "eval" / "ckpt_0000100000" / "greedy" / "episodes.csv")
+    # each evaluated checkpoint calibrated (its c_v_safe beside it), the newest is the run's threshold
+    cals = {name: read_calibration(run / "checkpoints" / name) for name in ("ckpt_0000050000.pt", "ckpt_0000100000.pt")}
+    assert all(c is not None and c.n_episodes == 2 for c in cals.values()) and len(cals) == 2
+    assert read_run_threshold(run / "status" / "c_v_safe.json") == cals["ckpt_0000100000.pt"]
+    assert float(rows[1]["c_v_safe_calibrated"]) == cals["ckpt_0000100000.pt"].c_v_safe

@@ -25,6 +25,7 @@ def _evaluate_run(run_dir, cache):
         ev.close()
 
 
+@pytest.mark.slow
 def test_figures_from_a_short_real_run(tmp_path):
     data = collect_random_transitions(n_episodes=8)
     assert len(data["action"]) >= 32

@@ -1,4 +1,4 @@
-"""The env as a Gymnasium user meets it (README "Use the environment"): gym.make with config
+"""The env as a Gymnasium user meets it (docs/environment.md, "Use the environment"): gym.make with config
 options, check_env on an env made by gym.make, vector envs of 4, rgb_array frames and a video
 written by RecordVideo.  Real SUMO throughout (libsumo for the first env, TraCI after it)."""
 from __future__ import annotations
@@ -136,17 +136,33 @@ def test_render_without_a_render_mode_says_how_to_get_one():
         env.close()
 
 
-def test_the_readme_section_runs_and_shows_the_shipped_examples(tmp_path):
-    """README "Use the environment": its Python runs as written (in a fresh interpreter, as a
-    user's script), and it quotes examples/train_sb3.py and examples/my_cases.toml, which
-    tests/test_sb3.py and tests/test_ood_cases.py run, word for word."""
+def _doc_section(path: Path, heading: str) -> str:
+    """The text of a Markdown section: from the line `heading` to the next heading of its level or
+    above (outside code blocks, whose `# comments` are no headings), or to the end of the file."""
+    lines = path.read_text().splitlines(keepends=True)
+    start = lines.index(heading + "\n")
+    level = len(heading) - len(heading.lstrip("#"))
+    in_code = False
+    for i in range(start + 1, len(lines)):
+        line = lines[i]
+        if line.startswith("```"):
+            in_code = not in_code
+        elif not in_code and re.match(rf"#{{1,{level}}} ", line):
+            return "".join(lines[start:i])
+    return "".join(lines[start:])
+
+
+def test_the_docs_section_runs_and_shows_the_shipped_examples(tmp_path):
+    """docs/environment.md "Use the environment": its Python runs as written (in a fresh
+    interpreter, as a user's script), and it quotes examples/train_sb3.py, which tests/test_sb3.py
+    runs, word for word; docs/evaluation.md "Your own OOD cases" quotes examples/my_cases.toml,
+    which tests/test_ood_cases.py runs, word for word."""
     root = Path(__file__).resolve().parents[1]
-    readme = (root / "README.md").read_text()
-    section = readme[readme.index("## Use the environment"):]
-    section = section[:section.index("\n## ")]
+    section = _doc_section(root / "docs" / "environment.md", "## Use the environment")
+    cases = _doc_section(root / "docs" / "evaluation.md", "### Your own OOD cases")
     script = (root / "examples" / "train_sb3.py").read_text()
     assert "```python\n" + script[script.index("import argparse"):] + "```" in section
-    assert "```toml\n" + (root / "examples" / "my_cases.toml").read_text() + "```" in section
+    assert "```toml\n" + (root / "examples" / "my_cases.toml").read_text() + "```" in cases
     blocks = re.findall(r"```python\n(.*?)```", section, re.S)
     assert len(blocks) == 3
     code = blocks[0] + "envs.close()\n" + blocks[1]     # gym.make, check_env, vector envs; the video

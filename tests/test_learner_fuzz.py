@@ -8,11 +8,12 @@ import csv
 
 import msgpack
 import numpy as np
+import pytest
 
 from rpf.common.batches import SampledBatch
 from rpf.common.config import load_config
 from rpf.common.transport import Transport, free_tcp_port
-from rpf.common.wire import EpisodeStatsMsg, SampledBatchMsg, encode
+from rpf.common.wire import SCHEMA_VERSION, EpisodeStatsMsg, SampledBatchMsg, encode
 from rpf.learner.episode_log import EpisodeLog
 from rpf.replay.client import BatchIterator
 
@@ -28,7 +29,7 @@ def _broken(rng: np.random.Generator, good: bytes, fields: dict[str, list]) -> b
         return rng.bytes(int(rng.integers(1, 200)))
     d = msgpack.unpackb(good, raw=False)
     if kind == 2:
-        d["v"] = int(rng.integers(2, 99))
+        d["v"] = [0, 1, SCHEMA_VERSION + 1, 99][int(rng.integers(4))]
     elif kind == 3:
         d[f"extra{int(rng.integers(3))}"] = 1
     else:
@@ -60,6 +61,7 @@ def test_episode_statistics_fuzz(tmp_path):
     assert all(r["seed"] == str(1000 + int(r["episode"])) for r in rows)
 
 
+@pytest.mark.slow
 def test_batches_over_zenoh_fuzz():
     cfg = load_config(None, [f"transport.replay_listen=tcp/127.0.0.1:{free_tcp_port()}", "agent.n_members=2",
                              "transport.namespace=bfuzz"])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from rpf.common.keys import Keys
 from rpf.common.wire import SampleCreditMsg
-from rpf.replay.learners import LearnerRegistry
+from rpf.replay.learner_registry import LearnerRegistry
 
 
 class RecordingPublisher:

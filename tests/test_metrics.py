@@ -20,6 +20,7 @@ from metrics_helpers import GET_PROMTOOL, PROMTOOL, promtool_check_metrics, samp
 from rpf.actors.actor_metrics import ActorMetrics
 from rpf.actors.environment_loop import EpisodeResult, StepRecord
 from rpf.common.batches import Transitions
+from rpf.common.c_v_safe import Threshold
 from rpf.common.config import ConfigError, load_config
 from rpf.common.metric_names import COUNTER, CV_BUCKETS, HISTOGRAM, REPLAY, ROLES, SUPERVISOR
 from rpf.common.metrics import BulkHistogram, MetricsError, ProcessMetrics
@@ -35,11 +36,11 @@ from rpf.replay.service import ReplayService
 
 REPO = Path(__file__).resolve().parents[1]
 needs_promtool = pytest.mark.skipif(PROMTOOL is None, reason=GET_PROMTOOL)
-LABELS = {"actor", "member", "reason", "side", "child", "policy"}     # each with a bounded set of values
+LABELS = {"actor", "member", "reason", "side", "child", "policy", "source"}   # each with a bounded set of values
 
 
-def test_metric_tables_follow_prometheus_conventions_and_readme_lists_them():
-    readme = (REPO / "README.md").read_text()
+def test_metric_tables_follow_prometheus_conventions_and_docs_list_them():
+    readme = (REPO / "docs" / "metrics.md").read_text()
     names = [m.name for table in ROLES.values() for m in table]
     assert len(names) == len(set(names))
     for table in ROLES.values():
@@ -49,7 +50,7 @@ def test_metric_tables_follow_prometheus_conventions_and_readme_lists_them():
             assert not re.search(r"_(ms|milliseconds|percent|count|sum|bucket)$", m.name), m.name
             assert set(m.labels) <= LABELS, m
             assert (m.kind == HISTOGRAM) == bool(m.buckets), m.name
-            assert re.search(rf"`{m.name}[`{{]", readme), f"README's Metrics table lacks {m.name}"
+            assert re.search(rf"`{m.name}[`{{]", readme), f"docs/metrics.md's metric table lacks {m.name}"
     assert CV_BUCKETS[0] == 1e-3 and CV_BUCKETS[-1] == 1e2 and 0.01 in CV_BUCKETS and 0.02 in CV_BUCKETS
 
 
@@ -78,11 +79,14 @@ def test_actor_metrics_tally_episodes_by_member_and_pass_promtool():
     m = ProcessMetrics("actor-3", load_config().metrics)
     counters = {"env_steps": 0, "weight_version": 7, "weights_age_s": 0.5, "sent": 0}
     am = ActorMetrics(m, 3, 10, lambda: counters)
+    assert ("rpf_actor_c_v_safe", (("actor", "3"), ("source", "calibrated"))) not in samples(m.text())
+    calibrated = Threshold(0.03, "calibrated", "the run's, from the learner")
     am.on_episode(4, _episode([0.005, 0.03, math.inf, 2.0], collision=True, off_road=True, near=(2, 1),
-                              lane_changes=1, ret=-7.0), env_steps=4)
+                              lane_changes=1, ret=-7.0), env_steps=4, threshold=calibrated)
     counters["env_steps"] = 104
-    am.on_episode(4, _episode([0.01] * 100, ret=80.0), env_steps=104)
-    am.on_episode(0, _episode([math.nan] * 3), env_steps=107)       # K=1: c_v undefined, not counted
+    am.on_episode(4, _episode([0.01] * 100, ret=80.0), env_steps=104, threshold=calibrated)
+    am.on_episode(0, _episode([math.nan] * 3), env_steps=107,       # K=1: c_v undefined, not counted
+                  threshold=Threshold(0.02, "paper", "none"))
     s = samples(m.text())
     a4, a0 = (("actor", "3"), ("member", "4")), (("actor", "3"), ("member", "0"))
     assert s[("rpf_actor_episodes_total", a4)] == 2 and s[("rpf_actor_episodes_total", a0)] == 1
@@ -96,6 +100,8 @@ def test_actor_metrics_tally_episodes_by_member_and_pass_promtool():
     assert s[("rpf_actor_chosen_action_cv_count", actor)] == 103
     assert s[("rpf_actor_chosen_action_cv_bucket", (("actor", "3"), ("le", "0.01")))] == 101
     assert s[("rpf_actor_chosen_action_cv_nonfinite_total", actor)] == 1
+    assert s[("rpf_actor_chosen_action_cv_above_safe_total", actor)] == 3          # 0.03 (at), inf, 2.0
+    assert s[("rpf_actor_c_v_safe", (("actor", "3"), ("source", "calibrated")))] == 0.03   # not the K=1 one
     assert s[("rpf_actor_episode_return_bucket", (("actor", "3"), ("le", "0.0")))] == 1
     assert ("rpf_actor_episode_return_sum", actor) not in s          # returns can be negative (OpenMetrics)
     assert s[("rpf_actor_episode_length_steps_sum", actor)] == 107

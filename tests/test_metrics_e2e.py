@@ -23,7 +23,7 @@ from metrics_helpers import GET_PROMTOOL, PROMTOOL, promtool_check_metrics, samp
 from rpf.common.metrics import free_base_port
 from rpf.common.transport import free_tcp_port
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 REPO = Path(__file__).resolve().parents[1]
 PROMETHEUS = shutil.which("prometheus")
 GET_PROMETHEUS = GET_PROMTOOL.replace("promtool", "prometheus", 1)

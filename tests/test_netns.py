@@ -2,7 +2,7 @@
 
 The "service host" namespace runs rpf-replay and rpf-learner listening on its own address,
 the "actor host" namespace an rpf-actor connecting to them with explicit Zenoh endpoints:
-the commands of README "Actors on other hosts".  Passes when the actor's transitions arrive in
+the commands of docs/distributed.md, "Actors on other hosts".  Passes when the actor's transitions arrive in
 replay (the learner reports replay's insert count, and the only source is the actor) and
 weights newer than the first come back to the actor (its episode rows carry them).  Addresses
 come from 198.18.0.0/15 (reserved for such tests); names are unique per run; the namespaces
@@ -25,9 +25,9 @@ from security_helpers import make_ca, make_credentials, make_server_cert
 
 from rpf.common.config import load_config, save_config
 from rpf.common.run_dir import RunDir
-from rpf.deploy.readiness import wait_ready
+from rpf.deploy.wait_ready import wait_ready
 
-pytestmark = pytest.mark.timeout(180)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
 
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -122,7 +122,7 @@ def _episodes(run_dir: RunDir) -> list[dict]:
 
 def _security(secure: bool, hosts: TwoHosts, d: Path) -> tuple[str, dict[str, list[str]]]:
     """(endpoint scheme, config overrides per kind of process: "service", "actor", and the
-    strangers "no_tls", "wrong_ca", "wrong_password") for README "Faults and security"."""
+    strangers "no_tls", "wrong_ca", "wrong_password") for docs/distributed.md."""
     if not secure:
         return "tcp", {"service": [], "actor": []}
     ca = make_ca(d)
@@ -148,7 +148,7 @@ def _config(base: list[str], extra: list[str], path: Path) -> Path:
 
 @pytest.mark.parametrize("secure", [False, True], ids=["plain", "tls_auth"])
 def test_actor_in_another_namespace_feeds_replay_and_gets_weights(hosts, tmp_path, secure):
-    """Plain: the README's commands.  tls_auth: the same over TLS with user/password; strangers
+    """Plain: the commands of docs/distributed.md.  tls_auth: the same over TLS with user/password; strangers
     in the actor's namespace (without TLS, trusting another CA, with a wrong password) can
     neither insert, nor receive weights, nor query status."""
     scheme, sec = _security(secure, hosts, tmp_path)

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from learner_helpers import random_obs, stacked
+from rpf.common import spaces
 from rpf.common.spaces import EGO, MASK, N_SLOTS, OBS_DIM, VEHICLES
 from rpf.learner import network as net
 from rpf.learner.fast_pass import MemberPass
@@ -102,7 +103,7 @@ def test_absent_slots_cannot_change_the_output():
 def test_init_is_the_authors_keras_glorot_and_independent_per_member():
     k = 10
     p = net.views(net.init_flat(k, torch.Generator().manual_seed(0)), k)
-    for name, shape in net.LAYER_SHAPES.items():
+    for name, shape in spaces.LAYER_SHAPES.items():
         v = p[name]
         if name.startswith("b"):
             assert torch.count_nonzero(v) == 0                  # biases zero
@@ -130,8 +131,8 @@ def test_glorot_priors_spread_about_twice_as_wide_as_pytorch_default():
 
     def linear_default():
         parts = []
-        for name, shape in net.LAYER_SHAPES.items():
-            bound = 1 / math.sqrt(net.LAYER_SHAPES["w" + name[1:]][0])
+        for name, shape in spaces.LAYER_SHAPES.items():
+            bound = 1 / math.sqrt(spaces.LAYER_SHAPES["w" + name[1:]][0])
             parts.append(((torch.rand((k, *shape), generator=gen) * 2 - 1) * bound).reshape(-1))
         return torch.cat(parts)
 

@@ -13,7 +13,7 @@ from replay_helpers import numbered as _numbered
 from rpf.common.batches import Transitions
 from rpf.common.config import load_config
 from rpf.common.transport import Transport, free_tcp_port
-from rpf.common.wire import TransitionsMsg, encode
+from rpf.common.wire import SCHEMA_VERSION, TransitionsMsg, encode
 from rpf.replay.client import ReplayWriter, replay_status
 from rpf.replay.service import ReplayService
 
@@ -97,7 +97,8 @@ def _missing_column(d, rng):
 
 
 MUTATORS = {   # name -> (mutate(dict, rng) -> message object, expected reason)
-    "version": (lambda d, rng: {**d, "v": [0, 2, 99, "1", None][rng.integers(5)]}, "version"),
+    "version": (lambda d, rng: {**d, "v": [0, SCHEMA_VERSION + 1, 99, str(SCHEMA_VERSION), None][rng.integers(5)]},
+                "version"),
     "missing": (_missing, "missing_field"),
     "missing_column": (_missing_column, "missing_field"),
     "extra": (lambda d, rng: {**d, f"x{rng.integers(9)}": 1}, "unknown_field"),
@@ -179,6 +180,7 @@ def test_handler_fuzz_10000_bad_interleaved_with_good(tmp_path):
     svc.sample_batch().batch.validate()           # still serving
 
 
+@pytest.mark.slow
 def test_zenoh_fuzz_bad_and_good_over_the_wire(tmp_path):
     cfg = cfg_for(tmp_path)
     svc = ReplayService(cfg, restore=False)
@@ -243,7 +245,7 @@ def _mutated_small(rng, good: dict) -> bytes:
     elif kind == 3:
         del d[name]
     elif kind == 4:
-        d["v"] = [0, 2, "1"][int(rng.integers(3))]
+        d["v"] = [0, SCHEMA_VERSION + 1, str(SCHEMA_VERSION)][int(rng.integers(3))]
     elif kind == 5:
         d["t"] = ["transitions", "weights", "", 5][int(rng.integers(4))]
     elif kind == 6:
@@ -312,6 +314,7 @@ def test_credit_and_control_fuzz_10000_each_with_good_ones_interleaved(tmp_path)
         svc.learners._transport.close()
 
 
+@pytest.mark.slow
 def test_status_queries_with_junk_payloads_are_answered_and_change_nothing(tmp_path):
     cfg = cfg_for(tmp_path)
     svc = ReplayService(cfg, restore=False)

@@ -10,17 +10,20 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from rpf.common.config import load_config, save_config
 from rpf.common.keys import Keys
 from rpf.common.run_dir import RunDir
 from rpf.common.transport import Transport, free_tcp_port
 from rpf.common.wire import StatusMsg, WeightsMsg, decode, encode
 from rpf.deploy.deploy_rates import cpu_seconds
-from rpf.deploy.readiness import wait_ready
+from rpf.deploy.wait_ready import wait_ready
 from rpf.learner.agent import EnsembleAgent
 from rpf.replay.client import replay_status
 
 OUTAGE_S = 120.0
+pytestmark = pytest.mark.slow
 
 
 def _rss_mb(pid: int) -> float:
@@ -83,7 +86,10 @@ def test_actor_waits_out_a_two_minute_replay_outage_without_spinning_or_growing(
             time.sleep(0.5)
         rs = replay_status(learner, cfg)
         assert rs["size"] >= s["sent"] - 4 * cfg.actor.send_every   # all but the window in flight
-        assert rs["duplicates"] >= 0 and actor.poll() is None
+        while (after := actor_status()) is None:                # read after replay's size
+            assert time.monotonic() < deadline + 30, "the actor stopped answering"
+        assert rs["size"] <= after["sent"]                     # nothing stored twice (resends dropped)
+        assert actor.poll() is None
     finally:
         for p in (actor, replay):
             if p.poll() is None:

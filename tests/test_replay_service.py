@@ -21,7 +21,7 @@ from rpf.common.readiness import clear_ready, mark_ready
 from rpf.common.run_dir import RunDir
 from rpf.common.transport import Transport, free_tcp_port
 from rpf.common.wire import TransitionsMsg, encode
-from rpf.deploy.readiness import wait_ready
+from rpf.deploy.wait_ready import wait_ready
 from rpf.replay.client import BatchIterator, ReplayWriter, replay_status
 from rpf.replay.service import ReplayService
 from rpf.replay.snapshot import SnapshotError
@@ -118,6 +118,7 @@ def test_learner_gets_k_by_32_batches_inside_each_members_mask(running):
     it.close()
 
 
+@pytest.mark.slow
 def test_rate_limit_holds_the_writer_back_then_releases_it(running):
     cfg, svc, client = running("replay.learning_starts=200", "replay.error_buffer=100",
                                "replay.writer_window=2")
@@ -201,6 +202,7 @@ def _wait_status(t: Transport, cfg, timeout: float = 20.0) -> dict:
     raise AssertionError("service did not answer status queries")
 
 
+@pytest.mark.slow
 def test_service_process_sigterm_snapshot_restart_restore(tmp_path):
     port = free_tcp_port()
     args = [f"transport.replay_listen=tcp/127.0.0.1:{port}", f"transport.namespace=p{port}",
@@ -228,7 +230,8 @@ def test_service_process_sigterm_snapshot_restart_restore(tmp_path):
         proc = _start(args)
         assert w.flush(30)                         # resent to the new instance
         st = replay_status(client, cfg)
-        assert st["restored_inserts"] == 500 and st["size"] == 600 and st["duplicates"] >= 0
+        assert st["restored_inserts"] == 500 and st["size"] == 600   # each transition once: resends dropped
+        assert st["messages_stored"] == 6                              # 5 restored, the one sent while down
         code, out = _stop(proc)
         assert code == 128 + signal.SIGTERM, out           # stopped, not finished
         proc = _start(args, "--no-restore")
@@ -407,6 +410,7 @@ def test_a_snapshot_holds_whole_messages_and_the_last_whole_one_per_writer(tmp_p
     assert np.array_equal(back.buffer.reward[:60], np.arange(60, dtype=np.float32))
 
 
+@pytest.mark.slow
 def test_a_restarted_learner_gets_its_lost_updates_granted_again(running):
     """The rate limiter's sample count follows the learner's updates when a learner connects:
     a learner resumed from a checkpoint at 5 updates (after 20 were applied and lost) may draw
@@ -434,6 +438,7 @@ def test_a_restarted_learner_gets_its_lost_updates_granted_again(running):
     resumed.close()
 
 
+@pytest.mark.slow
 def test_a_second_replay_or_learner_on_one_run_directory_is_refused(tmp_path):
     """One replay and one learner per run: the second of either exits 1 naming the first's pid."""
     from rpf.common.role_lock import RoleLock
@@ -460,6 +465,7 @@ def test_a_second_replay_or_learner_on_one_run_directory_is_refused(tmp_path):
     RoleLock(RunDir(tmp_path), "replay").release()               # free again once the first is gone
 
 
+@pytest.mark.slow
 def test_another_runs_writer_can_neither_insert_nor_read_status(tmp_path):
     """A real service process of run 'runA'; this process plays a stranger run, then runA."""
     from rpf.common import wire
@@ -492,6 +498,7 @@ def test_another_runs_writer_can_neither_insert_nor_read_status(tmp_path):
         client.close()
 
 
+@pytest.mark.slow
 def test_a_newer_learner_epoch_supersedes_the_older_learner(running):
     """Two learners in one namespace: batches go to the newest epoch only; the older one's
     credits are refused and counted, so the two never split the samples."""

@@ -1,20 +1,29 @@
-"""The shipped models reproduce the shipped numbers exactly (results/expected.json).
+"""The shipped models reproduce the shipped numbers (results/expected.json), on any x86-64 CPU.
 
 Evaluation is deterministic, so a change to the env, the acting model or the evaluation code
-that moves any number the results report fails here; regenerate results/ then (README:
-results/make_results.py) and say why in the change."""
+that moves any number the results report fails here; regenerate results/ then (docs/benchmarks.md:
+results/make_results.py) and say why in the change.  What is discrete is compared exactly, floats
+to evaluation/reproduce.REL_TOL: another CPU's kernels move c_v in the 8th-9th digit (an AMD EPYC
+without AVX-512 did: OPENBLAS_CORETYPE=Haswell reproduces its numbers here), and such a drift is
+no change of the results."""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from rpf.common.c_v_safe import calibration_path, file_sha256, read_calibration
 from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import load_config
 from rpf.evaluation.outputs import json_ready
-from rpf.evaluation.reproduce import fingerprint
+from rpf.evaluation.reproduce import REL_TOL, compare, decision_margins, fingerprint
 
+pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[1]
 EXPECTED = REPO / "results" / "expected.json"
 
@@ -26,16 +35,103 @@ def expected() -> dict:
     return json.loads(EXPECTED.read_text())
 
 
+def _config(expected: dict):
+    return load_config(REPO / "results" / "runs" / Path(expected["models"]["rpf"]).stem / "config.toml",
+                       ["run_dir=/nonexistent"])
+
+
+def _models(expected: dict) -> tuple[Path, Path]:
+    return tuple(REPO / expected["models"][a] for a in ("rpf", "dqn"))
+
+
+def _check(got: dict, expected: dict, rpf: Path, dqn: Path, c_v_safe: float | None = None) -> None:
+    """Fail with every difference, and where a discrete one is among them, how close the
+    nearest decisions were (a near-tie of Q or of c_v at the threshold flips on another CPU)."""
+    got = json.loads(json.dumps(json_ready(got)))
+    diffs = compare(got, {k: v for k, v in expected.items() if k != "models"})
+    if diffs:
+        discrete = [d for d in diffs if d.endswith("(exact)")]
+        note = ""
+        if discrete:
+            margins = decision_margins(rpf, dqn, _config(expected), c_v_safe)
+            note = (f"\n{len(discrete)} discrete difference(s): the closest decisions of the test episodes, "
+                    f"relative gaps (best vs runner-up mean Q; |c_v - c_v_safe| / c_v_safe): {margins}. "
+                    f"A gap near {REL_TOL:g} means another CPU's rounding can flip that action; a large "
+                    f"one means the code changed what the agents do.")
+        pytest.fail("the shipped numbers differ:\n" + "\n".join(diffs) + note)
+
+
 def test_shipped_models_are_the_algorithms_they_claim(expected):
-    rpf, dqn = (read_acting_checkpoint(REPO / expected["models"][a]) for a in ("rpf", "dqn"))
+    rpf, dqn = (read_acting_checkpoint(p) for p in _models(expected))
     assert (rpf.algo, rpf.k, rpf.beta) == ("rpf", 10, 50.0)
     assert (dqn.algo, dqn.k, dqn.beta) == ("dqn", 1, 0.0)
 
 
-def test_shipped_models_reproduce_the_shipped_numbers_exactly(expected):
-    rpf, dqn = (REPO / expected["models"][a] for a in ("rpf", "dqn"))
-    cfg = load_config(REPO / "results" / "runs" / Path(expected["models"]["rpf"]).stem / "config.toml",
-                      ["run_dir=/nonexistent"])
-    got = json.loads(json.dumps(json_ready(fingerprint(rpf, dqn, cfg, expected["c_v_safe"]))))
-    want = {k: v for k, v in expected.items() if k != "models"}
-    assert got == want
+def test_the_shipped_rpf_models_carry_their_calibrated_c_v_safe(expected):
+    """results/RESULTS.md: 2 x 0.049 -> 0.098 (seed 0), 2 x 0.039 -> 0.077 (seed 1), each for its file."""
+    for name, want in (("rpf_seed0", 0.098), ("rpf_seed1", 0.077)):
+        model = REPO / "results" / "models" / f"{name}.pt"
+        cal = read_calibration(model)
+        assert cal is not None, f"{calibration_path(model)} is missing or belongs to another file"
+        assert (cal.c_v_safe, cal.n_episodes, cal.sha256) == (want, 100, file_sha256(model))
+        assert read_acting_checkpoint(model).calibration == cal
+    assert expected["c_v_safe"] == 0.098 and expected["c_v_safe_source"] == "calibrated"
+
+
+def test_shipped_models_reproduce_the_shipped_numbers(expected):
+    rpf, dqn = _models(expected)
+    _check(fingerprint(rpf, dqn, _config(expected)), expected, rpf, dqn)
+
+
+@pytest.mark.parametrize("kernels", ["OPENBLAS_CORETYPE=Haswell", "OPENBLAS_CORETYPE=Prescott "
+                                     "NPY_DISABLE_CPU_FEATURES=AVX512F,AVX512CD,AVX512_SKX NUMBA_CPU_NAME=generic"])
+def test_the_numbers_hold_with_other_cpu_kernels(expected, kernels):
+    """The fingerprint computed on other SIMD paths (OpenBLAS's AVX2 kernels: the numbers of an AMD
+    EPYC without AVX-512; SSE3 only, numpy without AVX-512, numba for a generic CPU) still
+    passes: floats drift in the last digits, nothing discrete moves."""
+    env = {**os.environ, **dict(kv.split("=", 1) for kv in kernels.split())}
+    code = ("import json, sys\nfrom pathlib import Path\nfrom rpf.common.config import load_config\n"
+            "from rpf.evaluation.outputs import json_ready\nfrom rpf.evaluation.reproduce import fingerprint\n"
+            "rpf, dqn, config = sys.argv[1:4]\n"
+            "cfg = load_config(config, ['run_dir=/nonexistent'])\n"
+            "print(json.dumps(json_ready(fingerprint(Path(rpf), Path(dqn), cfg))))\n")
+    rpf, dqn = _models(expected)
+    config = REPO / "results" / "runs" / rpf.stem / "config.toml"
+    r = subprocess.run([sys.executable, "-c", code, str(rpf), str(dqn), str(config)], env=env, capture_output=True,
+                       text=True, timeout=240, cwd=REPO)
+    assert r.returncode == 0, r.stderr[-2000:]
+    _check(json.loads(r.stdout.strip().splitlines()[-1]), expected, rpf, dqn)
+
+
+def test_a_last_ulp_change_of_every_weight_still_passes(expected, tmp_path):
+    """Every weight of both models moved by one ulp up or down (np.nextafter, random signs): the
+    kind of change another CPU's rounding makes, on this CPU.  The calibration belongs to the
+    original file, so the threshold is given."""
+    import torch
+
+    rng = np.random.default_rng(0)
+    moved = []
+    for path in _models(expected):
+        data = torch.load(path, map_location="cpu", weights_only=True)
+        for key in ("online", "prior"):
+            t = data["agent"].get(key)
+            if hasattr(t, "numpy"):
+                a = t.numpy()
+                towards = np.where(rng.random(a.shape) < 0.5, np.float32(-np.inf), np.float32(np.inf))
+                data["agent"][key] = torch.from_numpy(np.nextafter(a, towards).astype(np.float32))
+        out = tmp_path / path.name
+        torch.save(data, out)
+        moved.append(out)
+    got = fingerprint(moved[0], moved[1], _config(expected), expected["c_v_safe"])
+    got["c_v_safe_source"] = "calibrated"              # given here, calibrated in the shipped run
+    cv = got["test_episodes"]["rpf_greedy"]["cv_mean"]
+    assert cv != expected["test_episodes"]["rpf_greedy"]["cv_mean"], "the perturbation changed nothing"
+    _check(got, expected, moved[0], moved[1], expected["c_v_safe"])
+
+
+def test_compare_takes_floats_to_the_tolerance_and_the_rest_exactly():
+    want = {"a": 1.0, "n": 3, "s": "x", "l": [0.5, None, True]}
+    assert compare({"a": 1.0 + 1e-8, "n": 3, "s": "x", "l": [0.5 * (1 + 1e-7), None, True]}, want) == []
+    diffs = compare({"a": 1.001, "n": 4, "s": "y", "l": [0.5, 0.0, False]}, want)
+    assert len(diffs) == 5 and sum(d.endswith("(exact)") for d in diffs) == 4
+    assert compare({"a": 1.0}, want)[0].startswith(".n: missing")

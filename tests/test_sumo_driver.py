@@ -15,6 +15,7 @@ from rpf.highway.env import HighwayEnv
 CFG = EnvConfig()
 
 
+@pytest.mark.slow
 def test_sumo_driver_completes_the_100_test_episodes_without_collision():
     results = run_sumo_driver_episodes(TEST_SEEDS, CFG)
     assert [r.seed for r in results] == list(TEST_SEEDS)

@@ -16,8 +16,8 @@ from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
 from rpf.deploy.launcher import prepare_run_dir, progress_fields, saved_run_id
 from rpf.deploy.metrics_ports import check_listen_free
-from rpf.deploy.readiness import NotReadyError, wait_ready
 from rpf.deploy.supervisor import ChildSpec, Supervisor
+from rpf.deploy.wait_ready import NotReadyError, wait_ready
 
 
 def _poll_until(sup: Supervisor, pred, timeout: float = 20.0) -> None:
@@ -57,14 +57,15 @@ def test_progress_fields_before_and_after_data():
     assert progress_fields({})["ret"] == "-"
     f = progress_fields({"updates_per_s": 241.4, "transitions_per_s": 240.6, "env_steps_per_s": 250.2,
                          "recent_return": 31.25, "recent_collision_share": 0.2, "recent_cv_median": 0.01234,
-                         "recent_cv_above_safe": 0.25, "episodes": 7})
+                         "recent_cv_above_safe": 0.25, "episodes": 7, "c_v_safe": 0.098,
+                         "c_v_safe_source": "calibrated"})
     assert f == {"upd/s": "241", "tr/s": "241", "env/s": "250", "ret": "31.2", "col": "0.20",
-                 "cv": "0.0123", "cv>safe": "0.25", "ep": "7"}
+                 "cv": "0.0123", "cv>safe": "0.25", "c_v_safe": "0.098 (calibrated)", "ep": "7"}
 
 
 def _service_script(run_dir: RunDir, role: str, delay_s: float = 0.3) -> str:
     """A child that writes its readiness marker after `delay_s` the way replay and the learner
-    do (deploy/readiness.py's contract), then keeps serving."""
+    do (deploy/wait_ready.py's contract), then keeps serving."""
     marker = run_dir.ready_marker(role)
     return textwrap.dedent(f"""
         import json, os, pathlib, time

@@ -18,7 +18,8 @@ from rpf.learner.process import init_learner_process
 from rpf.learner.target_helper import TargetHelper, supported
 from rpf.replay.batch_slots import BatchSlots
 
-pytestmark = pytest.mark.skipif(not supported(), reason="the helper runs on x86-64 only")
+pytestmark = [pytest.mark.skipif(not supported(), reason="the helper runs on x86-64 only"),
+              pytest.mark.slow]                  # real helper processes (make test-fast leaves them out)
 K, B, SLOTS = 3, 8, 4
 
 

@@ -20,9 +20,11 @@ from pathlib import Path
 
 import pytest
 
+from rpf.common.c_v_safe import read_calibration, read_run_threshold
+from rpf.common.run_dir import RunDir
 from rpf.common.transport import free_tcp_port
 
-pytestmark = pytest.mark.timeout(420)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(420)]
 
 
 def _overrides(run_dir: Path, total: int) -> list[str]:
@@ -134,6 +136,10 @@ def test_rpf_run_survives_actor_sigkill_and_resumes(tmp_path):
     with open(run_dir / "eval" / "history.csv") as f:
         evaluated = {r["checkpoint"] for r in csv.DictReader(f) if r["policy"] == "greedy"}
     assert {c.name for c in ckpts} <= evaluated, log[-3000:]
+    # ... and calibrated each: its c_v_safe beside it, the newest is the run's (common/c_v_safe.py)
+    assert all(read_calibration(c) is not None for c in ckpts)
+    cal = read_run_threshold(RunDir(run_dir).c_v_safe)
+    assert cal is not None and cal.checkpoint == ckpts[-1].name and cal == read_calibration(ckpts[-1])
 
     # --resume continues from the newest checkpoint's counters and the replay snapshot.
     proc = _train(["--resume", "--actors", "1", "--no-eval", *_overrides(run_dir, 5500)])
@@ -145,6 +151,11 @@ def test_rpf_run_survives_actor_sigkill_and_resumes(tmp_path):
     st2 = _status(run_dir)
     assert st2["transitions"] >= 5500 and st2["updates"] > st["updates"]
     assert st2["weight_version"] > st["weight_version"]
+    # the resumed learner broadcasts the run's threshold, and the actors count their c_v against it
+    assert (st2["c_v_safe"], st2["c_v_safe_source"]) == (cal.c_v_safe, "calibrated")
+    with open(run_dir / "episodes.csv") as f:
+        resumed = list(csv.DictReader(f))[len(rows):]
+    assert resumed and {r["c_v_safe"] for r in resumed} == {f"{cal.c_v_safe:g}"}, resumed[:3]
 
 
 def test_dqn_run_stops_cleanly_on_sigint(tmp_path):

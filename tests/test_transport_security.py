@@ -14,7 +14,7 @@ from security_helpers import make_ca, make_credentials, make_server_cert
 from rpf.common.config import MetricsConfig, RunConfig, TransportConfig
 from rpf.common.transport import Transport, free_tcp_port, role_endpoints
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]
 
 
 def _listening_addresses(port: int) -> set[str]:

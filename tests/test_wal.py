@@ -90,6 +90,7 @@ def test_an_abandoned_service_is_recovered_exactly_from_snapshot_and_log(tmp_pat
     assert again.buffer.size == 100                          # only the new buffer's data
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("wal", [True, False])
 def test_a_learner_snapshot_request_writes_one_only_without_the_log(tmp_path, wal):
     """With the write-ahead log every acknowledged insert is durable already, so the learner's
@@ -114,6 +115,7 @@ def test_a_learner_snapshot_request_writes_one_only_without_the_log(tmp_path, wa
     assert svc.snapshot_path.exists() and svc.counters.snapshots == (1 if wal else 2)
 
 
+@pytest.mark.slow
 def test_sigkilled_replay_process_loses_no_acknowledged_transition(tmp_path):
     port = free_tcp_port()
     args = [f"transport.replay_listen=tcp/127.0.0.1:{port}",

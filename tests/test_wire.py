@@ -9,7 +9,7 @@ import pytest
 
 from rpf.common import wire
 from rpf.common.batches import FIELD_DTYPES, SampledBatch, Transitions
-from rpf.common.wire import WireError, decode, encode
+from rpf.common.wire import SCHEMA_VERSION, WireError, decode, encode
 
 
 def transitions(n: int = 5, seed: int = 0) -> Transitions:
@@ -71,6 +71,13 @@ def test_weights_round_trip():
     w = {"member.fc1.weight": np.arange(12, dtype=np.float32).reshape(3, 4), "b": np.zeros(0, np.float32)}
     m = decode(encode(wire.WeightsMsg(17, "rpf", 10, w, transitions=123, origin=2**62 - 1)))
     assert (m.version, m.algo, m.k, m.transitions, m.origin) == (17, "rpf", 10, 123, 2**62 - 1)
+    assert (m.c_v_safe, m.c_v_safe_source) == (0.0, "")                 # no threshold: receivers resolve their own
+    m = decode(encode(wire.WeightsMsg(1, "rpf", 10, w, c_v_safe=0.098, c_v_safe_source="calibrated")))
+    assert (m.c_v_safe, m.c_v_safe_source) == (0.098, "calibrated")
+    for bad in ((0.098, ""), (0.0, "paper"), (-0.1, "override"), (0.1, "guess")):
+        with pytest.raises(WireError) as e:
+            decode(encode(wire.WeightsMsg(1, "rpf", 10, w, c_v_safe=bad[0], c_v_safe_source=bad[1])))
+        assert e.value.reason == "value_range"
     assert set(m.weights) == set(w)
     assert all(np.array_equal(m.weights[n], w[n]) and m.weights[n].dtype == np.float32 for n in w)
 
@@ -92,6 +99,7 @@ def test_weights_of_a_real_agent_round_trip_with_0d_beta():
 def test_scalar_messages_round_trip():
     msgs = [
         wire.EpisodeStatsMsg(1, 2, 3, 4, np.float32(55.5), 100, False, True, 2, 3, 0.012, 0.25, 1, 8, 5000),
+        wire.EpisodeStatsMsg(1, 2, 3, 4, 55.5, 100, False, True, 2, 3, 0.012, 0.25, 1, 8, 5000, 0.098),
         wire.EpisodeStatsMsg(1, 2, 3, 0, -10.0, 7, True, False, 0, 0, None, None, 0, -1, 7),
         wire.StatusMsg("replay", {"size": np.int64(5), "rejected": {"dtype": 2}, "members": [1, 2], "x": 0.5}),
         wire.InsertAckMsg(7, 8, 9, 6, True),
@@ -105,7 +113,8 @@ def test_scalar_messages_round_trip():
     ep = decode(encode(msgs[0]))
     assert ep.ret == pytest.approx(55.5) and ep.off_road is True
     assert ep.cv_median == pytest.approx(0.012) and ep.cv_above_safe == 0.25 and ep.cv_nonfinite == 1
-    assert decode(encode(msgs[2])).counters == {"size": 5, "rejected": {"dtype": 2}, "members": [1, 2], "x": 0.5}
+    assert ep.c_v_safe is None and decode(encode(msgs[1])).c_v_safe == 0.098
+    assert decode(encode(msgs[3])).counters == {"size": 5, "rejected": {"dtype": 2}, "members": [1, 2], "x": 0.5}
 
 
 def test_big_endian_and_strided_arrays_are_normalised():
@@ -156,8 +165,8 @@ BAD_CASES = {
     "not_a_map": (pack([1, 2, 3]), "malformed"),
     "int_keys": (pack({1: 2}), "malformed"),
     "no_version": (pack({k: v for k, v in good().items() if k != "v"}), "missing_field"),
-    "version_2": (pack({**good(), "v": 2}), "version"),
-    "version_str": (pack({**good(), "v": "1"}), "version"),
+    "version_next": (pack({**good(), "v": SCHEMA_VERSION + 1}), "version"),
+    "version_str": (pack({**good(), "v": str(SCHEMA_VERSION)}), "version"),
     "unknown_type": (pack({**good(), "t": "bogus"}), "unknown_type"),
     "other_type": (encode(wire.InsertAckMsg(1, 2, 3, 4)), "unexpected_type"),
     "missing_seq": (pack({k: v for k, v in good().items() if k != "seq"}), "missing_field"),
