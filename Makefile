@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup train test test-fast lint clean deploy-test deploy-up deploy-clean
+.PHONY: setup train reproduce test test-fast lint clean deploy-test deploy-up deploy-clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -17,6 +17,10 @@ setup: $(STAMP)
 
 train: $(STAMP)
 	$(BIN)/rpf-train $(ARGS)
+
+# the paper's grid (RPF and DQN x seeds 0, 1; 5M transitions each), resumable; then results/
+reproduce: $(STAMP)
+	$(BIN)/rpf-reproduce $(ARGS)
 
 # the whole suite; first the Debian tools its tests use, where root and apt allow (else they skip, named)
 test: $(STAMP)

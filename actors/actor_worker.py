@@ -59,7 +59,7 @@ def episode_stats(actor_id: int, episode: int, member: int, res: EpisodeResult, 
     median, above, nonfinite = res.cv_summary(c_v_safe)
     return EpisodeStatsMsg(actor_id, episode, res.seed, member, res.ret, res.length, res.collision, res.off_road,
                            res.near_collisions, res.lane_changes, median, above, nonfinite, version, env_steps,
-                           None if above is None else c_v_safe)
+                           None if above is None else c_v_safe, res.cv_p99())
 
 
 class WeightsClient:

@@ -71,6 +71,12 @@ class EpisodeResult:
         """Steps with at least one near collision (r_near is paid at most once per step)."""
         return sum(bool(s.near) for s in self.steps)
 
+    def cv_p99(self) -> float | None:
+        """99th percentile of the finite c_v of the chosen actions; None where there is none."""
+        cv = self.cv_chosen
+        finite = cv[np.isfinite(cv)]
+        return float(np.percentile(finite, 99)) if finite.size else None
+
     def cv_summary(self, c_v_safe: float) -> tuple[float | None, float | None, int]:
         """c_v of the chosen actions: (median of the finite values, share of steps at or above
         c_v_safe, how many were not finite); (None, None, 0) where undefined (K=1, no network).

@@ -116,7 +116,8 @@ def helpers(learner_pid: int | None) -> dict[str, int]:
 
 
 def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path, extra: list[str]) -> dict:
-    run_dir = RunDir(tmp / ("system-" + "-".join(x.replace("=", "_") for x in extra)))
+    n = len(list(tmp.glob("system-*")))            # a system named twice (A/B/A) gets a run of its own
+    run_dir = RunDir(tmp / (f"system-{n}-" + "-".join(x.replace("=", "_") for x in extra)))
     args = [sys.executable, "-m", "rpf.deploy.launcher", "--no-eval", "--actors", str(n_actors),
             "--run-dir", str(run_dir.root), *endpoints("benchs"), "--set", f"replay.learning_starts={learning_starts}",
             "--set", "learner.total_transitions=100000000", "--set", "learner.checkpoint_every=100000000"]
@@ -178,11 +179,15 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         if not a.skip_actor:
             actor_alone(a.actor_seconds, Path(d))
-        res = {}
+        res: dict[str, dict] = {}
         for system in a.algos.split(","):
             algo, *over = system.split("+")
-            res[system] = whole_system(a.system_seconds, a.actors, a.learning_starts, Path(d),
-                                       [f"agent.algo={algo}", *over, *a.extra])
+            r = whole_system(a.system_seconds, a.actors, a.learning_starts, Path(d),
+                             [f"agent.algo={algo}", *over, *a.extra])
+            if system in res:                          # a system run twice: the mean of its runs
+                res[system] = {k: (res[system][k] + v) / 2 if isinstance(v, float) else v for k, v in r.items()}
+            else:
+                res[system] = r
     if "rpf" in res:
         r = res["rpf"]
         print(f"\nverdict: RPF K=10 {r['tps']:,.0f} transitions/s [target >= 1,000: "

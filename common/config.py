@@ -162,9 +162,19 @@ class EvalConfig:
     evaluates every checkpoint, so learner.checkpoint_every is the evaluation interval."""
     n_episodes: int = 100
     policy: str = "greedy"                  # "greedy" (mean Q) or "safe"
+    safe_policy: bool = True                # rpf-eval --watch, greedy: also the safe policy at each ensemble
+                                            # checkpoint's calibrated threshold (a second history row)
     poll_s: float = 5.0                     # rpf-eval --watch: seconds between looks for checkpoints
     cache_dir: str = ""                     # SUMO-driver return cache; "" -> <run_dir>/eval
     gif_fps: float = 4.0                    # frames (= simulated seconds) per second in GIFs
+
+
+@dataclass
+class TensorBoardConfig:
+    """TensorBoard event files in RUN_DIR/tb (common/tensorboard_log.py): the learner's training
+    curves and the evaluator's test curves, both against transitions."""
+    enabled: bool = True                    # false: no event files at all
+    every: int = 10_000                     # training curves: one point per this many transitions
 
 
 @dataclass
@@ -196,6 +206,7 @@ class RunConfig:
     learner: LearnerConfig = field(default_factory=LearnerConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    tensorboard: TensorBoardConfig = field(default_factory=TensorBoardConfig)
 
 
 def _coerce(value: Any, tp: Any, key: str) -> Any:
@@ -336,6 +347,8 @@ def validate(cfg: RunConfig) -> None:
                           f"got {cfg.agent.c_v_safe}")
     if cfg.eval.policy not in POLICY_RULES:
         raise ConfigError(f"eval.policy: expected one of {POLICY_RULES}, got {cfg.eval.policy!r}")
+    if cfg.tensorboard.every < 1:
+        raise ConfigError(f"tensorboard.every must be >= 1 transition, got {cfg.tensorboard.every}")
     for key in ("port", "base_port"):
         if not 0 <= getattr(cfg.metrics, key) <= 65535:
             raise ConfigError(f"metrics.{key} must be a TCP port in 1..65535 or 0 (none), "
@@ -346,11 +359,16 @@ def to_dict(cfg: RunConfig) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
-def save_config(cfg: RunConfig, path: str | Path) -> None:
-    """Write the resolved config as TOML (what a run actually used)."""
+def save_config_text(cfg: RunConfig) -> str:
+    """The resolved config as TOML text."""
     import tomli_w
 
-    Path(path).write_text(tomli_w.dumps(to_dict(cfg)))
+    return tomli_w.dumps(to_dict(cfg))
+
+
+def save_config(cfg: RunConfig, path: str | Path) -> None:
+    """Write the resolved config as TOML (what a run actually used)."""
+    Path(path).write_text(save_config_text(cfg))
 
 
 def add_config_args(parser: Any) -> None:

@@ -19,6 +19,7 @@ a rename in one would silently break another.  All of them ask `RunDir`.
     RUN_DIR/eval/sumo_driver_<digest>.json       the SUMO driver's cached returns
     RUN_DIR/ood/<case>_<agent>.{json,csv}        out-of-distribution runs
     RUN_DIR/figures/*.png, *.gif                 rpf-eval --figures
+    RUN_DIR/tb/events.out.tfevents.*             TensorBoard: the learner's and the evaluator's curves
 """
 from __future__ import annotations
 
@@ -106,6 +107,11 @@ class RunDir:
 
     def status(self, role: str) -> Path:
         return self.status_dir / f"{role}.json"
+
+    @property
+    def tb_dir(self) -> Path:
+        """TensorBoard event files (common/tensorboard_log.py): `tensorboard --logdir runs`."""
+        return self.root / "tb"
 
     @property
     def c_v_safe(self) -> Path:

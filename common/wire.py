@@ -233,13 +233,16 @@ class EpisodeStatsMsg(Message):
     weight_version: int
     env_steps: int
     c_v_safe: float | None = None     # the threshold cv_above_safe counts against (None for K=1)
+    cv_p99: float | None = None       # 99th percentile of the finite c_v of the chosen actions (None for K=1)
 
     @classmethod
     def _unpack(cls, d: dict) -> EpisodeStatsMsg:
         median, above = get_float(d, "cv_median", optional=True), get_float(d, "cv_above_safe", optional=True)
-        c_v_safe = get_float(d, "c_v_safe", optional=True)
+        c_v_safe, p99 = get_float(d, "c_v_safe", optional=True), get_float(d, "cv_p99", optional=True)
         if c_v_safe is not None and not c_v_safe > 0:
             raise WireError("value_range", f"field 'c_v_safe': {c_v_safe} is not a positive threshold")
+        if p99 is not None and p99 < 0:
+            raise WireError("value_range", f"field 'cv_p99': {p99} < 0")
         if median is not None and median < 0:
             raise WireError("value_range", f"field 'cv_median': {median} < 0")
         if above is not None and not 0.0 <= above <= 1.0:
@@ -248,7 +251,7 @@ class EpisodeStatsMsg(Message):
                    get_float(d, "ret"), get_int(d, "length"), get_typed(d, "collision", bool),
                    get_typed(d, "off_road", bool), get_int(d, "near_collisions"), get_int(d, "lane_changes"),
                    median, above, get_int(d, "cv_nonfinite"), get_int(d, "weight_version", -1), get_int(d, "env_steps"),
-                   c_v_safe)
+                   c_v_safe, p99)
 
 
 @dataclass

@@ -33,6 +33,7 @@ from rpf.common.metrics import MetricsError, ProcessMetrics
 from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
 from rpf.deploy.metrics_ports import check_free, check_listen_free, describe, metrics_ports
+from rpf.deploy.progress import SteadyRate, progress_fields
 from rpf.deploy.supervisor import ChildSpec, Supervisor
 from rpf.deploy.wait_ready import NotReadyError, wait_ready
 from rpf.evaluation.outputs import read_history
@@ -70,25 +71,6 @@ def read_status(run_dir: RunDir) -> dict | None:
         return json.loads(run_dir.status("learner").read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         return None
-
-
-def _fmt(v: float | None, spec: str) -> str:
-    return "-" if v is None else format(v, spec)
-
-
-def progress_fields(st: dict) -> dict[str, str]:
-    """The live line: updates/s, stored transitions/s, env steps/s (episode-end granularity),
-    recent return, collision share, median c_v of the chosen actions, the share of steps at or
-    above the run's c_v_safe, and that threshold with its source (common/c_v_safe.py)."""
-    return {"upd/s": _fmt(st.get("updates_per_s"), ".0f"),
-            "tr/s": _fmt(st.get("transitions_per_s"), ".0f"),
-            "env/s": _fmt(st.get("env_steps_per_s"), ".0f"),
-            "ret": _fmt(st.get("recent_return"), ".1f"),
-            "col": _fmt(st.get("recent_collision_share"), ".2f"),
-            "cv": _fmt(st.get("recent_cv_median"), ".4f"),
-            "cv>safe": _fmt(st.get("recent_cv_above_safe"), ".2f"),
-            "c_v_safe": "-" if st.get("c_v_safe") is None else f"{st['c_v_safe']:g} ({st.get('c_v_safe_source')})",
-            "ep": str(st.get("episodes", 0))}
 
 
 def saved_run_id(run_dir: RunDir) -> str:
@@ -153,8 +135,10 @@ def supervise(cfg: RunConfig, sup: Supervisor, shutdown: ShutdownFlag) -> int:
     run_dir = RunDir(cfg.run_dir)
     total = cfg.learner.total_transitions
     interactive = sys.stderr.isatty()
-    bar = tqdm(total=total, unit="tr", dynamic_ncols=True, smoothing=0.1, mininterval=1.0,
-               disable=not interactive, file=sys.stderr)
+    # tqdm's own rate and remaining time include the warm-up: the ETA comes from SteadyRate instead
+    bar = tqdm(total=total, unit="tr", dynamic_ncols=True, mininterval=1.0, disable=not interactive, file=sys.stderr,
+               bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
+    steady = SteadyRate(total, cfg.replay.learning_starts)
     last_line = time.monotonic()
     try:
         while not shutdown.wait(1.0):
@@ -162,12 +146,14 @@ def supervise(cfg: RunConfig, sup: Supervisor, shutdown: ShutdownFlag) -> int:
             st = read_status(run_dir)
             if st is not None:
                 bar.n = min(total, int(st.get("transitions", 0)))
-                bar.set_postfix(progress_fields(st), refresh=False)
+                steady.add(bar.n)
+                fields = progress_fields(st, steady.eta_s(bar.n))
+                bar.set_postfix(fields, refresh=False)
                 bar.refresh()
                 if not interactive and time.monotonic() - last_line >= PROGRESS_LOG_S:
                     last_line = time.monotonic()   # no terminal (a log file, CI): a line now and then
                     log.info("%d/%d transitions, %s", st.get("transitions", 0), total,
-                             ", ".join(f"{k} {v}" for k, v in progress_fields(st).items()))
+                             ", ".join(f"{k} {v}" for k, v in fields.items()))
             if sup.finished("learner"):
                 log.info("learner finished: %d transitions", bar.n)
                 return 0

@@ -131,15 +131,23 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
         from rpf.evaluation.watch import CheckpointEvaluator, watch
 
         rule = args.policy or cfg.eval.policy
-        metrics, ev_metrics = serve_eval_metrics(cfg, run_dir, rule)      # metrics.port: --watch only
+        rules = (rule, "safe") if rule == "greedy" and cfg.eval.safe_policy else (rule,)
+        metrics, ev_metrics = serve_eval_metrics(cfg, run_dir, rules)     # metrics.port: --watch only
         evaluator = CheckpointEvaluator(cfg, _cache_dir(cfg, run_dir.eval_dir), args.episodes,
                                         progress=False, stop=stop)
+        board = None
+        if cfg.tensorboard.enabled:
+            from rpf.evaluation.board import EvalBoard
+
+            board = EvalBoard(cfg, run_dir)
         try:
             n = watch(run_dir.root, evaluator, stop, args.poll_s if args.poll_s is not None else cfg.eval.poll_s,
-                      once=args.once, rule=rule, on_summary=ev_metrics.on_summary)
+                      once=args.once, rule=rule, on_summary=ev_metrics.on_summary, board=board)
         finally:
             evaluator.close()
             metrics.close()
+            if board is not None:
+                board.close()
         logger.info("watch ends after %d evaluations%s", n, f" ({stop.signal_name})" if stop.signal_name else "")
         return stop.exit_code()            # 0 only when the watch ended by itself (the run finished, --once)
     ckpt = Path(args.checkpoint) if args.checkpoint else None

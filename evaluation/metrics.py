@@ -61,17 +61,19 @@ class EvalMetrics:
         return out
 
 
-def serve_eval_metrics(cfg: RunConfig, run_dir: RunDir, rule: str) -> tuple[ProcessMetrics, EvalMetrics]:
+def serve_eval_metrics(cfg: RunConfig, run_dir: RunDir, rules: tuple[str, ...]) -> tuple[ProcessMetrics, EvalMetrics]:
     """rpf-eval --watch's endpoint (metrics.port; 0: none), showing history.csv's newest row
-    for `rule` until the first evaluation of this process.  Raises MetricsError."""
+    of each rule until the first evaluation of this process.  Raises MetricsError."""
     metrics = ProcessMetrics("eval", cfg.metrics)
-    ev = EvalMetrics(metrics, (rule,))
-    rows = [r for r in read_history(run_dir.eval_history) if r.get("policy") == rule]
-    if rows:
-        try:
-            ev.on_history_row(rows[-1])
-        except ValueError as e:                 # shown from the next evaluation on instead
-            log.warning("%s: newest %s row not shown as metrics: %s", run_dir.eval_history, rule, e)
+    ev = EvalMetrics(metrics, rules)
+    history = read_history(run_dir.eval_history)
+    for rule in rules:
+        rows = [r for r in history if r.get("policy") == rule]
+        if rows:
+            try:
+                ev.on_history_row(rows[-1])
+            except ValueError as e:                 # shown from the next evaluation on instead
+                log.warning("%s: newest %s row not shown as metrics: %s", run_dir.eval_history, rule, e)
     metrics.serve()
     return metrics, ev
 

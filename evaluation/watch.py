@@ -35,6 +35,7 @@ from rpf.common.config import RunConfig
 from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.common.run_dir import RunDir, nominal_transitions
 from rpf.common.shutdown import ShutdownFlag
+from rpf.evaluation.board import EvalBoard
 from rpf.evaluation.outputs import read_history, sumo_driver_returns, write_csv, write_json
 from rpf.evaluation.summaries import episode_rows, step_rows, summarise
 from rpf.highway.env import HighwayEnv
@@ -186,10 +187,13 @@ def _cell(value: Any) -> Any:
 
 def watch(run_dir: str | Path, evaluator: CheckpointEvaluator, stop: ShutdownFlag, poll_s: float,
           once: bool = False, rule: str = "greedy",
-          on_summary: Callable[[dict[str, Any]], None] | None = None) -> int:
+          on_summary: Callable[[dict[str, Any]], None] | None = None, board: EvalBoard | None = None) -> int:
     """Evaluate every checkpoint of RUN_DIR not yet in history.csv, newest first, appending a
     row each (and handing its summary to `on_summary`: the Prometheus gauges); poll every
-    `poll_s` s until `stop` (or, with `once`, until none is left).  Returns how many were evaluated."""
+    `poll_s` s until `stop` (or, with `once`, until none is left).  With rule greedy and
+    eval.safe_policy an ensemble's checkpoint is also evaluated with the safe policy at its
+    calibrated threshold (a second row).  `board`: the TensorBoard curves, written in step
+    order as evaluations complete.  Returns how many checkpoints were evaluated."""
     run_dir = RunDir(run_dir)
     history = run_dir.eval_history
     done = {(r["checkpoint"], r.get("policy", "greedy")) for r in read_history(history)}
@@ -199,6 +203,8 @@ def watch(run_dir: str | Path, evaluator: CheckpointEvaluator, stop: ShutdownFla
     n_done = 0
     while not stop.requested:
         pending = [p for _, p in run_dir.list_checkpoints() if (p.name, rule) not in done and p.name not in failed]
+        if board is not None:
+            board.sync(pending)
         if not pending:
             if once:
                 break
@@ -222,12 +228,21 @@ def watch(run_dir: str | Path, evaluator: CheckpointEvaluator, stop: ShutdownFla
         cal = cal or calibration_of(summary, path)
         if cal is not None:
             record_calibration(run_dir, cal, path)
-        append_history(history, summary)
-        if on_summary is not None:
-            on_summary(summary)
+        summaries = [summary]
+        if rule == "greedy" and evaluator.cfg.eval.safe_policy and summary["k"] > 1:
+            safe = evaluator.evaluate(path, rule="safe", out_dir=run_dir.eval_dir, write_steps=False)
+            if safe is None:
+                break                               # interrupted: this checkpoint is evaluated again
+            summaries.append(safe)
+        for s in summaries:
+            append_history(history, s)
+            if on_summary is not None:
+                on_summary(s)
         done.add((path.name, rule))
         n_done += 1
         log.info("%s: collision-free %.2f, normalised return %.3f, c_v mean %.4f (%.1f s)",
                  path.name, summary["collision_free_share"], summary["normalised_return"],
                  summary["cv_mean"], summary["wall_s"])
+    if board is not None:
+        board.sync([p for _, p in run_dir.list_checkpoints() if (p.name, rule) not in done and p.name not in failed])
     return n_done

@@ -81,9 +81,11 @@ class EpisodeLog:
             self._file.flush()
 
     def summary(self) -> dict:
-        """The recent window (None where there are no episodes yet): means of return,
-        collision share and length; for c_v of the chosen actions the median of the episodes'
-        medians, the share of steps at or above c_v_safe and the count of non-finite values."""
+        """The recent window (None where there are no episodes yet): means of return, length and
+        lane changes; the shares of episodes that ended in a collision or off the road (together:
+        recent_collision_share, and each); for c_v of the chosen actions the median of the
+        episodes' medians, the 99th percentile of their 99th percentiles, the share of steps at or
+        above c_v_safe and the count of non-finite values."""
         with self._lock:
             recent = list(self._recent)
             stale = list(self._staleness)
@@ -91,13 +93,19 @@ class EpisodeLog:
         out = {"episodes": self.episodes, "rejected_episode_msgs": self.rejected,
                "actor_env_steps": steps, "recent_return": None, "recent_collision_share": None,
                "recent_cv_median": None, "recent_cv_above_safe": None, "recent_cv_nonfinite": 0,
-               "recent_length": None, "staleness_mean": None}
+               "recent_length": None, "staleness_mean": None, "recent_collision_only_share": None,
+               "recent_off_road_share": None, "recent_lane_changes": None, "recent_cv_p99": None}
         if recent:
             medians = [m.cv_median for m in recent if m.cv_median is not None]
+            p99s = [m.cv_p99 for m in recent if m.cv_p99 is not None]
             above = [(m.cv_above_safe, m.length) for m in recent if m.cv_above_safe is not None]
             out.update(recent_return=float(np.mean([m.ret for m in recent])),
                        recent_collision_share=float(np.mean([m.collision or m.off_road for m in recent])),
                        recent_length=float(np.mean([m.length for m in recent])),
+                       recent_collision_only_share=float(np.mean([m.collision for m in recent])),
+                       recent_off_road_share=float(np.mean([m.off_road for m in recent])),
+                       recent_lane_changes=float(np.mean([m.lane_changes for m in recent])),
+                       recent_cv_p99=float(np.percentile(p99s, 99)) if p99s else None,
                        recent_cv_median=float(np.median(medians)) if medians else None,
                        recent_cv_above_safe=(float(np.average([a for a, _ in above], weights=[n for _, n in above]))
                                              if above and sum(n for _, n in above) else None),

@@ -39,6 +39,7 @@ from rpf.learner.episode_log import EpisodeLog
 from rpf.learner.process import init_learner_process
 from rpf.learner.target_helper import TargetHelper
 from rpf.learner.target_helper import supported as target_helper_supported
+from rpf.learner.training_board import TrainingBoard
 from rpf.replay.client import BatchIterator, replay_status
 
 log = logging.getLogger(__name__)
@@ -66,6 +67,7 @@ class LearnerCounters:
     member_loss: list[float] | None = None     # per member k, sampled with loss
     member_q_mean: list[float] | None = None
     last_checkpoint_time: float | None = None  # wall time of the newest checkpoint written or resumed from
+    replay_size: int | None = None             # transitions replay held at the newest batch
 
 
 class RunTransitions:
@@ -117,6 +119,8 @@ class LearnerWorker:
                                      epoch=self._origin)
         self.target_helper = self._start_target_helper()
         self.c_v_safe = RunThreshold(cfg.agent, self.run_dir.c_v_safe)   # broadcast with the weights
+        resumed = self.c.last_checkpoint_time is not None
+        self.board = TrainingBoard(cfg, self.run_dir, self.c.transitions, resumed) if cfg.tensorboard.enabled else None
         self._run_transitions = RunTransitions()
         self._started = time.monotonic()
         self._rate = (time.monotonic(), self.c.updates, self.c.transitions, 0)  # (t, updates, transitions, env steps)
@@ -224,9 +228,12 @@ class LearnerWorker:
                           # actors report cumulative steps per episode: a restarted actor restarts its count
                           "env_steps_per_s": max(0, env_steps - e) / (now - t)}
         self._rate = (now, self.c.updates, self.c.transitions, env_steps)
+        status = self.status()
+        if self.board is not None:
+            self.board.maybe_write(status)
         try:
             with atomic_write(self.run_dir.status("learner"), "w", durable=False) as f:
-                f.write(json.dumps(self.status()))
+                f.write(json.dumps(status))
             self.episodes.flush()
         except OSError as e:             # a full or read-only disk: the run's progress still counts
             self._rlog.warning("status", "status or episodes.csv not written: %s", e)
@@ -271,6 +278,7 @@ class LearnerWorker:
                     self.c.batch_wait_s += t1 - t0
                 last = self.batches.last
                 self.c.transitions = self._run_transitions.count(last.inserts, self.c.transitions, last.service_id)
+                self.c.replay_size = last.size
                 since_broadcast += 1
                 if since_broadcast >= cfg.learner.broadcast_every:
                     self.c.loss, self.c.q_mean = float(stats.loss.mean()), float(stats.q_mean.mean())
@@ -305,6 +313,8 @@ class LearnerWorker:
         if self.unsaved() and self.checkpoint() is None:
             self.final_checkpoint_failed = True
         self._write_status()
+        if self.board is not None:
+            self.board.close(self.status())
         self.batches.on_slot = None
         if self.target_helper is not None:
             self.target_helper.close()

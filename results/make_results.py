@@ -1,6 +1,7 @@
 """Regenerate results/ from finished training runs: shipped models, curves, OOD runs, figures.
 
     .venv/bin/python results/make_results.py --rpf runs/rpf_s0 [--rpf runs/rpf_s1 ...] --dqn runs/dqn_s0 [...]
+        [--out DIR] [--episodes N] [--no-gif]     (rpf-reproduce runs it after the grid: deploy/reproduce.py)
 
 Per run: its newest checkpoint becomes results/models/<algo>_seed<seed>.pt, its
 eval/history.csv is copied to results/runs/<algo>_seed<seed>/history.csv, and its
@@ -8,7 +9,10 @@ episodes.csv is summarised per 10,000 transitions (training_curve.csv).  Then, w
 RPF and DQN runs: the safe policy on the 100 test episodes over a range of thresholds
 (threshold_sweep.csv), the OOD suite with DQN, RPF greedy and RPF safe at the chosen c_v_safe
 (results/ood/), the figures (results/figures/), and the fingerprint the reproduction test
-checks (results/expected.json, evaluation/reproduce.py).  Prints the tables RESULTS.md quotes.
+checks (results/expected.json, evaluation/reproduce.py).  Prints the tables RESULTS.md quotes and
+writes them to OUT/tables.md (generated: with two or more seeds per algorithm, the seed spread of
+results/seed_spread.py too).  --out writes all of it elsewhere (the tests do), --episodes
+calibrates and sweeps on the first N test episodes only.
 
 Every shipped RPF model is calibrated the paper's way (common/c_v_safe.py: twice the mean c_v of
 the chosen action on the test episodes, the paper: settled near 0.01 -> 0.02) and carries its
@@ -27,7 +31,7 @@ from rpf.common.c_v_safe import Calibration
 from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import load_config
 from rpf.common.run_dir import RunDir
-from rpf.evaluation.figures import make_figures
+from rpf.evaluation.figures import collect_histories, make_figures
 from rpf.evaluation.ood_suite import run_ood_suite
 from rpf.evaluation.outputs import json_ready, write_csv
 from rpf.evaluation.reproduce import fingerprint
@@ -35,51 +39,59 @@ from rpf.evaluation.watch import CheckpointEvaluator, read_history
 from rpf.learner.episode_log import training_curve
 
 RESULTS = Path(__file__).resolve().parent
+_tables: list[str] = []
+
+
+def emit(line: str = "") -> None:
+    """A line of the tables: printed, and kept for OUT/tables.md."""
+    print(line)
+    _tables.append(line)
 THRESHOLDS = (0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0)
 
 
-def ship_run(run: Path) -> tuple[str, Path]:
-    """Copy a run's newest checkpoint and curves into results/; returns (name, shipped checkpoint)."""
+def ship_run(run: Path, out: Path) -> tuple[str, Path]:
+    """Copy a run's newest checkpoint and curves into `out`; returns (name, shipped checkpoint)."""
     layout = RunDir(run)
     ckpt = layout.latest_checkpoint()
     if ckpt is None:
         raise SystemExit(f"{run}: no checkpoint")
     ck = read_acting_checkpoint(ckpt)
     name = f"{ck.algo}_seed{ck.seed}"
-    models = RESULTS / "models"
+    models = out / "models"
     models.mkdir(parents=True, exist_ok=True)
     shipped = models / f"{name}.pt"
     shutil.copyfile(ckpt, shipped)
-    out = RESULTS / "runs" / name
-    out.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(layout.eval_history, out / "history.csv")
-    shutil.copyfile(layout.config, out / "config.toml")
-    write_csv(out / "training_curve.csv", training_curve(layout.episodes_csv, 10_000))
+    runs = out / "runs" / name
+    runs.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(layout.eval_history, runs / "history.csv")
+    shutil.copyfile(layout.config, runs / "config.toml")
+    write_csv(runs / "training_curve.csv", training_curve(layout.episodes_csv, 10_000))
     print(f"{name}: {ckpt} ({ck.transitions:,} transitions) -> {shipped}")
     return name, shipped
 
 
 def history_table(name: str, run: Path) -> None:
-    print(f"\n{name}: evaluation on the 100 test episodes (greedy)")
-    print("| transitions | collision-free | normalised return | c_v mean | c_v p99 |")
-    print("| --- | --- | --- | --- | --- |")
-    for r in sorted(read_history(RunDir(run).eval_history), key=lambda r: int(r["transitions"])):
-        print(f"| {int(r['nominal_transitions'] or r['transitions']):,} | {float(r['collision_free_share']):.2f} | "
+    emit(f"\n{name}: evaluation on the test episodes (greedy)")
+    emit("| transitions | collision-free | normalised return | c_v mean | c_v p99 |")
+    emit("| --- | --- | --- | --- | --- |")
+    rows = [r for r in read_history(RunDir(run).eval_history) if r.get("policy", "greedy") == "greedy"]
+    for r in sorted(rows, key=lambda r: int(r["transitions"])):
+        emit(f"| {int(r['nominal_transitions'] or r['transitions']):,} | {float(r['collision_free_share']):.2f} | "
               f"{float(r['normalised_return']):.3f} | {float(r['cv_mean']):.4f} | {float(r['cv_p99']):.4f} |")
 
 
-def calibrate(models: list[Path], cfg) -> dict[Path, Calibration]:
+def calibrate(models: list[Path], cfg, out: Path, episodes: int | None) -> dict[Path, Calibration]:
     """Each shipped RPF model's c_v_safe, the paper's way, stored beside it (common/c_v_safe.py)."""
-    ev = CheckpointEvaluator(cfg, RESULTS / "cache")
+    ev = CheckpointEvaluator(cfg, out / "cache", episodes)
     try:
         return {m: ev.calibrate(m) for m in models}
     finally:
         ev.close()
 
 
-def threshold_sweep(rpf: Path, cfg) -> list[dict]:
+def threshold_sweep(rpf: Path, cfg, out: Path, episodes: int | None) -> list[dict]:
     """The greedy policy at the final checkpoint, then the safe policy at each threshold."""
-    ev = CheckpointEvaluator(cfg, RESULTS / "cache")
+    ev = CheckpointEvaluator(cfg, out / "cache", episodes)
     try:
         rows = [{"policy": "greedy", "c_v_safe": "", **_brief(ev.evaluate(rpf, "greedy"))}]
         for t in THRESHOLDS:
@@ -94,47 +106,68 @@ def _brief(s: dict) -> dict:
     return {k: s[k] for k in keys}
 
 
-def main() -> int:
+def seed_spread_lines(rpf: list[str], dqn: list[str]) -> None:
+    """Claim 2 in numbers (results/seed_spread.py) where an algorithm has two or more seeds."""
+    from seed_spread import spread, summary_lines
+
+    for algo, runs in (("rpf", rpf), ("dqn", dqn)):
+        if len(runs) > 1:
+            groups = collect_histories([Path(r) for r in runs])
+            for line in summary_lines(algo, spread(groups.get(algo, []), 0), 0):
+                emit(line)
+
+
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rpf", action="append", required=True, help="an RPF run directory (repeatable)")
     p.add_argument("--dqn", action="append", required=True, help="a DQN run directory (repeatable)")
-    p.add_argument("--c-v-safe", type=float, help="threshold for the safe policy (default: 2 x settled c_v)")
+    p.add_argument("--c-v-safe", type=float, help="threshold for the safe policy (default: the first RPF model's "
+                                                  "calibration)")
+    p.add_argument("--out", default=str(RESULTS), help="where the results go (default: results/)")
+    p.add_argument("--episodes", type=int, help="test episodes for the calibration and the sweep (default all 100)")
     p.add_argument("--no-gif", action="store_true")
-    a = p.parse_args()
+    a = p.parse_args(argv)
+    out = Path(a.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    _tables.clear()
     shipped = {}
     for run in [*a.rpf, *a.dqn]:
-        name, path = ship_run(Path(run))
+        name, path = ship_run(Path(run), out)
         shipped[name] = path
         history_table(name, Path(run))
     rpf_ckpt, dqn_ckpt = (shipped[next(n for n in shipped if n.startswith(algo))] for algo in ("rpf", "dqn"))
     cfg = load_config(RunDir(a.rpf[0]).config)
-    calibrations = calibrate([p for n, p in shipped.items() if n.startswith("rpf")], cfg)
+    calibrations = calibrate([p for n, p in shipped.items() if n.startswith("rpf")], cfg, out, a.episodes)
+    emit()
     for model, cal in calibrations.items():
-        print(f"{model.name}: c_v of the chosen action, mean {cal.cv_mean:.4f} -> c_v_safe {cal.c_v_safe:g}")
+        emit(f"{model.name}: c_v of the chosen action, mean {cal.cv_mean:.4f} -> c_v_safe {cal.c_v_safe:g}")
     c_v_safe = a.c_v_safe or calibrations[rpf_ckpt].c_v_safe
-    sweep = threshold_sweep(rpf_ckpt, cfg)
-    write_csv(RESULTS / "threshold_sweep.csv", sweep)
-    print("| policy | c_v_safe | collision-free | normalised return | fallback share |")
-    print("| --- | --- | --- | --- | --- |")
+    sweep = threshold_sweep(rpf_ckpt, cfg, out, a.episodes)
+    write_csv(out / "threshold_sweep.csv", sweep)
+    emit("\n| policy | c_v_safe | collision-free | normalised return | fallback share |")
+    emit("| --- | --- | --- | --- | --- |")
     for r in sweep:
-        print(f"| {r['policy']} | {r['c_v_safe']} | {r['collision_free_share']:.2f} | {r['normalised_return']:.3f} | "
-              f"{r['fallback_share']:.4f} |")
-    shutil.rmtree(RESULTS / "ood", ignore_errors=True)
-    rows = run_ood_suite(cfg, rpf_ckpt, dqn_ckpt, RESULTS / "ood", None, c_v_safe)
-    print("\n| case | agent | collision | off road | steps | min gap (m) | fallbacks |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+        emit(f"| {r['policy']} | {r['c_v_safe']} | {r['collision_free_share']:.2f} | {r['normalised_return']:.3f} | "
+             f"{r['fallback_share']:.4f} |")
+    shutil.rmtree(out / "ood", ignore_errors=True)
+    rows = run_ood_suite(cfg, rpf_ckpt, dqn_ckpt, out / "ood", None, c_v_safe)
+    emit(f"\nOOD cases at c_v_safe {c_v_safe:g}")
+    emit("| case | agent | collision | off road | steps | min gap (m) | fallbacks |")
+    emit("| --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
-        print(f"| {r['case']} | {r['agent']} | {r['collision']} | {r['off_road']} | {r['steps']} | "
-              f"{r['min_gap']:.1f} | {r['fallbacks']} |")
-    # results/ itself as the last "run": its ood/ folder gives the OOD figures
-    made = make_figures([*(Path(r) for r in [*a.rpf, *a.dqn]), RESULTS], RESULTS / "figures", cfg,
-                        gif=not a.no_gif)
-    print(f"\n{len(made)} figures in {RESULTS / 'figures'}")
+        emit(f"| {r['case']} | {r['agent']} | {r['collision']} | {r['off_road']} | {r['steps']} | "
+             f"{r['min_gap']:.1f} | {r['fallbacks']} |")
+    seed_spread_lines(a.rpf, a.dqn)
+    # the output folder itself as the last "run": its ood/ folder gives the OOD figures
+    made = make_figures([*(Path(r) for r in [*a.rpf, *a.dqn]), out], out / "figures", cfg, gif=not a.no_gif)
+    print(f"\n{len(made)} figures in {out / 'figures'}")
     expected = fingerprint(rpf_ckpt, dqn_ckpt, cfg)
-    expected["models"] = {"rpf": str(rpf_ckpt.relative_to(RESULTS.parent)),
-                          "dqn": str(dqn_ckpt.relative_to(RESULTS.parent))}
-    (RESULTS / "expected.json").write_text(json.dumps(json_ready(expected), indent=1, allow_nan=False) + "\n")
-    print(f"fingerprint for tests/test_shipped_results.py in {RESULTS / 'expected.json'}")
+    expected["models"] = {"rpf": str(rpf_ckpt.relative_to(out.parent)), "dqn": str(dqn_ckpt.relative_to(out.parent))}
+    (out / "expected.json").write_text(json.dumps(json_ready(expected), indent=1, allow_nan=False) + "\n")
+    print(f"fingerprint for tests/test_shipped_results.py in {out / 'expected.json'}")
+    (out / "tables.md").write_text("# Tables generated by results/make_results.py (do not edit)\n"
+                                   + "\n".join(_tables) + "\n")
+    print(f"tables in {out / 'tables.md'}")
     return 0
 
 

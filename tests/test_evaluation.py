@@ -223,10 +223,15 @@ def test_calibrate_stores_the_models_c_v_safe_and_the_safe_policy_uses_it(run_di
     assert main(["--calibrate"]) == 2 and main(["--calibrate", "--checkpoint", str(ckpt), "--c-v-safe", "1"]) == 2
 
 
+def _greedy(history: Path) -> list[dict]:
+    return [r for r in read_history(history) if r["policy"] == "greedy"]
+
+
 def _wait_rows(history: Path, n: int, proc: subprocess.Popen, timeout: float = 90.0) -> list[dict]:
+    """The greedy rows, once there are `n`."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        rows = read_history(history)
+        rows = _greedy(history)
         if len(rows) >= n:
             return rows
         if proc.poll() is not None:
@@ -260,8 +265,12 @@ def test_watch_picks_up_new_checkpoints_and_restarts_without_duplicates(tmp_path
     # restart: nothing new to evaluate (the corrupt one is retried and skipped again)
     again = subprocess.run(cmd + ["--once"], capture_output=True, text=True, timeout=120, cwd=REPO)
     assert again.returncode == 0, again.stderr
-    assert [r["checkpoint"] for r in read_history(history)] == ["ckpt_0000050000.pt", "ckpt_0000100000.pt"]
-    assert "2 checkpoint evaluations already in" in again.stderr
+    assert [r["checkpoint"] for r in _greedy(history)] == ["ckpt_0000050000.pt", "ckpt_0000100000.pt"]
+    # each RPF checkpoint also with the safe policy at its own calibrated threshold (eval.safe_policy)
+    safe = {r["checkpoint"]: r for r in read_history(history) if r["policy"] == "safe"}
+    assert sorted(safe) == ["ckpt_0000050000.pt", "ckpt_0000100000.pt"]
+    assert {r["c_v_safe_source"] for r in safe.values()} == {"calibrated"}
+    assert "4 checkpoint evaluations already in" in again.stderr             # 2 checkpoints x greedy, safe
     assert os.path.exists(run / "eval" / "ckpt_0000100000" / "greedy" / "episodes.csv")
     # each evaluated checkpoint calibrated (its c_v_safe beside it), the newest is the run's threshold
     cals = {name: read_calibration(run / "checkpoints" / name) for name in ("ckpt_0000050000.pt", "ckpt_0000100000.pt")}

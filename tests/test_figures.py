@@ -35,7 +35,7 @@ def test_figures_from_a_short_real_run(tmp_path):
             "dqn0": short_real_run(tmp_path / "dqn0", "dqn", data, 3, 100, seed=0, overrides=opts)}
     for name, ckpts in runs.items():
         assert _evaluate_run(tmp_path / name, tmp_path / "cache") == len(ckpts)
-        rows = read_history(tmp_path / name / "eval" / "history.csv")
+        rows = [r for r in read_history(tmp_path / name / "eval" / "history.csv") if r["policy"] == "greedy"]
         assert sorted(int(r["nominal_transitions"]) for r in rows) == [50_000 * (i + 1) for i in range(len(ckpts))]
         assert all(int(r["transitions"]) % 50_000 for r in rows)          # exact counts are not the multiples
     groups = collect_histories([tmp_path / n for n in runs])

@@ -14,8 +14,9 @@ import pytest
 from rpf.common.config import ConfigError, load_config
 from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
-from rpf.deploy.launcher import prepare_run_dir, progress_fields, saved_run_id
+from rpf.deploy.launcher import prepare_run_dir, saved_run_id
 from rpf.deploy.metrics_ports import check_listen_free
+from rpf.deploy.progress import SteadyRate, fmt_duration, progress_fields
 from rpf.deploy.supervisor import ChildSpec, Supervisor
 from rpf.deploy.wait_ready import NotReadyError, wait_ready
 
@@ -60,7 +61,24 @@ def test_progress_fields_before_and_after_data():
                          "recent_cv_above_safe": 0.25, "episodes": 7, "c_v_safe": 0.098,
                          "c_v_safe_source": "calibrated"})
     assert f == {"upd/s": "241", "tr/s": "241", "env/s": "250", "ret": "31.2", "col": "0.20",
-                 "cv": "0.0123", "cv>safe": "0.25", "c_v_safe": "0.098 (calibrated)", "ep": "7"}
+                 "cv": "0.0123", "cv>safe": "0.25", "c_v_safe": "0.098 (calibrated)", "ep": "7", "eta": "-"}
+    assert progress_fields({}, 3 * 3600 + 125)["eta"] == "3h02m" and fmt_duration(75) == "1m15s"
+
+
+def test_the_eta_comes_from_the_steady_learning_rate_not_the_warm_up():
+    """Warm-up: 2,400/s until replay.learning_starts; then the paper's ratio holds it at 600/s."""
+    rate = SteadyRate(total=1_000_000, learning_starts=50_000, window_s=300, min_span_s=30)
+    t, n = 0.0, 0
+    while n < 50_000:
+        t, n = t + 1, n + 2400
+        rate.add(n, t)
+    assert rate.eta_s(n) is None                         # no learning-phase span yet
+    for _ in range(600):
+        t, n = t + 1, n + 600
+        rate.add(n, t)
+    assert rate.rate() == pytest.approx(600) and rate.eta_s(n) == pytest.approx((1_000_000 - n) / 600)
+    rate.add(n - 5000, t + 1)                            # a restarted learner counts from its checkpoint
+    assert rate.rate() is None
 
 
 def _service_script(run_dir: RunDir, role: str, delay_s: float = 0.3) -> str:

@@ -33,7 +33,8 @@ def _overrides(run_dir: Path, total: int) -> list[str]:
             "transport.learner_listen": f"tcp/127.0.0.1:{free_tcp_port()}",
             "replay.learning_starts": "500", "replay.capacity": "20000", "replay.prefault": "false",
             "learner.total_transitions": str(total), "learner.checkpoint_every": "1000",
-            "learner.broadcast_every": "20", "eval.n_episodes": "5", "agent.target_update_period": "500"}
+            "learner.broadcast_every": "20", "eval.n_episodes": "5", "agent.target_update_period": "500",
+            "tensorboard.every": "500"}
     sets["metrics.base_port"] = "0"      # no endpoints: parallel runs must not meet on 9400 (test_metrics_e2e scrapes)
     out = []
     for k, v in sets.items():
@@ -156,6 +157,47 @@ def test_rpf_run_survives_actor_sigkill_and_resumes(tmp_path):
     with open(run_dir / "episodes.csv") as f:
         resumed = list(csv.DictReader(f))[len(rows):]
     assert resumed and {r["c_v_safe"] for r in resumed} == {f"{cal.c_v_safe:g}"}, resumed[:3]
+    _check_tensorboard(run_dir, st["transitions"], st2["transitions"])
+
+
+TRAIN_TAGS = {"train/updates_per_s", "train/td_loss", "train/q_mean", "train/td_loss/member_0", "train/q_mean/member_9",
+              "train/episode_return", "train/collision_share", "train/off_road_share", "train/lane_changes_per_episode",
+              "train/cv_chosen_median", "train/cv_chosen_p99", "train/replay_size", "train/c_v_safe",
+              "train/sampled_data_staleness_updates"}
+EVAL_TAGS = {"eval/collision_free_share", "eval/normalised_return", "eval/cv_mean", "eval/cv_p1", "eval/cv_p99",
+             "eval/c_v_safe_calibrated", "eval/safe/fallback_share"}
+
+
+def _purge_step(path: Path) -> int | None:
+    """The step of an event file's SessionLog START (TensorBoard drops earlier files' points from it on)."""
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+
+    for event in EventFileLoader(str(path)).Load():
+        if event.HasField("session_log") and event.session_log.status == event.session_log.START:
+            return event.step
+    return None
+
+
+def _check_tensorboard(run_dir: Path, first_end: int, second_end: int) -> None:
+    """RUN/tb read back with tensorboard's own reader: the curves of both processes, the training
+    curve going on across the resume without a jump back or a repeated step, the test curve's
+    steps the nominal evaluation points of history.csv with its values."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    ea = EventAccumulator(str(run_dir / "tb"), size_guidance={"scalars": 0, "images": 0, "tensors": 0})
+    ea.Reload()
+    tags = ea.Tags()
+    assert TRAIN_TAGS | EVAL_TAGS <= set(tags["scalars"]), sorted(TRAIN_TAGS | EVAL_TAGS - set(tags["scalars"]))
+    assert "config" in tags["tensors"] and {"figures/learning_curves", "figures/cv_evolution"} <= set(tags["images"])
+    steps = [e.step for e in ea.Scalars("train/updates_per_s")]
+    assert steps == sorted(set(steps)), steps                    # no jump back, no repeat across the resume
+    assert any(s < first_end for s in steps) and steps[-1] == second_end, (steps, first_end, second_end)
+    with open(run_dir / "eval" / "history.csv") as f:
+        greedy = {int(r["nominal_transitions"]): r for r in csv.DictReader(f) if r["policy"] == "greedy"}
+    points = {e.step: e.value for e in ea.Scalars("eval/normalised_return")}
+    assert sorted(points) == sorted(greedy), (sorted(points), sorted(greedy))
+    for step, value in points.items():
+        assert value == pytest.approx(float(greedy[step]["normalised_return"]), rel=1e-6)
 
 
 def test_dqn_run_stops_cleanly_on_sigint(tmp_path):
@@ -217,6 +259,17 @@ def test_learner_sigkill_resumes_from_checkpoint_and_actors_follow(tmp_path):
     # the actor drops its newer-numbered weights for the resumed learner's
     assert "weights from a new learner process" in (run_dir / "logs" / "actor-0.log").read_text()
     assert _status(run_dir)["transitions"] >= 4500
+    # TensorBoard: whatever the killed learner wrote after its checkpoint is dropped (its successor
+    # starts its file at the checkpoint's transitions), so the curve has no jump back and no repeat
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    resumed_at = int(re.search(r"resumed from \S+ckpt_(\d+)\.pt", learner_log).group(1))
+    files = sorted((run_dir / "tb").glob("*.learner"))
+    assert len(files) == 2 and _purge_step(files[1]) == resumed_at
+    ea = EventAccumulator(str(run_dir / "tb"), size_guidance={"scalars": 0})
+    ea.Reload()
+    steps = [e.step for e in ea.Scalars("train/updates_per_s")]
+    assert steps == sorted(set(steps)) and steps[-1] >= 4500, steps
 
 
 def test_replay_sigkill_without_snapshot_keeps_the_run_count_going(tmp_path):
