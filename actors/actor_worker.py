@@ -46,7 +46,8 @@ def training_actor(cfg: RunConfig, actor_id: int, adder: TransitionAdder | None 
     member draws, exploration), rule "member" for RPF and "epsilon" for DQN."""
     rng = np.random.default_rng(actor_entropy(cfg.seed, actor_id))
     rule = "epsilon" if cfg.agent.algo == "dqn" else "member"
-    return PolicyActor(None, rule, cfg.agent, rng=rng, adder=adder, name=f"actor-{actor_id}")
+    return PolicyActor(None, rule, cfg.agent, rng=rng, adder=adder, name=f"actor-{actor_id}",
+                       legal_lanes=cfg.env.n_lanes if cfg.agent.legal_actions else None)
 
 
 def next_training_seed(actor: PolicyActor) -> int:

@@ -23,6 +23,7 @@ import numpy as np
 from rpf.common.acting import confidence, ensemble_stats
 from rpf.common.core import Actor
 from rpf.common.shutdown import ShutdownFlag
+from rpf.common.spaces import ACTIONS
 from rpf.highway.env import HighwayEnv
 from rpf.highway.scenario import Scenario
 from rpf.highway.trajectory import ego_gaps, read_frame
@@ -41,6 +42,8 @@ class StepRecord:
     near: list[str]
     cv: list[float] | None = None     # c_v of every action (with record_q)
     q_mean: list[float] | None = None
+    q_members: np.ndarray | None = None   # [K] each member's Q of the chosen action (None: no network)
+    lane_change: int = 0              # a lane change started: its direction (+1 left, -1 right), else 0
 
 
 @dataclass
@@ -131,7 +134,9 @@ def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scena
         next_obs, reward, terminated, truncated, info = env.step(d.action)
         actor.observe(obs, d, reward, next_obs, terminated, truncated)
         near = info["near_collision"]
-        rec = StepRecord(t, int(d.action), bool(d.fell_back), speed, cv_chosen, conf, float(reward), list(near))
+        rec = StepRecord(t, int(d.action), bool(d.fell_back), speed, cv_chosen, conf, float(reward), list(near),
+                         q_members=None if d.q is None else d.q[:, d.action].astype(np.float64),
+                         lane_change=ACTIONS[d.action][1] if info["lane_change_started"] else 0)
         if record_q and d.q is not None:
             rec.q_mean = d.q.mean(axis=0).astype(float).tolist()
             rec.cv = cv_all.astype(float).tolist() if cv_all is not None else [math.nan] * d.q.shape[1]
@@ -158,8 +163,9 @@ def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scena
 
 def run_test_episodes(env: HighwayEnv, actor: Actor, seeds: Iterable[int], *,
                       progress: bool = False, stop: ShutdownFlag | None = None,
-                      desc: str = "evaluation") -> list[EpisodeResult]:
-    """The episodes of `seeds` in order; `stop` ends early (the caller sees fewer results)."""
+                      desc: str = "evaluation", max_steps: int | None = None) -> list[EpisodeResult]:
+    """The episodes of `seeds` in order; `stop` ends early (the caller sees fewer results).
+    `max_steps` ends each earlier than the env's own limit."""
     seeds = list(seeds)
     it: Iterable[int] = seeds
     if progress:
@@ -169,5 +175,5 @@ def run_test_episodes(env: HighwayEnv, actor: Actor, seeds: Iterable[int], *,
     for seed in it:
         if stop is not None and stop.requested:
             break
-        out.append(run_episode(env, actor, seed=seed))
+        out.append(run_episode(env, actor, seed=seed, max_steps=max_steps))
     return out

@@ -17,6 +17,7 @@ from rpf.common.acting import ActingNetwork, Decision, check_rule_fits, choose_a
 from rpf.common.c_v_safe import Threshold, resolve
 from rpf.common.config import AgentConfig
 from rpf.common.core import Adder, VariableClient
+from rpf.common.legal_actions import canonical
 from rpf.common.spaces import SAFE_ACTION
 
 
@@ -25,12 +26,14 @@ class PolicyActor:
 
     `c_v_safe`: the threshold of the safe rule and of the confidence and c_v statistics: a
     Threshold (resolved by the caller: common/c_v_safe.resolve), a plain number (taken as an
-    override), or None (agent.c_v_safe if set, else the paper's 0.02)."""
+    override), or None (agent.c_v_safe if set, else the paper's 0.02).  `legal_lanes`: the
+    road's lanes where only legal actions are chosen (common/legal_actions.py; agent.legal_actions,
+    or a checkpoint trained so: ActingCheckpoint.legal_lanes), None: every action."""
 
     def __init__(self, net: ActingNetwork | None, rule: str, cfg: AgentConfig | None = None, *,
                  rng: np.random.Generator | None = None, adder: Adder | None = None,
                  variable_client: VariableClient | None = None, c_v_safe: float | Threshold | None = None,
-                 name: str = ""):
+                 name: str = "", legal_lanes: int | None = None):
         self.expect = None if cfg is None else (cfg.k, float(np.float32(cfg.beta)))   # (K, beta) weights must have
         self.cfg = cfg or AgentConfig()
         self.rule = rule
@@ -43,6 +46,7 @@ class PolicyActor:
             raise ValueError(f"rule {rule!r} needs a random generator")
         self.net, self.rng, self.adder, self.variable_client = net, rng, adder, variable_client
         self.name = name or rule
+        self.legal_lanes = legal_lanes
         self.version = -1          # version of the weights acted with (set by the variable client)
         self.member = 0            # the episode's member (rule "member")
         self.env_steps = 0
@@ -86,7 +90,9 @@ class PolicyActor:
         else:
             q = self.net.q_values(obs)                  # evaluation: nothing is stored
         eps = epsilon(max(self.global_steps, self.env_steps), self.cfg) if self.rule == "epsilon" else 0.0
-        return choose_action(q, self.rule, member=self.member, eps=eps, rng=self.rng, c_v_safe=self.c_v_safe)
+        canon = None if self.legal_lanes is None else canonical(obs, self.legal_lanes)
+        return choose_action(q, self.rule, member=self.member, eps=eps, rng=self.rng, c_v_safe=self.c_v_safe,
+                             canon=canon)
 
     def observe(self, obs: np.ndarray, decision: Decision, reward: float, next_obs: np.ndarray,
                 terminated: bool, truncated: bool) -> None:

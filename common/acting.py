@@ -109,8 +109,13 @@ class Decision:
 
 
 def choose_action(q: np.ndarray, rule: str, *, member: int = 0, eps: float = 0.0,
-                  rng: np.random.Generator | None = None, c_v_safe: float | None = None) -> Decision:
-    """The one place an action is chosen from Q [K, A] (rules: ACTION_RULES; "safe" needs c_v_safe)."""
+                  rng: np.random.Generator | None = None, c_v_safe: float | None = None,
+                  canon: np.ndarray | None = None) -> Decision:
+    """The one place an action is chosen from Q [K, A] (rules: ACTION_RULES; "safe" needs c_v_safe).
+    `canon` [A]: each action's exact equivalent in this state (common/legal_actions.canonical);
+    given, only legal actions (their own equivalent) are chosen, the fallback among them."""
+    if canon is not None:
+        return _choose_legal(q, rule, canon, member, eps, rng, c_v_safe)
     if rule == "member":
         if not 0 <= member < q.shape[0]:
             raise ValueError(f"member must be in 0..{q.shape[0] - 1}, got {member}")
@@ -126,6 +131,36 @@ def choose_action(q: np.ndarray, rule: str, *, member: int = 0, eps: float = 0.0
             raise ValueError("the safe rule needs a threshold c_v_safe")
         action, fell_back = safe_action(q, c_v_safe)
         return Decision(action, fell_back, q)
+    raise ValueError(f"action rule must be one of {ACTION_RULES}, got {rule!r}")
+
+
+def _choose_legal(q: np.ndarray, rule: str, canon: np.ndarray, member: int, eps: float,
+                  rng: np.random.Generator | None, c_v_safe: float | None) -> Decision:
+    """choose_action over the legal actions: the same rules with the others' scores at -inf."""
+    legal = canon == np.arange(canon.shape[0])
+    masked = lambda scores: np.where(legal, scores, -np.inf)     # one expression, three rules
+    if rule == "member":
+        if not 0 <= member < q.shape[0]:
+            raise ValueError(f"member must be in 0..{q.shape[0] - 1}, got {member}")
+        return Decision(int(np.argmax(masked(q[member]))), False, q)
+    if rule == "epsilon":
+        if rng is None:
+            raise ValueError("the epsilon rule needs a random generator")
+        if not 0.0 <= eps <= 1.0:
+            raise ValueError(f"epsilon must be in [0, 1], got {eps}")
+        if rng.random() < eps:
+            return Decision(int(rng.choice(np.flatnonzero(legal))), False, q)
+        return Decision(int(np.argmax(masked(q[0]))), False, q)
+    if rule == "greedy":
+        return Decision(int(np.argmax(masked(q.mean(axis=0)))), False, q)
+    if rule == "safe":
+        if c_v_safe is None:
+            raise ValueError("the safe rule needs a threshold c_v_safe")
+        mean, _, c_v = ensemble_stats(q)
+        ok = legal & (c_v < c_v_safe)
+        if not ok.any():
+            return Decision(int(canon[SAFE_ACTION]), True, q)
+        return Decision(int(np.argmax(np.where(ok, mean, -np.inf))), False, q)
     raise ValueError(f"action rule must be one of {ACTION_RULES}, got {rule!r}")
 
 

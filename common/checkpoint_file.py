@@ -75,6 +75,7 @@ class ActingCheckpoint:
     seed: int | None
     extra: dict[str, Any] = field(default_factory=dict)
     calibration: Calibration | None = None     # its c_v_safe, from CKPT_STEM.c_v_safe.json beside it
+    legal_lanes: int | None = None             # trained on legal actions only (agent.legal_actions): act so
 
 
 def _flat(state: dict[str, Any], key: str, k: int, path: Path) -> np.ndarray:
@@ -115,8 +116,12 @@ def read_acting_checkpoint(path: str | Path) -> ActingCheckpoint:
         calibration = read_calibration(path)
     except CalibrationError as e:
         raise CheckpointError(str(e)) from None
+    legal_lanes = state.get("legal_lanes")
+    if legal_lanes is not None and (isinstance(legal_lanes, bool) or not isinstance(legal_lanes, int)
+                                    or legal_lanes < 1):
+        raise CheckpointError(f"checkpoint {path}: bad legal_lanes={legal_lanes!r}")
     return ActingCheckpoint(path=path, net=net, algo=state["algo"], k=k, beta=beta,
                             transitions=None if transitions is None else int(transitions),
                             updates=int(extra.get("updates", state.get("updates", 0))),
                             seed=seed if isinstance(seed, int) else None, extra=dict(extra),
-                            calibration=calibration)
+                            calibration=calibration, legal_lanes=legal_lanes)

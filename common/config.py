@@ -22,6 +22,7 @@ class ConfigError(ValueError):
 
 ALGOS = ("rpf", "dqn")             # agent.algo: ensemble RPF, or the DQN baseline (K=1, no prior)
 POLICY_RULES = ("greedy", "safe")  # eval.policy: argmax of the ensemble mean, or SPEC §3's safe rule
+INITS = ("keras", "torch")         # agent.init: the networks' and priors' draw (learner/network.py)
 
 
 @dataclass
@@ -49,6 +50,9 @@ class EnvConfig:
     r_col: float = -10.0
     r_near: float = -10.0
     r_lc: float = -1.0
+    # false: r_lc only when a lane change starts; lateral commands during one are ignored and free
+    # (SPEC §1).  true: r_lc for every lateral command, mid-change included (the authors' code).
+    lc_cost_mid_change: bool = False
     # Vehicle types (highway/sumo_net.py writes them as SUMO vTypes).  The SUMO driver's
     # headway tau is t_gap.  The ego's accel/decel match the agent's actions (+1, -4 m/s^2).
     car_width: float = 1.8
@@ -82,6 +86,10 @@ class AgentConfig:
     c_v_safe: float = 0.0
     c_v_min: float = 0.01
     torch_threads: int = 1
+    init: str = "keras"                  # "keras" (SPEC §5, the authors' fans) or "torch" (nn.Linear's default)
+    # only one of exactly equivalent actions is offered (common/legal_actions.py): to the actors'
+    # choice and the Double-DQN argmax and max on s' (issue 25's arm L2)
+    legal_actions: bool = False
 
     @property
     def k(self) -> int:
@@ -164,6 +172,10 @@ class EvalConfig:
     policy: str = "greedy"                  # "greedy" (mean Q) or "safe"
     safe_policy: bool = True                # rpf-eval --watch, greedy: also the safe policy at each ensemble
                                             # checkpoint's calibrated threshold (a second history row)
+    # value calibration (evaluation/value_calibration.py): the first N of the evaluated test episodes
+    # run on to value_horizon steps, a Monte-Carlo reference of the start state's value; 0: none
+    value_episodes: int = 20
+    value_horizon: int = 460                # gamma^460 = 0.0098: the untaken tail is worth <= ~1
     poll_s: float = 5.0                     # rpf-eval --watch: seconds between looks for checkpoints
     cache_dir: str = ""                     # SUMO-driver return cache; "" -> <run_dir>/eval
     gif_fps: float = 4.0                    # frames (= simulated seconds) per second in GIFs
@@ -330,6 +342,8 @@ RUN_ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{0,64}")
 
 def validate(cfg: RunConfig) -> None:
     """Cross-field checks that a type alone cannot express."""
+    if cfg.agent.init not in INITS:
+        raise ConfigError(f"agent.init: expected one of {INITS}, got {cfg.agent.init!r}")
     if cfg.agent.algo not in ALGOS:
         raise ConfigError(f"agent.algo: expected one of {ALGOS}, got {cfg.agent.algo!r}")
     if cfg.seed < 0:
@@ -347,6 +361,9 @@ def validate(cfg: RunConfig) -> None:
                           f"got {cfg.agent.c_v_safe}")
     if cfg.eval.policy not in POLICY_RULES:
         raise ConfigError(f"eval.policy: expected one of {POLICY_RULES}, got {cfg.eval.policy!r}")
+    if cfg.eval.value_episodes < 0 or cfg.eval.value_horizon < 1:
+        raise ConfigError(f"eval.value_episodes must be >= 0 and eval.value_horizon >= 1, got "
+                          f"{cfg.eval.value_episodes} and {cfg.eval.value_horizon}")
     if cfg.tensorboard.every < 1:
         raise ConfigError(f"tensorboard.every must be >= 1 transition, got {cfg.tensorboard.every}")
     for key in ("port", "base_port"):

@@ -203,6 +203,10 @@ EVAL = (
       _BY_POLICY),
     M("rpf_eval_c_v_safe", GAUGE, "The c_v_safe of the last evaluation (the safe rule's threshold; source "
       "override, calibrated or paper).", "c_v_safe", ("policy", "source")),
+    M("rpf_eval_overestimation_ratio", GAUGE, "Predicted value of the start states / their Monte-Carlo return, "
+      "last greedy evaluation (evaluation/value_calibration.py; 1: calibrated).", "overestimation_ratio", _BY_POLICY),
+    M("rpf_eval_q_above_bound_share", GAUGE, "Share of the members' Q of the chosen test actions above "
+      "1/(1-gamma), the largest possible return.", "q_above_bound_share", _BY_POLICY),
     M("rpf_eval_c_v_safe_calibrated", GAUGE, "The last greedy evaluation's calibration: 2 x its mean c_v of the "
       "chosen action, to 2 significant digits (common/c_v_safe.py).", "c_v_safe_calibrated"),
     M("rpf_eval_duration_seconds", GAUGE, "Wall time of the last evaluation.", "wall_s", _BY_POLICY),

@@ -2,6 +2,7 @@
 
     rpf-reproduce [--root runs/reproduce] [--algos rpf,dqn] [--seeds 0,1] [--parallel N]
                   [--config F] [--set KEY=VALUE ...] [--no-results] [--results-out DIR]
+                  [--arm NAME=KEY=VALUE[,KEY=VALUE] ...]     (ablation arms: each run once per arm)
     rpf-reproduce --status [--root runs/reproduce]
 
 Each run of the grid is an ordinary `rpf-train` run in ROOT/<algo>_seed<seed> (5M transitions at
@@ -47,10 +48,12 @@ class GridRun:
     algo: str
     seed: int
     root: Path
+    arm: str = ""                         # an ablation arm's name ("": the grid has none)
+    arm_sets: tuple[str, ...] = ()        # its --set overrides
 
     @property
     def name(self) -> str:
-        return f"{self.algo}_seed{self.seed}"
+        return f"{self.algo}_seed{self.seed}" + (f"_{self.arm}" if self.arm else "")
 
     @property
     def dir(self) -> RunDir:
@@ -85,8 +88,22 @@ class GridRun:
         return True
 
 
-def grid(root: Path, algos: list[str], seeds: list[int]) -> list[GridRun]:
-    return [GridRun(a, s, root) for a in algos for s in seeds]
+def parse_arm(text: str) -> tuple[str, tuple[str, ...]]:
+    """NAME=KEY=VALUE[,KEY=VALUE...] (or NAME= for the defaults) -> (NAME, sets)."""
+    name, _, sets = text.partition("=")
+    if not name or not name.replace("-", "").replace("_", "").isalnum():
+        raise ConfigError(f"--arm {text!r}: expected NAME=KEY=VALUE[,KEY=VALUE...], NAME letters, digits, - or _")
+    items = tuple(x for x in sets.split(",") if x)
+    bad = [x for x in items if "=" not in x]
+    if bad:
+        raise ConfigError(f"--arm {text!r}: {bad[0]!r} is not KEY=VALUE")
+    return name, items
+
+
+def grid(root: Path, algos: list[str], seeds: list[int],
+         arms: list[tuple[str, tuple[str, ...]]] | None = None) -> list[GridRun]:
+    """Every algo x seed (x arm) of the grid, in that order."""
+    return [GridRun(a, s, root, arm, sets) for arm, sets in (arms or [("", ())]) for a in algos for s in seeds]
 
 
 def status_rows(runs: list[GridRun], cfg: RunConfig) -> list[dict]:
@@ -129,7 +146,7 @@ def train_argv(r: GridRun, slot: int, cfg_path: str | None, overrides: list[str]
             "--set", f"seed={r.seed}"]
     if cfg_path:
         argv += ["--config", cfg_path]
-    for o in overrides:
+    for o in [*overrides, *r.arm_sets]:
         argv += ["--set", o]
     if slot:                                # a second run at once: ports of its own
         argv += ["--set", f"transport.replay_listen=tcp/127.0.0.1:{7447 + 10 * slot}",
@@ -197,6 +214,9 @@ def make_results(runs: list[GridRun], out: str | None, episodes: int | None) -> 
     argv = [sys.executable, str(MAKE_RESULTS)]
     for r in runs:
         argv += [f"--{r.algo}", str(r.dir.root)]
+    if any(r.arm for r in runs):
+        log.error("the results come from a grid of algorithms x seeds, not of ablation arms: use --no-results")
+        return 1
     if out:
         argv += ["--out", out]
     if episodes:
@@ -213,6 +233,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", default="0,1", help="comma-separated run seeds")
     p.add_argument("--parallel", type=int, default=max(1, (os.cpu_count() or 1) // 4),
                    help="runs at once (default: one per 4 cores)")
+    p.add_argument("--arm", action="append", default=[], metavar="NAME=KEY=VALUE[,KEY=VALUE]",
+                   help="an ablation arm (repeatable): every algo x seed once per arm, in <algo>_seed<seed>_<NAME>")
     p.add_argument("--status", action="store_true", help="print where each run is, then exit")
     p.add_argument("--no-results", action="store_true", help="do not regenerate the results at the end")
     p.add_argument("--results-out", help="where make_results writes (default: results/)")
@@ -237,7 +259,12 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError("--seeds needs at least one seed and --parallel at least 1")
     except ConfigError as e:
         return config_error(parser, e)
-    runs = grid(Path(args.root), algos, seeds)
+    try:
+        arms = [parse_arm(a) for a in args.arm]
+        load_config(args.config, [*args.overrides, *(x for _, sets in arms for x in sets)])   # every key exists
+    except ConfigError as e:
+        return config_error(parser, e)
+    runs = grid(Path(args.root), algos, seeds, arms)
     if args.status:
         print_status(runs, cfg)
         return 0

@@ -30,6 +30,15 @@ GREEDY = {            # tag -> history.csv column of the greedy (ensemble-mean) 
     "eval/cv_p1": "cv_p1",
     "eval/cv_p99": "cv_p99",
     "eval/c_v_safe_calibrated": "c_v_safe_calibrated",
+    "eval/value/overestimation_ratio": "overestimation_ratio",
+    "eval/value/predicted_start_value": "value_predicted_mean",
+    "eval/value/reference_start_value": "value_reference_mean",
+    "eval/value/q_chosen_mean": "q_chosen_mean",
+    "eval/value/q_realised_value": "q_realised_value",
+    "eval/value/q_above_bound_share": "q_above_bound_share",
+    "eval/value/member_offset_std": "member_offset_std",
+    "eval/value/member_offset_share": "member_offset_share",
+    "eval/lane_change_earliest_reversal_share": "lane_change_earliest_reversal_share",
 }
 SAFE = {              # ... of the safe policy's, at the model's threshold
     "eval/safe/collision_free_share": "collision_free_share",
@@ -99,7 +108,13 @@ class EvalBoard:
 
     def _figures(self, step: int) -> None:
         """The run's learning curves and c_v over training so far, as images at `step`."""
-        from rpf.evaluation.figures import collect_histories, plot_cv_evolution, plot_learning_curves, run_threshold
+        from rpf.evaluation.figures import (
+            collect_histories,
+            plot_cv_evolution,
+            plot_learning_curves,
+            plot_value_calibration,
+            run_threshold,
+        )
 
         groups = collect_histories([self.run_dir.root])
         if not groups:
@@ -107,7 +122,9 @@ class EvalBoard:
         with tempfile.TemporaryDirectory(prefix="rpf-tb-") as tmp:
             for tag, path in (("figures/learning_curves", plot_learning_curves(groups, Path(tmp) / "l.png")),
                               ("figures/cv_evolution", plot_cv_evolution(groups, Path(tmp) / "c.png",
-                                                                        run_threshold(self.cfg, [self.run_dir.root])))):
+                                                                        run_threshold(self.cfg, [self.run_dir.root]))),
+                              ("figures/value_calibration", plot_value_calibration(groups, Path(tmp) / "v.png",
+                                                                                  self.cfg.agent.gamma))):
                 self.board.image(tag, path.read_bytes(), step)
 
     def close(self) -> None:

@@ -88,6 +88,35 @@ def plot_learning_curves(groups: dict[str, list[dict[int, dict]]], path: Path) -
     return _save(fig, path)
 
 
+def plot_value_calibration(groups: dict[str, list[dict[int, dict]]], path: Path, gamma: float) -> Path:
+    """Value calibration over training (evaluation/value_calibration.py): the predicted value of
+    the start states against the Monte-Carlo reference return, the bound 1 / (1 - gamma), and the
+    overestimation ratio on the right axis."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    right = ax.twinx()
+    for algo, runs in sorted(groups.items()):
+        c = ALGO_COLOURS.get(algo, None)
+        for column, ls, label in (("value_predicted_mean", "-", "predicted V(s0)"),
+                                  ("value_reference_mean", "--", "Monte-Carlo return from s0")):
+            x, m, sd = across_runs(runs, column)
+            if np.isfinite(m).any():
+                ax.plot(x, m, ls=ls, color=c, label=f"{algo.upper()} {label}", marker="." if len(x) < 20 else None)
+                ax.fill_between(x, m - sd, m + sd, color=c, alpha=0.15, lw=0)
+        x, m, _ = across_runs(runs, "overestimation_ratio")
+        if np.isfinite(m).any():
+            right.plot(x, m, ls=":", color=c, label=f"{algo.upper()} predicted / reference")
+    ax.axhline(1.0 / (1.0 - gamma), color="black", ls="--", lw=0.8, label=f"bound 1/(1-γ) = {1 / (1 - gamma):g}")
+    right.axhline(1.0, color="grey", ls=":", lw=0.6)
+    ax.set_xlabel("training transitions")
+    ax.set_ylabel("value of the start state")
+    right.set_ylabel("overestimation ratio")
+    lines = ax.get_legend_handles_labels()
+    more = right.get_legend_handles_labels()
+    ax.legend(lines[0] + more[0], lines[1] + more[1], fontsize=7)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
 def plot_cv_evolution(groups: dict[str, list[dict[int, dict]]], path: Path, c_v_safe: Threshold) -> Path:
     fig, ax = plt.subplots(figsize=(7, 4))
     drawn = False
@@ -205,7 +234,8 @@ def episode_figures(run_dirs: list[Path], out_dir: Path, cfg: RunConfig, seed: i
     best = max(loaded, key=lambda c: (c.k > 1, c.transitions or 0))
     env = HighwayEnv(cfg.env)
     try:
-        res = run_episode(env, PolicyActor(best.net, "greedy", cfg.agent), seed=seed, record_frames=True)
+        res = run_episode(env, PolicyActor(best.net, "greedy", cfg.agent, legal_lanes=best.legal_lanes), seed=seed,
+                          record_frames=True)
     finally:
         env.close()
     titles = [f"{best.algo.upper()} {best.path.name}, test episode {seed}, t = {i} s" for i in range(len(res.frames))]
@@ -235,6 +265,7 @@ def make_figures(run_dirs: list[Path], out_dir: Path, cfg: RunConfig, gif: bool 
     if groups:
         made.append(plot_learning_curves(groups, out_dir / "learning_curves.png"))
         made.append(plot_cv_evolution(groups, out_dir / "cv_evolution.png", run_threshold(cfg, run_dirs)))
+        made.append(plot_value_calibration(groups, out_dir / "value_calibration.png", cfg.agent.gamma))
     else:
         log.warning("no eval/history.csv rows in %s: no learning curves", [str(d) for d in run_dirs])
     for d in run_dirs:

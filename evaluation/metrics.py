@@ -16,7 +16,8 @@ log = logging.getLogger(__name__)
 
 
 EVAL_FIELDS = ("collision_free_share", "normalised_return", "cv_mean", "cv_p1", "cv_p99", "fallback_share",
-               "transitions", "wall_s", "c_v_safe", "c_v_safe_calibrated")
+               "transitions", "wall_s", "c_v_safe", "c_v_safe_calibrated", "overestimation_ratio",
+               "q_above_bound_share")
 
 
 class EvalMetrics:

@@ -80,9 +80,11 @@ def ood_agents(rpf_path: Path, dqn_path: Path | None, c_v_safe: float | None = N
     agents = []
     if dqn_path is not None:
         dqn = read_acting_checkpoint(dqn_path)
-        agents.append(("dqn", PolicyActor(dqn.net, "greedy", agent_cfg, c_v_safe=c_v_safe, name="dqn")))
-    agents.append(("rpf_greedy", PolicyActor(rpf.net, "greedy", agent_cfg, c_v_safe=c_v_safe, name="rpf_greedy")))
-    agents.append(("rpf_safe", PolicyActor(rpf.net, "safe", agent_cfg, c_v_safe=c_v_safe, name="rpf_safe")))
+        agents.append(("dqn", PolicyActor(dqn.net, "greedy", agent_cfg, c_v_safe=c_v_safe, name="dqn",
+                                          legal_lanes=dqn.legal_lanes)))
+    for name, rule in (("rpf_greedy", "greedy"), ("rpf_safe", "safe")):
+        agents.append((name, PolicyActor(rpf.net, rule, agent_cfg, c_v_safe=c_v_safe, name=name,
+                                         legal_lanes=rpf.legal_lanes)))
     return c_v_safe, agents
 
 

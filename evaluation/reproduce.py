@@ -41,7 +41,9 @@ N_EPISODES = 5
 OOD_CASE = "standstill"
 SUMMARY_KEYS = ("n_episodes", "n_steps", "collision_free_share", "mean_return", "sumo_mean_return",
                 "normalised_return", "cv_mean", "cv_p99", "cv_nonfinite", "fallback_share", "lane_changes",
-                "near_time_gap", "near_emergency_brake")
+                "near_time_gap", "near_emergency_brake", "lane_change_earliest_reversal_share", "q_above_bound_share",
+                "member_offset_share")
+VALUE_KEYS = ("overestimation_ratio", "value_predicted_mean", "value_reference_mean")   # greedy evaluations
 OOD_KEYS = ("case", "agent", "collision", "off_road", "steps", "return", "min_gap", "fallbacks")
 
 
@@ -64,7 +66,7 @@ def fingerprint(rpf_checkpoint: Path, dqn_checkpoint: Path, cfg: RunConfig,
             for agent, algo, rule in AGENTS:
                 path = rpf_checkpoint if algo == "rpf" else dqn_checkpoint
                 s = evaluator.evaluate(Path(path), rule, c_v_safe)
-                out["test_episodes"][agent] = {k: s[k] for k in SUMMARY_KEYS}
+                out["test_episodes"][agent] = {k: s[k] for k in SUMMARY_KEYS + (VALUE_KEYS if rule == "greedy" else ())}
         finally:
             evaluator.close()
         rows = run_ood_suite(cfg, Path(rpf_checkpoint), Path(dqn_checkpoint), Path(tmp) / "ood", [OOD_CASE], c_v_safe)
@@ -110,7 +112,7 @@ def decision_margins(rpf_checkpoint: Path, dqn_checkpoint: Path, cfg: RunConfig,
     try:
         for agent, algo, rule in AGENTS:
             ck = read_acting_checkpoint(rpf_checkpoint if algo == "rpf" else dqn_checkpoint)
-            actor = PolicyActor(ck.net, rule, cfg.agent, c_v_safe=threshold)
+            actor = PolicyActor(ck.net, rule, cfg.agent, c_v_safe=threshold, legal_lanes=ck.legal_lanes)
             q_gap, c_v_gap = math.inf, math.inf
             for seed in TEST_SEEDS[:N_EPISODES]:
                 res = run_episode(env, actor, seed=seed, record_q=True)

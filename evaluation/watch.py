@@ -38,6 +38,7 @@ from rpf.common.shutdown import ShutdownFlag
 from rpf.evaluation.board import EvalBoard
 from rpf.evaluation.outputs import read_history, sumo_driver_returns, write_csv, write_json
 from rpf.evaluation.summaries import episode_rows, step_rows, summarise
+from rpf.evaluation.value_calibration import VALUE_KEYS, reference_values, step_values, value_env_config
 from rpf.highway.env import HighwayEnv
 
 log = logging.getLogger(__name__)
@@ -46,7 +47,7 @@ HISTORY_COLUMNS = ["checkpoint", "transitions", "nominal_transitions", "updates"
                    "n_episodes", "collision_free_share", "normalised_return", "mean_return",
                    "sumo_mean_return", "cv_mean", "cv_std", "cv_p1", "cv_p99", "cv_max", "cv_nonfinite",
                    "fallback_share", "collisions", "off_road", "near_time_gap", "near_emergency_brake",
-                   "lane_changes", "wall_s", "evaluated_at"]
+                   "lane_changes", *VALUE_KEYS, "wall_s", "evaluated_at"]
 
 
 def eval_seeds(n_episodes: int) -> list[int]:
@@ -64,7 +65,10 @@ class CheckpointEvaluator:
         self.cfg, self.progress, self.stop = cfg, progress, stop
         self.seeds = eval_seeds(cfg.eval.n_episodes if n_episodes is None else n_episodes)
         self.sumo_returns = sumo_driver_returns(cfg.env, self.seeds, cache_dir, progress=progress)
-        self.env = HighwayEnv(cfg.env)
+        # one env for the test episodes (cfg.env.max_steps each) and the value calibration's longer
+        # ones: the run's road made long enough, the same for the first max_steps steps
+        self.value_seeds = self.seeds[:cfg.eval.value_episodes]
+        self.env = HighwayEnv(value_env_config(cfg.env, cfg.eval.value_horizon if self.value_seeds else 0))
 
     def evaluate(self, path: Path, rule: str = "greedy", c_v_safe: float | None = None,
                  out_dir: Path | None = None, write_steps: bool = True) -> dict[str, Any] | None:
@@ -79,11 +83,20 @@ class CheckpointEvaluator:
         if rule == "safe" and threshold.source == "paper":
             log.warning("%s has no c_v_safe calibration: the safe policy uses the paper's %g "
                         "(rpf-eval --calibrate --checkpoint %s calibrates it)", Path(path).name, threshold.value, path)
-        actor = PolicyActor(ck.net, rule, self.cfg.agent, c_v_safe=threshold, name=f"{ck.algo}_{rule}")
+        actor = PolicyActor(ck.net, rule, self.cfg.agent, c_v_safe=threshold, name=f"{ck.algo}_{rule}",
+                            legal_lanes=ck.legal_lanes)
         results = run_test_episodes(self.env, actor, self.seeds, progress=self.progress, stop=self.stop,
-                                    desc=f"{Path(path).name} {rule}")
+                                    desc=f"{Path(path).name} {rule}", max_steps=self.cfg.env.max_steps)
         if len(results) < len(self.seeds):
             return None
+        env_cfg = self.cfg.env
+        values = step_values(results, self.cfg.agent.gamma, round(env_cfg.lc_duration / env_cfg.step_length))
+        if rule == "greedy" and self.value_seeds:          # the value calibration (evaluation/value_calibration.py)
+            ref = reference_values(self.env, actor, self.value_seeds, self.cfg.eval.value_horizon,
+                                   self.cfg.agent.gamma, self.stop)
+            if ref is None:
+                return None
+            values.update(ref)
         summary: dict[str, Any] = {"checkpoint": Path(path).name, "path": str(path),
                                    "transitions": ck.transitions, "updates": ck.updates, "algo": ck.algo,
                                    "nominal_transitions": None if ck.transitions is None else
@@ -91,6 +104,7 @@ class CheckpointEvaluator:
                                    "seed": ck.seed, "k": ck.k, "policy": rule, **threshold.as_dict(),
                                    "c_v_min": self.cfg.agent.c_v_min, "seeds": self.seeds}
         summary.update(summarise(results, self.sumo_returns))
+        summary.update(values)
         summary["c_v_safe_calibrated"] = _calibrated(ck, rule, summary["cv_mean"])
         summary["wall_s"] = time.perf_counter() - t0
         summary["evaluated_at"] = time.strftime("%Y-%m-%dT%H:%M:%S")

@@ -4,7 +4,8 @@ One step = one second of SUMO.  The ego truck is ours: each step its speed is se
 clip(v0 + a*dt, 0, ego_v_max) (speed mode 0, so SUMO never alters it) and a lateral command
 starts a SUMO lane change (lane-change mode 0, so SUMO never changes lanes by itself) that
 lasts lc_duration steps and cannot be aborted; lateral commands during it are ignored and
-cost nothing.  With ego_driver="sumo" the ego is SUMO's own Krauss/LC2013 truck (tau = t_gap)
+cost nothing (with env.lc_cost_mid_change, the authors' rule, each costs r_lc).  With
+ego_driver="sumo" the ego is SUMO's own Krauss/LC2013 truck (tau = t_gap)
 and the action is ignored: the SUMO driver baseline, scored by the same reward code.
 
 Observation: common/spaces.py layout, built by `build_observation` (x = front bumper x,
@@ -188,7 +189,10 @@ class HighwayEnv(gymnasium.Env):
         speed_term = v0 / cfg.ego_v_max
         col_term = cfg.r_col if terminated else 0.0
         near_term = cfg.r_near if near and not terminated else 0.0
-        lc_term = cfg.r_lc if lc_started else 0.0
+        # r_lc for a lane change started; with env.lc_cost_mid_change (the authors' rule) for every
+        # lateral command, also one the ongoing change ignores
+        charged = lc_started or (cfg.lc_cost_mid_change and self._ego_ours and lat != 0)
+        lc_term = cfg.r_lc if charged else 0.0
         if terminated or truncated:
             self._done, self._ended_at = True, t
         info = {"seed": self._seed, "step": t, "ego_speed": v0,

@@ -343,7 +343,8 @@ def file_digest(path: Path) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Regenerate the shipped network files for the default EnvConfig geometry."""
+    """Regenerate the shipped network files for the default EnvConfig geometry, and the longer
+    one-way road of the value calibration (evaluation/value_calibration.py, 13 km)."""
     from rpf.common.config import EnvConfig
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -354,6 +355,10 @@ def main(argv: list[str] | None = None) -> int:
         path = Path(args.out_dir) / network_filename(net, cfg.n_lanes, cfg.lane_width, cfg.road_length)
         generate_network(path, net, cfg.n_lanes, cfg.lane_width, cfg.road_length)
         print(f"wrote {path} sha256:{file_digest(path)}")
+    long_road = 13_000.0                    # evaluation/value_calibration.VALUE_ROAD_M (this room may not import it)
+    path = Path(args.out_dir) / network_filename("oneway", cfg.n_lanes, cfg.lane_width, long_road)
+    generate_network(path, "oneway", cfg.n_lanes, cfg.lane_width, long_road)
+    print(f"wrote {path} sha256:{file_digest(path)}")
     return 0
 
 

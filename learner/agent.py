@@ -54,6 +54,7 @@ import torch
 from rpf.common import spaces
 from rpf.common.batches import BatchError, SampledBatch
 from rpf.common.config import ALGOS, AgentConfig
+from rpf.common.legal_actions import legal
 from rpf.learner import adam_step, losses
 from rpf.learner import network as net
 from rpf.learner.fast_pass import MemberPass, Weights
@@ -72,20 +73,22 @@ class UpdateStats:
 class EnsembleAgent:
     """Online, target and prior stacked networks for cfg.k members, and the Double-DQN update."""
 
-    def __init__(self, cfg: AgentConfig, seed: int = 0):
-        """`seed`: the initialisation's torch seed (common/config.agent_seed of the run seed)."""
+    def __init__(self, cfg: AgentConfig, seed: int = 0, n_lanes: int = 3):
+        """`seed`: the initialisation's torch seed (common/config.agent_seed of the run seed).
+        `n_lanes`: the road's (env.n_lanes), for the legal actions of s' (agent.legal_actions)."""
         if cfg.algo not in ALGOS:
             raise ValueError(f"agent.algo must be one of {ALGOS}, got {cfg.algo!r}")
         self.cfg = cfg
         self.k = k = cfg.k
         self.beta = float(cfg.beta)
+        self.legal_lanes = n_lanes if cfg.legal_actions else None   # common/legal_actions.py
         self.has_prior = self.beta != 0.0
         gen = torch.Generator().manual_seed(int(seed))
-        self.online = torch.nn.Parameter(net.init_flat(k, gen))
+        self.online = torch.nn.Parameter(net.init_flat(k, gen, cfg.init))
         self.target = self.online.detach().clone()
         # The prior has its own init (drawn after the online one) and is never trained:
         # a plain tensor, not a Parameter, not in the optimiser.
-        self.prior = net.init_flat(k, gen) if self.has_prior else None
+        self.prior = net.init_flat(k, gen, cfg.init) if self.has_prior else None
         # Views stay valid: Adam steps the online weights in place, and a target sync or a
         # checkpoint load copies into the target (and the prior) in place.
         # (fast_pass.Weights: their torch, numpy and transposed views, made once.)
@@ -199,10 +202,12 @@ class EnsembleAgent:
         # The fixed prior's Q_k on s and s'.
         prior_s, prior_next = self._prior_q(b, both, prior_outputs)
         # Double-DQN target, Huber loss per member, and dLoss/d(online head output on s).
+        # (agent.legal_actions: a* among the actions legal in s', common/legal_actions.py)
+        legal_next = None if self.legal_lanes is None else legal(next_obs.numpy(), self.legal_lanes)
         res = losses.double_dqn_loss_and_grad(
             online_out=online_out, target_next=target_next, prior_next=prior_next, prior_s=prior_s,
             beta=self.beta, action=action, reward=reward, terminated=terminated,
-            gamma=cfg.gamma, delta=cfg.huber_delta)
+            gamma=cfg.gamma, delta=cfg.huber_delta, legal_next=legal_next)
         # Backward through the online pass's s half into the flat .grad.
         passes["online"].backward(self._online_views, res.grad_online, self._grads, first=b)
         # One Adam step over every member (compiled, on torch.optim.Adam's own state).
@@ -231,7 +236,7 @@ class EnsembleAgent:
     # --- resuming (file handling and validation: learner/checkpoint.py) ----------------
     def state_dict(self) -> dict:
         """Everything the next update depends on, as tensors and plain values."""
-        return {"algo": self.cfg.algo, "k": self.k, "beta": self.beta,
+        return {"algo": self.cfg.algo, "k": self.k, "beta": self.beta, "legal_lanes": self.legal_lanes,
                 "layer_shapes": {n: list(s) for n, s in spaces.LAYER_SHAPES.items()},
                 "online": self.online.detach().clone(), "target": self.target.clone(),
                 "prior": None if self.prior is None else self.prior.clone(),

@@ -65,7 +65,8 @@ def save_checkpoint(path: str | Path, agent: EnsembleAgent, extra: dict[str, Any
 
 def _check_fits(path: Path, state: dict[str, Any], agent: EnsembleAgent) -> None:
     diffs = []
-    for key, mine in (("algo", agent.cfg.algo), ("k", agent.k), ("beta", agent.beta)):
+    for key, mine in (("algo", agent.cfg.algo), ("k", agent.k), ("beta", agent.beta),
+                      ("legal_lanes", agent.legal_lanes)):        # (absent before issue 25: all actions)
         if state.get(key) != mine:
             diffs.append(f"{key}: checkpoint {state.get(key)!r}, agent {mine!r}")
     shapes = {n: list(s) for n, s in spaces.LAYER_SHAPES.items()}

@@ -227,13 +227,14 @@ def _dueling(o, k, b, a):    # pragma: no cover - compiled
 
 
 @numba.jit(**JIT)
-def double_dqn_loss(o_target_next, o_online, p_next, p_s, beta, action, reward, terminated,
+def double_dqn_loss(o_target_next, o_online, p_next, p_s, beta, action, reward, terminated, legal_next,
                     gamma, delta, g_o, loss, q_mean, y):    # pragma: no cover - compiled
     """The per-member Double-DQN Huber loss and its gradient, per member k on its own B rows
 (the executable definition, in plain torch: learner/losses.py's double_dqn_loss; called
 through losses.double_dqn_loss_and_grad, which names these arguments):
 
-        a* = argmax_a [f_k(s', a) + beta p_k(s', a)]      (first maximum, as torch.argmax)
+        a* = argmax_a [f_k(s', a) + beta p_k(s', a)]      (first maximum, as torch.argmax; over the
+                                                          actions legal in s', legal_next [K, B, 10])
         y  = r + gamma (1 - terminated) [f_k^-(s', a*) + beta p_k(s', a*)]
         loss_k = mean_b Huber_delta(f_k(s, a) + beta p_k(s, a) - y)
 
@@ -252,13 +253,15 @@ through losses.double_dqn_loss_and_grad, which names these arguments):
         loss[k] = 0.0
         q_mean[k] = 0.0
         for b in range(b_n):
-            best, a_star = np.float32(-np.inf), 0
+            best, a_star, found = np.float32(-np.inf), 0, False
             for a in range(N_ACTIONS):
+                if not legal_next[k, b, a]:
+                    continue
                 q = _dueling(o_online, k, b, a)
                 if beta != 0.0:
                     q += beta * p_next[k, b, a]
-                if q > best or a == 0:
-                    best, a_star = q, a
+                if q > best or not found:
+                    best, a_star, found = q, a, True
             q_next = _dueling(o_target_next, k, b, a_star)
             if beta != 0.0:
                 q_next += beta * p_next[k, b, a_star]
@@ -290,5 +293,6 @@ def warm_up() -> None:
     o = np.zeros((k, b, 1 + N_ACTIONS), f32)
     p = np.zeros((k, b, N_ACTIONS), f32)
     double_dqn_loss(o, np.zeros((k, 2 * b, 1 + N_ACTIONS), f32), p, p, f32(1.0), np.zeros((k, b), np.int64),
-                    np.zeros((k, b), f32), np.zeros((k, b), np.bool_), f32(0.99), f32(10.0), o.copy(),
+                    np.zeros((k, b), f32), np.zeros((k, b), np.bool_), np.ones((k, b, N_ACTIONS), np.bool_),
+                    f32(0.99), f32(10.0), o.copy(),
                     np.zeros(k, f32), np.zeros(k, f32), np.zeros((k, b), f32))

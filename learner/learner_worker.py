@@ -98,7 +98,7 @@ class LearnerWorker:
         self.run_dir = RunDir(cfg.run_dir)
         for d in (self.run_dir.checkpoints, self.run_dir.status_dir):
             d.mkdir(parents=True, exist_ok=True)
-        self.agent = EnsembleAgent(cfg.agent, seed=agent_seed(cfg.seed))
+        self.agent = EnsembleAgent(cfg.agent, seed=agent_seed(cfg.seed), n_lanes=cfg.env.n_lanes)
         self.c = LearnerCounters()
         if resume:
             self._resume()

@@ -38,24 +38,40 @@ class LossTerms:
 
 def double_dqn_loss(target_next: torch.Tensor, online_next: torch.Tensor, online: torch.Tensor,
                     prior_next: torch.Tensor, prior_s: torch.Tensor, beta: float, action: torch.Tensor,
-                    reward: torch.Tensor, terminated: torch.Tensor, gamma: float, delta: float) -> LossTerms:
+                    reward: torch.Tensor, terminated: torch.Tensor, gamma: float, delta: float,
+                    legal_next: torch.Tensor | None = None) -> LossTerms:
     """The reference.  Head outputs of the target on s' (`target_next`) and of the online
     network on s' and on s (`online_next`, `online`), each [K, B, 11]; the prior's Q on s' and
     on s [K, B, 10].  Per member k:
 
-        a*     = argmax_a [f_k(s', a) + beta p_k(s', a)]       (online + prior choose, first maximum)
+        a*     = argmax_a [f_k(s', a) + beta p_k(s', a)]       (online + prior choose, first maximum;
+                                                                among the actions legal in s', legal_next
+                                                                [K, B, 10] bool, where given)
         y      = r + gamma (1 - terminated) [f_k^-(s', a*) + beta p_k(s', a*)]   (target + prior evaluate)
         loss_k = mean_b Huber_delta(f_k(s, a) + beta p_k(s, a) - y)
 
     Summing loss_k over members (not averaging) gives every member exactly its own
     single-network gradient."""
     with torch.no_grad():
-        a_star = (net.dueling(online_next) + beta * prior_next).argmax(-1, keepdim=True)
+        choose = net.dueling(online_next) + beta * prior_next
+        if legal_next is not None:
+            choose = choose.masked_fill(~legal_next, -torch.inf)
+        a_star = choose.argmax(-1, keepdim=True)
         q_next = (net.dueling(target_next) + beta * prior_next).gather(-1, a_star).squeeze(-1)
         y = torch.where(terminated, reward, reward + gamma * q_next)
     q_sa = (net.dueling(online) + beta * prior_s).gather(-1, action.unsqueeze(-1)).squeeze(-1)
     loss = torch.nn.functional.huber_loss(q_sa, y, reduction="none", delta=delta).mean(1)
     return LossTerms(loss=loss, q_mean=q_sa.detach().mean(1), td_target=y)
+
+
+_ALL_LEGAL: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _all_legal(k: int, b: int) -> np.ndarray:
+    """An all-True [K, B, 10] mask, made once per shape."""
+    if (k, b) not in _ALL_LEGAL:
+        _ALL_LEGAL[(k, b)] = np.ones((k, b, N_ACTIONS), np.bool_)
+    return _ALL_LEGAL[(k, b)]
 
 
 @dataclass
@@ -69,20 +85,24 @@ class LossAndGrad:
 
 def double_dqn_loss_and_grad(*, online_out: torch.Tensor, target_next: torch.Tensor, prior_next: torch.Tensor,
                              prior_s: torch.Tensor, beta: float, action: torch.Tensor, reward: torch.Tensor,
-                             terminated: torch.Tensor, gamma: float, delta: float) -> LossAndGrad:
+                             terminated: torch.Tensor, gamma: float, delta: float,
+                             legal_next: np.ndarray | None = None) -> LossAndGrad:
     """`double_dqn_loss` and its gradient by the compiled kernel, no autograd.
 
     online_out [K, 2B, 11]: the online pass over [s' | s] (rows :B on s', rows B: on s, the
     learner's one fused pass); target_next [K, B, 11]; prior_next / prior_s [K, B, 10]
-    contiguous float32 (ignored when beta == 0).  Raises BatchError, computing nothing, if an
-    action is outside 0..9 (the kernel indexes unchecked)."""
+    contiguous float32 (ignored when beta == 0); legal_next [K, B, 10] bool, C-contiguous (None:
+    every action).  Raises BatchError, computing nothing, if an action is outside 0..9 (the
+    kernel indexes unchecked)."""
     k, b = action.shape
+    if legal_next is None:
+        legal_next = _all_legal(k, b)
     grad = torch.empty(k, b, N_HEAD)
     loss, q_mean, y = np.empty(k, np.float32), np.empty(k, np.float32), np.empty((k, b), np.float32)
     status = kernels.double_dqn_loss(
         target_next.numpy(), online_out.numpy(), prior_next.numpy(), prior_s.numpy(), np.float32(beta),
         np.ascontiguousarray(action.numpy()), np.ascontiguousarray(reward.numpy()),
-        np.ascontiguousarray(terminated.numpy()), np.float32(gamma), np.float32(delta),
+        np.ascontiguousarray(terminated.numpy()), legal_next, np.float32(gamma), np.float32(delta),
         grad.numpy(), loss, q_mean, y)
     if status < 0:
         raise BatchError(f"field 'action': values must be in 0..{N_ACTIONS - 1}")

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from rpf.common.acting import named_arrays as _named_arrays
+from rpf.common.config import INITS
 from rpf.common.spaces import (
     EGO,
     HIDDEN_VEHICLE,
@@ -36,16 +37,21 @@ from rpf.common.spaces import (
 # SPEC §5: the authors' Keras initialisation, for the trained networks and the priors alike.
 # Glorot-normal (Keras: a normal truncated at 2 std, rescaled so its std is sqrt(2/(fan_in+fan_out)))
 # for the per-vehicle and hidden layers, Glorot-uniform U(+-sqrt(6/(fan_in+fan_out))) for the head's
-# output layer, biases zero.  Fans are the [in, out] of each layer's weight as in LAYER_SHAPES.  It sets
-# the prior's scale under beta = 50, and so the scale of c_v that c_v_safe = 0.02 was chosen on
-# (measured in tests/test_network.py: ~2x the spread of PyTorch's nn.Linear default).
+# output layer, biases zero.  The per-vehicle layers are Keras Conv1D layers, whose fans count the
+# receptive field (`KERAS_FANS`): layer 1 (kernel 4 over 1 channel, 32 filters) has fan_in 4 and
+# fan_out 4 x 32 = 128, std sqrt(2/132) = 0.123; layer 2 (kernel 1) has fans 32, 32.  (The build
+# before issue 25 took layer 1's fans as its [4, 32] weight's, std 0.236: a wider prior.)  It sets
+# the prior's scale under beta = 50, and so the scale of c_v.  `agent.init = "torch"` draws
+# PyTorch's nn.Linear default instead, U(+-1/sqrt(fan_in)) for weights and biases (a diagnostic:
+# the earlier build's prior scale, about half as wide).
 GLOROT_UNIFORM = ("w5",)
+KERAS_FANS = {"w1": (4, 4 * 32)}          # Conv1D kernel 4: the receptive field counts in both fans
 _TRUNCATED_STD = 0.87962566103423978      # std of a unit normal truncated to [-2, 2]
 
 
 def glorot_std(name: str) -> float:
-    """The standard deviation of weight `name`'s initial values."""
-    fan_in, fan_out = LAYER_SHAPES[name]
+    """The standard deviation of weight `name`'s initial values (Keras's fans)."""
+    fan_in, fan_out = KERAS_FANS.get(name, LAYER_SHAPES[name])
     return math.sqrt(2.0 / (fan_in + fan_out))
 
 
@@ -62,10 +68,16 @@ def views(flat: torch.Tensor, k: int) -> dict[str, torch.Tensor]:
     return out
 
 
-def init_flat(k: int, generator: torch.Generator) -> torch.Tensor:
-    """K independent Keras-style initialisations (see GLOROT_UNIFORM above), name-major flat float32."""
+def init_flat(k: int, generator: torch.Generator, init: str = "keras") -> torch.Tensor:
+    """K independent initialisations (`INITS`, see above), name-major flat float32."""
+    if init not in INITS:
+        raise ValueError(f"agent.init must be one of {INITS}, got {init!r}")
     parts = []
     for name, shape in LAYER_SHAPES.items():
+        if init == "torch":                 # nn.Linear's default: kaiming_uniform(a=sqrt 5) = U(+-1/sqrt(fan_in))
+            bound = 1.0 / math.sqrt(LAYER_SHAPES["w" + name[1:]][0])
+            parts.append(((torch.rand((k, *shape), generator=generator) * 2.0 - 1.0) * bound).reshape(-1))
+            continue
         if name.startswith("b"):
             parts.append(torch.zeros(k * math.prod(shape)))
             continue

@@ -21,6 +21,7 @@ import torch
 
 from rpf.common import spaces
 from rpf.common.batches import SampledBatch
+from rpf.common.legal_actions import legal
 from rpf.learner import losses
 from rpf.learner import network as net
 
@@ -37,9 +38,10 @@ def reference_loss(agent, online: torch.Tensor, batch: SampledBatch) -> torch.Te
         else:
             prior_next = prior_s = torch.zeros(k, batch.batch_size, spaces.N_ACTIONS)
     po = net.views(online, k)
+    legal_next = None if agent.legal_lanes is None else torch.from_numpy(legal(batch.next_obs, agent.legal_lanes))
     terms = losses.double_dqn_loss(target_next, net.head_outputs(po, t["next_obs"]), net.head_outputs(po, t["obs"]),
                                    prior_next, prior_s, agent.beta, t["action"], t["reward"], t["terminated"],
-                                   cfg.gamma, cfg.huber_delta)
+                                   cfg.gamma, cfg.huber_delta, legal_next)
     return terms.loss.sum()
 
 

@@ -37,7 +37,8 @@ def main() -> int:
         for algo, rules in (("rpf", ("greedy", "member")), ("dqn", ("greedy",))):
             ck = read_acting_checkpoint(models[algo])
             for rule in rules:
-                actor = PolicyActor(ck.net, rule, rng=np.random.default_rng(0), c_v_safe=c_v_safe)
+                actor = PolicyActor(ck.net, rule, rng=np.random.default_rng(0), c_v_safe=c_v_safe,
+                                    legal_lanes=ck.legal_lanes)
                 res = run_test_episodes(ev.env, actor, ev.seeds)
                 s = summarise(res, ev.sumo_returns)
                 print(f"| {models[algo].name} | {rule} | {s['collision_free_share']:.2f} | "

@@ -20,8 +20,8 @@ from rpf.learner.agent import EnsembleAgent
 from rpf.learner.checkpoint import save_checkpoint
 
 
-def new_agent(algo: str = "rpf", seed: int = 0) -> EnsembleAgent:
-    return EnsembleAgent(AgentConfig(algo=algo), seed=seed)
+def new_agent(algo: str = "rpf", seed: int = 0, overrides: dict | None = None) -> EnsembleAgent:
+    return EnsembleAgent(AgentConfig(algo=algo, **(overrides or {})), seed=seed)
 
 
 def save_run_checkpoint(run_dir: Path, agent: EnsembleAgent, transitions: int, seed: int = 0) -> Path:

@@ -82,3 +82,32 @@ def test_an_action_out_of_range_is_refused():
             online_out=torch.cat((t["online_next"], t["online"]), dim=1), target_next=t["target_next"],
             prior_next=t["prior_next"], prior_s=t["prior_s"], beta=3.0, action=t["action"], reward=t["reward"],
             terminated=t["terminated"], gamma=GAMMA, delta=10.0)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_with_legal_actions_the_kernel_takes_its_argmax_among_them_as_the_reference(seed):
+    """agent.legal_actions: a* over the actions legal in s' (random masks, every state with one at
+    least); the best action overall made illegal in some states, so the mask must change y."""
+    t = inputs(seed, 3.0)
+    g = np.random.default_rng(seed)
+    legal = g.random((K, B, N_ACTIONS)) < 0.5
+    legal[..., 0] |= ~legal.any(-1)
+    best = (net.dueling(t["online_next"]) + 3.0 * t["prior_next"]).argmax(-1).numpy()
+    legal[:, :B // 2] &= np.arange(N_ACTIONS) != best[:, :B // 2, None]
+    legal[..., 9] |= ~legal.any(-1)
+    online = t["online"].clone().requires_grad_(True)
+    ref = losses.double_dqn_loss(t["target_next"], t["online_next"], online, t["prior_next"], t["prior_s"], 3.0,
+                                 t["action"], t["reward"], t["terminated"], GAMMA, 10.0, torch.from_numpy(legal))
+    ref.loss.sum().backward()
+    got = losses.double_dqn_loss_and_grad(
+        online_out=torch.cat((t["online_next"], t["online"]), dim=1), target_next=t["target_next"],
+        prior_next=t["prior_next"], prior_s=t["prior_s"], beta=3.0, action=t["action"], reward=t["reward"],
+        terminated=t["terminated"], gamma=GAMMA, delta=10.0, legal_next=np.ascontiguousarray(legal))
+    torch.testing.assert_close(torch.from_numpy(got.td_target), ref.td_target, atol=1e-4, rtol=1e-5)
+    torch.testing.assert_close(got.grad_online, online.grad, atol=1e-6, rtol=1e-5)
+    unmasked = losses.double_dqn_loss_and_grad(
+        online_out=torch.cat((t["online_next"], t["online"]), dim=1), target_next=t["target_next"],
+        prior_next=t["prior_next"], prior_s=t["prior_s"], beta=3.0, action=t["action"], reward=t["reward"],
+        terminated=t["terminated"], gamma=GAMMA, delta=10.0)
+    live = ~t["terminated"].numpy()[:, :B // 2]
+    assert (got.td_target[:, :B // 2] != unmasked.td_target[:, :B // 2])[live].all()

@@ -100,27 +100,46 @@ def test_absent_slots_cannot_change_the_output():
     assert torch.equal(fast.forward(p, obs).clone(), fast.forward(p, other).clone())
 
 
+# Keras's Glorot std sqrt(2 / (fan_in + fan_out)) of each weight, as numbers: a Conv1D counts its
+# receptive field in both fans (layer 1: kernel 4, 1 channel, 32 filters -> 4 and 128; layer 2: kernel 1)
+KERAS_STD = {"w1": math.sqrt(2 / 132), "w2": math.sqrt(2 / 64), "w3": math.sqrt(2 / 99), "w4": math.sqrt(2 / 128),
+             "w5": math.sqrt(2 / 75)}
+
+
 def test_init_is_the_authors_keras_glorot_and_independent_per_member():
+    assert KERAS_STD["w1"] == pytest.approx(0.12309, abs=1e-5)          # not sqrt(2/36) = 0.236 (dense fans)
     k = 10
     p = net.views(net.init_flat(k, torch.Generator().manual_seed(0)), k)
-    for name, shape in spaces.LAYER_SHAPES.items():
+    for name in spaces.LAYER_SHAPES:
         v = p[name]
         if name.startswith("b"):
             assert torch.count_nonzero(v) == 0                  # biases zero
             continue
-        fan_in, fan_out = shape
-        std = math.sqrt(2 / (fan_in + fan_out))
-        assert abs(v.std().item() - std) < 0.1 * std            # Glorot's variance
+        std = KERAS_STD[name]
+        assert net.glorot_std(name) == pytest.approx(std, rel=1e-12)
+        assert abs(v.std().item() - std) < 0.05 * std           # the draw has that std
         if name == "w5":                                        # the output layer: Glorot-uniform
-            limit = math.sqrt(6 / (fan_in + fan_out))
+            limit = math.sqrt(3) * std
             assert v.abs().max() <= limit and v.abs().max() > 0.95 * limit
         else:                                                   # Keras's truncated normal: within 2 of its sigmas
             assert v.abs().max() <= 2 * std / 0.87962566103423978
         assert not torch.equal(v[0], v[1])                      # members differ
 
 
-def test_glorot_priors_spread_about_twice_as_wide_as_pytorch_default():
-    """SPEC §5: the init sets the prior's scale, and so what c_v means (the SPEC measured ~2.3x)."""
+def test_the_torch_init_is_nn_linears_default():
+    k = 10
+    p = net.views(net.init_flat(k, torch.Generator().manual_seed(0), "torch"), k)
+    for name in spaces.LAYER_SHAPES:
+        bound = 1 / math.sqrt(spaces.LAYER_SHAPES["w" + name[1:]][0])
+        assert p[name].abs().max() <= bound and p[name].abs().max() > 0.9 * bound
+        assert abs(p[name].std().item() - bound / math.sqrt(3)) < 0.1 * bound
+    with pytest.raises(ValueError, match="agent.init"):
+        net.init_flat(k, torch.Generator(), "xavier")
+
+
+def test_glorot_priors_spread_wider_than_pytorch_default():
+    """SPEC §5: the init sets the prior's scale, and so what c_v means.  On random observations the
+    members' spread is ~1.4x PyTorch's default (with layer 1's dense fans, before issue 25: ~2.3x)."""
     rng = np.random.default_rng(0)
     obs = rng.uniform(-1, 1, (2000, OBS_DIM)).astype(np.float32)
     obs[:, MASK] = rng.random((2000, N_SLOTS)) < 0.5
@@ -138,7 +157,10 @@ def test_glorot_priors_spread_about_twice_as_wide_as_pytorch_default():
 
     ratio = np.mean([spread(net.init_flat(k, gen)) for _ in range(4)]) / np.mean([spread(linear_default())
                                                                                  for _ in range(4)])
-    assert 1.8 < ratio < 2.6
+    assert 1.2 < ratio < 1.7
+    torch_ratio = np.mean([spread(net.init_flat(k, gen, "torch")) for _ in range(4)]) / \
+        np.mean([spread(linear_default()) for _ in range(4)])
+    assert 0.85 < torch_ratio < 1.15                            # agent.init = "torch" is that default
 
 
 def test_bad_shapes_are_named():

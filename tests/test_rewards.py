@@ -128,6 +128,19 @@ def test_lane_change_costs_1_takes_4_steps_and_cannot_be_aborted(env):
     assert info["lane_change_started"] and r == pytest.approx(0.8 - 1.0)
 
 
+def test_the_authors_rule_charges_every_lateral_command_mid_change_included():
+    """env.lc_cost_mid_change (issue 25's arm L1): an ignored lateral command costs r_lc too, a
+    stay command costs nothing, and the change itself goes on as it would."""
+    env = HighwayEnv(EnvConfig(lc_cost_mid_change=True))
+    try:
+        start(env, EgoSpec(0, 500.0, 20.0))
+        rewards = [env.step(a)[1] for a in (LEFT, RIGHT, KEEP, RIGHT)]
+        assert rewards == pytest.approx([0.8 - 1.0, 0.8 - 1.0, 0.8, 0.8 - 1.0])
+        assert libsumo.vehicle.getLaneIndex("ego") == 1      # the ignored commands changed nothing else
+    finally:
+        env.close()
+
+
 def test_lane_change_state_in_observation(env):
     start(env, EgoSpec(1, 500.0, 20.0), VehicleSpec(0, 600.0, 20.0, 20.0))
     signs = [env.step(RIGHT if k == 0 else KEEP)[0][2] for k in range(5)]

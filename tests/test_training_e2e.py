@@ -165,7 +165,9 @@ TRAIN_TAGS = {"train/updates_per_s", "train/td_loss", "train/q_mean", "train/td_
               "train/cv_chosen_median", "train/cv_chosen_p99", "train/replay_size", "train/c_v_safe",
               "train/sampled_data_staleness_updates"}
 EVAL_TAGS = {"eval/collision_free_share", "eval/normalised_return", "eval/cv_mean", "eval/cv_p1", "eval/cv_p99",
-             "eval/c_v_safe_calibrated", "eval/safe/fallback_share"}
+             "eval/c_v_safe_calibrated", "eval/safe/fallback_share", "eval/value/overestimation_ratio",
+             "eval/value/q_above_bound_share", "eval/value/member_offset_std",
+             "eval/lane_change_earliest_reversal_share"}
 
 
 def _purge_step(path: Path) -> int | None:
@@ -188,7 +190,8 @@ def _check_tensorboard(run_dir: Path, first_end: int, second_end: int) -> None:
     ea.Reload()
     tags = ea.Tags()
     assert TRAIN_TAGS | EVAL_TAGS <= set(tags["scalars"]), sorted(TRAIN_TAGS | EVAL_TAGS - set(tags["scalars"]))
-    assert "config" in tags["tensors"] and {"figures/learning_curves", "figures/cv_evolution"} <= set(tags["images"])
+    assert "config" in tags["tensors"] and {"figures/learning_curves", "figures/cv_evolution",
+                                         "figures/value_calibration"} <= set(tags["images"])
     steps = [e.step for e in ea.Scalars("train/updates_per_s")]
     assert steps == sorted(set(steps)), steps                    # no jump back, no repeat across the resume
     assert any(s < first_end for s in steps) and steps[-1] == second_end, (steps, first_end, second_end)
