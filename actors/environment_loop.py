@@ -22,6 +22,7 @@ import numpy as np
 
 from rpf.common.acting import confidence, ensemble_stats
 from rpf.common.core import Actor
+from rpf.common.legal_actions import legal
 from rpf.common.shutdown import ShutdownFlag
 from rpf.common.spaces import ACTIONS
 from rpf.highway.env import HighwayEnv
@@ -140,6 +141,9 @@ def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scena
         if record_q and d.q is not None:
             rec.q_mean = d.q.mean(axis=0).astype(float).tolist()
             rec.cv = cv_all.astype(float).tolist() if cv_all is not None else [math.nan] * d.q.shape[1]
+            lanes = getattr(actor, "legal_lanes", None)
+            if lanes is not None:             # an actor on legal actions: the others' c_v is no statistic
+                rec.cv = [c if ok else math.nan for c, ok in zip(rec.cv, legal(obs, lanes))]
         res.steps.append(rec)
         res.ret += float(reward)
         t += 1

@@ -4,6 +4,8 @@
     rpf-eval --calibrate --checkpoint CKPT [--episodes N]     (the model's c_v_safe, stored beside it)
     rpf-eval --sumo-driver [--episodes N] [--out DIR]        (the baseline through the same code)
     rpf-eval --watch RUN_DIR [--once] [--poll-s S]           (periodic evaluation during training)
+    rpf-eval --ood-bench --checkpoint RPF_CKPT --dqn-checkpoint DQN_CKPT [--instances 200] [--out DIR]
+                                                             (the OOD benchmark: docs/evaluation.md)
     rpf-eval --ood --checkpoint RPF_CKPT [--dqn-checkpoint DQN_CKPT] [--cases standstill,speeding]
              [--cases-file my_cases.toml]                    (your own cases: docs/evaluation.md)
     rpf-eval --figures RUN_DIR [RUN_DIR ...] [--out DIR] [--no-gif]
@@ -36,6 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--watch", metavar="RUN_DIR", help="evaluate every new checkpoint of a training run")
     mode.add_argument("--ood", action="store_true", help="run the out-of-distribution cases")
+    mode.add_argument("--ood-bench", action="store_true",
+                      help="the OOD benchmark: generated families of situations, every policy, c_v as a detector")
     mode.add_argument("--figures", metavar="RUN_DIR", nargs="+", help="make the paper's figures")
     mode.add_argument("--sumo-driver", action="store_true", help="evaluate the SUMO driver as an agent")
     mode.add_argument("--calibrate", action="store_true",
@@ -53,6 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "speeding,oncoming)")
     p.add_argument("--cases-file", help="with --ood: a TOML file of your own cases, run instead of the built-in ones")
     p.add_argument("--ood-steps", type=int, help="with --ood: decisions per case (default per case)")
+    p.add_argument("--instances", type=int, default=200, help="with --ood-bench: instances per family (default 200)")
+    p.add_argument("--bench-seed", type=int, default=0, help="with --ood-bench: the families' seed (default 0)")
     p.add_argument("--once", action="store_true", help="with --watch: evaluate what is there, then exit")
     p.add_argument("--poll-s", type=float, help="with --watch: seconds between looks (default eval.poll_s)")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
@@ -64,12 +70,18 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logger = setup_logging("eval")
-    if not (args.watch or args.ood or args.figures or args.sumo_driver or args.checkpoint):
+    if not (args.watch or args.ood or args.ood_bench or args.figures or args.sumo_driver or args.checkpoint):
         parser.print_usage(sys.stderr)
         logger.error("nothing to do: give --checkpoint, --calibrate, --sumo-driver, --watch, --ood or --figures")
         return 2
     if args.ood and not args.checkpoint:
         logger.error("--ood needs --checkpoint (the RPF checkpoint)")
+        return 2
+    if args.ood_bench and not args.checkpoint:
+        logger.error("--ood-bench needs --checkpoint (the RPF checkpoint) and, for its DQN rows, --dqn-checkpoint")
+        return 2
+    if args.ood_bench and args.instances < 1:
+        logger.error("--instances must be >= 1, got %d", args.instances)
         return 2
     if args.calibrate and not args.checkpoint:
         logger.error("--calibrate needs --checkpoint (an RPF checkpoint)")
@@ -168,6 +180,22 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
     out_dir = Path(args.out) if args.out else base.eval_dir
     if args.calibrate:
         return _calibrate(cfg, ckpt, out_dir, args, stop, logger)
+    if args.ood_bench:
+        from rpf.evaluation.ood_bench import Bench
+
+        bench = Bench(cfg, ckpt, Path(args.dqn_checkpoint) if args.dqn_checkpoint else None, args.instances,
+                      args.bench_seed, args.c_v_safe)
+        logger.info("ood-bench: %d instances per family, seed %d, c_v_safe %s", args.instances, args.bench_seed,
+                    bench.threshold)
+        rows = bench.run(Path(args.out) if args.out else base.root / "ood_bench", stop, progress=not args.no_progress)
+        if rows is None:
+            logger.warning("interrupted by %s: run the same command again to go on", stop.signal_name)
+            return stop.exit_code(130)
+        keys = ("family", "policy", "instances", "collision_rate", "collision_rate_ci_low", "collision_rate_ci_high",
+                "fallback_share", "auroc_step_chosen", "auroc_episode", "median_warning_s")
+        for row in rows:
+            print(json.dumps(io.json_ready({k: row.get(k) for k in keys})))
+        return 0
     if args.sumo_driver:
         summary = _evaluate_sumo_driver(cfg, out_dir, args, stop, io)
     else:

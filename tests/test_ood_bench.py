@@ -1,0 +1,103 @@
+"""The OOD benchmark (evaluation/ood_families.py, ood_stats.py, ood_bench.py): seeded generators
+of valid scenes outside the training ranges, its statistics, and a few real instances per family."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rpf.actors.environment_loop import run_episode
+from rpf.actors.policy_actor import FunctionActor
+from rpf.common.config import EnvConfig, load_config
+from rpf.common.shutdown import ShutdownFlag
+from rpf.common.spaces import SAFE_ACTION
+from rpf.evaluation import ood_stats as st
+from rpf.evaluation.ood_bench import IN_DIST, Bench
+from rpf.evaluation.ood_cases import parse_cases
+from rpf.evaluation.ood_families import FAMILIES, instances, to_toml
+from rpf.evaluation.ood_suite import keep_lanes
+from rpf.highway.env import HighwayEnv
+
+REPO = Path(__file__).resolve().parents[1]
+CFG = EnvConfig()
+
+
+def test_the_generators_are_seeded_and_their_scenes_valid_and_outside_the_training_ranges():
+    import tomllib
+
+    for f in FAMILIES:
+        a, b = instances(f, 30, 7, CFG), instances(f, 30, 7, CFG)
+        assert [c.scenario for c, _ in a] == [c.scenario for c, _ in b]                  # seeded
+        assert [c.scenario for c, _ in instances(f, 30, 8, CFG)] != [c.scenario for c, _ in a]
+        assert instances(f, 5, 7, CFG)[4][0].scenario == a[4][0].scenario               # instance i alone
+        back = parse_cases(tomllib.loads(to_toml([c for c, _ in a])), f)                 # the cases-file format
+        assert [c.scenario for c in back.values()] == [c.scenario for c, _ in a]
+        for case, p in a:
+            vs = case.scenario.vehicles
+            if f == "standstill":
+                assert 1 <= p["stopped"] <= 3 and 220 <= p["distance_m"] <= 400
+                stopped = [v for v in vs if v.speed == 0.0]
+                assert len(stopped) == p["stopped"] and all(v.lane == case.scenario.ego.lane for v in stopped)
+            elif f == "speeding":
+                assert p["speeder_speed"] > CFG.v_max and max(v.speed for v in vs) > CFG.v_max
+            else:
+                assert case.scenario.network == "twoway" and any(v.direction == "oncoming" for v in vs)
+    # every vehicle placed as generated, nothing overlapping at t = 0, in real SUMO
+    env = HighwayEnv(CFG)
+    try:
+        for f in FAMILIES:
+            for case, _ in instances(f, 5, 3, CFG):
+                obs, _ = env.reset(options={"scenario": case.scenario})   # HighwayEnv checks every insertion
+                assert np.isfinite(obs).all() and len(env.sumo.vehicle.getIDList()) == 1 + len(case.scenario.vehicles)
+    finally:
+        env.close()
+
+
+def test_the_statistics():
+    assert st.wilson(0, 10)[0] == 0.0 and st.wilson(10, 10)[1] == 1.0
+    lo, hi = st.wilson(5, 10)
+    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
+    assert st.auroc([1, 1, 1], [0, 0]) == 1.0 and st.auroc([0, 0], [1, 1]) == 0.0
+    assert st.auroc([1, 0], [1, 0]) == 0.5 and math.isnan(st.auroc([], [1]))
+    assert st.auroc([2.0, math.inf, math.nan], [1.0]) == 1.0                         # inf counts, NaN does not
+    assert st.warning_s([0.01, 0.2, 0.3, 0.1], conflict=3, c_v_safe=0.1, step_length=1.0) == 2.0
+    assert st.warning_s([0.01, 0.01], conflict=1, c_v_safe=0.1, step_length=1.0) is None
+    assert st.warning_s([0.5], conflict=None, c_v_safe=0.1, step_length=1.0) is None
+
+
+def test_a_policy_that_always_brakes_never_collides_on_standstill():
+    env = HighwayEnv(CFG)
+    brake = FunctionActor(lambda obs: SAFE_ACTION, "brake")
+    try:
+        results = []
+        for case, _ in instances("standstill", 8, 0, CFG):
+            results.append(run_episode(env, brake, scenario=case.scenario, max_steps=case.steps,
+                                       after_reset=lambda c=case: keep_lanes(env.sumo, c.lane_changes_off)))
+    finally:
+        env.close()
+    assert not any(r.collision or r.off_road for r in results)
+
+
+def test_a_few_real_instances_per_family_with_the_shipped_models(tmp_path):
+    cfg = load_config(REPO / "results" / "runs" / "rpf_seed0" / "config.toml", ["run_dir=/nonexistent"])
+    bench = Bench(cfg, REPO / "results" / "models" / "rpf_seed0.pt", REPO / "results" / "models" / "dqn_seed0.pt",
+                  n=2, seed=0)
+    rows = bench.run(tmp_path, ShutdownFlag(), progress=False)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["meta"]["c_v_safe"] == 0.098 and summary["meta"]["c_v_safe_source"] == "calibrated"
+    by = {(r["family"], r["policy"]): r for r in rows}
+    assert {f for f, _ in by} == {*FAMILIES, IN_DIST}
+    assert {"dqn", "rpf_greedy", "rpf_safe", "sumo_driver"} <= {p for _, p in by}
+    for f in FAMILIES:
+        r = by[(f, "rpf_greedy")]
+        assert r["instances"] == 2
+        assert 0 <= r["collision_rate_ci_low"] <= r["collision_rate"] <= r["collision_rate_ci_high"]
+        assert 0 <= r["auroc_step_chosen"] <= 1 and (tmp_path / f"{f}.csv").exists()
+        assert (tmp_path / "instances" / f"{f}.toml").exists()
+    assert by[(IN_DIST, "rpf_greedy")]["instances"] == 4                      # 2 test + 2 fresh episodes
+    assert (tmp_path / "roc.png").exists() and (tmp_path / "sweep.png").exists()
+    # resumable: a second run finds every (family, policy) done and only summarises
+    assert bench.run(tmp_path, ShutdownFlag(), progress=False) == rows
