@@ -1,11 +1,18 @@
 """Commit a long run's curves while it is still going (the guide: results as they arrive).
 
-    .venv/bin/python results/in_progress.py runs/rpf5m_s0 [...]
+    .venv/bin/python results/in_progress.py runs/rpf5m_s0 [...] [--resumable]
+    .venv/bin/python results/in_progress.py --restore results/runs/rpf5m_s0 runs/rpf5m_s0
 
 Per run: eval/history.csv, config.toml and a training curve (episodes.csv per 50,000
-transitions) go to results/runs/<run name>/ (no checkpoint: the shipped models change only
-with make_results.py); prints the evaluation table RESULTS.md quotes (one row per nominal
-evaluation point; a stop-and-resume adds an extra row at the stop's transition count).
+transitions) go to results/runs/<run name>/ (the shipped models change only with
+make_results.py); prints the evaluation table RESULTS.md quotes (one row per nominal evaluation
+point; a stop-and-resume adds an extra row at the stop's transition count).
+
+--resumable also keeps the run's newest checkpoint (and its c_v_safe calibration) and episodes.csv
+there, ~2 MB, so that a session on another machine can go on with the run: --restore copies them
+into a run directory, and `rpf-train --resume` (or rpf-reproduce) continues from the checkpoint.
+What does not travel is the replay buffer (a full one is ~1 GB): the resumed run starts with an
+empty replay, which refills to replay.learning_starts before the learner trains again.
 """
 from __future__ import annotations
 
@@ -14,6 +21,7 @@ import shutil
 import sys
 from pathlib import Path
 
+from rpf.common.c_v_safe import calibration_path
 from rpf.common.run_dir import RunDir
 from rpf.evaluation.outputs import write_csv
 from rpf.evaluation.watch import read_history
@@ -24,9 +32,13 @@ RESULTS = Path(__file__).resolve().parent
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("runs", nargs="+", help="run directories")
+    p.add_argument("runs", nargs="+", help="run directories (with --restore: FROM TO)")
     p.add_argument("--every", type=int, default=250_000, help="table rows every this many nominal transitions")
+    p.add_argument("--resumable", action="store_true", help="keep the newest checkpoint and episodes.csv too")
+    p.add_argument("--restore", action="store_true", help="copy a kept run (FROM) into a run directory (TO)")
     args = p.parse_args(argv)
+    if args.restore:
+        return restore(Path(args.runs[0]), Path(args.runs[1]))
     for run in map(Path, args.runs):
         layout = RunDir(run)
         if not layout.eval_history.is_file():
@@ -37,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
         shutil.copy(layout.eval_history, out / "history.csv")
         shutil.copy(layout.config, out / "config.toml")
         write_csv(out / "training_curve.csv", training_curve(layout.episodes_csv, 50_000))
+        if args.resumable:
+            keep_resumable(layout, out)
         rows = [r for r in read_history(layout.eval_history) if r["policy"] == "greedy"]
         by_nominal: dict[int, dict] = {}
         for r in rows:
@@ -48,6 +62,45 @@ def main(argv: list[str] | None = None) -> int:
             if n % args.every == 0 or r is rows[-1]:
                 print(f"| {n:,} | {float(r['collision_free_share']):.2f} | {float(r['normalised_return']):.3f} "
                       f"| {float(r['cv_mean']):.3f} | {float(r['cv_p99']):.3f} |")
+    return 0
+
+
+def keep_resumable(layout: RunDir, out: Path) -> None:
+    """The newest checkpoint (and calibration) and episodes.csv into out/resume/, replacing older ones."""
+    ckpt = layout.latest_checkpoint()
+    if ckpt is None:
+        return
+    keep = out / "resume"
+    keep.mkdir(exist_ok=True)
+    for old in keep.glob("ckpt_*"):
+        old.unlink()
+    shutil.copy(ckpt, keep / ckpt.name)
+    if calibration_path(ckpt).is_file():
+        shutil.copy(calibration_path(ckpt), keep / calibration_path(ckpt).name)
+    shutil.copy(layout.episodes_csv, keep / "episodes.csv")
+    shutil.copy(layout.config, keep / "config.toml")
+    print(f"{layout.root.name}: resumable from {ckpt.name} in {keep}")
+
+
+def restore(kept: Path, run: Path) -> int:
+    """A kept run (kept/history.csv, kept/resume/) back into the run directory `run`."""
+    src = kept / "resume"
+    ckpts = sorted(src.glob("ckpt_*.pt"))
+    if not ckpts:
+        print(f"{src}: no checkpoint kept (in_progress.py --resumable keeps one)", file=sys.stderr)
+        return 1
+    layout = RunDir(run)
+    if layout.latest_checkpoint() is not None:
+        print(f"{run} holds a run already: not overwritten", file=sys.stderr)
+        return 1
+    layout.checkpoints.mkdir(parents=True, exist_ok=True)
+    layout.eval_history.parent.mkdir(parents=True, exist_ok=True)
+    for f in src.glob("ckpt_*"):
+        shutil.copy(f, layout.checkpoints / f.name)
+    shutil.copy(src / "config.toml", layout.config)
+    shutil.copy(src / "episodes.csv", layout.episodes_csv)
+    shutil.copy(kept / "history.csv", layout.eval_history)
+    print(f"{run}: restored from {ckpts[-1].name}; continue with rpf-train --resume --run-dir {run}")
     return 0
 
 

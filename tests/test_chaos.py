@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]     # ~4 min on 2 quiet cores; more when shared
 
 
 def test_short_chaos_run_loses_nothing_acknowledged(tmp_path):

@@ -15,6 +15,7 @@ import pytest
 
 from rpf.common.c_v_safe import read_calibration
 from rpf.common.run_dir import RunDir
+from rpf.common.transport import free_tcp_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 TINY = {"replay.learning_starts": 500, "replay.capacity": 20000, "replay.prefault": "false",
@@ -22,8 +23,14 @@ TINY = {"replay.learning_starts": 500, "replay.capacity": 20000, "replay.prefaul
         "eval.n_episodes": 2, "agent.target_update_period": 500, "metrics.base_port": 0, "tensorboard.every": 500}
 
 
+PORTS = {}
+
+
 def _argv(tmp_path: Path, *extra: str) -> list[str]:
-    sets = {**TINY, "transport.namespace": f"rep{os.getpid()}"}
+    if not PORTS:                       # free ports, the same for every call of the test (a resume reuses them)
+        PORTS.update({"transport.replay_listen": f"tcp/127.0.0.1:{free_tcp_port()}",
+                      "transport.learner_listen": f"tcp/127.0.0.1:{free_tcp_port()}"})
+    sets = {**TINY, **PORTS, "transport.namespace": f"rep{os.getpid()}"}
     argv = [sys.executable, "-m", "rpf.deploy.reproduce", "--root", str(tmp_path / "grid"), "--seeds", "0",
             "--parallel", "1", "--results-out", str(tmp_path / "results"), "--results-episodes", "2", *extra]
     for k, v in sets.items():

@@ -166,8 +166,8 @@ TRAIN_TAGS = {"train/updates_per_s", "train/td_loss", "train/q_mean", "train/td_
               "train/sampled_data_staleness_updates"}
 EVAL_TAGS = {"eval/collision_free_share", "eval/normalised_return", "eval/cv_mean", "eval/cv_p1", "eval/cv_p99",
              "eval/c_v_safe_calibrated", "eval/safe/fallback_share", "eval/value/overestimation_ratio",
-             "eval/value/q_above_bound_share", "eval/value/member_offset_std",
-             "eval/lane_change_earliest_reversal_share"}
+             "eval/value/q_above_bound_share", "eval/value/member_offset_std"}
+# (eval/lane_change_earliest_reversal_share is NaN, so no point, in an evaluation without lane changes)
 
 
 def _purge_step(path: Path) -> int | None:
