@@ -173,6 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     sets = [f"run_dir={root}", f"learner.total_transitions={args.transitions}", "replay.learning_starts=2000",
             f"replay.capacity={2 * args.transitions + 50_000}", f"learner.checkpoint_every={checkpoint_every}",
             "replay.snapshot_interval_s=20", "replay.writer_resend_s=1.0", "eval.n_episodes=3",
+            "eval.value_episodes=1", "eval.value_horizon=150",   # the evaluator is a role to kill here
             "actor.audit_acked=true", "metrics.base_port=0", f"seed={args.seed}",
             f"transport.replay_listen=tcp/127.0.0.1:{port}",
             f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}", f"transport.namespace=chaos{port}"]

@@ -12,6 +12,8 @@
    share of its time spent waiting for batches.
 4. bench_shm.py: the bespoke slots against Zenoh's SHM (zenoh.shm.ShmProvider) and plain TCP,
    interleaved rounds, one table (--shm-only: just this; --shm-rounds 0: skip it).
+5. replay_cost.py: the service's CPU per transition at the paper's ratio (goal <= 0.15 ms), and
+   the per-batch kernels against their numpy reference (--cost-only: just this).
 Targets (brief): >= 200,000 transitions/s; >= 2,000 batches/s; wait <= 5% of a 2.5 ms update.
 Usage: python bench/bench_replay.py [--writers 2] [--transitions 300000] [--seconds 5] [--shm-only]
 """
@@ -140,16 +142,23 @@ def main() -> None:
     ap.add_argument("--update-ms", type=float, default=2.5)
     ap.add_argument("--prefetch", type=int, default=8, help="batches in flight (ReplayConfig.prefetch)")
     ap.add_argument("--shm-only", action="store_true", help="run only the shared-memory comparison (4.)")
+    ap.add_argument("--cost-only", action="store_true", help="run only the CPU per transition (5.)")
     ap.add_argument("--shm-rounds", type=int, default=5, help="interleaved rounds of 4. (0: skip it)")
     ap.add_argument("--shm-seconds", type=float, default=3.0, help="per variant and round in 4.")
     ap.add_argument("--shm-fill", type=int, default=500_000, help="transitions in the buffer in 4.")
     args = ap.parse_args()
+    if args.cost_only:
+        import replay_cost  # a sibling file, like bench_shm
+        return replay_cost.main(args)
     if not args.shm_only:
         replay_bench(args)
     if args.shm_rounds > 0:
         import bench_shm  # a sibling file: bench/ is sys.path[0] when run as a script
         bench_shm.compare(args.shm_rounds, args.shm_seconds, args.prefetch, args.shm_fill)
         bench_shm.breakdown(args.shm_fill)
+    if not args.shm_only:
+        import replay_cost
+        replay_cost.main(args)
 
 
 def start_service(ov: list[str], run_dir: str):

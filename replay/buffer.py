@@ -26,8 +26,9 @@ from typing import Any
 import numpy as np
 
 from rpf.common.audit import ROW_BITS as SOURCE_ROW_BITS  # source[:, 1] = seq << 16 | row
-from rpf.common.batches import PRIOR_DTYPE, SampledBatch, Transitions
+from rpf.common.batches import FIELD_DTYPES, PRIOR_DTYPE, SampledBatch, Transitions
 from rpf.common.spaces import N_ACTIONS, OBS_DIM
+from rpf.replay import sample_kernels
 
 
 class BufferNotReady(RuntimeError):
@@ -53,6 +54,7 @@ def _zeros(shape: tuple[int, ...], dtype: type) -> np.ndarray:
     return np.frombuffer(region, dtype).reshape(shape)
 
 
+_NO_PRIOR = (np.zeros((0, 1, 2, N_ACTIONS), PRIOR_DTYPE), np.zeros((1, 1, 2, N_ACTIONS), PRIOR_DTYPE))  # DQN
 _COLUMNS = ("obs", "action", "reward", "next_obs", "terminated", "weight_version", "mask", "source")
 
 
@@ -88,6 +90,7 @@ class ReplayBuffer:
         self.cursor = 0
         self.size = 0
         self.inserts = 0
+        self._refresh()
         mask_ss, sample_ss = np.random.SeedSequence(seed).spawn(2)
         self.mask_rng = np.random.Generator(np.random.PCG64(mask_ss))
         self.sample_rng = np.random.Generator(np.random.PCG64(sample_ss))
@@ -151,24 +154,67 @@ class ReplayBuffer:
         self.cursor = (c + m) % self.capacity
         self.size = max(self.size, c + m)        # the ring fills from slot 0, so this is exact
         self.inserts += m
+        self._refresh()
         return old_filled
+
+    def _refresh(self) -> None:
+        """What sampling derives from the member counts, computed when they change (once per
+        insert) rather than per batch: readiness, each member's share, the members sampled by
+        rejection (share >= 1/64) and the smallest of their shares."""
+        self._ready = self.size > 0 and bool((self.member_count > 0).all())
+        self._share = self.member_count / max(self.size, 1)
+        self._fast = np.flatnonzero(self._share >= 1 / 64)
+        self._slow = np.flatnonzero(self._share < 1 / 64)
+        self._q_fast = float(self._share[self._fast].min()) if self._fast.size else 1.0
 
     # ------------------------------------------------------------------ sample
     def ready(self) -> bool:
-        return self.size > 0 and bool((self.member_count > 0).all())
+        return self._ready
 
     def sample_indices(self, batch_size: int) -> np.ndarray:
-        """int64 [K, B]: for each member, B slots drawn uniformly from its set."""
-        if not self.ready():
+        """int64 [K, B]: for each member, B slots drawn uniformly from its set (the kernel of
+        replay/sample_kernels.py; the same draws and result as `sample_indices_reference`)."""
+        if not self._ready:
             raise BufferNotReady(f"members without transitions: "
                                  f"{np.flatnonzero(self.member_count == 0).tolist()} (size {self.size})")
+        out = np.empty((self.k, batch_size), np.int64)
+        fast = self._fast
+        if fast.size:
+            cand = self.sample_rng.integers(0, self.size, (fast.size, self._n_candidates(self._q_fast, batch_size)))
+            if fast.size == self.k:
+                got = sample_kernels.first_hits(cand, self.mask, self._shifts, batch_size, out)
+            else:
+                part = np.empty((fast.size, batch_size), np.int64)
+                got = sample_kernels.first_hits(cand, self.mask, self._shifts[fast], batch_size, part)
+                out[fast] = part
+            for row in np.flatnonzero(got < batch_size):               # rare: draw on, rows in order
+                k = int(fast[row])
+                out[k] = self._sample_member(k, batch_size, out[k, :got[row]])
+        for k in self._slow:
+            out[k] = self._rare_member(int(k), batch_size)
+        return out
+
+    @staticmethod
+    def _n_candidates(q: float, batch_size: int) -> int:
+        """Candidates drawn per member (q: the smallest share): enough that all B are kept but
+        for a ~4-sigma shortfall."""
+        return math.ceil((batch_size + 4 * math.sqrt(batch_size / q) + 4) / q)
+
+    def _rare_member(self, k: int, batch_size: int) -> np.ndarray:
+        """A member with a tiny share (< 1/64): an exact scan of its bit column."""
+        members = np.flatnonzero((self.mask[:self.size] >> self._shifts[k]) & 1)
+        return self.sample_rng.choice(members, batch_size)
+
+    def sample_indices_reference(self, batch_size: int) -> np.ndarray:
+        """The readable numpy version of sample_indices (its executable reference)."""
+        if not self.ready():
+            raise BufferNotReady(f"members without transitions: {np.flatnonzero(self.member_count == 0).tolist()}")
         share = self.member_count / self.size
         out = np.empty((self.k, batch_size), np.int64)
         fast = np.flatnonzero(share >= 1 / 64)
         if fast.size:
-            q = float(share[fast].min())
-            m = math.ceil((batch_size + 4 * math.sqrt(batch_size / q) + 4) / q)
-            cand = self.sample_rng.integers(0, self.size, (fast.size, m))
+            cand = self.sample_rng.integers(0, self.size, (fast.size, self._n_candidates(float(share[fast].min()),
+                                                                                          batch_size)))
             hit = ((self.mask[cand] >> self._shifts[fast][:, None]) & 1).astype(bool)
             first = hit & (np.cumsum(hit, axis=1) <= batch_size)     # the first B kept per row
             short = first.sum(1) < batch_size
@@ -178,8 +224,7 @@ class ReplayBuffer:
                 for row in range(fast.size):
                     out[fast[row]] = self._sample_member(int(fast[row]), batch_size, cand[row][first[row]])
         for k in np.flatnonzero(share < 1 / 64):
-            members = np.flatnonzero((self.mask[:self.size] >> self._shifts[k]) & 1)
-            out[k] = self.sample_rng.choice(members, batch_size)
+            out[k] = self._rare_member(int(k), batch_size)
         return out
 
     def _sample_member(self, k: int, batch_size: int, kept: np.ndarray) -> np.ndarray:
@@ -191,10 +236,37 @@ class ReplayBuffer:
 
     def gather(self, idx: np.ndarray, out: dict[str, np.ndarray] | None = None) -> SampledBatch:
         """The rows at idx [K, B] as a SampledBatch; with `out` (arrays shaped like the batch,
-        e.g. a shared-memory slot) the rows are written there and those arrays returned."""
+        e.g. a shared-memory slot) the rows are written there and those arrays returned.
+        The kernels of replay/sample_kernels.py; the same batch as `gather_reference`."""
+        self._check_indices(idx)
+        idx = np.ascontiguousarray(idx, np.int64)
+        k, b = idx.shape
+        if out is None:
+            out = {n: np.empty((k, b, OBS_DIM) if n in ("obs", "next_obs") else (k, b), dt)
+                   for n, dt in FIELD_DTYPES.items()}
+            out["index"] = np.empty((k, b), np.int64)
+            if self.prior is not None:
+                out["prior"] = np.empty((k, b, *self.prior.shape[2:]), self.prior.dtype)
+        prior, o_prior = (self.prior, out["prior"]) if self.prior is not None else _NO_PRIOR
+        sample_kernels.gather_rows(idx, self.obs, self.next_obs, self.action, self.reward, self.terminated,
+                                   self.weight_version, prior, out["obs"], out["next_obs"], out["action"],
+                                   out["reward"], out["terminated"], out["weight_version"], out["index"], o_prior)
+        cols = {n: out[n] for n in (*FIELD_DTYPES, "index")}
+        if self.prior is not None:
+            cols["prior"] = out["prior"]
+        return SampledBatch(**cols)
+
+    def _check_indices(self, idx: np.ndarray) -> None:
         flat = idx.reshape(-1)
+        if idx.ndim != 2 or idx.shape[0] > self.k:
+            raise IndexError(f"sample indices of shape {idx.shape}: expected [K<={self.k}, B]")
         if flat.size and not (0 <= int(flat.min()) and int(flat.max()) < self.size):
             raise IndexError(f"sample indices outside the buffer's {self.size} filled slots")
+
+    def gather_reference(self, idx: np.ndarray, out: dict[str, np.ndarray] | None = None) -> SampledBatch:
+        """The readable numpy version of gather (its executable reference)."""
+        self._check_indices(idx)
+        flat = idx.reshape(-1)
         lead = idx.shape
         cols: dict[str, np.ndarray] = {}
         for name in ("obs", "next_obs", "reward", "terminated", "weight_version"):
@@ -269,3 +341,4 @@ class ReplayBuffer:
         if self.action[:self.size].max(initial=0) >= N_ACTIONS:
             raise ValueError(f"stored action outside 0..{N_ACTIONS - 1}")
         self.member_count = self.bits(np.arange(self.size)).sum(0).astype(np.int64)
+        self._refresh()

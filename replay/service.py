@@ -50,6 +50,7 @@ from rpf.common.wire import (
     decode,
     encode,
 )
+from rpf.replay import sample_kernels
 from rpf.replay.buffer import ReplayBuffer
 from rpf.replay.learner_registry import LearnerRegistry
 from rpf.replay.persistence import DurableState, ReplayCounters, WriterState
@@ -416,6 +417,9 @@ def main(argv: list[str] | None = None) -> int:
     metrics = ProcessMetrics("replay", cfg.metrics)
     try:
         metrics.serve()                          # first: a taken port fails before a long restore
+        t0 = time.perf_counter()
+        sample_kernels.warm_up()                 # compiled once per machine, then from numba's cache
+        log.info("sampling kernels loaded in %.2f s", time.perf_counter() - t0)
         service = ReplayService(cfg, restore=cfg.replay.restore and not args.no_restore)
     except ConfigError as e:                     # a cross-field check of the replay section
         return config_error(parser, e)

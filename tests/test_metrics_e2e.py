@@ -72,6 +72,7 @@ def run(tmp_path_factory):
             "replay.learning_starts": "2000", "replay.capacity": "20000", "replay.prefault": "false",
             "learner.total_transitions": "1000000", "learner.checkpoint_every": "1000",
             "learner.broadcast_every": "20", "eval.n_episodes": "5", "eval.poll_s": "0.5",
+            "eval.value_episodes": "2", "eval.value_horizon": "150",
             "agent.target_update_period": "500"}
     argv = [sys.executable, "-m", "rpf.deploy.launcher", "--actors", "1"]
     for k, v in sets.items():

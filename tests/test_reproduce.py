@@ -20,7 +20,8 @@ from rpf.common.transport import free_tcp_port
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 TINY = {"replay.learning_starts": 500, "replay.capacity": 20000, "replay.prefault": "false",
         "learner.total_transitions": 3000, "learner.checkpoint_every": 1000, "learner.broadcast_every": 20,
-        "eval.n_episodes": 2, "agent.target_update_period": 500, "metrics.base_port": 0, "tensorboard.every": 500}
+        "eval.n_episodes": 2, "eval.value_episodes": 1, "eval.value_horizon": 150,
+        "agent.target_update_period": 500, "metrics.base_port": 0, "tensorboard.every": 500}
 
 
 PORTS = {}

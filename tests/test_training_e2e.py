@@ -34,6 +34,7 @@ def _overrides(run_dir: Path, total: int) -> list[str]:
             "replay.learning_starts": "500", "replay.capacity": "20000", "replay.prefault": "false",
             "learner.total_transitions": str(total), "learner.checkpoint_every": "1000",
             "learner.broadcast_every": "20", "eval.n_episodes": "5", "agent.target_update_period": "500",
+            "eval.value_episodes": "2", "eval.value_horizon": "150",
             "tensorboard.every": "500"}
     sets["metrics.base_port"] = "0"      # no endpoints: parallel runs must not meet on 9400 (test_metrics_e2e scrapes)
     out = []
