@@ -92,6 +92,8 @@ REPLAY = (
       "duplicates"),
     M("rpf_replay_out_of_order_messages_total", COUNTER, "Insert messages ahead of the next expected sequence "
       "number (answered with a resend request).", "gaps"),
+    M("rpf_replay_batch_messages_total", COUNTER, "Messages that sent sampled batches to learners (a run of "
+      "shared-memory slots is one).", "batch_messages"),
     M("rpf_replay_stored_messages_total", COUNTER, "Insert messages stored and acknowledged.", "messages_stored"),
     M("rpf_replay_pending_messages", GAUGE, "Received insert messages waiting for the rate limiter.", "pending"),
     M("rpf_replay_learning_started", GAUGE, "1 once replay holds replay.learning_starts transitions.",

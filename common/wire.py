@@ -42,7 +42,8 @@ __all__ = ["REASONS", "WireError", "SCHEMA_VERSION", "DEFAULT_MAX_BYTES", "encod
            "MESSAGE_TYPES", "TransitionsMsg", "SampledBatchMsg", "WeightsMsg", "EpisodeStatsMsg",
            "StatusMsg", "InsertAckMsg", "SampleCreditMsg", "SampledSlotMsg", "ControlMsg", "bind_run", "bound_run"]
 
-SCHEMA_VERSION = 2        # 2: WeightsMsg carries the run's c_v_safe, EpisodeStatsMsg the one it counted against
+SCHEMA_VERSION = 3        # 2: WeightsMsg carries the run's c_v_safe, EpisodeStatsMsg the one it counted against;
+#                           3: SampledSlotMsg announces a run of slots (count)
 DEFAULT_MAX_BYTES = 64 * 1024 * 1024
 _run_id = ""          # this process's run (bind_run); "" for a process outside any named run
 
@@ -317,14 +318,22 @@ class SampleCreditMsg(Message):
 
 @dataclass
 class SampledSlotMsg(Message):
-    """Service -> co-located learner: batch `batch_seq` is ready in shared-memory slot `slot`."""
+    """Service -> co-located learner: batches batch_seq .. batch_seq + count - 1 are ready in
+    shared-memory slots slot, slot + 1, ... (modulo the learner's slot count).  Why a run: at
+    one batch per inserted transition, one Zenoh put per batch was a quarter of the service's
+    CPU (issue 27); the sampler fills what the credit allows, then announces it once."""
     TYPE: ClassVar[str] = "sampled_slot"
     batch_seq: int
     slot: int
+    count: int = 1
 
     @classmethod
     def _unpack(cls, d: dict) -> SampledSlotMsg:
-        return cls(get_int(d, "batch_seq"), get_int(d, "slot", 0, 1024))
+        return cls(get_int(d, "batch_seq"), get_int(d, "slot", 0, 1024), get_int(d, "count", 1, 1024))
+
+    def each(self, n_slots: int) -> list[SampledSlotMsg]:
+        """The run as single-slot announcements."""
+        return [SampledSlotMsg(self.batch_seq + i, (self.slot + i) % n_slots) for i in range(self.count)]
 
 
 @dataclass

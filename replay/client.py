@@ -228,26 +228,12 @@ class BatchIterator:
         try:
             msg = decode(raw, (SampledBatchMsg, SampledSlotMsg))
             if isinstance(msg, SampledSlotMsg):
-                if self._slots is None or msg.slot >= self._slots.n_slots:
-                    raise WireError("value_range", f"slot {msg.slot} but this learner has "
-                                    f"{self._slots.n_slots if self._slots else 0} slots")
-                if self.on_slot is not None:
-                    self.on_slot(msg.slot, msg.batch_seq)
-                if self._zero_copy:
-                    self.via["shm"] += 1
-                    with self._cv:                                   # read in next(), in place
-                        self._ready.append(msg)
-                        self._cv.notify_all()
-                    return
-                try:
-                    batch, counters = self._slots.read(msg.slot)     # a private copy
-                except ValueError:                                   # closing
-                    return
-                if counters[0] != msg.batch_seq:
-                    raise WireError("value_range", f"slot {msg.slot} holds batch {counters[0]}, "
-                                    f"announced {msg.batch_seq}")
-                msg = SampledBatchMsg(batch, *counters)
-                self.via["shm"] += 1
+                n_slots = self._slots.n_slots if self._slots else 0
+                if msg.slot >= n_slots or msg.count > n_slots:
+                    raise WireError("value_range", f"slots {msg.slot} (+{msg.count}) but this learner has "
+                                    f"{n_slots} slots")
+                self._on_slots(msg.each(n_slots))
+                return
             else:
                 self.via["zenoh"] += 1
                 if self._writable:
@@ -260,6 +246,35 @@ class BatchIterator:
             return
         with self._cv:
             self._ready.append(msg)
+            self._cv.notify_all()
+
+    def _on_slots(self, announced: list[SampledSlotMsg]) -> None:
+        """Batches announced in shared-memory slots: queued to be read in place (zero copy), or
+        copied out now."""
+        for msg in announced:
+            if self.on_slot is not None:
+                self.on_slot(msg.slot, msg.batch_seq)
+        if self._zero_copy:
+            self.via["shm"] += len(announced)
+            with self._cv:                                           # read in next(), in place
+                self._ready.extend(announced)
+                self._cv.notify_all()
+            return
+        copies = []
+        for msg in announced:
+            try:
+                batch, counters = self._slots.read(msg.slot)         # a private copy
+            except ValueError:                                       # closing
+                return
+            if counters[0] != msg.batch_seq:
+                self.rejected += 1
+                log.warning("learner %s: bad batch dropped: slot %d holds batch %d, announced %d",
+                            self.learner_id, msg.slot, counters[0], msg.batch_seq)
+                continue
+            copies.append(SampledBatchMsg(batch, *counters))
+        self.via["shm"] += len(copies)
+        with self._cv:
+            self._ready.extend(copies)
             self._cv.notify_all()
 
     @property

@@ -128,9 +128,9 @@ class LearnerRegistry:
                 found = self._pick()
             return found
 
-    def mark_sent(self, ln: LearnerLink) -> None:
+    def mark_sent(self, ln: LearnerLink, n: int = 1) -> None:
         with self._cv:
-            ln.sent += 1
+            ln.sent += n
 
     def describe(self) -> dict[str, str]:
         with self._cv:

@@ -28,6 +28,7 @@ class ReplayCounters:
     """Every counter of the service in one place (status queries, Prometheus)."""
     messages_stored: int = 0
     batches_sent: int = 0
+    batch_messages: int = 0      # Zenoh messages that announced or carried them (a slot run is one)
     duplicates: int = 0          # resent messages already received
     gaps: int = 0                # messages ahead of the next expected seq (writer resends)
     skipped_seqs: int = 0        # seqs a writer reported stored that this instance never saw

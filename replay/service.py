@@ -62,6 +62,7 @@ log = logging.getLogger("rpf.replay")
 LEARNER_EXPIRY_S = 10.0
 WRITER_EXPIRY_S = 24 * 3600.0        # a writer idle this long is dropped from the dedupe table
 HEARTBEAT_S = 1.0
+SLOT_RUN = 8                         # batches announced at most per SampledSlotMsg (one Zenoh put)
 
 
 class ReplayService(DurableState):
@@ -287,17 +288,44 @@ class ReplayService(DurableState):
                 continue
             t0 = time.monotonic()
             allowed = self.limiter.await_can_sample(0.1)
-            slot = ln.sent % ln.slots.n_slots if ln.slots is not None else None
-            msg = self.sample_batch(None if slot is None else ln.slots.views(slot)) if allowed else None
-            if msg is None:
+            if ln.slots is not None and allowed:
+                sent = self._fill_slots(ln)
+            else:
+                msg = self.sample_batch() if allowed else None
+                sent = 0 if msg is None else 1
+                if msg is not None:
+                    self.learners.mark_sent(ln, 1)
+                    with self._data:
+                        self.counters.batch_messages += 1
+                    ln.publisher.put(encode(msg))
+                    del msg
+            if sent == 0:
                 if allowed:                    # limiter allows but some member is still empty
                     self._stop.wait(0.01)
                 with self._data:
                     self.counters.sample_wait_s += time.monotonic() - t0
-                continue
-            ln.publisher.put(encode(msg if slot is None else SampledSlotMsg(msg.batch_seq, slot)))
-            del msg                                   # may hold views of a shared-memory slot
-            self.learners.mark_sent(ln)
+
+    def _fill_slots(self, ln) -> int:
+        """Gather batches into the learner's next free slots, as many as its credit and the rate
+        limiter allow now (at most SLOT_RUN), and announce them in one message."""
+        n_slots, first_slot = ln.slots.n_slots, ln.sent % ln.slots.n_slots
+        room = min(SLOT_RUN, ln.window - (ln.sent - ln.received))
+        first_seq, n = None, 0
+        while n < room:
+            msg = self.sample_batch(ln.slots.views((first_slot + n) % n_slots))
+            if msg is None:
+                break
+            first_seq = msg.batch_seq if first_seq is None else first_seq
+            del msg                                   # holds views of a shared-memory slot
+            n += 1
+        if n:
+            # counted as sent before the put: a learner that consumes them and credits back before
+            # the count went up would otherwise see them counted twice (LearnerRegistry.on_credit)
+            self.learners.mark_sent(ln, n)
+            with self._data:
+                self.counters.batch_messages += 1
+            ln.publisher.put(encode(SampledSlotMsg(first_seq, first_slot, n)))
+        return n
 
     def _inserter_loop(self) -> None:
         # at stop the message in progress is finished; queued ones stay unacknowledged, so

@@ -539,3 +539,25 @@ def test_a_sampler_that_dies_fails_the_service_instead_of_serving_nothing(runnin
         time.sleep(0.05)
     assert svc.failed is not None and "sampler_loop failed: RuntimeError: boom" in svc.failed
     it.close()
+
+
+def test_shared_memory_batches_come_in_runs_of_slots_each_checked(running):
+    """A learner with room for many batches gets them announced in runs (one SampledSlotMsg per
+    up to SLOT_RUN slots: replay.service._fill_slots), every slot's batch the one announced, none
+    lost or repeated, and the window never overrun (the service counts a run as sent before the
+    put, so a fast learner's credit cannot count it twice)."""
+    from rpf.replay.service import SLOT_RUN
+    cfg, svc, client = running("agent.n_members=5")
+    t = client()
+    _fill(t, cfg, 12)
+    seen = []
+    it = BatchIterator(t, cfg, prefetch=16, shared_memory=True)
+    it.on_slot = lambda slot, seq: seen.append(seq)
+    got = [it.next(timeout=10) for _ in range(300)]
+    assert all(b is not None for b in got)
+    st = replay_status(client(), cfg)
+    assert it.via["shm"] >= 300 and it.rejected == 0
+    assert sorted(seen) == list(range(1, len(seen) + 1))          # every batch once, in order
+    assert st["batch_messages"] < st["batches_sent"] / 2, st       # runs, not one put per batch
+    assert st["batches_sent"] <= st["batch_messages"] * SLOT_RUN
+    it.close()
