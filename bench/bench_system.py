@@ -157,6 +157,9 @@ def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path,
     print("  CPU per role (% of one core): " + ", ".join(f"{n} {100 * c:.0f}%" for n, c in cpu.items())
           + f"; all {100 * sum(cpu.values()):.0f}% = {1e3 * sum(cpu.values()) / max(tps, 1e-9):.2f} ms of CPU "
           "per transition")
+    print("  CPU per transition per role (ms): " + ", ".join(f"{n} {1e3 * c / max(tps, 1e-9):.3f}"
+                                                          for n, c in cpu.items())
+          + "  [replay goal <= 0.15, issue 27]")
     if "target_given_updates" in s1:
         given = s1["target_given_updates"] - s0.get("target_given_updates", 0)
         computed = s1["target_computed_updates"] - s0.get("target_computed_updates", 0)
