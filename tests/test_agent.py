@@ -148,8 +148,19 @@ def _cluster(rng: np.random.Generator, n: int, centre: float) -> np.ndarray:
     return np.clip(o, -1, 1)
 
 
+@pytest.fixture
+def learner_process():
+    """The learner process's setup (one thread, denormals flushed: 13x faster here than torch's
+    defaults in this test), undone afterwards for the tests that follow in this process."""
+    threads, flushed = torch.get_num_threads(), (torch.tensor([1e-30]) * torch.tensor([1e-10])).item() == 0.0
+    init_learner_process(AgentConfig(torch_threads=1))
+    yield
+    torch.set_num_threads(threads)
+    torch.set_flush_denormal(flushed)
+
+
 @pytest.mark.slow
-def test_ensemble_learns_known_values_and_is_uncertain_off_its_data():
+def test_ensemble_learns_known_values_and_is_uncertain_off_its_data(learner_process):
     """One-step MDP: every transition is terminal with reward 5 + a, so Q(s, a) = 5 + a.
     Each member trains on its own disjoint set of states from one cluster; afterwards Q fits
     on held-out states of that cluster and c_v is larger on a far-away cluster."""
