@@ -97,6 +97,22 @@ class RateLimiter:
             self._cv.notify_all()
             return change
 
+    def rebase(self, samples: int) -> int:
+        """A limiter that lost its inserts (a replay started with nothing restored, under a learner
+        that has already made `samples` updates): count as many inserts as those updates used as
+        done and gone (inserts and deletes alike, so the size stays), and the samples as the
+        learner's.  Then the learner trains again once the buffer holds min_size, at the run's
+        ratio, instead of waiting until the new inserts alone matched its whole update count
+        (1M transitions of collecting without learning for a run resumed at 1M).  Returns the
+        inserts counted."""
+        with self._cv:
+            extra = max(0, math.ceil(samples / self.spi - 1e-9) - self.inserts) if self.limited else 0
+            self.inserts += extra
+            self.deletes += extra
+            self.samples = int(samples)
+            self._cv.notify_all()
+            return extra
+
     # ------------------------------------------------------------ blocking waits
     def await_insertable(self, n: int, timeout: float | None = None, at_least: int = 1) -> int:
         """Wait until min(n, at_least) of n items may be inserted; return how many may (fewer on

@@ -98,8 +98,12 @@ class ReplayService(DurableState):
         self._rlog = RateLimitedLog(log)
         self.failed: str | None = None          # why the service stopped by itself (exit 1)
         self.wal_dir = self.snapshot_path.parent / "wal"
+        # until the first learner connects: True when this service starts from nothing (a fresh
+        # run, or a snapshot and log that are gone); see _learner_connected
+        self._nothing_restored = True
         if restore and (self.snapshot_path.exists() or segments(self.wal_dir)):
             self.restore()
+            self._nothing_restored = False
         elif not restore:
             self._set_aside_old_state()
         self.wal = WriteAheadLog(self.wal_dir, r.wal_fsync) if r.wal else None
@@ -262,6 +266,15 @@ class ReplayService(DurableState):
         if msg.updates < 0:
             return
         with self._data:
+            if self._nothing_restored and msg.updates > 0:      # a replay that lost a running run's data
+                self._nothing_restored = False
+                counted = self.limiter.rebase(msg.updates)
+                log.warning("learner %s has %d updates but this replay started empty (no snapshot, no log): %d "
+                            "inserts counted as done and gone; the learner trains again once replay holds %d "
+                            "transitions",
+                            msg.learner_id, msg.updates, counted, self.limiter.min_size)
+                return
+            self._nothing_restored = False
             change = self.limiter.reconcile_samples(msg.updates)
         if change:
             log.info("learner %s has %d updates: rate limiter's samples %+d", msg.learner_id, msg.updates, change)

@@ -155,3 +155,28 @@ def test_inserter_waits_for_a_chunk_but_never_past_a_bound():
     rl.record_sample(3)
     assert rl.await_insertable(50, timeout=0.05, at_least=8) == 3     # on time-out: what is allowed
     assert RateLimiter(1.0, 10, 1.0).insert_chunk() == 1 and RateLimiter(0.0, 10, 1.0).insert_chunk() == 1
+
+
+@pytest.mark.parametrize("spi", [1.0, 4.0])
+def test_rebase_counts_a_lost_buffers_inserts_as_gone(spi):
+    """A replay that restored nothing, under a learner with 100,000 updates: after rebase the
+    learner waits only for min_size new transitions, then samples at the ratio; reconciling
+    instead would hold it until 100,000 / spi new inserts."""
+    rl = RateLimiter(spi, min_size_to_sample=100, error_buffer=max(10.0, spi))
+    frozen = RateLimiter(spi, min_size_to_sample=100, error_buffer=max(10.0, spi))
+    frozen.reconcile_samples(100_000)
+    rl.rebase(100_000)
+    assert rl.size == 0 and rl.samples == 100_000 and not rl.can_sample()
+    rl.record_insert(99)
+    frozen.record_insert(99)
+    assert not rl.can_sample()
+    rl.record_insert(1)
+    frozen.record_insert(1)
+    assert rl.can_sample() and not frozen.can_sample()
+    n = 0
+    while rl.can_sample():
+        rl.record_sample()
+        n += 1
+    assert n <= 100 * spi + 10                  # the ratio holds from here on: no burst of old credit
+    assert rl.insertable(10**6) < 10**6
+    assert RateLimiter(0.0, 1, 1).rebase(5) == 0       # no limit: nothing to count

@@ -561,3 +561,17 @@ def test_shared_memory_batches_come_in_runs_of_slots_each_checked(running):
     assert st["batch_messages"] < st["batches_sent"] / 2, st       # runs, not one put per batch
     assert st["batches_sent"] <= st["batch_messages"] * SLOT_RUN
     it.close()
+
+
+def test_a_replay_that_restored_nothing_lets_a_resumed_learner_train_after_the_refill(running):
+    """A run resumed where its replay state is gone (another machine, `results/in_progress.py
+    --restore`): the learner has 5,000 updates, the service starts empty. It serves batches once it
+    holds replay.learning_starts (500) transitions, not after 5,000 new ones."""
+    cfg, svc, client = running("agent.n_members=5", "replay.samples_per_insert=1", "replay.error_buffer=100")
+    t = client()
+    it = BatchIterator(t, cfg, prefetch=3, start_updates=5000)
+    _fill(t, cfg, 6)                                     # 600 transitions: past learning_starts only
+    got = [it.next(timeout=10) for _ in range(50)]
+    assert all(b is not None for b in got)
+    assert svc.limiter.samples >= 5050 and svc.buffer.size == 600
+    it.close()

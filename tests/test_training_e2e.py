@@ -290,6 +290,8 @@ def test_replay_sigkill_without_snapshot_keeps_the_run_count_going(tmp_path):
     assert re.search(r"replay died with exit code -9", train_log.read_text())
     replay_log = (run_dir / "logs" / "replay.log").read_text()
     assert "restored" not in replay_log
+    # ... and the learner, its updates not matched by this replay's inserts, waited only for the refill
+    assert re.search(r"updates but this replay started empty .* trains again once replay holds 500", replay_log)
     assert _status(run_dir)["transitions"] >= 5000
     stored = [int(n) for n in re.findall(r"snapshot \S+: (\d+) transitions", replay_log)]
     # the restarted replay's own count at the end: what it took to go from the count at the kill
