@@ -36,6 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--every", type=int, default=250_000, help="table rows every this many nominal transitions")
     p.add_argument("--resumable", action="store_true", help="keep the newest checkpoint and episodes.csv too")
     p.add_argument("--restore", action="store_true", help="copy a kept run (FROM) into a run directory (TO)")
+    p.add_argument("--out", type=Path, default=RESULTS / "runs", help="where the runs go (default: results/runs)")
     args = p.parse_args(argv)
     if args.restore:
         return restore(Path(args.runs[0]), Path(args.runs[1]))
@@ -44,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
         if not layout.eval_history.is_file():
             print(f"{run}: no eval/history.csv", file=sys.stderr)
             return 1
-        out = RESULTS / "runs" / run.name
+        out = args.out / run.name
         out.mkdir(parents=True, exist_ok=True)
         shutil.copy(layout.eval_history, out / "history.csv")
         shutil.copy(layout.config, out / "config.toml")

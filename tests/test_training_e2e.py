@@ -159,6 +159,29 @@ def test_rpf_run_survives_actor_sigkill_and_resumes(tmp_path):
         resumed = list(csv.DictReader(f))[len(rows):]
     assert resumed and {r["c_v_safe"] for r in resumed} == {f"{cal.c_v_safe:g}"}, resumed[:3]
     _check_tensorboard(run_dir, st["transitions"], st2["transitions"])
+    _check_carried_to_another_machine(run_dir, tmp_path, st2)
+
+
+def _check_carried_to_another_machine(run_dir: Path, tmp_path: Path, st: dict) -> None:
+    """results/in_progress.py --resumable keeps what the run needs (not the replay buffer);
+    --restore puts it into a fresh directory, where `rpf-train --resume` goes on from the
+    checkpoint: replay starts empty and the learner trains again after the refill."""
+    tool = [sys.executable, str(Path(__file__).resolve().parents[1] / "results" / "in_progress.py")]
+    kept = tmp_path / "kept"
+    r = subprocess.run([*tool, str(run_dir), "--resumable", "--out", str(kept)], capture_output=True, text=True)
+    assert r.returncode == 0 and "resumable from ckpt_" in r.stdout, r.stdout + r.stderr
+    assert not (kept / run_dir.name / "resume" / "snapshot.bin").exists()
+    moved = tmp_path / "moved"
+    r = subprocess.run([*tool, "--restore", str(kept / run_dir.name), str(moved)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    proc = _train(["--resume", "--actors", "1", "--no-eval", *_overrides(moved, st["transitions"] + 1500)])
+    _finish(proc)
+    assert f"resumed from {moved}" in (moved / "logs" / "learner.log").read_text()
+    assert "this replay started empty" in (moved / "logs" / "replay.log").read_text()
+    after = _status(moved)
+    # the run ends 1,500 transitions on, however far the learner got; that it trained at all is what
+    # counts here: the old reconciliation held it until 4,000+ new inserts (RateLimiter.rebase)
+    assert after["transitions"] >= st["transitions"] + 1500 and after["updates"] > st["updates"] + 50, after
 
 
 TRAIN_TAGS = {"train/updates_per_s", "train/td_loss", "train/q_mean", "train/td_loss/member_0", "train/q_mean/member_9",
