@@ -50,6 +50,9 @@ def mean_at(rows: dict[int, dict], at: list[int], column: str) -> float:
 def decide(arms: dict[str, dict[int, dict]], at: list[int]) -> tuple[str | None, list[str]]:
     """The winner by the fixed criteria, and the reasoning line by line."""
     why, eligible = [], []
+    unfinished = [name for name, rows in arms.items() if not all(t in rows for t in at)]
+    if unfinished:               # an arm still training is not ineligible: nothing is decided yet
+        return None, [f"undecided: {', '.join(unfinished)} not yet evaluated at {at}"]
     for name, rows in arms.items():
         cf = [to_float(rows[t]["collision_free_share"]) if t in rows else math.nan for t in at]
         ok = all(c >= 0.95 for c in cf)

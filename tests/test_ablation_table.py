@@ -30,3 +30,7 @@ def test_eligibility_then_calibration_then_lane_changes_then_return():
     # |log ratio|: 0.8 (underestimating by 1.25x) is as far from 1 as 1.25
     assert ablation.decide({"a": _arm(1.0, 0.8, 1.0, 0.0, 1.0), "b": _arm(1.0, 1.3, 1.0, 0.0, 1.0)}, at)[0] == "a"
     assert ablation.decide({"a": _arm(0.5, 1.0, 1.0, 0.0, 1.0)}, at)[0] is None
+    partial = {"a": _arm(1.0, 1.0, 1.0, 0.0, 1.0), "b": {t: r for t, r in _arm(1.0, 1.0, 1.0, 0.0, 1.0).items()
+                                                         if t < at[0]}}
+    winner, why = ablation.decide(partial, at)
+    assert winner is None and why[0].startswith("undecided: b")
