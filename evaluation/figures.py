@@ -85,7 +85,7 @@ def plot_learning_curves(groups: dict[str, list[dict[int, dict]]], path: Path) -
     ax.set_ylabel("normalised return / collision-free share")
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_value_calibration(groups: dict[str, list[dict[int, dict]]], path: Path, gamma: float) -> Path:
@@ -114,7 +114,7 @@ def plot_value_calibration(groups: dict[str, list[dict[int, dict]]], path: Path,
     more = right.get_legend_handles_labels()
     ax.legend(lines[0] + more[0], lines[1] + more[1], fontsize=7)
     ax.grid(alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_cv_evolution(groups: dict[str, list[dict[int, dict]]], path: Path, c_v_safe: Threshold) -> Path:
@@ -142,7 +142,7 @@ def plot_cv_evolution(groups: dict[str, list[dict[int, dict]]], path: Path, c_v_
     ax.set_yscale("log", nonpositive="mask")     # c_v spans 1e-2 (trained) to 1e2 (untrained)
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_ood_cv(report: dict[str, Any], steps: list[dict[str, Any]], path: Path) -> Path:
@@ -164,13 +164,14 @@ def plot_ood_cv(report: dict[str, Any], steps: list[dict[str, Any]], path: Path)
     ax2.set_ylabel("ego speed (m/s)")
     ax.legend(fontsize=6, loc="upper left", ncol=2)
     ax2.legend(fontsize=6, loc="upper right")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
-def _save(fig: Any, path: Path) -> Path:
+def save_figure(fig: Any, path: Path, dpi: int = 150) -> Path:
+    """Lay out, write and close a figure (its directory made); returns the path."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=150)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
 

@@ -5,6 +5,7 @@ from pathlib import Path
 from typing import Any
 
 from rpf.evaluation import ood_stats as st
+from rpf.evaluation.figures import save_figure
 from rpf.highway import render
 
 plt = render.plt
@@ -29,7 +30,7 @@ def bench_figures(out: Path, res: dict[tuple[str, str], list[dict[str, Any]]], r
     ax.set_ylabel("novel steps flagged")
     ax.set_title("c_v of the chosen action as a detector (RPF greedy)", fontsize=9)
     ax.legend(fontsize=7)
-    made.append(_save(fig, out / "roc.png"))
+    made.append(save_figure(fig, out / "roc.png", dpi=130))
     by = {(r["family"], r["policy"]): r for r in rows}
     safe = sorted({p for _, p in by if p == "rpf_safe" or p.startswith("rpf_safe@")},
                   key=lambda p: by[(IN_DIST, p)]["c_v_safe"])
@@ -45,13 +46,6 @@ def bench_figures(out: Path, res: dict[tuple[str, str], list[dict[str, Any]]], r
     ax.set_ylabel("collision or off-road rate")
     ax.set_title(f"safe policy over thresholds (calibrated {c_v_safe:g}; dotted: greedy)", fontsize=9)
     ax.legend(fontsize=7)
-    made.append(_save(fig, out / "sweep.png"))
+    made.append(save_figure(fig, out / "sweep.png", dpi=130))
     return made
 
-
-def _save(fig: Any, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
