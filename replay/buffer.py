@@ -159,13 +159,13 @@ class ReplayBuffer:
 
     def _refresh(self) -> None:
         """What sampling derives from the member counts, computed when they change (once per
-        insert) rather than per batch: readiness, each member's share, the members sampled by
-        rejection (share >= 1/64) and the smallest of their shares."""
+        insert) rather than per batch: readiness, the members sampled by rejection (share >=
+        1/64) and the smallest of their shares."""
         self._ready = self.size > 0 and bool((self.member_count > 0).all())
-        self._share = self.member_count / max(self.size, 1)
-        self._fast = np.flatnonzero(self._share >= 1 / 64)
-        self._slow = np.flatnonzero(self._share < 1 / 64)
-        self._q_fast = float(self._share[self._fast].min()) if self._fast.size else 1.0
+        share = self.member_count / max(self.size, 1)
+        self._fast = np.flatnonzero(share >= 1 / 64)
+        self._slow = np.flatnonzero(share < 1 / 64)
+        self._q_fast = float(share[self._fast].min()) if self._fast.size else 1.0
 
     # ------------------------------------------------------------------ sample
     def ready(self) -> bool:

@@ -114,8 +114,8 @@ def gather_rows(idx, obs, next_obs, action, reward, terminated, weight_version, 
 
 
 def warm_up() -> None:
-    """Compile or load every signature the service uses (each mask word size, both action dtypes
-    of the outputs), so the first batch a learner waits for is not the compile."""
+    """Compile or load every signature the service uses (each mask word size; the gather with and
+    without prior outputs), so the first batch a learner waits for is not the compile."""
     from rpf.common.batches import FIELD_DTYPES, PRIOR_DTYPE
     from rpf.common.spaces import N_ACTIONS, OBS_DIM
     for dt in (np.uint8, np.uint16, np.uint32, np.uint64):
