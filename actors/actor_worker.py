@@ -14,16 +14,15 @@ from __future__ import annotations
 import logging
 import sys
 import time
-from collections.abc import Callable
 
 import numpy as np
 
 from rpf.actors.actor_metrics import ActorMetrics
 from rpf.actors.environment_loop import EpisodeResult, run_episode
 from rpf.actors.policy_actor import PolicyActor
+from rpf.actors.weights_client import WeightsClient
 from rpf.common.audit import AckAudit
 from rpf.common.batches import Transitions
-from rpf.common.c_v_safe import Threshold
 from rpf.common.cli import EXIT_BAD_CONFIG, config_parser, parse_config
 from rpf.common.config import RunConfig, actor_entropy
 from rpf.common.episode_seeds import TRAINING_SEED_LIMIT, check_training_seed
@@ -33,7 +32,7 @@ from rpf.common.metrics import MetricsError, ProcessMetrics
 from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
 from rpf.common.transport import Transport
-from rpf.common.wire import EpisodeStatsMsg, StatusMsg, WeightsMsg, WireError, bind_run, decode, encode
+from rpf.common.wire import EpisodeStatsMsg, StatusMsg, bind_run, encode
 from rpf.highway.env import HighwayEnv
 from rpf.replay.adder import TransitionAdder
 from rpf.replay.client import ReplayWriter
@@ -63,68 +62,6 @@ def episode_stats(actor_id: int, episode: int, member: int, res: EpisodeResult, 
                            None if above is None else c_v_safe, res.cv_p99())
 
 
-class WeightsClient:
-    """The variable client: newest WeightsMsg only (a latest-only inbox), applied on update()."""
-
-    def __init__(self, transport: Transport, keys: Keys, actor: PolicyActor,
-                 on_applied: Callable[[int, int], None] | None = None):
-        self._inbox = transport.inbox(keys.learner_weights, latest_only=True)
-        self._actor = actor
-        self._on_applied = on_applied        # (origin, version) of each applied message (the audit)
-        self.origin: int | None = None      # the learner process the current weights came from
-        self.rejected = 0
-        self.rejected_by_reason: dict[str, int] = {}
-        self.stale = 0                       # valid but not newer than what the actor has
-        self.received = 0
-        self.received_at: float | None = None   # monotonic time the acting weights arrived
-
-    @staticmethod
-    def is_newer(msg: WeightsMsg, origin: int | None, version: int) -> bool:
-        """Newer within one learner process; a newer learner epoch (a restarted or resumed
-        learner, whose versions restart at its checkpoint's) replaces what we have."""
-        return origin is None or msg.origin > origin or (msg.origin == origin and msg.version > version)
-
-    def update(self, timeout: float = 0.0) -> bool:
-        """Apply the newest weights if a newer version arrived; True if weights changed."""
-        raw = self._inbox.recv(timeout) if (timeout > 0 or len(self._inbox)) else None
-        return False if raw is None else self.apply(raw)
-
-    def apply(self, raw: bytes) -> bool:
-        """One received weights message: applied if valid and newer (True), else counted by
-        reason and dropped; the acting weights are then those of before (never a part, never NaN)."""
-        try:
-            msg = decode(raw, WeightsMsg, 64 * 1024 * 1024)
-            if self.origin is not None and msg.origin < self.origin:
-                raise WireError("superseded", f"weights of learner epoch {msg.origin}, older than {self.origin}")
-            if not self.is_newer(msg, self.origin, self._actor.version):
-                self.stale += 1
-                return False
-            self._actor.set_weights(msg.version, msg.weights)
-            if self.origin is not None and msg.origin != self.origin:
-                log.info("weights from a new learner process (version %d)", msg.version)
-            self.origin = msg.origin
-            self._actor.global_steps = msg.transitions
-            current = self._actor.threshold
-            if msg.c_v_safe > 0 and (current.value, current.source) != (msg.c_v_safe, msg.c_v_safe_source):
-                # the run's threshold, which the learner follows (common/c_v_safe.RunThreshold)
-                self._actor.set_threshold(Threshold(msg.c_v_safe, msg.c_v_safe_source, "the run's, from the learner"))
-                log.info("counting c_v against c_v_safe %s", self._actor.threshold)
-            if self._on_applied is not None:
-                self._on_applied(msg.origin, msg.version)
-        except (WireError, ValueError) as e:
-            reason = e.reason if isinstance(e, WireError) else "weights"
-            self.rejected += 1
-            self.rejected_by_reason[reason] = self.rejected_by_reason.get(reason, 0) + 1
-            log.warning("rejected a weights message: %s", e)
-            return False
-        self.received += 1
-        self.received_at = time.monotonic()
-        return True
-
-    def close(self) -> None:
-        self._inbox.close()
-
-
 MAX_CONSECUTIVE_FAILURES = 5
 
 
@@ -149,14 +86,15 @@ class ActorWorker:
     def __init__(self, cfg: RunConfig, actor_id: int, shutdown: ShutdownFlag, metrics: ProcessMetrics | None = None):
         self.cfg, self.shutdown, self.actor_id = cfg, shutdown, actor_id
         keys = Keys(cfg.transport.namespace)
-        self.transport = Transport.for_role(cfg.transport, "actor")
+        self.transport = Transport.for_role(cfg.transport, "actor", shards=cfg.learner.shards)
         self.audit = AckAudit(RunDir(cfg.run_dir).root / "audit", actor_id) if cfg.actor.audit_acked else None
         self.writer = ReplayWriter(self.transport, cfg, actor_id,
                                    on_stored=None if self.audit is None else self.audit.stored)
         self.adder = TransitionAdder(cfg.actor.send_every, self._send)
         self.actor = training_actor(cfg, actor_id, self.adder)
         self.weights = WeightsClient(self.transport, keys, self.actor,
-                                     on_applied=None if self.audit is None else self.audit.weights)
+                                     on_applied=None if self.audit is None else self.audit.weights,
+                                     shards=cfg.learner.shards, k=cfg.agent.k, max_shard_lag=cfg.actor.max_shard_lag)
         self.actor.variable_client = self.weights
         self.env = HighwayEnv(cfg.env)
         self._episodes_pub = self.transport.publisher(keys.learner_episodes)
@@ -176,7 +114,8 @@ class ActorWorker:
         return {"episodes": self.episodes, "env_steps": a.env_steps, "sent": self.sent,
                 "simulation_failures": self.simulation_failures,
                 "weight_version": a.version, "weights_received": self.weights.received,
-                "weights_rejected": self.weights.rejected, "writer_blocked_s": self.writer.blocked_s,
+                "weights_rejected": self.weights.rejected, "weights_held": self.weights.held,
+                "shard_versions": list(self.weights.acting_versions), "writer_blocked_s": self.writer.blocked_s,
                 "writer_resends": self.writer.resends,
                 "weights_age_s": None if self.weights.received_at is None else
                 time.monotonic() - self.weights.received_at,

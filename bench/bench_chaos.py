@@ -15,10 +15,14 @@ on to `--transitions` and must finish by itself.  Checked at the end:
 - each learner kill lost at most one checkpoint interval of updates;
 - training finished (rpf-train exit 0, learner at `--transitions`).
 
+`--shards N` (issue 27): N learner shards, each a role of its own (learner, learner-1, ...),
+killed as often as the others; the weight order is checked per actor and shard, the updates
+lost per kill per shard.
+
 Prints a table and exits 1 if an invariant fails.  A short version runs in the test suite
 (tests/test_chaos.py).
 
-Usage: python bench/bench_chaos.py [--kills-per-role 5] [--transitions 150000] [--actors 2] [--seed 0]
+Usage: python bench/bench_chaos.py [--kills-per-role 5] [--transitions 150000] [--actors 2] [--shards 1] [--seed 0]
 """
 from __future__ import annotations
 
@@ -26,6 +30,7 @@ import argparse
 import json
 import os
 import random
+import re
 import signal
 import statistics
 import subprocess
@@ -46,11 +51,25 @@ from rpf.replay.service import ReplayService
 ROLES = ("actor", "replay", "learner", "eval")
 MODULES = {"actor": "rpf.actors.actor_worker", "replay": "rpf.replay.service",
            "learner": "rpf.learner.learner_worker", "eval": "rpf.evaluation.main"}
+
+
+def roles(shards: int) -> tuple[str, ...]:
+    """The roles killed: learner shards i > 0 are 'learner-<i>' (common/shards.py names)."""
+    return ("actor", "replay", "learner", *(f"learner-{i}" for i in range(1, shards)), "eval")
+
+
+def _shard_of(argv: list[str]) -> int:
+    """The shard index rpf-train gave a learner (`--set learner.shard=i`; none for shard 0)."""
+    for a in argv:
+        if a.startswith("learner.shard="):
+            return int(a.split("=", 1)[1])
+    return 0
 RECOVERY_TIMEOUT_S = 300.0
 
 
 def pids_of(config: Path, role: str, actor_id: int | None = None) -> list[int]:
     """Processes of this run's `role` (by their command lines)."""
+    module_role, shard = (role, 0) if not role.startswith("learner-") else ("learner", int(role.split("-")[1]))
     found = []
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
@@ -59,7 +78,9 @@ def pids_of(config: Path, role: str, actor_id: int | None = None) -> list[int]:
             argv = (d / "cmdline").read_bytes().decode(errors="replace").split("\0")
         except OSError:
             continue
-        if MODULES[role] in argv and str(config) in argv:
+        if MODULES[module_role] in argv and str(config) in argv:
+            if module_role == "learner" and _shard_of(argv) != shard:
+                continue
             if actor_id is None or argv[argv.index("--actor-id") + 1] == str(actor_id):
                 found.append(int(d.name))
     return found
@@ -106,8 +127,10 @@ def kill_one(role: str, rng: random.Random, run_dir: RunDir, config: Path, n_act
     pids = pids_of(config, role, actor_id)
     if not pids:
         raise RuntimeError(f"no {role} process to kill")
+    learner = role.startswith("learner")
     before = learner_status(run_dir)
-    log_lines = len(run_dir.log("learner").read_text(errors="replace").splitlines()) if role == "learner" else 0
+    mine = read_status(run_dir, role) if learner else {}
+    log_lines = len(run_dir.log(role).read_text(errors="replace").splitlines()) if learner else 0
     os.kill(pids[0], signal.SIGKILL)
     t_kill = time.monotonic()
 
@@ -115,16 +138,16 @@ def kill_one(role: str, rng: random.Random, run_dir: RunDir, config: Path, n_act
         now = pids_of(config, role, actor_id)
         if not now or now[0] == pids[0]:
             return False
-        if role in ("replay", "learner") and ready_pid(run_dir, role) != now[0]:
+        if (role == "replay" or learner) and ready_pid(run_dir, role) != now[0]:
             return False
         if role == "eval":
             return True
         return learner_status(run_dir).get("transitions", 0) > before.get("transitions", 0) + 100
     wait_for(back, RECOVERY_TIMEOUT_S, f"{role} to recover", launcher)
     out = {"role": role, "recovery_s": time.monotonic() - t_kill}
-    if role == "learner":
-        resumed = resumed_updates(run_dir.log("learner"), log_lines)
-        out["updates_lost"] = None if resumed is None else max(0, before.get("updates", 0) - resumed)
+    if learner:
+        resumed = resumed_updates(run_dir.log(role), log_lines)
+        out["updates_lost"] = None if resumed is None else max(0, (mine or {}).get("updates", 0) - resumed)
     return out
 
 
@@ -159,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--kills-per-role", type=int, default=5)
     p.add_argument("--transitions", type=int, default=150_000)
     p.add_argument("--actors", type=int, default=2)
+    p.add_argument("--shards", type=int, default=1, help="learner shards (learner.shards), each killed as a role")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--gap-s", type=float, default=3.0, help="mean seconds between a recovery and the next kill")
     p.add_argument("--run-dir", help="keep the run here (default: a temporary directory)")
@@ -176,7 +200,9 @@ def main(argv: list[str] | None = None) -> int:
             "eval.value_episodes=1", "eval.value_horizon=150",   # the evaluator is a role to kill here
             "actor.audit_acked=true", "metrics.base_port=0", f"seed={args.seed}",
             f"transport.replay_listen=tcp/127.0.0.1:{port}",
-            f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}", f"transport.namespace=chaos{port}"]
+            f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}", f"transport.namespace=chaos{port}",
+            f"learner.shards={args.shards}"]
+    kill_roles = roles(args.shards)
     root.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-m", "rpf.deploy.launcher", "--actors", str(args.actors)]
     for s in sets:
@@ -190,16 +216,17 @@ def main(argv: list[str] | None = None) -> int:
     try:
         wait_for(lambda: learner_status(run_dir).get("updates", 0) > 500, 600, "learning to start", launcher)
         order: list[str] = []
-        while len(order) < args.kills_per_role * len(ROLES):
-            order += rng.sample(ROLES, len(ROLES))
+        while len(order) < args.kills_per_role * len(kill_roles):
+            order += rng.sample(kill_roles, len(kill_roles))
         for role in order:
             time.sleep(rng.uniform(0.2, 2 * args.gap_s))
             if learner_status(run_dir).get("transitions", 0) > 0.9 * args.transitions:
                 failure = f"the run neared its end after {len(kills)} kills: give more --transitions"
                 break
             kills.append(kill_one(role, rng, run_dir, config, args.actors, launcher))
-            print(f"  killed {role:<8} recovered in {kills[-1]['recovery_s']:5.1f} s"
-                  + (f", {kills[-1]['updates_lost']} updates lost" if role == "learner" else ""), flush=True)
+            print(f"  killed {role:<9} recovered in {kills[-1]['recovery_s']:5.1f} s"
+                  + (f", {kills[-1]['updates_lost']} updates lost" if role.startswith("learner") else ""),
+                  flush=True)
         code = launcher.wait(timeout=max(60.0, args.timeout_s - (time.monotonic() - t_start)))
     except (RuntimeError, subprocess.TimeoutExpired) as e:
         failure = failure or str(e)
@@ -208,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         out.close()
     wall = time.monotonic() - t_start
-    finished = code == 0 and "learner finished" in (root / "chaos-launcher.out").read_text(errors="replace")
+    finished = code == 0 and re.search(r"learners? finished", (root / "chaos-launcher.out").read_text(errors="replace"))
 
     sources = buffer_sources(config)
     unknown = int((sources[:, 0] == 0).sum())            # rows without a source: must not exist here
@@ -220,18 +247,19 @@ def main(argv: list[str] | None = None) -> int:
     acked_twice = len(acked) - len(np.unique(acked))
     order_bad = weight_order_violations(read_weights(root / "audit"))
     interval_updates = checkpoint_every * 1.0 + 1000
-    lost_updates = [k["updates_lost"] for k in kills if k["role"] == "learner" and k.get("updates_lost") is not None]
+    lost_updates = [k["updates_lost"] for k in kills if k["role"].startswith("learner")
+                    and k.get("updates_lost") is not None]
 
-    print(f"\nchaos: rpf-train, {args.actors} actors, K=10, {args.transitions} transitions, "
-          f"{len(kills)} SIGKILLs, wall {wall:.0f} s")
-    print(f"{'role':<9}{'kills':>6}{'recovery median':>18}{'max':>8}")
-    for role in ROLES:
+    print(f"\nchaos: rpf-train, {args.actors} actors, K=10, {args.shards} learner shard(s), {args.transitions} "
+          f"transitions, {len(kills)} SIGKILLs, wall {wall:.0f} s")
+    print(f"{'role':<10}{'kills':>6}{'recovery median':>18}{'max':>8}")
+    for role in kill_roles:
         rec = [k["recovery_s"] for k in kills if k["role"] == role]
         med = f"{statistics.median(rec):.1f} s" if rec else "-"
-        print(f"{role:<9}{len(rec):>6}{med:>18}{(f'{max(rec):.1f} s' if rec else '-'):>8}")
+        print(f"{role:<10}{len(rec):>6}{med:>18}{(f'{max(rec):.1f} s' if rec else '-'):>8}")
     checks = {
         f"each role killed >= {args.kills_per_role} times": all(
-            sum(k["role"] == r for k in kills) >= args.kills_per_role for r in ROLES),
+            sum(k["role"] == r for k in kills) >= args.kills_per_role for r in kill_roles),
         f"acknowledged transitions lost: {lost} (of {len(acked)} acknowledged)": lost == 0,
         f"duplicates in the buffer: {duplicates} (of {len(stored)} stored)": duplicates == 0,
         f"acknowledged twice by the service: {acked_twice}": acked_twice == 0,
@@ -239,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
         f"weight versions going backwards within a learner origin: {order_bad}": order_bad == 0,
         f"updates lost per learner kill: {lost_updates} (at most one checkpoint interval, "
         f"{checkpoint_every} transitions + error buffer)": all(u <= interval_updates for u in lost_updates)
-        and len(lost_updates) == sum(k["role"] == "learner" for k in kills),
+        and len(lost_updates) == sum(k["role"].startswith("learner") for k in kills),
         f"training finished by itself (rpf-train exit {code})": finished,
     }
     print(f"stored but never acknowledged (an actor killed before its ack arrived): {never_acked}")

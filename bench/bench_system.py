@@ -8,10 +8,12 @@
 
 The systems, RPF (K=10), the DQN baseline and RPF without the learner's target helper, run
 in one bench run so their ratios are measured under the same machine load.  A system is an
-algo with optional overrides: "rpf+learner.target_helper=false".
+algo with optional overrides: "rpf+learner.target_helper=false".  With "rpf" and
+"rpf+learner.shards=2" in one run (issue 27): their ratio, and a projection to more cores from
+the measured costs (the assumption is printed with it).
 
 Usage: python bench/bench_system.py [--actor-seconds 30] [--system-seconds 120] [--actors 2]
-       [--algos rpf,dqn,rpf+learner.target_helper=false]
+       [--algos rpf,dqn,rpf+learner.target_helper=false]     (shards: --algos rpf,rpf+learner.shards=2)
 """
 from __future__ import annotations
 
@@ -41,7 +43,7 @@ def endpoints(ns: str) -> list[str]:
     return ["--set", f"transport.replay_listen=tcp/127.0.0.1:{free_tcp_port()}",
             "--set", f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}",
             "--set", f"transport.namespace={ns}",
-            "--set", f"metrics.base_port={free_base_port([0, 1, 2, 3, *range(10, 26)])}"]
+            "--set", f"metrics.base_port={free_base_port([0, 1, 2, 3, *range(10, 26), 201])}"]
 
 
 def actor_alone(seconds: float, tmp: Path) -> None:
@@ -92,15 +94,15 @@ def actor_alone(seconds: float, tmp: Path) -> None:
         learner.close()
 
 
-def read_status(run_dir: RunDir) -> dict:
+def read_status(run_dir: RunDir, name: str = "learner") -> dict:
     try:
-        return json.loads(run_dir.status("learner").read_text())
+        return json.loads(run_dir.status(name).read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         return {}
 
 
-def helpers(learner_pid: int | None) -> dict[str, int]:
-    """The learner's spawned helper processes (the target helper), by /proc's child list."""
+def helpers(learner_pid: int | None, name: str = "learner") -> dict[str, int]:
+    """A learner's spawned helper processes (the target helper), by /proc's child list."""
     out: dict[str, int] = {}
     if learner_pid is None:
         return out
@@ -109,7 +111,7 @@ def helpers(learner_pid: int | None) -> dict[str, int]:
         for pid in children:
             cmd = open(f"/proc/{pid}/cmdline", "rb").read()
             if b"spawn_main" in cmd:
-                out[f"learner-helper-{len(out)}"] = int(pid)
+                out[f"{name}-helper" + (f"-{len(out)}" if out else "")] = int(pid)
     except OSError:
         pass
     return out
@@ -131,12 +133,16 @@ def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path,
             time.sleep(1)
         log = run_dir.log("train").read_text()
         pids = {name: int(pid) for name, pid in re.findall(r"started (\S+) \(pid (\d+)\)", log)}
-        pids.update(helpers(pids.get("learner")))
+        for name in [n for n in pids if n.startswith("learner")]:
+            pids.update(helpers(pids[name], name))
+        shard_names = [n for n in pids if re.fullmatch(r"learner(-\d+)?", n)]
+        u0 = {n: read_status(run_dir, n).get("updates", 0) for n in shard_names}
         t0, s0 = time.monotonic(), read_status(run_dir)
         c0 = {n: cpu_seconds(p) for n, p in pids.items()}
         time.sleep(seconds)
         t1, s1 = time.monotonic(), read_status(run_dir)
         c1 = {n: cpu_seconds(p) for n, p in pids.items()}
+        u1 = {n: read_status(run_dir, n).get("updates", 0) for n in shard_names}
     finally:
         proc.terminate()
         proc.wait(120)
@@ -160,11 +166,44 @@ def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path,
     print("  CPU per transition per role (ms): " + ", ".join(f"{n} {1e3 * c / max(tps, 1e-9):.3f}"
                                                           for n, c in cpu.items())
           + "  [replay goal <= 0.15, issue 27]")
+    # each shard's CPU per update (its process and its helper): the cost of an update of K/N members
+    per_update = {n: 1e3 * sum(cpu[m] for m in cpu if m == n or m.startswith(n + "-helper"))
+                  / max(1, u1[n] - u0[n]) for n in shard_names}
+    k_shard = resolved.k // max(1, len(shard_names))
+    print("  learner CPU per update (ms, process + target helper): "
+          + ", ".join(f"{n} {v:.2f} (K={k_shard})" for n, v in per_update.items()))
     if "target_given_updates" in s1:
         given = s1["target_given_updates"] - s0.get("target_given_updates", 0)
         computed = s1["target_computed_updates"] - s0.get("target_computed_updates", 0)
         print(f"  target pass in the helper for {100 * given / max(1, given + computed):.1f}% of updates")
-    return {"algo": resolved.algo, "tps": tps, "wait": wait / dt}
+    other = {n: c for n, c in cpu.items() if not n.startswith("learner")}
+    return {"algo": resolved.algo, "tps": tps, "wait": wait / dt, "k_shard": k_shard,
+            "update_ms": sum(per_update.values()) / max(1, len(per_update)), "shards": len(shard_names),
+            "other_ms": {n: 1e3 * c / max(tps, 1e-9) for n, c in other.items()}}
+
+
+def projection(one: dict, two: dict, k: int = 10) -> None:
+    """Transitions/s on C cores with N shards, from this run's costs.  Assumptions: an update of m
+    members costs a + b*m ms of CPU (a line through the measured K=10 and K=5 updates); each
+    shard is one serial stream of updates at the paper's ratio (one update per transition), so
+    the run is at most 1000 / cost(K/N) transitions/s; actors and replay cost what they cost here
+    per transition (ms of CPU, summed); everything else spreads over the C cores perfectly (no
+    memory-bandwidth or Zenoh limit).  transitions/s = min(1000 / cost(K/N), C * 1000 / (N *
+    cost(K/N) + others))."""
+    b = (one["update_ms"] - two["update_ms"]) / max(1e-9, one["k_shard"] - two["k_shard"])
+    a = one["update_ms"] - b * one["k_shard"]
+    others = sum(one["other_ms"].values())
+    print(f"\nprojection (update of m members: {a:.2f} + {b:.2f} m ms of CPU; actors + replay "
+          f"{others:.2f} ms of CPU per transition; each shard one serial stream of updates; the rest "
+          f"spread over the cores perfectly):")
+    counts = [n for n in (1, 2, 5, 10) if n <= k]
+    print(f"{'cores':>6}" + "".join(f"{f'shards={n}':>12}" for n in counts))
+    for cores in (2, 4, 8, 16, 32):
+        row = []
+        for n in counts:
+            cost = a + b * k / n
+            row.append(min(1000 / cost, cores * 1000 / (n * cost + others)))
+        print(f"{cores:>6}" + "".join(f"{r:>12,.0f}" for r in row))
 
 
 def main() -> None:
@@ -203,6 +242,12 @@ def main() -> None:
         for system, other in res.items():
             if system.startswith("rpf+"):
                 print(f"RPF / RPF with {system[4:]}, same bench run: {r['tps'] / max(other['tps'], 1e-9):.2f}x")
+        two = next((v for s_, v in res.items() if s_.startswith("rpf") and v.get("shards") == 2), None)
+        if two is not None and r.get("shards") == 1:
+            ratio = two["tps"] / max(r["tps"], 1e-9)
+            print(f"RPF shards=2 / shards=1, same bench run: {ratio:.2f}x [target >= 1.25x: "
+                  f"{'met' if ratio >= 1.25 else 'NOT met'}]")
+            projection(r, two)
 
 
 if __name__ == "__main__":

@@ -42,8 +42,9 @@ class AckAudit:
             rec = np.array([(writer_id, seq, rows) for seq, rows in messages], RECORD)
             os.write(self._acked, rec.tobytes())
 
-    def weights(self, origin: int, version: int) -> None:
-        os.write(self._weights, f"{origin} {version}\n".encode())
+    def weights(self, origin: int, version: int, shard: int = 0) -> None:
+        """One applied weights version (a learner shard's part: its index; 0 unsharded)."""
+        os.write(self._weights, (f"{origin} {version}" + (f" {shard}" if shard else "") + "\n").encode())
 
     def close(self) -> None:
         os.close(self._acked)
@@ -66,12 +67,14 @@ def read_acked(directory: str | Path) -> np.ndarray:
 
 
 def read_weights(directory: str | Path) -> dict[str, list[tuple[int, int]]]:
-    """(origin, version) in the order applied, per actor id file; a torn last line is ignored."""
+    """(origin, version) in the order applied, per actor id file and learner shard (keys
+    '<file>' for shard 0, '<file>#shard<i>' for the others); a torn last line is ignored."""
     out: dict[str, list[tuple[int, int]]] = {}
     for p in sorted(Path(directory).glob("weights-actor-*.txt")):
-        seen = out.setdefault(p.name, [])
+        out.setdefault(p.name, [])
         for line in p.read_text().splitlines():
             parts = line.split()
-            if len(parts) == 2 and all(x.isdigit() for x in parts):
-                seen.append((int(parts[0]), int(parts[1])))
+            if len(parts) in (2, 3) and all(x.isdigit() for x in parts):
+                key = p.name if len(parts) == 2 or parts[2] == "0" else f"{p.name}#shard{parts[2]}"
+                out.setdefault(key, []).append((int(parts[0]), int(parts[1])))
     return out

@@ -97,6 +97,11 @@ def read_acting_checkpoint(path: str | Path) -> ActingCheckpoint:
     k, beta = state.get("k"), state.get("beta")
     if not isinstance(k, int) or isinstance(k, bool) or k < 1:
         raise CheckpointError(f"checkpoint {path}: bad ensemble size k={k!r}")
+    members = state.get("members", [0, k])
+    if members != [0, k]:
+        raise CheckpointError(f"checkpoint {path} is one learner shard's part (members {members[0]}..{members[1] - 1} "
+                              f"of {state.get('k_total')}): act on the assembled checkpoint of the same transition "
+                              f"count in the run's checkpoints/ (rpf-learner --assemble RUN_DIR makes it)")
     if not isinstance(beta, (int, float)) or isinstance(beta, bool) or not np.isfinite(beta):
         raise CheckpointError(f"checkpoint {path}: bad or missing prior scale beta={beta!r}")
     shapes = {n: list(s) for n, s in LAYER_SHAPES.items()}

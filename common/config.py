@@ -149,6 +149,8 @@ class ActorConfig:
     n_actors: int = 2
     send_every: int = 100                   # flush a batch at episode end or every N steps
     weights_timeout_s: float = 120.0        # give up (exit 1) when no weights arrive by then
+    max_shard_lag: int = 2000               # learner shards: act on an ensemble only if its parts' versions
+                                            # (updates) are this close (actors/weights_client.py)
     # append a digest of every acknowledged transition and each applied weights version to
     # RUN_DIR/audit/ (common/audit.py): the chaos test's end-to-end exactly-once check
     audit_acked: bool = False
@@ -162,6 +164,9 @@ class LearnerConfig:
     target_helper: bool = True              # a helper process runs the target pass ahead (needs the
                                             # shared-memory batches of a co-located replay, x86-64,
                                             # and agent.torch_threads = 1)
+    shards: int = 1                         # learner processes the K members are split over
+                                            # (common/shards.py); rpf-train starts them all
+    shard: int = 0                          # which one this process is (rpf-learner --shard i/N)
 
 
 @dataclass
@@ -364,6 +369,14 @@ def validate(cfg: RunConfig) -> None:
     if cfg.eval.value_episodes < 0 or cfg.eval.value_horizon < 1:
         raise ConfigError(f"eval.value_episodes must be >= 0 and eval.value_horizon >= 1, got "
                           f"{cfg.eval.value_episodes} and {cfg.eval.value_horizon}")
+    if not 1 <= cfg.learner.shards <= cfg.agent.k:
+        raise ConfigError(f"learner.shards must be in 1..K={cfg.agent.k} (each shard owns at least one member), "
+                          f"got {cfg.learner.shards}")
+    if cfg.actor.max_shard_lag < 0:
+        raise ConfigError(f"actor.max_shard_lag must be >= 0 updates, got {cfg.actor.max_shard_lag}")
+    if not 0 <= cfg.learner.shard < cfg.learner.shards:
+        raise ConfigError(f"learner.shard must be in 0..{cfg.learner.shards - 1} (learner.shards - 1), "
+                          f"got {cfg.learner.shard}")
     if cfg.tensorboard.every < 1:
         raise ConfigError(f"tensorboard.every must be >= 1 transition, got {cfg.tensorboard.every}")
     for key in ("port", "base_port"):

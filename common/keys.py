@@ -6,9 +6,11 @@ Who publishes / who listens:
   replay/credit              learner's BatchIterator -> replay service   (SampleCreditMsg)
   replay/batch/<learner_id>  replay service -> that learner              (SampledBatchMsg)
   replay/status              queryable on the replay service             (StatusMsg)
-  learner/weights            learner -> actors                           (WeightsMsg)
-  learner/episodes           actors -> learner                           (EpisodeStatsMsg)
-  learner/status             queryable on the learner                    (StatusMsg)
+  learner/weights            learner (shard 0) -> actors                 (WeightsMsg)
+  learner/weights/<i>        learner shard i > 0 -> actors               (WeightsMsg, its members)
+  learner/episodes           actors -> learner shard 0                   (EpisodeStatsMsg)
+  learner/status             queryable on the learner (shard 0)          (StatusMsg)
+  learner/status/<i>         queryable on learner shard i > 0            (StatusMsg)
   actor/<actor_id>/status    queryable on each actor                     (StatusMsg)
   control                    anyone -> everyone                          (ControlMsg)
 """
@@ -58,6 +60,14 @@ class Keys:
     @property
     def learner_weights(self) -> str:
         return self._k("learner", "weights")
+
+    def learner_weights_of(self, shard: int) -> str:
+        """Shard `shard`'s weights: one key per shard, so that each actor's latest-only inbox keeps
+        the newest message of every shard (one key would keep only the last shard's)."""
+        return self.learner_weights if shard == 0 else self._k("learner", "weights", str(int(shard)))
+
+    def learner_status_of(self, shard: int) -> str:
+        return self.learner_status if shard == 0 else self._k("learner", "status", str(int(shard)))
 
     @property
     def learner_episodes(self) -> str:

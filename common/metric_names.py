@@ -182,6 +182,8 @@ ACTOR = (
     M("rpf_actor_weights_received_total", COUNTER, "Weight messages applied.", "weights_received", ("actor",)),
     M("rpf_actor_weights_rejected_total", COUNTER, "Weight messages refused as invalid.", "weights_rejected",
       ("actor",)),
+    M("rpf_actor_weights_held_total", COUNTER, "Assembled ensembles not acted on: the learner shards' parts "
+      "were more than actor.max_shard_lag updates apart (learner shards only).", "weights_held", ("actor",)),
     M("rpf_actor_sent_transitions_total", COUNTER, "Transitions handed to replay.", "sent", ("actor",)),
     M("rpf_actor_replay_blocked_seconds_total", COUNTER, "Time replay held this actor back (backpressure).",
       "writer_blocked_s", ("actor",)),

@@ -7,7 +7,8 @@ a rename in one would silently break another.  All of them ask `RunDir`.
 
     RUN_DIR/config.toml                          resolved config (what the run used)
     RUN_DIR/logs/<process>.log                   one log per process
-    RUN_DIR/checkpoints/ckpt_<transitions:010d>.pt
+    RUN_DIR/checkpoints/ckpt_<transitions:010d>.pt    the whole ensemble (a sharded run's: assembled)
+    RUN_DIR/checkpoints/shards/ckpt_<T>.shard<i>of<N>.pt   learner shard i's members (common/shards.py)
     RUN_DIR/replay/snapshot.bin                  the replay service's snapshot
     RUN_DIR/episodes.csv                         every training episode (the learner writes it)
     RUN_DIR/status/<role>.json                   live counters (status/learner.json)
@@ -27,6 +28,7 @@ import re
 from pathlib import Path
 
 CHECKPOINT_RE = re.compile(r"^ckpt_(\d+)\.pt$")
+SHARD_CHECKPOINT_RE = re.compile(r"^ckpt_(\d+)\.shard(\d+)of(\d+)\.pt$")
 
 
 def checkpoint_name(transitions: int) -> str:
@@ -96,6 +98,26 @@ class RunDir:
     def latest_checkpoint(self) -> Path | None:
         found = self.list_checkpoints()
         return found[-1][1] if found else None
+
+    @property
+    def shard_checkpoints(self) -> Path:
+        """Learner shards' own checkpoints (each its members); the whole ensemble's, assembled from
+        a complete set of one transition count, is an ordinary checkpoint in `checkpoints`."""
+        return self.checkpoints / "shards"
+
+    def shard_checkpoint(self, transitions: int, shard: int, shards: int) -> Path:
+        return self.shard_checkpoints / checkpoint_name(transitions).replace(".pt", f".shard{shard}of{shards}.pt")
+
+    def list_shard_checkpoints(self, shards: int) -> dict[int, dict[int, Path]]:
+        """transitions -> {shard index: path} of the parts of an N-shard run, oldest first."""
+        out: dict[int, dict[int, Path]] = {}
+        if not self.shard_checkpoints.is_dir():
+            return out
+        for p in self.shard_checkpoints.iterdir():
+            m = SHARD_CHECKPOINT_RE.match(p.name)
+            if m and int(m.group(3)) == shards:
+                out.setdefault(int(m.group(1)), {})[int(m.group(2))] = p
+        return dict(sorted(out.items()))
 
     @property
     def episodes_csv(self) -> Path:

@@ -13,6 +13,7 @@ import collections
 import json
 import logging
 import os
+import re
 import socket
 import threading
 import time
@@ -39,14 +40,30 @@ def tcp_endpoint(port: int, host: str = "127.0.0.1") -> str:
     return f"tcp/{host}:{int(port)}"
 
 
-def role_endpoints(cfg: TransportConfig, role: str) -> tuple[list[str], list[str]]:
-    """(listen, connect) for a role: services listen on theirs, everyone connects to them."""
+_PORT = re.compile(r"^(.*):(\d+)$")
+
+
+def shard_endpoints(endpoints: Iterable[str], shard: int) -> list[str]:
+    """Learner shard i's listen endpoints: transport.learner_listen with each port + i (port 0, an
+    ephemeral one, stays 0).  Why explicit: peers do not forward for each other, so every actor
+    must reach every shard; across hosts a shard's host is in transport.connect instead."""
+    out = []
+    for ep in endpoints:
+        m = _PORT.match(ep)
+        out.append(ep if shard == 0 or m is None or m.group(2) == "0" else f"{m.group(1)}:{int(m.group(2)) + shard}")
+    return out
+
+
+def role_endpoints(cfg: TransportConfig, role: str, shard: int = 0, shards: int = 1) -> tuple[list[str], list[str]]:
+    """(listen, connect) for a role: services listen on theirs, everyone connects to them.
+    `shard` of `shards`: learner shards (common/shards.py), each listening on its own endpoints."""
     if role == "replay":
         return list(cfg.replay_listen), list(cfg.connect)
     if role == "learner":
-        return list(cfg.learner_listen), list(cfg.replay_listen) + list(cfg.connect)
+        return shard_endpoints(cfg.learner_listen, shard), list(cfg.replay_listen) + list(cfg.connect)
     if role in ("actor", "client"):
-        return [], list(cfg.replay_listen) + list(cfg.learner_listen) + list(cfg.connect)
+        learners = [ep for i in range(shards) for ep in shard_endpoints(cfg.learner_listen, i)]
+        return [], list(cfg.replay_listen) + learners + list(cfg.connect)
     raise ValueError(f"role {role!r}: expected one of {ROLES}")
 
 
@@ -192,8 +209,8 @@ class Transport:
         self._finalizer = weakref.finalize(self, self._session.close)
 
     @classmethod
-    def for_role(cls, cfg: TransportConfig, role: str) -> Transport:
-        listen, connect = role_endpoints(cfg, role)
+    def for_role(cls, cfg: TransportConfig, role: str, shard: int = 0, shards: int = 1) -> Transport:
+        listen, connect = role_endpoints(cfg, role, shard, shards)
         return cls(listen, connect, cfg.multicast_scouting, cfg.block_close_s, security=cfg)
 
     def publisher(self, key: str, block: bool = True) -> Publisher:

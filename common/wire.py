@@ -43,7 +43,10 @@ __all__ = ["REASONS", "WireError", "SCHEMA_VERSION", "DEFAULT_MAX_BYTES", "encod
            "StatusMsg", "InsertAckMsg", "SampleCreditMsg", "SampledSlotMsg", "ControlMsg", "bind_run", "bound_run"]
 
 SCHEMA_VERSION = 3        # 2: WeightsMsg carries the run's c_v_safe, EpisodeStatsMsg the one it counted against;
-#                           3: SampledSlotMsg announces a run of slots (count)
+#                           3: SampledSlotMsg announces a run of slots (count).
+# Learner shards (issue 27) add SampleCreditMsg.shard/shards and WeightsMsg.member0/k_total, on the
+# wire only when sharded: an unsharded run's messages are those of version 3 as before, so a run
+# (and its write-ahead log) of before reads on, and a sharded message's fields are optional.
 DEFAULT_MAX_BYTES = 64 * 1024 * 1024
 _run_id = ""          # this process's run (bind_run); "" for a process outside any named run
 
@@ -176,7 +179,9 @@ class WeightsMsg(Message):
     version; a newer origin supersedes an older one (a second learner, or an old one still
     running, is then ignored by actors instead of their flipping between the two).
     `c_v_safe`, `c_v_safe_source`: the run's threshold (common/c_v_safe.py) that actors count their
-    episodes' c_v against; 0 and "" where the sender has none (receivers then resolve their own)."""
+    episodes' c_v against; 0 and "" where the sender has none (receivers then resolve their own).
+    `member0`, `k_total`: a learner shard's (common/shards.py) message holds members
+    member0 .. member0 + k - 1 of the ensemble's k_total (0: k, an unsharded learner's)."""
     TYPE: ClassVar[str] = "weights"
     version: int
     algo: str
@@ -186,10 +191,17 @@ class WeightsMsg(Message):
     origin: int = 0
     c_v_safe: float = 0.0
     c_v_safe_source: str = ""
+    member0: int = 0
+    k_total: int = 0
+
+    @property
+    def ensemble_k(self) -> int:
+        return self.k_total or self.k
 
     def _pack(self) -> dict:
         return {"version": self.version, "algo": self.algo, "k": self.k, "transitions": self.transitions,
                 "origin": self.origin, "c_v_safe": float(self.c_v_safe), "c_v_safe_source": self.c_v_safe_source,
+                **({"member0": self.member0, "k_total": self.k_total} if self.k_total else {}),
                 "weights": {n: pack_array(np.asarray(a, dtype=np.float32)) for n, a in self.weights.items()}}
 
     @classmethod
@@ -205,8 +217,14 @@ class WeightsMsg(Message):
         if c_v_safe < 0 or (c_v_safe > 0) != (source in THRESHOLD_SOURCES) or (c_v_safe == 0 and source):
             raise WireError("value_range", f"fields 'c_v_safe', 'c_v_safe_source': {c_v_safe} from {source!r} is "
                                            f"neither a threshold from one of {THRESHOLD_SOURCES} nor none (0, '')")
-        return cls(get_int(d, "version"), algo, get_int(d, "k", 1, 1024), arrays, get_int(d, "transitions"),
-                   get_int(d, "origin"), c_v_safe, source)
+        k = get_int(d, "k", 1, 1024)
+        member0 = get_int(d, "member0", 0, 1023) if "member0" in d else 0
+        k_total = get_int(d, "k_total", 1, 1024) if "k_total" in d else 0
+        if k_total and member0 + k > k_total or not k_total and member0:
+            raise WireError("value_range", f"fields 'member0', 'k', 'k_total': members {member0}..{member0 + k - 1} "
+                                           f"are not a part of an ensemble of {k_total or k}")
+        return cls(get_int(d, "version"), algo, k, arrays, get_int(d, "transitions"),
+                   get_int(d, "origin"), c_v_safe, source, member0, k_total)
 
 
 @dataclass
@@ -291,7 +309,9 @@ class SampleCreditMsg(Message):
     the learner's update count (-1: unknown), with which the service reconciles its rate
     limiter's sample count when a learner connects (a restarted learner resumed from a
     checkpoint lost the updates since; a restarted service lost its batches in flight).
-    `epoch`: the learner process's (WeightsMsg.origin); the service serves the newest epoch only."""
+    `epoch`: the learner process's (WeightsMsg.origin); the service serves the newest epoch of
+    each shard only.  `shard` of `shards`: which members the learner owns (common/shards.py);
+    the service serves it batches of those members only."""
     TYPE: ClassVar[str] = "sample_credit"
     learner_id: str
     received: int
@@ -302,6 +322,14 @@ class SampleCreditMsg(Message):
     n_slots: int = 0
     updates: int = -1
     epoch: int = 0
+    shard: int = 0
+    shards: int = 1
+
+    def _pack(self) -> dict:
+        d = super()._pack()
+        if self.shards == 1:                  # unsharded: the message of before
+            del d["shard"], d["shards"]
+        return d
 
     @classmethod
     def _unpack(cls, d: dict) -> SampleCreditMsg:
@@ -312,8 +340,10 @@ class SampleCreditMsg(Message):
         if any(len(x) > 256 for x in strs):
             raise WireError("value_range", "credit host/shm fields longer than 256 characters")
         updates = get_int(d, "updates", -1) if "updates" in d else -1
+        shards = get_int(d, "shards", 1, 1024) if "shards" in d else 1
+        shard = get_int(d, "shard", 0, shards - 1) if "shard" in d else 0
         return cls(lid, get_int(d, "received"), get_int(d, "window", 1, 1024), *strs, get_int(d, "n_slots", 0, 1025),
-                   updates, get_int(d, "epoch") if "epoch" in d else 0)
+                   updates, get_int(d, "epoch") if "epoch" in d else 0, shard, shards)
 
 
 @dataclass

@@ -31,6 +31,7 @@ from rpf.common.logs import setup_logging
 from rpf.common.metric_names import SUPERVISOR
 from rpf.common.metrics import MetricsError, ProcessMetrics
 from rpf.common.run_dir import RunDir
+from rpf.common.shards import all_shards
 from rpf.common.shutdown import ShutdownFlag
 from rpf.deploy.metrics_ports import check_free, check_listen_free, describe, metrics_ports
 from rpf.deploy.progress import SteadyRate, progress_fields
@@ -43,19 +44,30 @@ PROGRESS_LOG_S = 30.0
 # Generous: a first start on a machine compiles the learner's kernels, a replay restore
 # reads a snapshot of up to ~0.5 GB, and CI machines are slow.  A child that dies is seen at once.
 READY_TIMEOUT_S = 180.0
-SERVICES = ("replay", "learner")        # started one after the other, each waited for
+SERVICES = ("replay", "learner")        # started one after the other, each waited for (+ learner shards)
 # After the learner finishes: how long the evaluator may take over the checkpoints still pending
 # (the final one is written as the learner ends; 100 test episodes take ~20-60 s here).
 FINAL_EVAL_TIMEOUT_S = 600.0
+
+
+def learner_names(cfg: RunConfig) -> list[str]:
+    """The learner processes: 'learner' (shard 0, or the only one), then 'learner-<i>' per shard."""
+    return [sh.name for sh in all_shards(cfg)]
+
+
+def services(cfg: RunConfig) -> list[str]:
+    return ["replay", *learner_names(cfg)]
 
 
 def child_specs(cfg: RunConfig, config_path: Path, n_actors: int, with_eval: bool,
                 ports: dict[str, int] | None = None) -> list[ChildSpec]:
     """The processes of a local run, in start order; each with its /metrics port from `ports`."""
     py, conf = sys.executable, ["--config", str(config_path)]
-    specs = [ChildSpec("replay", [py, "-m", "rpf.replay.service", *conf]),
-             # A restarted learner continues from its newest checkpoint.
-             ChildSpec("learner", [py, "-m", "rpf.learner.learner_worker", *conf, "--resume"])]
+    specs = [ChildSpec("replay", [py, "-m", "rpf.replay.service", *conf])]
+    # A restarted learner (shard) continues from its newest checkpoint.
+    specs += [ChildSpec(sh.name, [py, "-m", "rpf.learner.learner_worker", *conf, "--resume",
+                                  *(["--set", f"learner.shard={sh.index}"] if sh.index else [])])
+              for sh in all_shards(cfg)]
     specs += [ChildSpec(f"actor-{i}", [py, "-m", "rpf.actors.actor_worker", *conf, "--actor-id", str(i)])
               for i in range(n_actors)]
     if with_eval:
@@ -66,9 +78,10 @@ def child_specs(cfg: RunConfig, config_path: Path, n_actors: int, with_eval: boo
     return specs
 
 
-def read_status(run_dir: RunDir) -> dict | None:
+def read_status(run_dir: RunDir, name: str = "learner") -> dict | None:
+    """A learner's status file: shard 0's (the run's progress) unless `name` says which shard."""
     try:
-        return json.loads(run_dir.status("learner").read_text())
+        return json.loads(run_dir.status(name).read_text())
     except (FileNotFoundError, json.JSONDecodeError):
         return None
 
@@ -85,7 +98,8 @@ def prepare_run_dir(cfg: RunConfig, resume: bool) -> Path:
     """Refuse to start over an existing run unless resuming; give the run its identity (a new
     one, or on --resume the one it had); write the resolved config."""
     run_dir = RunDir(cfg.run_dir)
-    if not resume and run_dir.latest_checkpoint() is not None:
+    if not resume and (run_dir.latest_checkpoint() is not None or (
+            run_dir.shard_checkpoints.is_dir() and any(run_dir.shard_checkpoints.iterdir()))):
         raise ConfigError(f"{run_dir.root} already holds a run (checkpoints/); pass --resume to continue it "
                           f"or --set run_dir=... for a new one")
     saved = saved_run_id(run_dir) if resume else ""
@@ -154,11 +168,11 @@ def supervise(cfg: RunConfig, sup: Supervisor, shutdown: ShutdownFlag) -> int:
                     last_line = time.monotonic()   # no terminal (a log file, CI): a line now and then
                     log.info("%d/%d transitions, %s", st.get("transitions", 0), total,
                              ", ".join(f"{k} {v}" for k, v in fields.items()))
-            if sup.finished("learner"):
-                log.info("learner finished: %d transitions", bar.n)
+            if all(sup.finished(n) for n in learner_names(cfg)):
+                log.info("learner%s finished: %d transitions", "s" if cfg.learner.shards > 1 else "", bar.n)
                 return 0
-            if sup.restarts("learner") > 20 or sup.restarts("replay") > 20:
-                log.error("learner or replay keeps dying; see %s", run_dir.logs)
+            if any(sup.restarts(n) > 20 for n in services(cfg)):
+                log.error("a learner or replay keeps dying; see %s", run_dir.logs)
                 return 1
     finally:
         bar.close()
@@ -217,7 +231,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"actor.n_actors must be >= 1, got {cfg.actor.n_actors}")
         if not args.ready_timeout > 0:
             raise ConfigError(f"--ready-timeout must be > 0, got {args.ready_timeout}")
-        names = [*SERVICES, *(f"actor-{i}" for i in range(cfg.actor.n_actors)), *([] if args.no_eval else ["eval"])]
+        names = [*services(cfg), *(f"actor-{i}" for i in range(cfg.actor.n_actors)),
+                 *([] if args.no_eval else ["eval"])]
         ports = metrics_ports(cfg, names)
         check_free(cfg, ports)
         check_listen_free(cfg)
@@ -241,13 +256,13 @@ def main(argv: list[str] | None = None) -> int:
     log.info("%s", describe(cfg, ports))
     code = 1
     try:
-        not_started = start_services(sup, run_dir, list(SERVICES), args.ready_timeout, shutdown)
+        not_started = start_services(sup, run_dir, services(cfg), args.ready_timeout, shutdown)
         if not_started is None:
             for spec in specs:
-                if spec.name not in SERVICES:
+                if spec.name not in services(cfg):
                     sup.start(spec.name)
             code = supervise(cfg, sup, shutdown)
-            if code == 0 and sup.finished("learner") and not args.no_eval:
+            if code == 0 and all(sup.finished(n) for n in learner_names(cfg)) and not args.no_eval:
                 for spec in specs:
                     if spec.name.startswith("actor"):
                         sup.stop(spec.name, timeout_s=60.0)
@@ -259,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", e)
     finally:
         order = [s.name for s in specs if s.name.startswith("actor")] + \
-                [s.name for s in specs if s.name == "eval"] + ["learner", "replay"]
+                [s.name for s in specs if s.name == "eval"] + [*learner_names(cfg), "replay"]
         codes = sup.stop_all(order, timeout_s=60.0)
         # 128 + SIGTERM: the clean stop our SIGTERM asked for (common/shutdown.py)
         bad = {n: c for n, c in codes.items() if c not in (None, 0, 128 + signal.SIGTERM)}

@@ -2,7 +2,8 @@
 and the check that the run's Zenoh listen endpoints are free before anything starts.
 
 Layout (common/config.py MetricsConfig): replay base, learner base+1, eval base+2, rpf-train
-itself base+3 (its supervisor's restarts), actor i base+10+i; base_port 0: no endpoints.
+itself base+3 (its supervisor's restarts), actor i base+10+i, learner shard i > 0 base+200+i;
+base_port 0: no endpoints.
 Each child gets `--set metrics.port=N`; metrics.port itself is not rpf-train's key, so a
 non-zero one is refused rather than silently overridden.  The ports are checked before
 anything starts: an actor whose port is taken would otherwise die and be restarted forever.
@@ -13,9 +14,11 @@ import re
 
 from rpf.common.config import ConfigError, RunConfig
 from rpf.common.metrics import endpoint_url, port_is_free
+from rpf.common.transport import shard_endpoints
 
 OFFSETS = {"replay": 0, "learner": 1, "eval": 2, "train": 3}
 ACTOR_OFFSET = 10
+SHARD_OFFSET = 200
 
 
 def metrics_ports(cfg: RunConfig, names: list[str]) -> dict[str, int]:
@@ -29,7 +32,12 @@ def metrics_ports(cfg: RunConfig, names: list[str]) -> dict[str, int]:
         return {}
     out = {}
     for name in [*names, "train"]:
-        off = ACTOR_OFFSET + int(name.split("-", 1)[1]) if name.startswith("actor-") else OFFSETS[name]
+        if name.startswith("actor-"):
+            off = ACTOR_OFFSET + int(name.split("-", 1)[1])
+        elif name.startswith("learner-"):
+            off = SHARD_OFFSET + int(name.split("-", 1)[1])
+        else:
+            off = OFFSETS[name]
         out[name] = m.base_port + off
     if not 0 < m.base_port or max(out.values()) > 65535:
         raise ConfigError(f"metrics.base_port={m.base_port}: the ports {min(out.values())}..{max(out.values())} "
@@ -60,7 +68,8 @@ def check_listen_free(cfg: RunConfig) -> None:
     there, and this run's services would die on start while its actors reached that one."""
     t = cfg.transport
     taken = []
-    for key, endpoints in (("replay_listen", t.replay_listen), ("learner_listen", t.learner_listen)):
+    learners = [ep for i in range(cfg.learner.shards) for ep in shard_endpoints(t.learner_listen, i)]
+    for key, endpoints in (("replay_listen", t.replay_listen), ("learner_listen", learners)):
         for ep in endpoints:
             m = _TCP_ENDPOINT.fullmatch(ep)
             if m and int(m.group(2)) != 0 and not port_is_free(m.group(1), int(m.group(2))):

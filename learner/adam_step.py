@@ -12,6 +12,12 @@ The arithmetic is torch's fused kernel's (aten FusedAdamKernel, no amsgrad, no w
     m <- m + (1 - b1) (g - m);  v <- b2 v + (1 - b2) g^2
     p <- p - lr / (1 - b1^t) * m / (sqrt(v) / sqrt(1 - b2^t) + eps)
 with the step-dependent scalars computed in double and used in float32, as there.
+
+Only FMA contraction of fastmath (as torch's kernel fuses), none of its approximations (issue
+27): with full fastmath a weight's step depended on where it sat in the tensor (the vectorised
+body and the scalar iterations around it rounded differently), so a learner shard, whose
+members are a slice of the flat tensor, drifted from the unsharded learner by an ulp.  Without
+any contraction the moments no longer matched torch's to 1e-5.  bench_learner times the update.
 """
 from __future__ import annotations
 
@@ -21,10 +27,10 @@ import numba
 import numpy as np
 import torch
 
-from rpf.learner.kernels import JIT_FAST
+from rpf.learner.kernels import JIT
 
 
-@numba.jit(**JIT_FAST)
+@numba.jit(**dict(JIT, fastmath={"contract"}))
 def _adam(p, g, m, v, one_minus_b1, b2, one_minus_b2, step_size, bc2_sqrt, eps):    # pragma: no cover - compiled
     for i in range(p.shape[0]):
         gi = g[i]

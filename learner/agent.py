@@ -55,6 +55,7 @@ from rpf.common import spaces
 from rpf.common.batches import BatchError, SampledBatch
 from rpf.common.config import ALGOS, AgentConfig
 from rpf.common.legal_actions import legal
+from rpf.common.shards import Shard, select_members
 from rpf.learner import adam_step, losses
 from rpf.learner import network as net
 from rpf.learner.fast_pass import MemberPass, Weights
@@ -73,22 +74,27 @@ class UpdateStats:
 class EnsembleAgent:
     """Online, target and prior stacked networks for cfg.k members, and the Double-DQN update."""
 
-    def __init__(self, cfg: AgentConfig, seed: int = 0, n_lanes: int = 3):
+    def __init__(self, cfg: AgentConfig, seed: int = 0, n_lanes: int = 3, shard: Shard | None = None):
         """`seed`: the initialisation's torch seed (common/config.agent_seed of the run seed).
-        `n_lanes`: the road's (env.n_lanes), for the legal actions of s' (agent.legal_actions)."""
+        `n_lanes`: the road's (env.n_lanes), for the legal actions of s' (agent.legal_actions).
+        `shard`: a learner shard's members only (common/shards.py), drawn as the whole ensemble's
+        init and sliced, so that every member starts as it would unsharded."""
         if cfg.algo not in ALGOS:
             raise ValueError(f"agent.algo must be one of {ALGOS}, got {cfg.algo!r}")
         self.cfg = cfg
-        self.k = k = cfg.k
+        self.shard = shard if shard is not None else Shard(0, 1, cfg.k)
+        if self.shard.k_total != cfg.k:
+            raise ValueError(f"{self.shard} does not fit agent.k = {cfg.k}")
+        self.k = k = self.shard.k
         self.beta = float(cfg.beta)
         self.legal_lanes = n_lanes if cfg.legal_actions else None   # common/legal_actions.py
         self.has_prior = self.beta != 0.0
         gen = torch.Generator().manual_seed(int(seed))
-        self.online = torch.nn.Parameter(net.init_flat(k, gen, cfg.init))
+        self.online = torch.nn.Parameter(self._own(net.init_flat(cfg.k, gen, cfg.init)))
         self.target = self.online.detach().clone()
         # The prior has its own init (drawn after the online one) and is never trained:
         # a plain tensor, not a Parameter, not in the optimiser.
-        self.prior = net.init_flat(k, gen, cfg.init) if self.has_prior else None
+        self.prior = self._own(net.init_flat(cfg.k, gen, cfg.init)) if self.has_prior else None
         # Views stay valid: Adam steps the online weights in place, and a target sync or a
         # checkpoint load copies into the target (and the prior) in place.
         # (fast_pass.Weights: their torch, numpy and transposed views, made once.)
@@ -107,6 +113,11 @@ class EnsembleAgent:
         self._both: dict[int, torch.Tensor] = {}       # [K, 2B, 128] = [s' | s], per batch size
         self.prior_given = self.prior_computed = 0     # updates whose prior outputs came with the batch / not
         self.target_given = self.target_computed = 0   # updates whose target outputs were given / computed here
+
+    def _own(self, flat: torch.Tensor) -> torch.Tensor:
+        """This shard's members of a whole ensemble's flat tensor (all of it, unsharded)."""
+        sh = self.shard
+        return flat if not sh.sharded else select_members(flat, sh.k_total, sh.lo, sh.hi).contiguous()
 
     # --- views on the three networks (name -> [K, ...]) -------------------------------
     def online_params(self) -> dict[str, torch.Tensor]:
@@ -237,6 +248,7 @@ class EnsembleAgent:
     def state_dict(self) -> dict:
         """Everything the next update depends on, as tensors and plain values."""
         return {"algo": self.cfg.algo, "k": self.k, "beta": self.beta, "legal_lanes": self.legal_lanes,
+                "members": [self.shard.lo, self.shard.hi], "k_total": self.shard.k_total,
                 "layer_shapes": {n: list(s) for n, s in spaces.LAYER_SHAPES.items()},
                 "online": self.online.detach().clone(), "target": self.target.clone(),
                 "prior": None if self.prior is None else self.prior.clone(),

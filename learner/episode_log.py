@@ -32,18 +32,21 @@ class EpisodeLog:
     """Thread-safe sink for EpisodeStatsMsg: CSV rows plus a window of recent episodes.  A
     resumed run's file keeps its header: columns it lacks (from a later version) are left out."""
 
-    def __init__(self, path: Path, window: int = 100):
-        self.path = Path(path)
-        new = not self.path.exists() or self.path.stat().st_size == 0
-        columns = list(COLUMNS)
-        if not new:
-            with open(self.path, newline="") as f:
-                columns = next(csv.reader(f), None) or columns
-        self._file = open(self.path, "a", newline="")
-        self._csv = csv.DictWriter(self._file, fieldnames=columns, extrasaction="ignore")
-        if new:
-            self._csv.writeheader()
-            self._file.flush()
+    def __init__(self, path: Path | None, window: int = 100):
+        """`path` None: no file (a learner shard other than 0: shard 0 keeps the run's episodes.csv)."""
+        self.path = None if path is None else Path(path)
+        self._file, self._csv = None, None
+        if self.path is not None:
+            new = not self.path.exists() or self.path.stat().st_size == 0
+            columns = list(COLUMNS)
+            if not new:
+                with open(self.path, newline="") as f:
+                    columns = next(csv.reader(f), None) or columns
+            self._file = open(self.path, "a", newline="")
+            self._csv = csv.DictWriter(self._file, fieldnames=columns, extrasaction="ignore")
+            if new:
+                self._csv.writeheader()
+                self._file.flush()
         self._lock = threading.Lock()
         self._recent: collections.deque[EpisodeStatsMsg] = collections.deque(maxlen=window)
         self._staleness: collections.deque[int] = collections.deque(maxlen=window)
@@ -66,11 +69,13 @@ class EpisodeLog:
     def add(self, m: EpisodeStatsMsg) -> None:
         with self._lock:
             staleness = self.learner_version - m.weight_version
-            self._csv.writerow(dict(zip(COLUMNS, (
-                m.actor_id, m.episode, m.seed, m.member, f"{m.ret:.4f}", m.length, int(m.collision), int(m.off_road),
-                m.near_collisions, m.lane_changes, _cell(m.cv_median), _cell(m.cv_above_safe), m.cv_nonfinite,
-                m.weight_version, m.env_steps, self.learner_version, staleness,
-                "" if m.c_v_safe is None else f"{m.c_v_safe:g}"))))
+            if self._csv is not None:
+                self._csv.writerow(dict(zip(COLUMNS, (
+                    m.actor_id, m.episode, m.seed, m.member, f"{m.ret:.4f}", m.length, int(m.collision),
+                    int(m.off_road), m.near_collisions, m.lane_changes, _cell(m.cv_median), _cell(m.cv_above_safe),
+                    m.cv_nonfinite,
+                    m.weight_version, m.env_steps, self.learner_version, staleness,
+                    "" if m.c_v_safe is None else f"{m.c_v_safe:g}"))))
             self._recent.append(m)
             self._staleness.append(staleness)
             self._env_steps[m.actor_id] = m.env_steps
@@ -78,7 +83,8 @@ class EpisodeLog:
 
     def flush(self) -> None:
         with self._lock:
-            self._file.flush()
+            if self._file is not None:
+                self._file.flush()
 
     def summary(self) -> dict:
         """The recent window (None where there are no episodes yet): means of return, length and
@@ -115,7 +121,8 @@ class EpisodeLog:
 
     def close(self) -> None:
         with self._lock:
-            self._file.close()
+            if self._file is not None:
+                self._file.close()
 
 
 def training_curve(path: Path, window: int) -> list[dict]:

@@ -30,11 +30,12 @@ from rpf.common.metrics import BulkHistogram, MetricsError, ProcessMetrics
 from rpf.common.readiness import clear_ready, mark_ready
 from rpf.common.role_lock import RoleLock, RoleLockError
 from rpf.common.run_dir import RunDir
+from rpf.common.shards import Shard, parse_shard_spec, shard_of
 from rpf.common.shutdown import ShutdownFlag
 from rpf.common.transport import Transport
 from rpf.common.wire import ControlMsg, StatusMsg, WeightsMsg, bind_run, encode
 from rpf.learner.agent import EnsembleAgent
-from rpf.learner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from rpf.learner.checkpoint import CheckpointError, assemble_complete, load_checkpoint, save_checkpoint
 from rpf.learner.episode_log import EpisodeLog
 from rpf.learner.process import init_learner_process
 from rpf.learner.target_helper import TargetHelper
@@ -96,20 +97,25 @@ class LearnerWorker:
     def __init__(self, cfg: RunConfig, shutdown: ShutdownFlag, resume: bool, metrics: ProcessMetrics | None = None):
         self.cfg, self.shutdown = cfg, shutdown
         self.run_dir = RunDir(cfg.run_dir)
-        for d in (self.run_dir.checkpoints, self.run_dir.status_dir):
+        self.shard = shard_of(cfg)          # its members (common/shards.py); the whole ensemble unsharded
+        for d in (self.run_dir.checkpoints, self.run_dir.status_dir) + (
+                (self.run_dir.shard_checkpoints,) if self.shard.sharded else ()):
             d.mkdir(parents=True, exist_ok=True)
-        self.agent = EnsembleAgent(cfg.agent, seed=agent_seed(cfg.seed), n_lanes=cfg.env.n_lanes)
+        self.agent = EnsembleAgent(cfg.agent, seed=agent_seed(cfg.seed), n_lanes=cfg.env.n_lanes, shard=self.shard)
         self.c = LearnerCounters()
         if resume:
             self._resume()
         self.keys = Keys(cfg.transport.namespace)
-        self.transport = Transport.for_role(cfg.transport, "learner")
-        self.episodes = EpisodeLog(self.run_dir.episodes_csv)
+        self.transport = Transport.for_role(cfg.transport, "learner", self.shard.index, self.shard.count)
+        # shard 0 keeps the run's episodes.csv; the others only count what they broadcast
+        lead = self.shard.index == 0
+        self.episodes = EpisodeLog(self.run_dir.episodes_csv if lead else None)
         self.episodes.learner_version = self.c.weight_version
-        self._subs = [self.transport.subscribe(self.keys.learner_episodes, self.episodes.on_message),
-                      self.transport.queryable(self.keys.learner_status,
-                                               lambda _r: encode(StatusMsg("learner", self.status())))]
-        self._weights_pub = self.transport.publisher(self.keys.learner_weights)
+        self._subs = [self.transport.queryable(self.keys.learner_status_of(self.shard.index),
+                                               lambda _r: encode(StatusMsg(self.shard.name, self.status())))]
+        if lead:
+            self._subs.append(self.transport.subscribe(self.keys.learner_episodes, self.episodes.on_message))
+        self._weights_pub = self.transport.publisher(self.keys.learner_weights_of(self.shard.index))
         self._control_pub = self.transport.publisher(self.keys.control)
         # this learner process's epoch: actors and replay follow the newest (WeightsMsg.origin)
         self._origin = time.time_ns()
@@ -120,7 +126,8 @@ class LearnerWorker:
         self.target_helper = self._start_target_helper()
         self.c_v_safe = RunThreshold(cfg.agent, self.run_dir.c_v_safe)   # broadcast with the weights
         resumed = self.c.last_checkpoint_time is not None
-        self.board = TrainingBoard(cfg, self.run_dir, self.c.transitions, resumed) if cfg.tensorboard.enabled else None
+        self.board = (TrainingBoard(cfg, self.run_dir, self.c.transitions, resumed)
+                      if cfg.tensorboard.enabled and lead else None)
         self._run_transitions = RunTransitions()
         self._started = time.monotonic()
         self._rate = (time.monotonic(), self.c.updates, self.c.transitions, 0)  # (t, updates, transitions, env steps)
@@ -153,8 +160,20 @@ class LearnerWorker:
         self.batches.on_slot = helper.notify
         return helper
 
+    def _resume_from(self) -> Path | None:
+        """The newest checkpoint this learner can go on from: a shard's own part or a whole
+        ensemble's (an unsharded run's, or an assembled one: resharding), the part when both are
+        of the same transition count."""
+        whole = self.run_dir.list_checkpoints()
+        if not self.shard.sharded:
+            return whole[-1][1] if whole else None
+        own = [(t, parts[self.shard.index]) for t, parts in
+               self.run_dir.list_shard_checkpoints(self.shard.count).items() if self.shard.index in parts]
+        best = max([(t, 1, p) for t, p in own] + [(t, 0, p) for t, p in whole], default=None)
+        return None if best is None else best[2]
+
     def _resume(self) -> None:
-        path = self.run_dir.latest_checkpoint()
+        path = self._resume_from()
         if path is None:
             log.info("--resume: no checkpoint in %s; starting fresh", self.run_dir.checkpoints)
             return
@@ -171,16 +190,22 @@ class LearnerWorker:
     def broadcast(self) -> None:
         self.c.weight_version = self.c.updates       # monotonic, and continues on --resume
         threshold = self.c_v_safe.current()
+        sh = self.shard
         msg = WeightsMsg(self.c.weight_version, self.cfg.agent.algo, self.agent.k, self.agent.acting_state(),
-                         self.c.transitions, self._origin, threshold.value, threshold.source)
+                         self.c.transitions, self._origin, threshold.value, threshold.source,
+                         sh.lo if sh.sharded else 0, sh.k_total if sh.sharded else 0)
         self._weights_pub.put(encode(msg))
         self.episodes.learner_version = self.c.weight_version
         self.c.broadcasts += 1
 
-    def checkpoint(self) -> Path | None:
+    def checkpoint(self, milestone: int | None = None) -> Path | None:
         """Write one; None when it could not be written (a full or read-only disk: logged with the
-        path; the newest good checkpoint stays as it was, and the next interval tries again)."""
-        path = self.run_dir.checkpoint(self.c.transitions)
+        path; the newest good checkpoint stays as it was, and the next interval tries again).
+        `milestone` (a shard's checkpoint at an interval): its name, the same in every shard, so
+        that the parts of one transition count assemble into the whole ensemble's checkpoint."""
+        sh = self.shard
+        path = (self.run_dir.shard_checkpoint(milestone or self.c.transitions, sh.index, sh.count) if sh.sharded
+                else self.run_dir.checkpoint(self.c.transitions))
         extra = {"transitions": self.c.transitions, "updates": self.c.updates, "algo": self.cfg.agent.algo,
                  "seed": self.cfg.seed, "weight_version": self.c.weight_version,
                  "checkpoints": self.c.checkpoints + 1, "episodes": self.episodes.episodes}
@@ -199,6 +224,8 @@ class LearnerWorker:
         # crash loses (with one, replay ignores it: every acknowledged insert is logged already).
         self._control_pub.put(encode(ControlMsg("snapshot", "learner", {"transitions": self.c.transitions})))
         log.info("checkpoint %s (%d updates)", path, self.c.updates)
+        if sh.sharded:
+            assemble_complete(self.run_dir, sh.count)
         return path
 
     def status(self) -> dict:
@@ -207,6 +234,7 @@ class LearnerWorker:
         threshold = self.c_v_safe.current()
         s.update(c_v_safe=threshold.value, c_v_safe_source=threshold.source, c_v_safe_detail=threshold.detail)
         s.update(self.episodes.summary())
+        s.update(shard=self.shard.index, shards=self.shard.count, members=[self.shard.lo, self.shard.hi])
         w = self.batches.wait_stats()
         s.update(batches_ready=w["ready"], batch_wait_mean_ms=1e3 * w["wait_mean_s"],
                  wait_share=self.c.batch_wait_s / max(1e-9, self.c.batch_wait_s + self.c.update_s),
@@ -232,7 +260,7 @@ class LearnerWorker:
         if self.board is not None:
             self.board.maybe_write(status)
         try:
-            with atomic_write(self.run_dir.status("learner"), "w", durable=False) as f:
+            with atomic_write(self.run_dir.status(self.shard.name), "w", durable=False) as f:
                 f.write(json.dumps(status))
             self.episodes.flush()
         except OSError as e:             # a full or read-only disk: the run's progress still counts
@@ -253,7 +281,8 @@ class LearnerWorker:
         both services.  Not blocking on replay here: the loop keeps broadcasting meanwhile."""
         self.ready = True
         t = self.cfg.transport
-        mark_ready(self.run_dir, "learner", {"listen": t.learner_listen, "namespace": t.namespace})
+        mark_ready(self.run_dir, self.shard.name, {"listen": self.transport.listen, "namespace": t.namespace,
+                                                   "shard": self.shard.index, "shards": self.shard.count})
         log.info("ready: serving, replay answers")
 
     def run(self) -> None:
@@ -294,7 +323,7 @@ class LearnerWorker:
                 self.broadcast()
                 since_broadcast, last_broadcast = 0, now
             if self.c.transitions >= next_ckpt:
-                self.checkpoint()
+                self.checkpoint(self.c.transitions // cfg.learner.checkpoint_every * cfg.learner.checkpoint_every)
                 next_ckpt = (self.c.transitions // cfg.learner.checkpoint_every + 1) * cfg.learner.checkpoint_every
             if now - last_status > STATUS_EVERY_S:
                 self._write_status()
@@ -309,7 +338,7 @@ class LearnerWorker:
 
     def close(self) -> None:
         """No longer ready; final checkpoint and status, then the transport."""
-        clear_ready(self.run_dir, "learner")
+        clear_ready(self.run_dir, self.shard.name)
         if self.unsaved() and self.checkpoint() is None:
             self.final_checkpoint_failed = True
         self._write_status()
@@ -327,27 +356,54 @@ class LearnerWorker:
         self.transport.close()
 
 
+def _shard_arg(text: str) -> tuple[int, int]:
+    try:
+        return parse_shard_spec(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = config_parser("rpf-learner", __doc__.splitlines()[0])
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in run_dir")
     p.add_argument("--algo", choices=ALGOS, help="shorthand for --set agent.algo=...")
+    p.add_argument("--shard", type=_shard_arg, metavar="I/N",
+                   help="this process is learner shard I of N (shorthand for --set learner.shard=I "
+                        "--set learner.shards=N; common/shards.py)")
+    p.add_argument("--assemble", action="store_true",
+                   help="assemble the whole ensemble's checkpoints from the shards' parts in run_dir "
+                        "(every complete set, e.g. after copying the parts of shards on other hosts), then exit")
     return p
+
+
+def _overrides(args: argparse.Namespace) -> list[str]:
+    out = [f"agent.algo={args.algo}"] if args.algo else []
+    if args.shard:
+        out += [f"learner.shard={args.shard[0]}", f"learner.shards={args.shard[1]}"]
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args, cfg = parse_config(parser, argv, lambda a: [f"agent.algo={a.algo}"] if a.algo else [])
+    args, cfg = parse_config(parser, argv, _overrides)
     if cfg is None:
         return EXIT_BAD_CONFIG
-    setup_logging("learner", cfg.log_level)
+    shard: Shard = shard_of(cfg)
+    setup_logging(shard.name, cfg.log_level)
+    if args.assemble:
+        written = assemble_complete(RunDir(cfg.run_dir), shard.count)
+        log.info("%d checkpoints assembled from %d shards in %s", len(written), shard.count, cfg.run_dir)
+        return 0
     bind_run(cfg.run_id)                # every message stamped with, and checked for, this run
     shutdown = ShutdownFlag()
+    if shard.sharded:
+        log.info("learner %s", shard)
     try:
-        lock = RoleLock(RunDir(cfg.run_dir), "learner")          # one learner per run directory
+        lock = RoleLock(RunDir(cfg.run_dir), shard.name)          # one learner (per shard) per run directory
     except RoleLockError as e:
         log.error("cannot start: %s", e)
         return 1
-    metrics = ProcessMetrics("learner", cfg.metrics)
+    metrics = ProcessMetrics(shard.name, cfg.metrics)
     try:
         metrics.serve()
     except MetricsError as e:

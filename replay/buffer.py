@@ -84,7 +84,7 @@ class ReplayBuffer:
         self.source = np.zeros((capacity, 2), np.int64)
         self.prior = _zeros((capacity, k, 2, N_ACTIONS), PRIOR_DTYPE) if with_prior else None
         self._columns = _COLUMNS + (("prior",) if with_prior else ())
-        self._members = np.arange(k)[:, None]
+        self._member_rows = np.arange(k)[:, None]
         self._shifts = np.arange(k, dtype=self.mask.dtype)
         self.member_count = np.zeros(k, np.int64)
         self.cursor = 0
@@ -162,7 +162,7 @@ class ReplayBuffer:
         insert) rather than per batch: readiness, the members sampled by rejection (share >=
         1/64) and the smallest of their shares."""
         self._ready = self.size > 0 and bool((self.member_count > 0).all())
-        share = self.member_count / max(self.size, 1)
+        self._share = share = self.member_count / max(self.size, 1)
         self._fast = np.flatnonzero(share >= 1 / 64)
         self._slow = np.flatnonzero(share < 1 / 64)
         self._q_fast = float(share[self._fast].min()) if self._fast.size else 1.0
@@ -171,27 +171,41 @@ class ReplayBuffer:
     def ready(self) -> bool:
         return self._ready
 
-    def sample_indices(self, batch_size: int) -> np.ndarray:
+    def _members(self, members: tuple[int, int] | None) -> tuple[int, int]:
+        lo, hi = (0, self.k) if members is None else (int(members[0]), int(members[1]))
+        if not 0 <= lo < hi <= self.k:
+            raise ValueError(f"members [{lo}, {hi}) outside this buffer's 0..{self.k}")
+        return lo, hi
+
+    def sample_indices(self, batch_size: int, members: tuple[int, int] | None = None) -> np.ndarray:
         """int64 [K, B]: for each member, B slots drawn uniformly from its set (the kernel of
-        replay/sample_kernels.py; the same draws and result as `sample_indices_reference`)."""
+        replay/sample_kernels.py; the same draws and result as `sample_indices_reference`).
+        `members` = (lo, hi): only members lo..hi-1 ([hi - lo, B]), a learner shard's."""
         if not self._ready:
             raise BufferNotReady(f"members without transitions: "
                                  f"{np.flatnonzero(self.member_count == 0).tolist()} (size {self.size})")
-        out = np.empty((self.k, batch_size), np.int64)
-        fast = self._fast
+        lo, hi = self._members(members)
+        out = np.empty((hi - lo, batch_size), np.int64)
+        if (lo, hi) == (0, self.k):
+            fast, slow, q_fast = self._fast, self._slow, self._q_fast
+        else:
+            fast = self._fast[(self._fast >= lo) & (self._fast < hi)]
+            slow = self._slow[(self._slow >= lo) & (self._slow < hi)]
+            q_fast = float(self._share[fast].min()) if fast.size else 1.0
         if fast.size:
-            cand = self.sample_rng.integers(0, self.size, (fast.size, self._n_candidates(self._q_fast, batch_size)))
-            if fast.size == self.k:
-                got = sample_kernels.first_hits(cand, self.mask, self._shifts, batch_size, out)
+            cand = self.sample_rng.integers(0, self.size, (fast.size, self._n_candidates(q_fast, batch_size)))
+            if fast.size == hi - lo:
+                shifts = self._shifts if fast.size == self.k else self._shifts[fast]
+                got = sample_kernels.first_hits(cand, self.mask, shifts, batch_size, out)
             else:
                 part = np.empty((fast.size, batch_size), np.int64)
                 got = sample_kernels.first_hits(cand, self.mask, self._shifts[fast], batch_size, part)
-                out[fast] = part
+                out[fast - lo] = part
             for row in np.flatnonzero(got < batch_size):               # rare: draw on, rows in order
                 k = int(fast[row])
-                out[k] = self._sample_member(k, batch_size, out[k, :got[row]])
-        for k in self._slow:
-            out[k] = self._rare_member(int(k), batch_size)
+                out[k - lo] = self._sample_member(k, batch_size, out[k - lo, :got[row]])
+        for k in slow:
+            out[k - lo] = self._rare_member(int(k), batch_size)
         return out
 
     @staticmethod
@@ -205,13 +219,15 @@ class ReplayBuffer:
         members = np.flatnonzero((self.mask[:self.size] >> self._shifts[k]) & 1)
         return self.sample_rng.choice(members, batch_size)
 
-    def sample_indices_reference(self, batch_size: int) -> np.ndarray:
+    def sample_indices_reference(self, batch_size: int, members: tuple[int, int] | None = None) -> np.ndarray:
         """The readable numpy version of sample_indices (its executable reference)."""
         if not self.ready():
             raise BufferNotReady(f"members without transitions: {np.flatnonzero(self.member_count == 0).tolist()}")
+        lo, hi = self._members(members)
         share = self.member_count / self.size
-        out = np.empty((self.k, batch_size), np.int64)
-        fast = np.flatnonzero(share >= 1 / 64)
+        out = np.empty((self.k, batch_size), np.int64)        # rows lo..hi-1 are drawn and returned
+        ours = np.arange(self.k)[lo:hi]
+        fast = ours[share[ours] >= 1 / 64]
         if fast.size:
             cand = self.sample_rng.integers(0, self.size, (fast.size, self._n_candidates(float(share[fast].min()),
                                                                                           batch_size)))
@@ -223,9 +239,9 @@ class ReplayBuffer:
             else:                                                    # rare: draw on
                 for row in range(fast.size):
                     out[fast[row]] = self._sample_member(int(fast[row]), batch_size, cand[row][first[row]])
-        for k in np.flatnonzero(share < 1 / 64):
+        for k in ours[share[ours] < 1 / 64]:
             out[k] = self._rare_member(int(k), batch_size)
-        return out
+        return out[lo:hi].copy()
 
     def _sample_member(self, k: int, batch_size: int, kept: np.ndarray) -> np.ndarray:
         kept = list(kept)
@@ -234,11 +250,12 @@ class ReplayBuffer:
             kept.extend(c[((self.mask[c] >> self._shifts[k]) & 1).astype(bool)])
         return np.asarray(kept[:batch_size], np.int64)
 
-    def gather(self, idx: np.ndarray, out: dict[str, np.ndarray] | None = None) -> SampledBatch:
+    def gather(self, idx: np.ndarray, out: dict[str, np.ndarray] | None = None, member0: int = 0) -> SampledBatch:
         """The rows at idx [K, B] as a SampledBatch; with `out` (arrays shaped like the batch,
         e.g. a shared-memory slot) the rows are written there and those arrays returned.
+        Row k is member member0 + k's (its prior outputs: a learner shard's members start there).
         The kernels of replay/sample_kernels.py; the same batch as `gather_reference`."""
-        self._check_indices(idx)
+        self._check_indices(idx, member0)
         idx = np.ascontiguousarray(idx, np.int64)
         k, b = idx.shape
         if out is None:
@@ -250,22 +267,25 @@ class ReplayBuffer:
         prior, o_prior = (self.prior, out["prior"]) if self.prior is not None else _NO_PRIOR
         sample_kernels.gather_rows(idx, self.obs, self.next_obs, self.action, self.reward, self.terminated,
                                    self.weight_version, prior, out["obs"], out["next_obs"], out["action"],
-                                   out["reward"], out["terminated"], out["weight_version"], out["index"], o_prior)
+                                   out["reward"], out["terminated"], out["weight_version"], out["index"], o_prior,
+                                   member0)
         cols = {n: out[n] for n in (*FIELD_DTYPES, "index")}
         if self.prior is not None:
             cols["prior"] = out["prior"]
         return SampledBatch(**cols)
 
-    def _check_indices(self, idx: np.ndarray) -> None:
+    def _check_indices(self, idx: np.ndarray, member0: int = 0) -> None:
         flat = idx.reshape(-1)
-        if idx.ndim != 2 or idx.shape[0] > self.k:
-            raise IndexError(f"sample indices of shape {idx.shape}: expected [K<={self.k}, B]")
+        if idx.ndim != 2 or member0 < 0 or member0 + idx.shape[0] > self.k:
+            raise IndexError(f"sample indices of shape {idx.shape} from member {member0}: expected "
+                             f"[K<={self.k - member0}, B]")
         if flat.size and not (0 <= int(flat.min()) and int(flat.max()) < self.size):
             raise IndexError(f"sample indices outside the buffer's {self.size} filled slots")
 
-    def gather_reference(self, idx: np.ndarray, out: dict[str, np.ndarray] | None = None) -> SampledBatch:
+    def gather_reference(self, idx: np.ndarray, out: dict[str, np.ndarray] | None = None,
+                         member0: int = 0) -> SampledBatch:
         """The readable numpy version of gather (its executable reference)."""
-        self._check_indices(idx)
+        self._check_indices(idx, member0)
         flat = idx.reshape(-1)
         lead = idx.shape
         cols: dict[str, np.ndarray] = {}
@@ -279,7 +299,7 @@ class ReplayBuffer:
                 cols[name] = out[name]
                 np.take(src, flat, axis=0, out=out[name].reshape(flat.size, *src.shape[1:]), mode="clip")
         if self.prior is not None:
-            own = self.prior[idx, self._members[:idx.shape[0]]]          # member k's own [K, B, 2, 10]
+            own = self.prior[idx, self._member_rows[member0:member0 + idx.shape[0]]]   # member k's own [K, B, 2, 10]
             if out is None:
                 cols["prior"] = own
             else:
@@ -294,8 +314,9 @@ class ReplayBuffer:
             cols["action"], cols["index"] = out["action"], out["index"]
         return SampledBatch(**cols)
 
-    def sample(self, batch_size: int) -> SampledBatch:
-        return self.gather(self.sample_indices(batch_size))
+    def sample(self, batch_size: int, members: tuple[int, int] | None = None) -> SampledBatch:
+        lo, _ = self._members(members)
+        return self.gather(self.sample_indices(batch_size, members), member0=lo)
 
     # ------------------------------------------------------------------ snapshot state
     def state_meta(self) -> dict[str, Any]:

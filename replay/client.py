@@ -27,6 +27,7 @@ import numpy as np
 from rpf.common.batches import FIELD_DTYPES, SampledBatch, Transitions
 from rpf.common.config import RunConfig
 from rpf.common.keys import Keys
+from rpf.common.shards import shard_of
 from rpf.common.transport import PublishError, Transport
 from rpf.common.wire import (
     InsertAckMsg,
@@ -197,7 +198,8 @@ class BatchIterator:
         self._start_updates = start_updates       # the learner's updates before its first batch (-1: unknown)
         self._epoch = epoch                       # the learner process's; the service serves the newest
         self._credit_every = max(1, self.prefetch // 4)
-        self._slots = (BatchSlots.create(cfg.agent.k, cfg.agent.batch_size, self.prefetch + 1, cfg.agent.beta != 0.0)
+        self.shard = shard_of(cfg)                # batches of this learner shard's members (common/shards.py)
+        self._slots = (BatchSlots.create(self.shard.k, cfg.agent.batch_size, self.prefetch + 1, cfg.agent.beta != 0.0)
                        if shared_memory else None)
         self._host = host_id()
         self.via: dict[str, int] = {"shm": 0, "zenoh": 0}   # batches received by each path
@@ -287,7 +289,8 @@ class BatchIterator:
         self._credit_pub.put(encode(SampleCreditMsg(
             self.learner_id, self.consumed, self.prefetch, self._host if sl else "",
             sl.name if sl else "", sl.token if sl else "", sl.n_slots if sl else 0,
-            self._start_updates + self.consumed if self._start_updates >= 0 else -1, self._epoch)))
+            self._start_updates + self.consumed if self._start_updates >= 0 else -1, self._epoch,
+            self.shard.index, self.shard.count)))
 
     def _credit_loop(self, period: float) -> None:
         while not self._closed.wait(period):

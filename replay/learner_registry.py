@@ -1,8 +1,10 @@
 """The replay service's side of the sample protocol: learners, their credits, their path.
 
-A learner is known by the id in its SampleCreditMsg.  Only the newest learner epoch is
-served: a learner with a newer one drops the older ones' links, whose credits are then
-refused (two learners of one run would otherwise split the samples).  A dropped link is closed
+A learner is known by the id in its SampleCreditMsg.  Only the newest learner epoch of each
+shard (common/shards.py) is served: a learner with a newer one drops the older ones' links of
+its shard, whose credits are then refused (two learners of one shard would otherwise split its
+samples); a credit naming another shard count than the run's is refused too.  Each link is
+served batches of its shard's members only.  A dropped link is closed
 by the sampler thread, between two sends (`_pick`): the credit thread that supersedes it
 must not undeclare a publisher, or unmap slots, that a send in progress is using.  Credits are idempotent (consumed so
 far + window), so a lost or repeated credit does no harm and a restarted service
@@ -18,6 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from rpf.common.keys import Keys
+from rpf.common.shards import Shard
 from rpf.common.transport import Publisher, Transport
 from rpf.common.wire import SampleCreditMsg
 from rpf.replay.batch_slots import BatchSlots, host_id
@@ -36,6 +39,7 @@ class LearnerLink:
     slots: BatchSlots | None = None      # shared-memory path when co-located
     shm_tried: bool = False
     epoch: int = 0
+    shard: Shard | None = None           # its members (lo, hi): set when the link is made
 
     def close(self) -> None:
         self.publisher.close()
@@ -48,25 +52,35 @@ class LearnerRegistry:
 
     def __init__(self, transport: Transport | None, keys: Keys, k: int, batch_size: int,
                  expiry_s: float = 10.0, with_prior: bool = False,
-                 on_connect: Callable[[SampleCreditMsg], None] | None = None):
+                 on_connect: Callable[[SampleCreditMsg], None] | None = None, shards: int = 1):
         self._transport, self._keys, self._k, self._b = transport, keys, k, batch_size
         self._with_prior, self._on_connect = with_prior, on_connect
         self._expiry = expiry_s
+        self.shards = shards
         self._links: dict[str, LearnerLink] = {}
         self._retired: list[LearnerLink] = []    # superseded, closed by the sampler in _pick
-        self.epoch = 0                       # the newest learner epoch seen
+        self.epochs = [0] * shards           # the newest learner epoch seen, per shard
         self._cv = threading.Condition()
 
-    def on_credit(self, msg: SampleCreditMsg) -> bool:
-        """False when refused: the credit of a learner superseded by a newer epoch."""
+    @property
+    def epoch(self) -> int:
+        return max(self.epochs)
+
+    def on_credit(self, msg: SampleCreditMsg) -> str | None:
+        """None when accepted, else why refused: 'superseded' (a newer epoch of its shard serves) or
+        'shards' (the credit names another shard count than the run's)."""
+        if msg.shards != self.shards:
+            return "shards"
         with self._cv:
-            if msg.epoch < self.epoch:
-                return False
-            if msg.epoch > self.epoch:
-                self.epoch = msg.epoch
-                for lid in [i for i, ln in self._links.items() if ln.epoch < msg.epoch]:
-                    log.warning("learner %s superseded by %s (a newer learner epoch): no more batches to it",
-                                lid, msg.learner_id)
+            newest = self.epochs[msg.shard]
+            if msg.epoch < newest:
+                return "superseded"
+            if msg.epoch > newest:
+                self.epochs[msg.shard] = msg.epoch
+                for lid in [i for i, ln in self._links.items()
+                            if ln.epoch < msg.epoch and ln.shard is not None and ln.shard.index == msg.shard]:
+                    log.warning("learner %s superseded by %s (a newer learner epoch of shard %d): no more batches "
+                                "to it", lid, msg.learner_id, msg.shard)
                     self._retired.append(self._links.pop(lid))
                     self._cv.notify_all()             # the sampler closes it
             known = msg.learner_id in self._links
@@ -77,28 +91,32 @@ class LearnerRegistry:
         with self._cv:
             ln = self._links.get(msg.learner_id)
             if ln is None:
-                if self._transport is None or msg.epoch < self.epoch:   # (superseded meanwhile)
-                    return msg.epoch >= self.epoch
+                if msg.epoch < self.epochs[msg.shard]:             # superseded meanwhile
+                    return "superseded"
+                if self._transport is None:
+                    return None
                 pub = self._transport.publisher(self._keys.replay_batch(msg.learner_id))
-                ln = self._links[msg.learner_id] = LearnerLink(msg.learner_id, pub, epoch=msg.epoch)
-                log.info("learner %s connected (window %d, %s updates)", msg.learner_id, msg.window,
+                shard = Shard(msg.shard, self.shards, self._k)
+                ln = self._links[msg.learner_id] = LearnerLink(msg.learner_id, pub, epoch=msg.epoch, shard=shard)
+                log.info("learner %s connected (%s, window %d, %s updates)", msg.learner_id,
+                         shard if shard.sharded else "all members", msg.window,
                          msg.updates if msg.updates >= 0 else "unknown")
             ln.received, ln.window = max(ln.received, msg.received), msg.window
             ln.sent = max(ln.sent, ln.received)       # a restarted service resynchronises here
             ln.last_seen = time.monotonic()
             if msg.shm_name and not ln.shm_tried:
                 ln.shm_tried = True
-                ln.slots = self._attach(msg)
+                ln.slots = self._attach(msg, ln.shard.k if ln.shard is not None else self._k)
             if ln.slots is not None and ln.window >= ln.slots.n_slots:
                 ln.window = ln.slots.n_slots - 1      # never overwrite a slot not yet read
             self._cv.notify_all()
-        return True
+        return None
 
-    def _attach(self, msg: SampleCreditMsg) -> BatchSlots | None:
+    def _attach(self, msg: SampleCreditMsg, k: int) -> BatchSlots | None:
         if msg.host != host_id():
             return None
         try:
-            slots = BatchSlots.attach(msg.shm_name, msg.shm_token, self._k, self._b, msg.n_slots,
+            slots = BatchSlots.attach(msg.shm_name, msg.shm_token, k, self._b, msg.n_slots,
                                       self._with_prior)
         except (OSError, ValueError) as e:
             log.warning("learner %s: shared-memory slots unusable (%s): batches go over Zenoh",
@@ -108,8 +126,10 @@ class LearnerRegistry:
                  msg.learner_id, msg.shm_name, msg.n_slots)
         return slots
 
-    def _pick(self) -> LearnerLink | None:
-        """Sampler thread only: the link it returned last is no longer in use here."""
+    def _pick(self, eligible: Callable[[LearnerLink], bool] | None = None) -> LearnerLink | None:
+        """Sampler thread only: the link it returned last is no longer in use here.  Among the
+        links with credit, those `eligible` (whose shard the rate limiter lets sample now) first:
+        a shard that is ahead must not hold up the others' batches."""
         for ln in self._retired:
             ln.close()
         self._retired.clear()
@@ -118,14 +138,17 @@ class LearnerRegistry:
             log.info("learner %s silent for %.0f s: dropped", lid, self._expiry)
             self._links.pop(lid).close()
         ready = [ln for ln in self._links.values() if ln.sent - ln.received < ln.window]
+        if eligible is not None and len(ready) > 1:
+            ready = [ln for ln in ready if eligible(ln)] or ready
         return min(ready, key=lambda ln: ln.sent - ln.received) if ready else None
 
-    def next_with_credit(self, timeout: float) -> LearnerLink | None:
+    def next_with_credit(self, timeout: float,
+                         eligible: Callable[[LearnerLink], bool] | None = None) -> LearnerLink | None:
         """The learner with the most free credit, waiting up to `timeout` s for one."""
         with self._cv:
-            found = self._pick()
+            found = self._pick(eligible)
             if found is None and self._cv.wait(timeout):
-                found = self._pick()
+                found = self._pick(eligible)
             return found
 
     def mark_sent(self, ln: LearnerLink, n: int = 1) -> None:

@@ -156,7 +156,8 @@ class DurableState:
         r = self.cfg.replay
         buf = ReplayBuffer(r.capacity, self.k, membership_p(self.cfg), replay_entropy(self.cfg.seed),
                            with_prior=self.with_prior)
-        limiter = RateLimiter(r.samples_per_insert, max(1, r.learning_starts), r.error_buffer)
+        limiter = RateLimiter(r.samples_per_insert, max(1, r.learning_starts), r.error_buffer,
+                              self.cfg.learner.shards)
         restored, writers, wal_next = ReplayCounters(), {}, 0
         if self.snapshot_path.exists():
             buf, limiter_state, writers, counters, wal_next = load_replay_state(

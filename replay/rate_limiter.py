@@ -12,6 +12,12 @@ Reverb (rate_limiter.cc / rate_limiters.py):
   error_buffer larger than spi * min_size (the upper slack, for inserts, is unchanged).
 Here one sample is one K-member batch.  samples_per_insert <= 0 means "no limit": inserts
 never block and samples only wait for min_size_to_sample.
+
+Learner shards (common/shards.py): each shard draws batches of its own members, and each
+shard's count obeys the sample bound on its own; a transition counts as consumed (`samples`,
+which bounds inserts) when every shard has had its batch: the smallest shard count.  So a slow
+or absent shard holds actors back exactly as a slow learner does, and a fast one waits for
+inserts; with one shard this is the limiter as it was.
 """
 from __future__ import annotations
 
@@ -22,7 +28,9 @@ import threading
 class RateLimiter:
     """Thread-safe counters plus blocking waits; callers record what they actually did."""
 
-    def __init__(self, samples_per_insert: float, min_size_to_sample: int, error_buffer: float):
+    def __init__(self, samples_per_insert: float, min_size_to_sample: int, error_buffer: float, shards: int = 1):
+        if shards < 1:
+            raise ValueError(f"shards must be >= 1, got {shards}")
         if min_size_to_sample < 1:
             raise ValueError(f"min_size_to_sample must be >= 1, got {min_size_to_sample}")
         self.spi = float(samples_per_insert)
@@ -39,7 +47,7 @@ class RateLimiter:
         self.max_diff = offset + self.error_buffer
         self.inserts = 0
         self.deletes = 0
-        self.samples = 0
+        self.shard_samples = [0] * int(shards)      # batches drawn by each shard
         self._cv = threading.Condition()
         self._cancelled = False
         self._insert_want = 0          # >0 while an inserter waits for this many (await_insertable)
@@ -49,10 +57,19 @@ class RateLimiter:
     def size(self) -> int:
         return self.inserts - self.deletes
 
-    def can_sample(self, n: int = 1) -> bool:
+    @property
+    def samples(self) -> int:
+        """Samples every shard has had (the one count with one shard)."""
+        return min(self.shard_samples)
+
+    @property
+    def shards(self) -> int:
+        return len(self.shard_samples)
+
+    def can_sample(self, n: int = 1, shard: int = 0) -> bool:
         if self.size < self.min_size:
             return False
-        return not self.limited or self.inserts * self.spi - self.samples - n >= self.min_diff
+        return not self.limited or self.inserts * self.spi - self.shard_samples[shard] - n >= self.min_diff
 
     def insertable(self, n: int) -> int:
         """The largest m <= n such that inserting m now is allowed (both Reverb conditions
@@ -75,41 +92,43 @@ class RateLimiter:
         with self._cv:
             self.inserts += n
             self.deletes += deleted
-            if self.can_sample(1):                  # only a sampler waits for inserts
+            if any(self.can_sample(1, i) for i in range(self.shards)):     # only a sampler waits for inserts
                 self._cv.notify_all()
 
-    def record_sample(self, n: int = 1) -> None:
+    def record_sample(self, n: int = 1, shard: int = 0) -> None:
         """Wakes a waiting inserter only once its chunk is allowed: at the paper's ratio every
         sample frees one insert, and a wake-up per sample (the waiter re-checking and sleeping
         again) was the replay's largest cost after the chunking."""
         with self._cv:
-            self.samples += n
+            self.shard_samples[shard] += n
             if self._insert_want and self.insertable(self._insert_want) >= self._insert_want:
                 self._cv.notify_all()
 
-    def reconcile_samples(self, samples: int) -> int:
-        """Set the sample count to what the learner really applied (its update count when it
-        connects); returns the change.  Lower: a learner resumed from a checkpoint lost the
+    def reconcile_samples(self, samples: int, shard: int = 0) -> int:
+        """Set a shard's sample count to what its learner really applied (its update count when
+        it connects); returns the change.  Lower: a learner resumed from a checkpoint lost the
         updates after it, and they are granted again, so the run keeps one update per insert;
         higher: a restored snapshot predates updates the learner kept."""
         with self._cv:
-            change, self.samples = samples - self.samples, int(samples)
+            change = samples - self.shard_samples[shard]
+            self.shard_samples[shard] = int(samples)
             self._cv.notify_all()
             return change
 
-    def rebase(self, samples: int) -> int:
+    def rebase(self, samples: int, shard: int = 0) -> int:
         """A limiter that lost its inserts (a replay started with nothing restored, under a learner
         that has already made `samples` updates): count as many inserts as those updates used as
         done and gone (inserts and deletes alike, so the size stays), and the samples as the
         learner's.  Then the learner trains again once the buffer holds min_size, at the run's
         ratio, instead of waiting until the new inserts alone matched its whole update count
         (1M transitions of collecting without learning for a run resumed at 1M).  Returns the
-        inserts counted."""
+        inserts counted.  (Shards: the first to connect rebases; the others' counts start at its,
+        then each is reconciled with its own updates when it connects.)"""
         with self._cv:
             extra = max(0, math.ceil(samples / self.spi - 1e-9) - self.inserts) if self.limited else 0
             self.inserts += extra
             self.deletes += extra
-            self.samples = int(samples)
+            self.shard_samples = [int(samples)] * self.shards
             self._cv.notify_all()
             return extra
 
@@ -139,9 +158,9 @@ class RateLimiter:
             return 1
         return max(1, min(preferred, int((self.max_diff - self.min_diff) / self.spi / 2)))
 
-    def await_can_sample(self, timeout: float | None = None) -> bool:
+    def await_can_sample(self, timeout: float | None = None, shard: int = 0) -> bool:
         with self._cv:
-            ok = self._cv.wait_for(lambda: self._cancelled or self.can_sample(1), timeout)
+            ok = self._cv.wait_for(lambda: self._cancelled or self.can_sample(1, shard), timeout)
             return bool(ok) and not self._cancelled
 
     def cancel(self) -> None:
@@ -151,18 +170,30 @@ class RateLimiter:
             self._cv.notify_all()
 
     # ------------------------------------------------------------ snapshot
-    def state(self) -> dict[str, int]:
-        return {"inserts": self.inserts, "deletes": self.deletes, "samples": self.samples}
+    def state(self) -> dict:
+        return {"inserts": self.inserts, "deletes": self.deletes, "samples": self.samples,
+                "shard_samples": list(self.shard_samples)}
 
-    def load_state(self, state: dict[str, int]) -> None:
+    def load_state(self, state: dict) -> None:
+        """A snapshot's counts.  Its shard counts when it had as many shards as this limiter; else
+        (a snapshot of before shards, or of another shard count) every shard at its `samples`,
+        reconciled with each shard's own updates when that shard connects."""
+        for key in ("inserts", "deletes", "samples"):
+            value = state[key]
+            if not isinstance(value, int) or value < 0:
+                raise ValueError(f"rate limiter state {key}={value!r}: expected int >= 0")
+        shard_samples = state.get("shard_samples")
+        if shard_samples is not None and (not isinstance(shard_samples, list)
+                                          or not all(isinstance(v, int) and v >= 0 for v in shard_samples)):
+            raise ValueError(f"rate limiter state shard_samples={shard_samples!r}: expected a list of int >= 0")
         with self._cv:
-            for key in ("inserts", "deletes", "samples"):
-                value = state[key]
-                if not isinstance(value, int) or value < 0:
-                    raise ValueError(f"rate limiter state {key}={value!r}: expected int >= 0")
-                setattr(self, key, value)
+            self.inserts, self.deletes = state["inserts"], state["deletes"]
+            if shard_samples is not None and len(shard_samples) == self.shards:
+                self.shard_samples = list(shard_samples)
+            else:
+                self.shard_samples = [state["samples"]] * self.shards
             self._cv.notify_all()
 
     def __repr__(self) -> str:
         return (f"RateLimiter(spi={self.spi}, min_size={self.min_size}, range=[{self.min_diff}, "
-                f"{self.max_diff}], inserts={self.inserts}, samples={self.samples})")
+                f"{self.max_diff}], inserts={self.inserts}, samples={self.shard_samples})")

@@ -79,24 +79,25 @@ def _prefetch_slot(s, k, obs, next_obs, prior, action, reward, terminated, weigh
 
 @numba.jit(**JIT)
 def gather_rows(idx, obs, next_obs, action, reward, terminated, weight_version, prior,
-                o_obs, o_next, o_action, o_reward, o_term, o_wv, o_index, o_prior):    # pragma: no cover - compiled
-    """Rows idx [K, B] of the buffer's columns into the [K, B, ...] outputs; member k's own prior
-    outputs prior[idx[k, b], k] into o_prior (prior with 0 rows: none).  The rows are random
-    slots of a buffer far larger than the caches, so the time is memory latency: each row's
-    lines are prefetched AHEAD rows before they are copied, so the loads overlap."""
+                o_obs, o_next, o_action, o_reward, o_term, o_wv, o_index, o_prior, k0):    # pragma: no cover - compiled
+    """Rows idx [K, B] of the buffer's columns into the [K, B, ...] outputs; member k0 + k's own
+    prior outputs prior[idx[k, b], k0 + k] into o_prior (prior with 0 rows: none; k0: a learner
+    shard's first member).  The rows are random slots of a buffer far larger than the caches, so
+    the time is memory latency: each row's lines are prefetched AHEAD rows before they are
+    copied, so the loads overlap."""
     kk, bb = idx.shape
     n = kk * bb
     d = obs.shape[1]
     with_prior = prior.shape[0] > 0
     for t in range(min(AHEAD, n)):
-        _prefetch_slot(idx[t // bb, t % bb], t // bb, obs, next_obs, prior, action, reward, terminated,
+        _prefetch_slot(idx[t // bb, t % bb], k0 + t // bb, obs, next_obs, prior, action, reward, terminated,
                        weight_version)
     for k in range(kk):
         for b in range(bb):
             t = k * bb + b + AHEAD
             if t < n:
-                _prefetch_slot(idx[t // bb, t % bb], t // bb, obs, next_obs, prior, action, reward, terminated,
-                               weight_version)
+                _prefetch_slot(idx[t // bb, t % bb], k0 + t // bb, obs, next_obs, prior, action, reward,
+                               terminated, weight_version)
             s = idx[k, b]
             for j in range(d):
                 o_obs[k, b, j] = obs[s, j]
@@ -105,7 +106,7 @@ def gather_rows(idx, obs, next_obs, action, reward, terminated, weight_version, 
             if with_prior:
                 for i in range(prior.shape[2]):
                     for a in range(prior.shape[3]):
-                        o_prior[k, b, i, a] = prior[s, k, i, a]
+                        o_prior[k, b, i, a] = prior[s, k0 + k, i, a]
             o_action[k, b] = action[s]
             o_reward[k, b] = reward[s]
             o_term[k, b] = terminated[s]
@@ -129,4 +130,4 @@ def warm_up() -> None:
         gather_rows(idx, col["obs"], col["next_obs"], col["action"], col["reward"], col["terminated"],
                     col["weight_version"], np.zeros((rows, 1, 2, N_ACTIONS), PRIOR_DTYPE), out["obs"],
                     out["next_obs"], out["action"], out["reward"], out["terminated"], out["weight_version"],
-                    np.zeros((1, 1), np.int64), np.zeros((1, 1, 2, N_ACTIONS), PRIOR_DTYPE))
+                    np.zeros((1, 1), np.int64), np.zeros((1, 1, 2, N_ACTIONS), PRIOR_DTYPE), 0)

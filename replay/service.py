@@ -35,6 +35,7 @@ from rpf.common.metrics import MetricsError, ProcessMetrics
 from rpf.common.readiness import clear_ready, mark_ready
 from rpf.common.role_lock import RoleLock, RoleLockError
 from rpf.common.run_dir import RunDir
+from rpf.common.shards import Shard
 from rpf.common.shutdown import ShutdownFlag
 from rpf.common.transport import Subscription, Transport
 from rpf.common.wire import (
@@ -77,7 +78,8 @@ class ReplayService(DurableState):
         self.snapshot_path = Path(r.snapshot_path) if r.snapshot_path else RunDir(cfg.run_dir).snapshot
         self.service_id = secrets.randbits(62)
         self.counters = ReplayCounters()
-        self.limiter = RateLimiter(r.samples_per_insert, max(1, r.learning_starts), r.error_buffer)
+        self.limiter = RateLimiter(r.samples_per_insert, max(1, r.learning_starts), r.error_buffer,
+                                   cfg.learner.shards)
         # RPF: every slot keeps the prior outputs its actor sent (common/batches.py)
         self.with_prior = cfg.agent.beta != 0.0
         self.buffer = ReplayBuffer(r.capacity, self.k, membership_p(cfg), replay_entropy(cfg.seed),
@@ -89,7 +91,7 @@ class ReplayService(DurableState):
         self._writers: dict[int, WriterState] = {}
         self._pending: collections.deque[tuple[int, int, Transitions, bytes]] = collections.deque()
         self.learners = LearnerRegistry(None, self.keys, self.k, self.batch_size, LEARNER_EXPIRY_S, self.with_prior,
-                                        self._learner_connected)
+                                        self._learner_connected, cfg.learner.shards)
         self._transport: Transport | None = None
         self._subs: list[Subscription] = []
         self._threads: list[threading.Thread] = []
@@ -254,11 +256,18 @@ class ReplayService(DurableState):
                 self.counters.rejected_credits[e.reason] = self.counters.rejected_credits.get(e.reason, 0) + 1
             self._rlog.warning("credit-" + e.reason, "rejected credit message: %s", e)
             return
-        if not self.learners.on_credit(msg):
+        refused = self.learners.on_credit(msg)
+        if refused is not None:
             with self._cv:
-                self.counters.rejected_credits["superseded"] = self.counters.rejected_credits.get("superseded", 0) + 1
-            self._rlog.warning("credit-superseded", "credit of learner %s (epoch %d) refused: learner epoch %d "
-                               "is newer", msg.learner_id, msg.epoch, self.learners.epoch)
+                self.counters.rejected_credits[refused] = self.counters.rejected_credits.get(refused, 0) + 1
+            if refused == "shards":
+                self._rlog.warning("credit-shards", "credit of learner %s refused: it is shard %d of %d, this run "
+                                   "has learner.shards = %d", msg.learner_id, msg.shard, msg.shards,
+                                   self.learners.shards)
+            else:
+                self._rlog.warning("credit-superseded", "credit of learner %s (epoch %d) refused: learner epoch %d "
+                                   "of shard %d is newer", msg.learner_id, msg.epoch,
+                                   self.learners.epochs[msg.shard], msg.shard)
 
     def _learner_connected(self, msg: SampleCreditMsg) -> None:
         """A learner (new, restarted, or met again by a restarted service): the rate limiter's
@@ -268,43 +277,50 @@ class ReplayService(DurableState):
         with self._data:
             if self._nothing_restored and msg.updates > 0:      # a replay that lost a running run's data
                 self._nothing_restored = False
-                counted = self.limiter.rebase(msg.updates)
+                counted = self.limiter.rebase(msg.updates, msg.shard)
                 log.warning("learner %s has %d updates but this replay started empty (no snapshot, no log): %d "
                             "inserts counted as done and gone; the learner trains again once replay holds %d "
                             "transitions",
                             msg.learner_id, msg.updates, counted, self.limiter.min_size)
                 return
             self._nothing_restored = False
-            change = self.limiter.reconcile_samples(msg.updates)
+            change = self.limiter.reconcile_samples(msg.updates, msg.shard)
         if change:
-            log.info("learner %s has %d updates: rate limiter's samples %+d", msg.learner_id, msg.updates, change)
+            log.info("learner %s has %d updates: rate limiter's samples%s %+d", msg.learner_id, msg.updates,
+                     f" of shard {msg.shard}" if self.limiter.shards > 1 else "", change)
 
-    def sample_batch(self, out: dict | None = None) -> SampledBatchMsg | None:
+    def sample_batch(self, out: dict | None = None, shard: Shard | None = None) -> SampledBatchMsg | None:
         """Draw one [K, B] batch if the rate limiter and the buffer allow it now (into `out`,
-        a shared-memory slot, when given: its counters too)."""
+        a shared-memory slot, when given: its counters too); `shard`: of its members only
+        ([K/N, B]), counted as that shard's sample."""
+        index, members = (0, None) if shard is None else (shard.index, (shard.lo, shard.hi))
         with self._data:
-            if not (self.limiter.can_sample(1) and self.buffer.ready()):
+            if not (self.limiter.can_sample(1, index) and self.buffer.ready()):
                 return None
-            batch = self.buffer.gather(self.buffer.sample_indices(self.batch_size), out)
-            self.limiter.record_sample(1)
+            batch = self.buffer.gather(self.buffer.sample_indices(self.batch_size, members), out,
+                                       0 if shard is None else shard.lo)
+            self.limiter.record_sample(1, index)
             self.counters.batches_sent += 1
             msg = SampledBatchMsg(batch, self.counters.batches_sent, self.buffer.inserts,
-                                  self.limiter.samples, self.buffer.size, self.service_id)
+                                  self.limiter.shard_samples[index], self.buffer.size, self.service_id)
         if out is not None:
             out["counters"][:] = (msg.batch_seq, msg.inserts, msg.samples, msg.size, msg.service_id)
         return msg
 
     def _sampler_loop(self) -> None:
+        def may_sample(ln) -> bool:
+            return self.limiter.can_sample(1, ln.shard.index if ln.shard is not None else 0)
+
         while not self._stop.is_set():
-            ln = self.learners.next_with_credit(0.1)
+            ln = self.learners.next_with_credit(0.1, may_sample if self.limiter.shards > 1 else None)
             if ln is None:
                 continue
             t0 = time.monotonic()
-            allowed = self.limiter.await_can_sample(0.1)
+            allowed = self.limiter.await_can_sample(0.1, ln.shard.index if ln.shard is not None else 0)
             if ln.slots is not None and allowed:
                 sent = self._fill_slots(ln)
             else:
-                msg = self.sample_batch() if allowed else None
+                msg = self.sample_batch(shard=ln.shard) if allowed else None
                 sent = 0 if msg is None else 1
                 if msg is not None:
                     self.learners.mark_sent(ln, 1)
@@ -325,7 +341,7 @@ class ReplayService(DurableState):
         room = min(SLOT_RUN, ln.window - (ln.sent - ln.received))
         first_seq, n = None, 0
         while n < room:
-            msg = self.sample_batch(ln.slots.views((first_slot + n) % n_slots))
+            msg = self.sample_batch(ln.slots.views((first_slot + n) % n_slots), ln.shard)
             if msg is None:
                 break
             first_seq = msg.batch_seq if first_seq is None else first_seq
@@ -358,7 +374,8 @@ class ReplayService(DurableState):
             c = dataclasses.asdict(self.counters)
             c.update(size=self.buffer.size, capacity=self.buffer.capacity, k=self.k,
                      p_add=self.buffer.p_add, inserts=self.buffer.inserts,
-                     samples=self.limiter.samples, member_sizes=self.buffer.member_count.tolist(),
+                     samples=self.limiter.samples, shard_samples=list(self.limiter.shard_samples),
+                     member_sizes=self.buffer.member_count.tolist(),
                      bytes_per_transition=self.buffer.bytes_per_transition,
                      learning_started=self.limiter.can_sample(1) or self.limiter.samples > 0,
                      ratio_error=self.limiter.error, pending=len(self._pending),
@@ -369,7 +386,7 @@ class ReplayService(DurableState):
     def start(self, transport: Transport) -> None:
         self._transport = transport
         self.learners = LearnerRegistry(transport, self.keys, self.k, self.batch_size, LEARNER_EXPIRY_S,
-                                        self.with_prior, self._learner_connected)
+                                        self.with_prior, self._learner_connected, self.cfg.learner.shards)
         self._subs = [transport.subscribe(self.keys.replay_insert, self.handle_insert),
                       transport.subscribe(self.keys.replay_credit, self.handle_credit),
                       transport.queryable(self.keys.replay_status,

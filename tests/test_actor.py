@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rpf.actors.actor_worker import WeightsClient, episode_stats, next_training_seed, training_actor
+from rpf.actors.actor_worker import episode_stats, next_training_seed, training_actor
 from rpf.actors.environment_loop import run_episode
+from rpf.actors.weights_client import WeightsClient
 from rpf.common.config import RunConfig
 from rpf.common.wire import WeightsMsg
 from rpf.highway.env import HighwayEnv

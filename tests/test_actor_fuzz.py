@@ -7,7 +7,8 @@ from __future__ import annotations
 import msgpack
 import numpy as np
 
-from rpf.actors.actor_worker import WeightsClient, training_actor
+from rpf.actors.actor_worker import training_actor
+from rpf.actors.weights_client import WeightsClient
 from rpf.common.config import load_config
 from rpf.common.keys import Keys
 from rpf.common.transport import Transport

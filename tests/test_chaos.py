@@ -1,9 +1,11 @@
-"""The short chaos run (bench/bench_chaos.py): a real rpf-train whose every role (an actor,
-replay, the learner, the evaluator) is SIGKILLed twice at random moments; it must finish
-with every acknowledged transition in the buffer exactly once, weight versions monotonic per
-learner origin, at most a checkpoint interval of updates lost per learner kill."""
+"""The short chaos run (bench/bench_chaos.py): a real rpf-train with two learner shards whose
+every role (an actor, replay, each learner shard, the evaluator) is SIGKILLed twice at random
+moments; it must finish with every acknowledged transition in the buffer exactly once, weight
+versions monotonic per learner origin and shard, at most a checkpoint interval of updates lost
+per shard kill.  (An unsharded learner's kill: test_training_e2e.py.)"""
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -16,9 +18,11 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]     # ~4 min on 2 qui
 
 def test_short_chaos_run_loses_nothing_acknowledged(tmp_path):
     r = subprocess.run([sys.executable, str(REPO / "bench" / "bench_chaos.py"), "--kills-per-role", "2",
-                        "--transitions", "40000", "--gap-s", "1.5", "--run-dir", str(tmp_path), "--seed", "1"],
+                        "--transitions", "40000", "--gap-s", "1.5", "--run-dir", str(tmp_path), "--seed", "1",
+                        "--shards", "2"],
                        capture_output=True, text=True, timeout=1500)
     out = r.stdout + r.stderr
     assert r.returncode == 0, out[-4000:] + (tmp_path / "run" / "chaos-launcher.out").read_text()[-3000:]
     assert "[FAILED]" not in out and out.count("[ok]") == 8, out
+    assert re.search(r"^learner-1\s+2\s", out, re.M), out               # shard 1 was killed as a role too
     assert "acknowledged transitions lost: 0" in out and "duplicates in the buffer: 0" in out

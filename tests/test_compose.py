@@ -84,6 +84,23 @@ def test_compose_endpoints_come_from_the_environment():
     assert "- subnet: 198.18.7.0/24" in res.stdout
 
 
+@needs_compose
+def test_the_shards_override_adds_learner_shard_1_beside_the_learner():
+    """deploy/docker-compose.shards.yml (issue 27): shard 1 in the learner's network namespace (it
+    listens on 7449, where actors look for it) and replay's /dev/shm, with its own health check."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("RPF_", "COMPOSE_", "DOCKER_"))}
+    env["RPF_SET"] = "--set learner.shards=2"
+    res = subprocess.run(["docker-compose", "-f", str(COMPOSE), "-f", str(DEPLOY / "docker-compose.shards.yml"),
+                          "config"], capture_output=True, text=True, env=env, timeout=60)
+    assert res.returncode == 0, res.stderr
+    services = _services(res.stdout.replace("learner-1:", "learner_1:"))
+    assert set(services) == SERVICES | {"learner_1"}
+    shard = services["learner_1"]
+    assert "network_mode: service:learner" in shard and "ipc: service:replay" in shard, shard
+    assert "--shard 1/2" in shard and "learner.shards=2" in shard and "learner.shards=2" in services["actor"]
+    assert "rpf.deploy.healthcheck\n      - learner-1" in shard, shard
+
+
 BREAKAGES = {
     "misspelled key": ("    command: >-\n      rpf-replay", "    comand: >-\n      rpf-replay", "comand"),
     "wrong type": ('    cpuset: "${RPF_CPUS_LEARNER:-1}"', "    cpuset: [1]", "cpuset"),

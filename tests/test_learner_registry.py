@@ -32,10 +32,10 @@ def test_a_superseded_link_in_the_samplers_hands_is_closed_only_at_its_next_pick
     """The credit thread supersedes the link the sampler is sending on; undeclaring its
     publisher then made the send raise and killed the sampler thread (CI, 3 in 25 runs)."""
     reg = registry()
-    assert reg.on_credit(credit("old", epoch=1))
+    assert reg.on_credit(credit("old", epoch=1)) is None
     in_use = reg.next_with_credit(0.0)
     assert in_use is not None and in_use.learner_id == "old"
-    assert reg.on_credit(credit("new", epoch=2))
+    assert reg.on_credit(credit("new", epoch=2)) is None
     assert not in_use.publisher.closed               # the send in progress may still use it
     assert list(reg.describe()) == ["new"]
     reg.mark_sent(in_use)                             # the sampler finishes its send
@@ -45,8 +45,8 @@ def test_a_superseded_link_in_the_samplers_hands_is_closed_only_at_its_next_pick
 
 def test_an_older_epochs_credit_is_refused_and_gets_no_link():
     reg = registry()
-    assert reg.on_credit(credit("new", epoch=5))
-    assert not reg.on_credit(credit("old", epoch=4))
+    assert reg.on_credit(credit("new", epoch=5)) is None
+    assert reg.on_credit(credit("old", epoch=4)) == "superseded"
     assert list(reg.describe()) == ["new"]
 
 
@@ -70,3 +70,39 @@ def test_credit_window_bounds_the_batches_in_flight():
     assert reg.next_with_credit(0.0) is None          # window 2, nothing consumed
     reg.on_credit(credit("l", epoch=1, received=1))
     assert reg.next_with_credit(0.0) is not None
+
+
+def shard_credit(learner_id: str, epoch: int, shard: int, shards: int = 2) -> SampleCreditMsg:
+    return SampleCreditMsg(learner_id, 0, 2, epoch=epoch, shard=shard, shards=shards)
+
+
+def test_epochs_supersede_per_shard_and_each_link_knows_its_members():
+    reg = LearnerRegistry(RecordingTransport(), Keys("t"), k=10, batch_size=4, shards=2)
+    assert reg.on_credit(shard_credit("s0", 1, 0)) is None
+    assert reg.on_credit(shard_credit("s1", 5, 1)) is None       # a newer epoch of shard 1: shard 0 stays
+    assert sorted(reg.describe()) == ["s0", "s1"]
+    assert reg.on_credit(shard_credit("s1-old", 4, 1)) == "superseded"
+    assert reg.on_credit(shard_credit("s0-new", 2, 0)) is None    # supersedes s0 only
+    assert sorted(reg.describe()) == ["s0-new", "s1"]
+    links = {ln.learner_id: ln for ln in reg._links.values()}     # noqa: SLF001
+    assert (links["s0-new"].shard.lo, links["s0-new"].shard.hi) == (0, 5)
+    assert (links["s1"].shard.lo, links["s1"].shard.hi) == (5, 10)
+
+
+def test_a_credit_of_another_shard_count_is_refused():
+    reg = LearnerRegistry(RecordingTransport(), Keys("t"), k=10, batch_size=4, shards=2)
+    assert reg.on_credit(shard_credit("x", 1, 0, shards=3)) == "shards"
+    assert reg.on_credit(credit("whole", 1)) == "shards"            # an unsharded learner in a 2-shard run
+    assert reg.describe() == {}
+
+
+def test_a_shard_the_limiter_holds_does_not_hold_up_the_others():
+    reg = LearnerRegistry(RecordingTransport(), Keys("t"), k=10, batch_size=4, shards=2)
+    reg.on_credit(shard_credit("s0", 1, 0))
+    reg.on_credit(shard_credit("s1", 1, 1))
+    for _ in range(2):                                              # s0 is ahead: only s1 may sample
+        ln = reg.next_with_credit(0.0, eligible=lambda ln: ln.shard.index == 1)
+        assert ln.learner_id == "s1"
+        reg.mark_sent(ln)
+    # s1's window is full: the one with credit is picked even if not eligible (the sampler waits on it)
+    assert reg.next_with_credit(0.0, eligible=lambda ln: ln.shard.index == 1).learner_id == "s0"

@@ -11,6 +11,7 @@ come from 198.18.0.0/15 (reserved for such tests); names are unique per run; the
 from __future__ import annotations
 
 import csv
+import json
 import os
 import secrets
 import shutil
@@ -217,3 +218,54 @@ def _strangers(hosts: TwoHosts, base: list[str], sec: dict[str, list[str]], repl
         proc.wait(60)
         out[name] = (proc, q)
     return out
+
+
+def test_two_learner_shards_in_two_namespaces_train_one_ensemble(hosts, tmp_path):
+    """Issue 27, across hosts: replay and learner shard 0 in the service namespace, shard 1 and an
+    actor in the other (docs/distributed.md, "Learner shards").  Passes when both shards train
+    on batches from replay, each shard's weights reach the actor (its acting mix has both parts
+    past their first version), and the actor's transitions arrive in replay."""
+    replay_ep = f"tcp/{hosts.service_ip}:7447"
+    base = [f"run_dir={tmp_path / 'run'}", f"transport.namespace=sh{os.getpid()}",
+            f"transport.replay_listen={replay_ep}", f"transport.learner_listen=tcp/{hosts.service_ip}:7448",
+            "replay.learning_starts=200", "replay.capacity=20000", "replay.prefault=false",
+            "learner.broadcast_every=20", "learner.total_transitions=1000000", "learner.shards=2",
+            "agent.target_update_period=500", "metrics.port=0", "actor.weights_timeout_s=30"]
+    conf = _config(base, [], tmp_path / "config.toml")
+    # shard 1 listens on its own host (its learner_listen's port + 1: 7449); actors reach it through connect
+    shard1_conf = _config(base, [f"transport.learner_listen=tcp/{hosts.actor_ip}:7448", "learner.shard=1"],
+                          tmp_path / "shard1.toml")
+    actor_conf = _config(base, [f"transport.connect=tcp/{hosts.actor_ip}:7449"], tmp_path / "actor.toml")
+    run_dir = RunDir(tmp_path / "run")
+    procs: list[subprocess.Popen] = []
+    try:
+        procs.append(hosts.run(hosts.service, ["-m", "rpf.replay.service", "--config", str(conf)], tmp_path / "r.log"))
+        wait_ready(run_dir.ready_marker("replay"), procs[-1], timeout_s=60)
+        procs.append(hosts.run(hosts.service, ["-m", "rpf.learner.learner_worker", "--config", str(conf)],
+                               tmp_path / "l0.log"))
+        procs.append(hosts.run(hosts.actor, ["-m", "rpf.learner.learner_worker", "--config", str(shard1_conf)],
+                               tmp_path / "l1.log"))
+        for name, p in (("learner", procs[1]), ("learner-1", procs[2])):
+            wait_ready(run_dir.ready_marker(name), p, timeout_s=120, depends_on={"replay": procs[0]})
+        procs.insert(0, hosts.run(hosts.actor, ["-m", "rpf.actors.actor_worker", "--config", str(actor_conf),
+                                                "--actor-id", "7"], tmp_path / "a.log"))
+
+        def shard_updates(name: str) -> int:
+            try:
+                return int(json.loads(run_dir.status(name).read_text()).get("updates", 0))
+            except (FileNotFoundError, json.JSONDecodeError):
+                return 0
+        deadline = time.monotonic() + 150
+        while not (shard_updates("learner") > 100 and shard_updates("learner-1") > 100
+                   and any(int(r["weight_version"]) > 0 for r in _episodes(run_dir))):
+            assert all(p.poll() is None for p in procs), "a process died; see its log in " + str(tmp_path)
+            assert time.monotonic() < deadline, "both shards did not train and reach the actor within 150 s"
+            time.sleep(0.5)
+    finally:
+        _stop(procs)
+    logs = {n: (tmp_path / f"{n}.log").read_text() for n in ("r", "l0", "l1", "a")}
+    assert f"listening on ['{replay_ep}']" in logs["r"]
+    assert "shard 1/2 (members 5..9 of 10)" in logs["r"], logs["r"][-2000:]      # shard 1's credits crossed over
+    assert "acting with weights version" in logs["a"], logs["a"][-2000:]
+    assert {r["actor_id"] for r in _episodes(run_dir)} == {"7"}
+    assert all(p.returncode == 128 + signal.SIGTERM for p in procs), [p.returncode for p in procs]

@@ -530,7 +530,7 @@ def test_a_sampler_that_dies_fails_the_service_instead_of_serving_nothing(runnin
     t = client()
     _fill(t, cfg, 6)
 
-    def broken(out=None):
+    def broken(out=None, shard=None):
         raise RuntimeError("boom")
     svc.sample_batch = broken
     it = BatchIterator(t, cfg, prefetch=2)

@@ -321,3 +321,43 @@ def test_replay_sigkill_without_snapshot_keeps_the_run_count_going(tmp_path):
     # (>= 2,500) to 5,000, plus up to replay.error_buffer (1,000) inserted while the run stops and a
     # message in flight; not 5,000 again (a frozen count)
     assert stored and stored[-1] < 5000 - 500, stored
+
+
+def _shard_status(run_dir: Path, name: str) -> dict:
+    try:
+        return json.loads((run_dir / "status" / f"{name}.json").read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return {}
+
+
+def test_sharded_run_survives_a_shard_sigkill_and_evaluates_the_assembled_ensemble(tmp_path):
+    """Issue 27: learner.shards = 2.  Shard 1 is SIGKILLed mid-run and resumes its members from
+    its own checkpoint while shard 0 goes on; actors act on both shards' parts; each checkpoint's
+    parts assemble into the whole ensemble's, which the evaluator evaluates as any checkpoint."""
+    run_dir = tmp_path / "sharded"
+    proc = _train(["--actors", "2", *_overrides(run_dir, 5000), "--set", "learner.shards=2"])
+    _wait_for(lambda: _shard_status(run_dir, "learner-1").get("transitions", 0) > 2200, proc, 240,
+              "shard 1 past two checkpoints")
+    train_log = run_dir / "logs" / "train.log"
+    shard0_pid = _pids(train_log.read_text(), "learner")[-1]
+    os.kill(_pids(train_log.read_text(), "learner-1")[-1], signal.SIGKILL)
+    _finish(proc, timeout=300)
+    log = train_log.read_text()
+    assert re.search(r"learner-1 died with exit code -9", log), log[-3000:]
+    assert _pids(log, "learner") == [shard0_pid]                    # shard 0 was not disturbed
+    shard1_log = (run_dir / "logs" / "learner-1.log").read_text()
+    assert re.search(r"resumed from \S+shards/ckpt_\d+\.shard1of2\.pt", shard1_log), shard1_log[-2000:]
+    assert "weights from a new process of learner shard 1" in (run_dir / "logs" / "actor-0.log").read_text()
+    s0, s1 = _shard_status(run_dir, "learner"), _shard_status(run_dir, "learner-1")
+    assert (s0["members"], s1["members"]) == ([0, 5], [5, 10])
+    assert s0["transitions"] >= 5000 and s1["transitions"] >= 5000 and s1["updates"] > 1000
+    rd = RunDir(run_dir)
+    whole = [t for t, _ in rd.list_checkpoints()]
+    assert whole and whole[-1] == 5000 and set(whole) <= set(rd.list_shard_checkpoints(2)), whole
+    from rpf.common.checkpoint_file import read_acting_checkpoint
+
+    ck = read_acting_checkpoint(rd.checkpoint(5000))
+    assert ck.k == 10 and ck.extra["shards"] == 2
+    with open(rd.eval_history, newline="") as f:
+        evaluated = {r["checkpoint"] for r in csv.DictReader(f)}
+    assert rd.checkpoint(5000).name in evaluated, evaluated

@@ -277,3 +277,21 @@ def test_messages_carry_their_run_and_another_runs_are_refused(bound):
         decode(unnamed)                                            # a stranger without an id is a stranger
     with pytest.raises(TypeError):
         bound(5)
+
+
+def test_shard_fields_are_on_the_wire_only_when_sharded():
+    """Issue 27: an unsharded run's weights and credits are the messages of before (a live run
+    restarted with this code, and its write-ahead log, read on); a shard's say which members."""
+    import msgpack
+    w = {"online.w1": np.zeros((5, 4, 32), np.float32)}
+    plain = msgpack.unpackb(encode(wire.WeightsMsg(1, "rpf", 10, w)))
+    assert "member0" not in plain and "k_total" not in plain
+    m = decode(encode(wire.WeightsMsg(1, "rpf", 5, w, member0=5, k_total=10)))
+    assert (m.member0, m.k, m.ensemble_k) == (5, 5, 10)
+    with pytest.raises(WireError, match="not a part of an ensemble"):
+        decode(encode(wire.WeightsMsg(1, "rpf", 5, w, member0=6, k_total=10)))
+    assert "shard" not in msgpack.unpackb(encode(wire.SampleCreditMsg("l0", 0, 4)))
+    c = decode(encode(wire.SampleCreditMsg("l1", 0, 4, shard=1, shards=2)))
+    assert (c.shard, c.shards) == (1, 2)
+    with pytest.raises(WireError):
+        decode(encode(wire.SampleCreditMsg("l1", 0, 4, shard=2, shards=2)))
