@@ -21,6 +21,7 @@ from rpf.common import spaces
 from rpf.common.acting import ActingNetwork, ensemble_stats
 from rpf.common.batches import SampledBatch
 from rpf.common.config import AgentConfig
+from rpf.common.shards import Shard
 from rpf.learner import adam_step, kernels
 from rpf.learner import network as net
 from rpf.learner.agent import EnsembleAgent
@@ -165,18 +166,21 @@ def update_timings(threads: int, rng: np.random.Generator, rounds: int, per: int
     computes = EnsembleAgent(AgentConfig(torch_threads=threads))
     helped = EnsembleAgent(AgentConfig(torch_threads=threads))
     dqn = EnsembleAgent(AgentConfig(algo="dqn", torch_threads=threads))
+    shard = EnsembleAgent(AgentConfig(torch_threads=threads), shard=Shard(0, 2, 10))   # learner.shards = 2
     ref = EnsembleAgent(AgentConfig(torch_threads=threads))
     ref_opt = torch.optim.Adam([ref.online], lr=ref.cfg.lr, fused=True)
     batches = make_batches(rng, 10, 32, 4)
     given = with_prior(rpf, batches)
     given_target = with_target(helped, given)
     dqn_batches = [dataclass_slice(b) for b in batches]
+    shard_target = with_target(shard, [dataclass_slice(b, 5) for b in given])
     plain = autograd_update(ref, ref_opt, autocast=False)
     bf16 = autograd_update(ref, ref_opt, autocast=True)
     cleanrl = cleanrl_dqn_update(dqn.cfg)
     return interleaved({
         RUN: Cycle(rpf.update, given),
         HELPED: Cycle(lambda bt: helped.update(bt[0], target_outputs=bt[1]), given_target),
+        SHARD: Cycle(lambda bt: shard.update(bt[0], target_outputs=bt[1]), shard_target),
         "K=10 RPF, fast path, prior outputs given, torch's fused Adam": Cycle(torch_adam.update, given),
         "K=10 RPF, fast path, prior computed in the pass": Cycle(computes.update, batches),
         "K=10 RPF, autograd stacked (reference), fp32": Cycle(lambda b: plain(tensors(b)), batches),
@@ -188,12 +192,15 @@ def update_timings(threads: int, rng: np.random.Generator, rounds: int, per: int
 
 RUN = "K=10 RPF, fast path, prior outputs from the batch"
 HELPED = "K=10 RPF, prior from the batch, target pass in the helper (a run's learner)"
+SHARD = "K=10 RPF over 2 shards: one shard's K=5 update, target pass in its helper (per learner core)"
 CLEANRL = "K=1 DQN, CleanRL-style nn.Module + autograd"
 
 
-def dataclass_slice(b: SampledBatch) -> SampledBatch:
-    return SampledBatch(**{f: getattr(b, f)[:1] for f in ("obs", "action", "reward", "next_obs", "terminated",
-                                                          "weight_version", "index")})
+def dataclass_slice(b: SampledBatch, k: int = 1) -> SampledBatch:
+    """The first k members' minibatches (their prior outputs too, if the batch has them)."""
+    cols = {f: getattr(b, f)[:k] for f in ("obs", "action", "reward", "next_obs", "terminated",
+                                           "weight_version", "index")}
+    return SampledBatch(**cols, prior=None if b.prior is None or k == 1 else np.ascontiguousarray(b.prior[:k]))
 
 
 def acting_timings(rng: np.random.Generator, rounds: int) -> dict[str, float]:
@@ -390,6 +397,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{'met' if helped <= 0.6 * plain else 'NOT met'}]; the whole update in one process {k10 * 1e3:.2f} ms "
               f"= {k10 / plain:.2f}x; {helped / r['K=1 DQN, fast path (same code)']:.2f}x the K=1 run of the same "
               f"fast path")
+        print(f"verdict ({th} thread(s)), learner.shards = 2: the update on each learner's core "
+              f"{r[SHARD] * 1e3:.2f} ms (K=5, target pass in the helper) = {r[SHARD] / plain:.2f}x a "
+              f"single-network DQN update "
+              f"[target <= 0.6x: {'met' if r[SHARD] <= 0.6 * plain else 'NOT met'}]")
     print(f"bf16: {'not used' if acc['max |c_v bf16 - c_v fp32|'] > 0.001 else 'accurate enough'} "
           f"(max c_v error {acc['max |c_v bf16 - c_v fp32|']:.4f} vs the 0.01 level)")
     torch.set_num_threads(threads_before)

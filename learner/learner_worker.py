@@ -126,8 +126,7 @@ class LearnerWorker:
         self.target_helper = self._start_target_helper()
         self.c_v_safe = RunThreshold(cfg.agent, self.run_dir.c_v_safe)   # broadcast with the weights
         resumed = self.c.last_checkpoint_time is not None
-        self.board = (TrainingBoard(cfg, self.run_dir, self.c.transitions, resumed)
-                      if cfg.tensorboard.enabled and lead else None)
+        self.board = TrainingBoard(cfg, self.run_dir, self.c.transitions, resumed) if cfg.tensorboard.enabled else None
         self._run_transitions = RunTransitions()
         self._started = time.monotonic()
         self._rate = (time.monotonic(), self.c.updates, self.c.transitions, 0)  # (t, updates, transitions, env steps)

@@ -40,25 +40,36 @@ SCALARS = {
 }
 
 
+# a learner shard other than 0 (common/shards.py): its own speed, under train/shard_<i>/
+SHARD_SCALARS = ("updates_per_s", "batch_wait_share")
+
+
 class TrainingBoard:
     """Points every cfg.tensorboard.every transitions into RUN_DIR/tb.  A resumed learner starts
     its file at the transitions it resumed from, which drops the earlier process's points past
-    its checkpoint (common/tensorboard_log.py): the curve goes on without a jump or a repeat."""
+    its checkpoint (common/tensorboard_log.py): the curve goes on without a jump or a repeat.
+    Learner shards: shard 0 writes the run's curves and its members'; shard i > 0 (its own file)
+    its members' (by their index in the ensemble) and its speed under train/shard_<i>/."""
 
     def __init__(self, cfg: RunConfig, run_dir: RunDir, start_transitions: int, resumed: bool):
         self.cfg, self.every = cfg, cfg.tensorboard.every
-        self.board = RunBoard(run_dir.tb_dir, "learner", purge_step=start_transitions if resumed else None)
+        self.shard, self.member0 = cfg.learner.shard, cfg.learner.shard * cfg.agent.k // cfg.learner.shards
+        self.board = RunBoard(run_dir.tb_dir, "learner" if self.shard == 0 else f"learner-{self.shard}",
+                              purge_step=start_transitions if resumed else None)
         self.next_step = (start_transitions // self.every + 1) * self.every if resumed else 0
         self.last_step = start_transitions if resumed else -1
-        if not resumed:
+        if not resumed and self.shard == 0:
             self.board.text("config", "```toml\n" + save_config_text(cfg) + "\n```", step=0)
 
     def scalars_of(self, status: dict[str, Any]) -> dict[str, float | None]:
-        out = {tag: status.get(key) for tag, key in SCALARS.items()}
+        if self.shard == 0:
+            out = {tag: status.get(key) for tag, key in SCALARS.items()}
+        else:
+            out = {f"train/shard_{self.shard}/{name}": status.get(SCALARS[f"train/{name}"]) for name in SHARD_SCALARS}
         for key, name in (("member_loss", "td_loss"), ("member_q_mean", "q_mean")):
             for k, v in enumerate(status.get(key) or []):
-                out[f"train/{name}/member_{k}"] = v
-        if self.cfg.agent.algo == "dqn":
+                out[f"train/{name}/member_{self.member0 + k}"] = v
+        if self.cfg.agent.algo == "dqn" and self.shard == 0:
             out["train/epsilon"] = epsilon(int(status["transitions"]), self.cfg.agent)
         return out
 

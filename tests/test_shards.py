@@ -218,3 +218,31 @@ def test_actors_assemble_the_shards_parts_and_hold_a_mix_whose_parts_are_too_far
     assert not client.apply(bad) and client.rejected_by_reason["value_range"] == 1
     whole = encode(WeightsMsg(1, "rpf", 10, {}))             # an unsharded learner's, in a 2-shard run
     assert not client.apply(whole) and client.rejected_by_reason["value_range"] == 2
+
+
+def test_each_shard_listens_on_its_own_port_and_actors_connect_to_all():
+    from rpf.common.config import TransportConfig
+    from rpf.common.transport import role_endpoints, shard_endpoints
+    assert shard_endpoints(["tcp/127.0.0.1:7448", "tls/host:7448", "tcp/0.0.0.0:0"], 2) == \
+        ["tcp/127.0.0.1:7450", "tls/host:7450", "tcp/0.0.0.0:0"]
+    t = TransportConfig(replay_listen=["tcp/h:7447"], learner_listen=["tcp/h:7448"], connect=["tcp/x:1"])
+    assert role_endpoints(t, "learner", 1, 2) == (["tcp/h:7449"], ["tcp/h:7447", "tcp/x:1"])
+    assert role_endpoints(t, "actor", shards=2) == ([], ["tcp/h:7447", "tcp/h:7448", "tcp/h:7449", "tcp/x:1"])
+
+
+def test_rpf_train_starts_every_shard_and_rpf_learner_assembles_a_copied_set(tmp_path):
+    from rpf.deploy.launcher import child_specs, services
+    from rpf.learner.learner_worker import main as learner_main
+    cfg = RunConfig()
+    cfg.learner.shards = 3
+    specs = {s.name: s.argv for s in child_specs(cfg, tmp_path / "c.toml", 1, False)}
+    assert services(cfg) == ["replay", "learner", "learner-1", "learner-2"]
+    assert "learner.shard=2" in specs["learner-2"] and not any("learner.shard=" in a for a in specs["learner"])
+    # parts copied from shards on other hosts: --assemble makes the whole ensemble's checkpoint
+    agent_cfg = AgentConfig(n_members=10)
+    run = RunDir(tmp_path / "run")
+    run.shard_checkpoints.mkdir(parents=True)
+    for sh in _shards(agent_cfg, 2):
+        save_checkpoint(run.shard_checkpoint(100, sh.shard.index, 2), sh, {"transitions": 100, "updates": 0})
+    assert learner_main(["--assemble", "--shard", "0/2", "--set", f"run_dir={run.root}"]) == 0
+    assert run.latest_checkpoint() == run.checkpoint(100)

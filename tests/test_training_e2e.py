@@ -361,3 +361,13 @@ def test_sharded_run_survives_a_shard_sigkill_and_evaluates_the_assembled_ensemb
     with open(rd.eval_history, newline="") as f:
         evaluated = {r["checkpoint"] for r in csv.DictReader(f)}
     assert rd.checkpoint(5000).name in evaluated, evaluated
+    # TensorBoard: shard 1 writes its own members' curves (by their index in the ensemble) in a file of its own
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    shard1_files = sorted((run_dir / "tb").glob("*.learner-1"))
+    assert shard1_files, sorted(p.name for p in (run_dir / "tb").iterdir())
+    ea = EventAccumulator(str(shard1_files[-1]), size_guidance={"scalars": 0})
+    ea.Reload()
+    tags = set(ea.Tags()["scalars"])
+    assert {"train/td_loss/member_5", "train/td_loss/member_9", "train/shard_1/updates_per_s"} <= tags, tags
+    assert "train/td_loss/member_0" not in tags and "train/episode_return" not in tags
