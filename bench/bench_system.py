@@ -167,7 +167,7 @@ def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path,
                                                           for n, c in cpu.items())
           + "  [replay goal <= 0.15, issue 27]")
     # each shard's CPU per update (its process and its helper): the cost of an update of K/N members
-    per_update = {n: 1e3 * sum(cpu[m] for m in cpu if m == n or m.startswith(n + "-helper"))
+    per_update = {n: 1e3 * dt * sum(cpu[m] for m in cpu if m == n or m.startswith(n + "-helper"))
                   / max(1, u1[n] - u0[n]) for n in shard_names}
     k_shard = resolved.k // max(1, len(shard_names))
     print("  learner CPU per update (ms, process + target helper): "

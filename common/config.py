@@ -88,8 +88,9 @@ class AgentConfig:
     torch_threads: int = 1
     init: str = "keras"                  # "keras" (SPEC §5, the authors' fans) or "torch" (nn.Linear's default)
     # only one of exactly equivalent actions is offered (common/legal_actions.py): to the actors'
-    # choice and the Double-DQN argmax and max on s' (issue 25's arm L2)
-    legal_actions: bool = False
+    # choice and the Double-DQN argmax and max on s'.  The default since issue 25's ablation (arm L2
+    # won, docs/SPEC.md §6), for DQN too; false: every action, as the build before it
+    legal_actions: bool = True
 
     @property
     def k(self) -> int:

@@ -9,6 +9,7 @@ from rpf.actors.actor_worker import episode_stats, next_training_seed, training_
 from rpf.actors.environment_loop import run_episode
 from rpf.actors.weights_client import WeightsClient
 from rpf.common.config import RunConfig
+from rpf.common.legal_actions import legal
 from rpf.common.wire import WeightsMsg
 from rpf.highway.env import HighwayEnv
 from rpf.learner.agent import EnsembleAgent
@@ -88,12 +89,15 @@ def test_dqn_actor_explores_with_epsilon_from_the_run_transition_count():
         _episodes(env, actor, 5)
         r = type(sent[0]).concat(sent)
         sent.clear()
-        greedy_r = np.array([np.argmax(actor.net.q_values(o)[0]) for o in r.obs])
+        # greedy among the legal actions (agent.legal_actions, the default: common/legal_actions.py)
+        def greedy_of(o):
+            return int(np.argmax(np.where(legal(o, 3), actor.net.q_values(o)[0], -np.inf)))
+        greedy_r = np.array([greedy_of(o) for o in r.obs])
         actor.global_steps = 10_000_000              # epsilon 0.05: nearly greedy
         for res, member, _ in _episodes(env, actor, 3):
             assert res.cv_summary(0.02) == (None, None, 0) and member == 0   # c_v undefined for K = 1
         t = type(sent[0]).concat(sent)
-        greedy = np.array([np.argmax(actor.net.q_values(o)[0]) for o in t.obs])
+        greedy = np.array([greedy_of(o) for o in t.obs])
         assert len(set(r.action.tolist())) >= 5 and (r.action == greedy_r).mean() < 0.4
         assert (t.action == greedy).mean() > 0.85
     finally:

@@ -101,7 +101,7 @@ def test_the_learner_update_with_legal_actions_equals_the_reference_step():
     stats = agent.update(batch)
     assert np.isclose(stats.loss.sum(), ref.loss, rtol=1e-5)
     np.testing.assert_allclose(agent.online.detach().numpy(), ref.online.numpy(), atol=1e-6, rtol=0)
-    plain = EnsembleAgent(AgentConfig(n_members=3), seed=1)
+    plain = EnsembleAgent(AgentConfig(n_members=3, legal_actions=False), seed=1)
     plain.target.add_(0.01)
     assert not np.allclose(plain.update(batch).td_target, stats.td_target)
 
@@ -113,9 +113,10 @@ def test_a_checkpoint_remembers_its_legal_actions_and_evaluation_acts_so(tmp_pat
     actor = PolicyActor(ck.net, "greedy", legal_lanes=ck.legal_lanes)
     actor.observe_first(_obs(0.5, 0.0))
     assert actor.select_action(_obs(0.5, 0.0)).action in range(4)
-    assert read_acting_checkpoint(save_run_checkpoint(tmp_path / "plain", new_agent("rpf", seed=3), 50_000)
-                                  ).legal_lanes is None
+    plain = new_agent("rpf", seed=3, overrides={"legal_actions": False})
+    assert read_acting_checkpoint(save_run_checkpoint(tmp_path / "plain", plain, 50_000)).legal_lanes is None
     with pytest.raises(Exception, match="legal_lanes"):
         from rpf.learner.agent import EnsembleAgent
         from rpf.learner.checkpoint import load_checkpoint
-        load_checkpoint(tmp_path / "checkpoints" / "ckpt_0000050000.pt", EnsembleAgent(AgentConfig()))
+        load_checkpoint(tmp_path / "checkpoints" / "ckpt_0000050000.pt",
+                        EnsembleAgent(AgentConfig(legal_actions=False)))

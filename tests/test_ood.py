@@ -109,9 +109,11 @@ def test_ood_suite_reports_collision_gap_and_cv_per_action(tmp_path):
     assert len(full["frames"]) == full["steps"] + 1 and full["frames"][0]["vehicles"][0]["id"] == "ego"
     steps = read_csv(out / "standstill_rpf_safe.csv")
     cv = np.array([[float(s[f"cv_{a}"]) for a in range(10)] for s in steps])
-    assert np.isfinite(cv).all()
+    # c_v of the legal actions (agent.legal_actions, the default); an action with an exact equivalent
+    # in its state is not offered, its c_v not counted (nan)
+    assert np.isfinite(cv).any(axis=1).all()
     fell_back = [bool(int(s["fell_back"])) for s in steps]
-    assert fell_back == [bool((row >= 0.02).all()) for row in cv]      # the safe rule, per step
+    assert fell_back == [bool((row[np.isfinite(row)] >= 0.02).all()) for row in cv]   # the safe rule, per step
     for s, row in zip(steps, cv):
         if not int(s["fell_back"]):
             assert row[int(s["action"])] < 0.02
