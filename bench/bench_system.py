@@ -186,23 +186,24 @@ def projection(one: dict, two: dict, k: int = 10) -> None:
     """Transitions/s on C cores with N shards, from this run's costs.  Assumptions: an update of m
     members costs a + b*m ms of CPU (a line through the measured K=10 and K=5 updates); each
     shard is one serial stream of updates at the paper's ratio (one update per transition), so
-    the run is at most 1000 / cost(K/N) transitions/s; actors and replay cost what they cost here
-    per transition (ms of CPU, summed); everything else spreads over the C cores perfectly (no
-    memory-bandwidth or Zenoh limit).  transitions/s = min(1000 / cost(K/N), C * 1000 / (N *
-    cost(K/N) + others))."""
+    the run is at most 1000 / cost(K/N) transitions/s; the actors cost what they cost here per
+    transition, replay's cost grows with N as measured from 1 to 2 shards (its per-batch part);
+    everything else spreads over the C cores perfectly (no memory-bandwidth or Zenoh limit).
+    transitions/s = min(1000 / cost(K/N), C * 1000 / (N * cost(K/N) + actors + replay(N)))."""
     b = (one["update_ms"] - two["update_ms"]) / max(1e-9, one["k_shard"] - two["k_shard"])
     a = one["update_ms"] - b * one["k_shard"]
-    others = sum(one["other_ms"].values())
-    print(f"\nprojection (update of m members: {a:.2f} + {b:.2f} m ms of CPU; actors + replay "
-          f"{others:.2f} ms of CPU per transition; each shard one serial stream of updates; the rest "
-          f"spread over the cores perfectly):")
+    actors = sum(v for n, v in one["other_ms"].items() if n.startswith("actor"))
+    r1, r2 = one["other_ms"].get("replay", 0.0), two["other_ms"].get("replay", 0.0)
+    print(f"\nprojection (update of m members: {a:.2f} + {b:.3f} m ms of CPU; actors {actors:.2f} ms of CPU per "
+          f"transition; replay {r1:.2f} ms + {r2 - r1:.2f} per shard beyond the first; each shard one serial "
+          f"stream of updates; the rest spread over the cores perfectly), transitions/s:")
     counts = [n for n in (1, 2, 5, 10) if n <= k]
     print(f"{'cores':>6}" + "".join(f"{f'shards={n}':>12}" for n in counts))
     for cores in (2, 4, 8, 16, 32):
         row = []
         for n in counts:
             cost = a + b * k / n
-            row.append(min(1000 / cost, cores * 1000 / (n * cost + others)))
+            row.append(min(1000 / cost, cores * 1000 / (n * cost + actors + r1 + (r2 - r1) * (n - 1))))
         print(f"{cores:>6}" + "".join(f"{r:>12,.0f}" for r in row))
 
 
