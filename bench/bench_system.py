@@ -170,6 +170,8 @@ def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path,
     per_update = {n: 1e3 * dt * sum(cpu[m] for m in cpu if m == n or m.startswith(n + "-helper"))
                   / max(1, u1[n] - u0[n]) for n in shard_names}
     k_shard = resolved.k // max(1, len(shard_names))
+    if len(shard_names) > 1:
+        print("  updates/s per shard: " + ", ".join(f"{n} {(u1[n] - u0[n]) / dt:,.0f}" for n in shard_names))
     print("  learner CPU per update (ms, process + target helper): "
           + ", ".join(f"{n} {v:.2f} (K={k_shard})" for n, v in per_update.items()))
     if "target_given_updates" in s1:
