@@ -34,10 +34,18 @@ MINUS_IS_ZERO = np.array([_index(0.0 if acc < 0.0 else acc, lat) for acc, lat in
 _LANE, _SPEED = EGO.start, EGO.start + 1
 
 
-def canonical(obs: np.ndarray, n_lanes: int) -> np.ndarray:
-    """obs [..., 128] -> [..., 10]: each action's exactly equivalent action of lowest index."""
-    obs = np.asarray(obs)
+def _flags(obs: np.ndarray, n_lanes: int) -> np.ndarray:
+    """obs [..., 128] -> int [...]: 4 * mid-change + 2 * top speed + standing still."""
     lane_pos = (obs[..., _LANE].astype(np.float64) + 1.0) * (n_lanes - 1) / 2.0    # lane index, fractional mid-change
+    mid = np.abs(lane_pos - np.round(lane_pos)) > 1e-4
+    speed = obs[..., _SPEED]
+    return 4 * mid + 2 * (speed >= 1.0) + (speed <= -1.0)
+
+
+def canonical_reference(obs: np.ndarray, n_lanes: int) -> np.ndarray:
+    """The readable version of `canonical` (its executable reference): the three rules applied in turn."""
+    obs = np.asarray(obs)
+    lane_pos = (obs[..., _LANE].astype(np.float64) + 1.0) * (n_lanes - 1) / 2.0
     mid = np.abs(lane_pos - np.round(lane_pos)) > 1e-4
     out = np.broadcast_to(_ARANGE, obs.shape[:-1] + (N_ACTIONS,))
     out = np.where(mid[..., None], STAY_OF[out], out)
@@ -45,6 +53,27 @@ def canonical(obs: np.ndarray, n_lanes: int) -> np.ndarray:
     return np.where((obs[..., _SPEED] <= -1.0)[..., None], MINUS_IS_ZERO[out], out)
 
 
+# Why a table: a state's equivalences depend on its three flags only, so the 8 combinations are
+# computed once and a state looks its row up.  The learner takes the legal set of every s' of
+# every update (agent.legal_actions): the rules applied per state were 11% of its time.
+_CANON = np.empty((8, N_ACTIONS), np.int64)
+for _f in range(8):
+    _out = _ARANGE
+    if _f & 4:
+        _out = STAY_OF[_out]
+    if _f & 2:
+        _out = PLUS_IS_ZERO[_out]
+    if _f & 1:
+        _out = MINUS_IS_ZERO[_out]
+    _CANON[_f] = _out
+_LEGAL = _CANON == _ARANGE
+
+
+def canonical(obs: np.ndarray, n_lanes: int) -> np.ndarray:
+    """obs [..., 128] -> [..., 10]: each action's exactly equivalent action of lowest index."""
+    return _CANON[_flags(np.asarray(obs), n_lanes)]
+
+
 def legal(obs: np.ndarray, n_lanes: int) -> np.ndarray:
     """obs [..., 128] -> bool [..., 10]: the actions that are their own canonical equivalent."""
-    return canonical(obs, n_lanes) == _ARANGE
+    return _LEGAL[_flags(np.asarray(obs), n_lanes)]

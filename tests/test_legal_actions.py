@@ -120,3 +120,19 @@ def test_a_checkpoint_remembers_its_legal_actions_and_evaluation_acts_so(tmp_pat
         from rpf.learner.checkpoint import load_checkpoint
         load_checkpoint(tmp_path / "checkpoints" / "ckpt_0000050000.pt",
                         EnsembleAgent(AgentConfig(legal_actions=False)))
+
+
+def test_the_table_lookup_equals_the_rules_applied_in_turn():
+    """canonical/legal look a state's row up by its three flags; canonical_reference applies the
+    rules one after the other (its executable reference).  Every flag combination, on 3 and 4 lanes."""
+    from rpf.common.legal_actions import canonical_reference
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-1, 1, (4, 500, 128)).astype(np.float32)
+    for n_lanes in (3, 4):
+        centres = np.linspace(-1, 1, n_lanes).astype(np.float32)
+        obs[..., 0] = np.where(rng.random((4, 500)) < 0.5, rng.choice(centres, (4, 500)), obs[..., 0])
+        obs[..., 1] = np.where(rng.random((4, 500)) < 0.3, rng.choice([-1.0, 1.0], (4, 500)), obs[..., 1])
+        ref = canonical_reference(obs, n_lanes)
+        assert np.array_equal(canonical(obs, n_lanes), ref)
+        assert np.array_equal(legal(obs, n_lanes), ref == np.arange(10))
+        assert np.array_equal(canonical(obs[0, 0], n_lanes), ref[0, 0])          # one state
