@@ -21,6 +21,7 @@ from rpf.common import spaces
 from rpf.common.acting import ActingNetwork, ensemble_stats
 from rpf.common.batches import SampledBatch
 from rpf.common.config import AgentConfig
+from rpf.common.legal_actions import canonical_reference, legal
 from rpf.common.shards import Shard
 from rpf.learner import adam_step, kernels
 from rpf.learner import network as net
@@ -214,9 +215,13 @@ def acting_timings(rng: np.random.Generator, rounds: int) -> dict[str, float]:
         with torch.inference_mode():
             q = net.forward_shared(both, s)
             return q[:, :10] + agent.beta * q[:, 10:]
+    next_obs = [realistic_obs(rng, 320).reshape(10, 32, -1) for _ in range(4)]      # an update's s' [K, B]
     return interleaved({
         "numpy ActingNetwork.q_values, one state, 10 members + prior": Cycle(acting.q_values, list(states)),
         "torch forward_shared (inference_mode), one state, 20 stacked": Cycle(torch_forward, t_states),
+        "legal actions of an update's s' [10, 32], table lookup (legal)": Cycle(lambda o: legal(o, 3), next_obs),
+        "the same, the rules in turn (canonical_reference)": Cycle(
+            lambda o: canonical_reference(o, 3) == np.arange(10), next_obs),
     }, rounds, 100)
 
 
@@ -362,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
               f"({(run - r[HELPED]) / run:.0%}); "
               f"compiled Adam / torch's fused Adam (whole update) = "
               f"{run / r['K=10 RPF, fast path, prior outputs given, torch' + chr(39) + 's fused Adam']:.2f}x")
-    print("\n## acting latency (median)")
+    print("\n## acting latency, and the learner's legal-action masks (median)")
     for name, t in acting_timings(rng, rounds).items():
         print(f"| {name} | {t * 1e6:.1f} us |")
     print("\n## where a K=10 update's time goes (1 thread, as in a run), us per update")
