@@ -45,9 +45,9 @@ class WeightsClient:
     """Newest WeightsMsg per shard (latest-only inboxes), applied on update()."""
 
     def __init__(self, transport: Transport, keys: Keys, actor: PolicyActor,
-                 on_applied: Callable[[int, int, int], None] | None = None, shards: int = 1, k: int | None = None,
+                 on_applied: Callable[[int, int, int], None] | None = None, shards: int = 1, k: int = 1,
                  max_shard_lag: int = 2000):
-        self.shards = [Shard(i, shards, k if k is not None else shards) for i in range(shards)]
+        self.shards = [Shard(i, shards, max(k, shards)) for i in range(shards)]   # k: the ensemble's K
         self._inboxes = [transport.inbox(keys.learner_weights_of(i), latest_only=True) for i in range(shards)]
         self._actor = actor
         self._on_applied = on_applied        # (origin, version, shard) of each part applied (the audit)
