@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import sys
 import time
@@ -69,6 +70,34 @@ class LearnerCounters:
     member_q_mean: list[float] | None = None
     last_checkpoint_time: float | None = None  # wall time of the newest checkpoint written or resumed from
     replay_size: int | None = None             # transitions replay held at the newest batch
+
+
+class CheckpointSchedule:
+    """When the learner writes a checkpoint: whenever the run's transitions cross a multiple of
+    `every` (named by that multiple), and also after an interval's worth of updates without one
+    (every * samples_per_insert + the limiter's slack).  Why the second: a learner that resumed
+    has the updates since its checkpoint to redo while the rate limiter holds the actors back, so
+    the transitions stand still; without it, a learner killed again before the next multiple loses
+    those updates once more, and a kill's loss is no longer bounded by one interval.  With the
+    limiter off (samples_per_insert <= 0) updates are not tied to transitions: transitions only."""
+
+    def __init__(self, every: int, samples_per_insert: float, error_buffer: float, transitions: int, updates: int):
+        self.every = every
+        self.max_updates = every * samples_per_insert + error_buffer if samples_per_insert > 0 else math.inf
+        self.next_transitions = (transitions // every + 1) * every
+        self.next_updates = updates + self.max_updates
+
+    def due(self, transitions: int, updates: int) -> bool:
+        return transitions >= self.next_transitions or updates >= self.next_updates
+
+    def milestone(self, transitions: int) -> int:
+        """The multiple of `every` a checkpoint at `transitions` belongs to (a shard's part name)."""
+        return transitions // self.every * self.every
+
+    def attempted(self, transitions: int, updates: int) -> None:
+        """A checkpoint was written, or tried and failed (then the next is an interval on, not at once)."""
+        self.next_transitions = (transitions // self.every + 1) * self.every
+        self.next_updates = updates + self.max_updates
 
 
 class RunTransitions:
@@ -203,7 +232,8 @@ class LearnerWorker:
         `milestone` (a shard's checkpoint at an interval): its name, the same in every shard, so
         that the parts of one transition count assemble into the whole ensemble's checkpoint."""
         sh = self.shard
-        path = (self.run_dir.shard_checkpoint(milestone or self.c.transitions, sh.index, sh.count) if sh.sharded
+        path = (self.run_dir.shard_checkpoint(self.c.transitions if milestone is None else milestone,
+                                              sh.index, sh.count) if sh.sharded
                 else self.run_dir.checkpoint(self.c.transitions))
         extra = {"transitions": self.c.transitions, "updates": self.c.updates, "algo": self.cfg.agent.algo,
                  "seed": self.cfg.seed, "weight_version": self.c.weight_version,
@@ -287,7 +317,8 @@ class LearnerWorker:
     def run(self) -> None:
         cfg = self.cfg
         total = cfg.learner.total_transitions
-        next_ckpt = (self.c.transitions // cfg.learner.checkpoint_every + 1) * cfg.learner.checkpoint_every
+        schedule = CheckpointSchedule(cfg.learner.checkpoint_every, cfg.replay.samples_per_insert,
+                                      cfg.replay.error_buffer, self.c.transitions, self.c.updates)
         last_broadcast = last_status = 0.0
         since_broadcast = 0
         while not self.shutdown and self.c.transitions < total:
@@ -321,9 +352,9 @@ class LearnerWorker:
             if since_broadcast >= cfg.learner.broadcast_every or now - last_broadcast > REBROADCAST_S:
                 self.broadcast()
                 since_broadcast, last_broadcast = 0, now
-            if self.c.transitions >= next_ckpt:
-                self.checkpoint(self.c.transitions // cfg.learner.checkpoint_every * cfg.learner.checkpoint_every)
-                next_ckpt = (self.c.transitions // cfg.learner.checkpoint_every + 1) * cfg.learner.checkpoint_every
+            if schedule.due(self.c.transitions, self.c.updates):
+                self.checkpoint(schedule.milestone(self.c.transitions))
+                schedule.attempted(self.c.transitions, self.c.updates)
             if now - last_status > STATUS_EVERY_S:
                 self._write_status()
                 last_status = now

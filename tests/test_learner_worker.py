@@ -41,3 +41,28 @@ def test_the_run_transition_count_is_cumulative_across_replay_and_learner_restar
     assert resumed.count(30_000, 24_627, 3) == 30_000              # replay went on meanwhile
     fresh_replay = RunTransitions()
     assert fresh_replay.count(40, 24_627, 4) == 24_627 and fresh_replay.count(140, 24_627, 4) == 24_727
+
+
+def test_checkpoints_come_at_each_interval_and_after_an_interval_of_updates_without_one():
+    from rpf.learner.learner_worker import CheckpointSchedule
+
+    def run(schedule, steps):
+        written = []
+        for t, u in steps:
+            if schedule.due(t, u):
+                written.append((schedule.milestone(t), u))
+                schedule.attempted(t, u)
+        return written
+
+    # updates in step with transitions: one checkpoint per multiple of 2,000, named by it
+    s = CheckpointSchedule(2000, 1.0, 1000.0, transitions=0, updates=0)
+    assert run(s, [(n, n) for n in range(0, 8001, 100)]) == [(2000, 2000), (4000, 4000), (6000, 6000), (8000, 8000)]
+    # resumed at 5,000 transitions from a checkpoint of 3,000 updates: the limiter holds the
+    # transitions at 5,200 while the learner redoes its updates; one more checkpoint comes after
+    # 3,000 updates (interval + slack), named by the interval it belongs to, and then the next one
+    s = CheckpointSchedule(2000, 1.0, 1000.0, transitions=5000, updates=3000)
+    assert run(s, [(5200, u) for u in range(3000, 9100, 50)]) == [(4000, 6000), (4000, 9000)]
+    assert run(s, [(6000, 9050)]) == [(6000, 9050)]
+    # the limiter off: updates are not tied to transitions, checkpoints by transitions only
+    s = CheckpointSchedule(2000, 0.0, 1000.0, transitions=0, updates=0)
+    assert run(s, [(100, 10**6), (2100, 2 * 10**6)]) == [(2000, 2 * 10**6)]
