@@ -9,8 +9,13 @@
 # /dev/shm (ipc) for its batches; with its own host name the service sends them over Zenoh
 # instead (replay/batch_slots.py: same host = same host name and boot id).  More shards: one
 # such service per index i (`--shard i/N`, port 7448 + i).  Cores: shard 1 on core 0 with the
-# actors (RPF_CPUS_LEARNER_1), the learner keeps core 1.
+# actors (RPF_CPUS_LEARNER_1), the learner keeps core 1.  Prometheus scrapes shard 1 too
+# (prometheus-compose-shards.yml, mounted in place of prometheus-compose.yml).
 services:
+  prometheus:
+    volumes:
+      - ./prometheus-compose-shards.yml:/etc/prometheus/prometheus.yml:ro
+      - prometheus:/prometheus
   learner-1:
     image: ${RPF_IMAGE:-localhost/rpf-highway:latest}
     restart: on-failure        # exit 0 = total_transitions reached: it stays done

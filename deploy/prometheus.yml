@@ -3,7 +3,8 @@
 #              --web.listen-address=127.0.0.1:9090
 # The targets are the ports rpf-train gives its processes with the default
 # metrics.base_port 9400 (common/config.py MetricsConfig): replay +0, learner +1, eval +2,
-# rpf-train itself +3, actor i +10+i (two actors here: add a target per extra actor).
+# rpf-train itself +3, actor i +10+i (two actors here: add a target per extra actor), learner
+# shard i > 0 +200+i (with learner.shards = 2: add "127.0.0.1:9601" to rpf-learner).
 # The job names are what deploy/rules.yml's target-down alert matches (rpf-*).
 global:
   scrape_interval: 5s

@@ -99,6 +99,8 @@ def test_the_shards_override_adds_learner_shard_1_beside_the_learner():
     assert "network_mode: service:learner" in shard and "ipc: service:replay" in shard, shard
     assert "--shard 1/2" in shard and "learner.shards=2" in shard and "learner.shards=2" in services["actor"]
     assert "rpf.deploy.healthcheck\n      - learner-1" in shard, shard
+    assert "prometheus-compose-shards.yml" in services["prometheus"]          # scrapes shard 1 as well
+    assert "prometheus-compose.yml" not in services["prometheus"], services["prometheus"]
 
 
 BREAKAGES = {
@@ -125,9 +127,11 @@ def test_compose_config_fails_on_a_broken_copy(case, tmp_path):
 
 @pytest.mark.skipif(shutil.which("promtool") is None, reason="promtool not installed (Debian package prometheus)")
 def test_stack_prometheus_config_is_valid(tmp_path):
-    res = subprocess.run(["promtool", "check", "config", str(DEPLOY / "prometheus-compose.yml")],
-                         capture_output=True, text=True, timeout=60)
-    assert res.returncode == 0, res.stdout + res.stderr
+    for name in ("prometheus-compose.yml", "prometheus-compose-shards.yml"):
+        res = subprocess.run(["promtool", "check", "config", str(DEPLOY / name)],
+                             capture_output=True, text=True, timeout=60)
+        assert res.returncode == 0, name + res.stdout + res.stderr
+    assert '"learner:9400", "learner:9401"' in (DEPLOY / "prometheus-compose-shards.yml").read_text()
     broken = tmp_path / "prometheus.yml"
     broken.write_text((DEPLOY / "prometheus-compose.yml").read_text().replace("type: A", "type: Q"))
     res = subprocess.run(["promtool", "check", "config", str(broken)], capture_output=True, text=True, timeout=60)
