@@ -48,6 +48,9 @@ log = logging.getLogger(__name__)
 
 REBROADCAST_S = 1.0          # late-joining actors get the current weights within this long
 STATUS_EVERY_S = 1.0
+# Rates over 10 s, not over one status interval: actors report their env steps once per episode
+# (~100 steps), so over 1 s the env-step rate was mostly 0 and sometimes a burst.
+RATE_WINDOW_S = 10.0
 
 
 @dataclass
@@ -279,12 +282,12 @@ class LearnerWorker:
         t, u, n, e = self._rate
         now = time.monotonic()
         env_steps = self.episodes.summary()["actor_env_steps"]
-        if now - t > 0:
+        if now - t >= RATE_WINDOW_S:
             self.rates = {"updates_per_s": (self.c.updates - u) / (now - t),
                           "transitions_per_s": (self.c.transitions - n) / (now - t),
                           # actors report cumulative steps per episode: a restarted actor restarts its count
                           "env_steps_per_s": max(0, env_steps - e) / (now - t)}
-        self._rate = (now, self.c.updates, self.c.transitions, env_steps)
+            self._rate = (now, self.c.updates, self.c.transitions, env_steps)
         status = self.status()
         if self.board is not None:
             self.board.maybe_write(status)
