@@ -81,14 +81,16 @@ def main() -> int:
                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)   # any checkpoint not yet evaluated
     print(f"\nrandom policy on the 100 test episodes: collision-free {base['collision_free_share']:.2f}, "
           f"normalised return {base['normalised_return']:.3f} (SUMO driver mean return {base['sumo_mean_return']:.2f})")
-    print(f"\n{a.algo} evaluation on the 100 test episodes (greedy on the ensemble mean):")
-    print("| transitions | collision-free | normalised return | c_v mean | c_v p99 |")
-    print("| --- | --- | --- | --- | --- |")
+    print(f"\n{a.algo} evaluation on the 100 test episodes (greedy on the ensemble mean; safe: with the "
+          f"fallback above c_v_safe, its share of steps):")
+    print("| transitions | policy | collision-free | normalised return | c_v mean | c_v p99 | fallback share |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     with open(layout.eval_history) as f:
         hist = sorted(csv.DictReader(f), key=lambda r: int(r["transitions"]))
     for r in hist:
-        print(f"| {int(r['transitions']):,} | {float(r['collision_free_share']):.2f} | "
-              f"{float(r['normalised_return']):.3f} | {float(r['cv_mean']):.4f} | {float(r['cv_p99']):.4f} |")
+        print(f"| {int(r['transitions']):,} | {r['policy']} | {float(r['collision_free_share']):.2f} | "
+              f"{float(r['normalised_return']):.3f} | {float(r['cv_mean']):.4f} | {float(r['cv_p99']):.4f} | "
+              f"{float(r['fallback_share']):.4f} |")
     print(f"\n{a.algo} training episodes (the acting member's greedy policy), per 10,000 transitions:")
     print("| transitions | episodes | mean return | collision or off-road share |")
     print("| --- | --- | --- | --- |")
