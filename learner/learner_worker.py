@@ -30,7 +30,7 @@ from rpf.common.metric_names import LEARNER, UPDATE_BUCKETS
 from rpf.common.metrics import BulkHistogram, MetricsError, ProcessMetrics
 from rpf.common.readiness import clear_ready, mark_ready
 from rpf.common.role_lock import RoleLock, RoleLockError
-from rpf.common.run_dir import RunDir
+from rpf.common.run_dir import RunDir, nominal_transitions
 from rpf.common.shards import Shard, parse_shard_spec, shard_of
 from rpf.common.shutdown import ShutdownFlag
 from rpf.common.transport import Transport
@@ -87,19 +87,18 @@ class CheckpointSchedule:
     def __init__(self, every: int, samples_per_insert: float, error_buffer: float, transitions: int, updates: int):
         self.every = every
         self.max_updates = every * samples_per_insert + error_buffer if samples_per_insert > 0 else math.inf
-        self.next_transitions = (transitions // every + 1) * every
-        self.next_updates = updates + self.max_updates
+        self.attempted(transitions, updates)          # the next ones from where the learner starts
 
     def due(self, transitions: int, updates: int) -> bool:
         return transitions >= self.next_transitions or updates >= self.next_updates
 
     def milestone(self, transitions: int) -> int:
         """The multiple of `every` a checkpoint at `transitions` belongs to (a shard's part name)."""
-        return transitions // self.every * self.every
+        return nominal_transitions(transitions, self.every)
 
     def attempted(self, transitions: int, updates: int) -> None:
         """A checkpoint was written, or tried and failed (then the next is an interval on, not at once)."""
-        self.next_transitions = (transitions // self.every + 1) * self.every
+        self.next_transitions = nominal_transitions(transitions, self.every) + self.every
         self.next_updates = updates + self.max_updates
 
 
