@@ -144,7 +144,7 @@ def kill_one(role: str, rng: random.Random, run_dir: RunDir, config: Path, n_act
             return True
         return learner_status(run_dir).get("transitions", 0) > before.get("transitions", 0) + 100
     wait_for(back, RECOVERY_TIMEOUT_S, f"{role} to recover", launcher)
-    out = {"role": role, "recovery_s": time.monotonic() - t_kill}
+    out = {"role": role, "recovery_s": time.monotonic() - t_kill, "at": before.get("transitions", 0)}
     if learner:
         resumed = resumed_updates(run_dir.log(role), log_lines)
         out["updates_lost"] = None if resumed is None else max(0, (mine or {}).get("updates", 0) - resumed)
@@ -224,9 +224,9 @@ def main(argv: list[str] | None = None) -> int:
                 failure = f"the run neared its end after {len(kills)} kills: give more --transitions"
                 break
             kills.append(kill_one(role, rng, run_dir, config, args.actors, launcher))
-            print(f"  killed {role:<9} recovered in {kills[-1]['recovery_s']:5.1f} s"
-                  + (f", {kills[-1]['updates_lost']} updates lost" if role.startswith("learner") else ""),
-                  flush=True)
+            k = kills[-1]
+            print(f"  killed {role:<9} at {k['at']:>7,} transitions, recovered in {k['recovery_s']:5.1f} s"
+                  + (f", {k['updates_lost']} updates lost" if role.startswith("learner") else ""), flush=True)
         code = launcher.wait(timeout=max(60.0, args.timeout_s - (time.monotonic() - t_start)))
     except (RuntimeError, subprocess.TimeoutExpired) as e:
         failure = failure or str(e)

@@ -123,6 +123,19 @@ def read_history(path: Path) -> list[dict[str, str]]:
     return [r for r in read_csv(path) if r.get("checkpoint") and None not in r.values()]
 
 
+def one_per_point(rows: Iterable[dict[str, str]]) -> list[dict[str, str]]:
+    """history.csv rows, one per (nominal evaluation point, policy), in point order: of two rows
+    at one point (a checkpoint written at a stop or update-triggered beside the interval's) the
+    one of fewer transitions, nearest the point, as the figures and TensorBoard keep it."""
+    kept: dict[tuple[int, str], dict[str, str]] = {}
+    for r in sorted(rows, key=lambda r: to_float(r.get("transitions"))):
+        point = r.get("nominal_transitions") or r.get("transitions")
+        if point in (None, "", "nan"):
+            continue
+        kept.setdefault((int(float(point)), r.get("policy", "greedy")), r)
+    return [kept[k] for k in sorted(kept)]
+
+
 def to_float(value: Any) -> float:
     """A CSV cell as float: '' / 'nan' / unparsable -> NaN."""
     try:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from rpf.common.c_v_safe import calibration_path
 from rpf.common.run_dir import RunDir
-from rpf.evaluation.outputs import write_csv
+from rpf.evaluation.outputs import one_per_point, write_csv
 from rpf.evaluation.watch import read_history
 from rpf.learner.episode_log import training_curve
 
@@ -53,14 +53,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.resumable:
             keep_resumable(layout, out)
         rows = [r for r in read_history(layout.eval_history) if r["policy"] == "greedy"]
-        by_nominal: dict[int, dict] = {}
-        for r in rows:
-            by_nominal[int(r["nominal_transitions"])] = r          # the latest evaluation per point
+        by_nominal = {int(r["nominal_transitions"]): r for r in one_per_point(rows)}   # the earlier of a point
         print(f"\n{run.name}: {len(rows)} evaluations, newest at {int(rows[-1]['transitions']):,} transitions")
         print("| transitions | collision-free | normalised return | c_v mean | c_v p99 |")
         print("| --- | --- | --- | --- | --- |")
         for n, r in sorted(by_nominal.items()):
-            if n % args.every == 0 or r is rows[-1]:
+            if n % args.every == 0 or n == max(by_nominal):
                 print(f"| {n:,} | {float(r['collision_free_share']):.2f} | {float(r['normalised_return']):.3f} "
                       f"| {float(r['cv_mean']):.3f} | {float(r['cv_p99']):.3f} |")
     return 0

@@ -33,7 +33,7 @@ from rpf.common.config import load_config
 from rpf.common.run_dir import RunDir
 from rpf.evaluation.figures import collect_histories, make_figures
 from rpf.evaluation.ood_suite import run_ood_suite
-from rpf.evaluation.outputs import json_ready, write_csv
+from rpf.evaluation.outputs import json_ready, one_per_point, write_csv
 from rpf.evaluation.reproduce import fingerprint
 from rpf.evaluation.watch import CheckpointEvaluator, read_history
 from rpf.learner.episode_log import training_curve
@@ -74,8 +74,8 @@ def history_table(name: str, run: Path) -> None:
     emit(f"\n{name}: evaluation on the test episodes (greedy)")
     emit("| transitions | collision-free | normalised return | c_v mean | c_v p99 |")
     emit("| --- | --- | --- | --- | --- |")
-    rows = [r for r in read_history(RunDir(run).eval_history) if r.get("policy", "greedy") == "greedy"]
-    for r in sorted(rows, key=lambda r: int(r["transitions"])):
+    rows = [r for r in one_per_point(read_history(RunDir(run).eval_history)) if r.get("policy", "greedy") == "greedy"]
+    for r in rows:
         emit(f"| {int(r['nominal_transitions'] or r['transitions']):,} | {float(r['collision_free_share']):.2f} | "
               f"{float(r['normalised_return']):.3f} | {float(r['cv_mean']):.4f} | {float(r['cv_p99']):.4f} |")
 

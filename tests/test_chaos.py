@@ -2,7 +2,11 @@
 every role (an actor, replay, each learner shard, the evaluator) is SIGKILLed twice at random
 moments; it must finish with every acknowledged transition in the buffer exactly once, weight
 versions monotonic per learner origin and shard, at most a checkpoint interval of updates lost
-per shard kill.  (An unsharded learner's kill: test_training_e2e.py.)"""
+per shard kill.  (An unsharded learner's kill: test_training_e2e.py.)
+
+25,000 transitions: the ten kills are over by ~7,500 (measured on 2 cores beside two training
+runs); the rest only shows the run finishing by itself, and bench_chaos stops with a failure
+named if the kills come near the end (0.9 x --transitions)."""
 from __future__ import annotations
 
 import re
@@ -13,12 +17,12 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]     # ~4 min on 2 quiet cores; more when shared
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]     # ~3 min on 2 quiet cores; more when shared
 
 
 def test_short_chaos_run_loses_nothing_acknowledged(tmp_path):
     r = subprocess.run([sys.executable, str(REPO / "bench" / "bench_chaos.py"), "--kills-per-role", "2",
-                        "--transitions", "40000", "--gap-s", "1.5", "--run-dir", str(tmp_path), "--seed", "1",
+                        "--transitions", "25000", "--gap-s", "1.5", "--run-dir", str(tmp_path), "--seed", "1",
                         "--shards", "2"],
                        capture_output=True, text=True, timeout=1500)
     out = r.stdout + r.stderr

@@ -21,7 +21,7 @@ from rpf.common.config import EnvConfig, load_config
 from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.common.spaces import N_ACTIONS, SAFE_ACTION
 from rpf.evaluation.main import main
-from rpf.evaluation.outputs import read_csv, sumo_driver_returns
+from rpf.evaluation.outputs import one_per_point, read_csv, sumo_driver_returns
 from rpf.evaluation.summaries import cv_stats, summarise
 from rpf.evaluation.watch import CheckpointEvaluator, append_history, read_history
 from rpf.highway.env import HighwayEnv
@@ -165,6 +165,16 @@ def test_history_survives_a_row_cut_short(tmp_path):
         f.write("ckpt_0000000002.pt,2,0")                  # a crash mid-row
     append_history(h, {"checkpoint": "ckpt_0000000003.pt", "transitions": 3})
     assert [r["checkpoint"] for r in read_history(h)] == ["ckpt_0000000001.pt", "ckpt_0000000003.pt"]
+
+
+def test_one_row_per_evaluation_point_the_one_nearest_it():
+    # a stop's checkpoint (1,518,795) beside the interval's (1,500,015): one point, 1.5M, the earlier row
+    rows = [{"checkpoint": f"ckpt_{t:010d}.pt", "transitions": str(t), "nominal_transitions": str(n), "policy": p}
+            for t, n in ((1_518_795, 1_500_000), (1_450_003, 1_450_000), (1_500_015, 1_500_000))
+            for p in ("greedy", "safe")]
+    kept = one_per_point(rows)
+    assert [(r["transitions"], r["policy"]) for r in kept] == [
+        ("1450003", "greedy"), ("1450003", "safe"), ("1500015", "greedy"), ("1500015", "safe")]
 
 
 def test_bad_inputs_give_clear_errors_and_nonzero_exit(run_dir, tmp_path, capsys):
