@@ -35,9 +35,36 @@ def keep_freed_memory() -> bool:
     return bool(mallopt(m_mmap_threshold, 32 * 1024 * 1024)) and bool(mallopt(m_trim_threshold, 1 << 30))
 
 
+# torch.optim.Optimizer's methods that torch wraps with torch._disable_dynamo
+_DYNAMO_WRAPPED = ("add_param_group", "state_dict", "load_state_dict", "zero_grad")
+
+
+def skip_dynamo_import() -> int:
+    """Keep torch.optim from importing torch._dynamo, a compiler this project never runs.
+
+    Why: torch wraps Optimizer.add_param_group, state_dict, load_state_dict and zero_grad with
+    torch._disable_dynamo, whose wrapper imports torch._dynamo on its first call and caches the
+    "disabled" function as `__dynamo_disable` on the wrapped one.  So constructing the learner's
+    torch.optim.Adam imported it: ~40% of a learner's start (bench/bench_learner_start.py), paid
+    again by every restart after a kill, by the target helper, by every test's learner.  Marking
+    each wrapped function as its own disabled version makes the wrapper call it directly: what
+    disabling dynamo means where nothing is compiled (nothing in the learner is; torch.compile
+    is never called).  Process-wide; harmless where a torch release wraps differently (nothing
+    found to mark: the import just happens).  Returns how many methods it marked."""
+    marked = 0
+    for name in _DYNAMO_WRAPPED:
+        inner = getattr(getattr(torch.optim.Optimizer, name, None), "__wrapped__", None)
+        if inner is not None:
+            if getattr(inner, "__dynamo_disable", None) is None:
+                setattr(inner, "__dynamo_disable", inner)
+            marked += 1
+    return marked
+
+
 def init_learner_process(cfg: AgentConfig) -> None:
     """Set up this process for learner updates: cfg.torch_threads intra-op threads, glibc
-    keeping freed memory, denormals flushed to zero, every learner kernel loaded.
+    keeping freed memory, denormals flushed to zero, torch._dynamo left unimported (skip_dynamo_import),
+    every learner kernel loaded.
 
     Call once at the process entry, before building an EnsembleAgent; calling it again is
     harmless (the kernels are loaded once).  Raises ValueError if cfg.torch_threads < 1."""
@@ -48,6 +75,7 @@ def init_learner_process(cfg: AgentConfig) -> None:
     # Tiny values (Adam moments, near-zero activations) flush to 0 instead of taking the slow
     # denormal path; ~+10% updates/s in bench_system.
     torch.set_flush_denormal(True)
+    skip_dynamo_import()
     # Compile (first time on a machine, ~5 s) or load from numba's disk cache, so the first
     # update is not the one that pays.
     fast_pass.warm_up()

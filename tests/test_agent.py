@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -198,3 +201,31 @@ def test_init_learner_process_sets_threads_and_flush_denormal():
     finally:
         torch.set_num_threads(threads)
         torch.set_flush_denormal(flushed)
+
+
+LEARNER_LIFE = """
+import sys
+sys.path.insert(0, sys.argv[1])
+from learner_helpers import make_batch
+from rpf.common.config import AgentConfig
+from rpf.learner.agent import EnsembleAgent
+from rpf.learner.checkpoint import load_checkpoint, save_checkpoint
+from rpf.learner.process import init_learner_process, skip_dynamo_import
+init_learner_process(AgentConfig(torch_threads=1))
+agent = EnsembleAgent(AgentConfig(n_members=3), seed=1)
+for i in range(3):
+    agent.update(make_batch(agent.k, 16, seed=i))
+save_checkpoint(sys.argv[2], agent, {"updates": 3})
+load_checkpoint(sys.argv[2], EnsembleAgent(AgentConfig(n_members=3), seed=2))
+print(skip_dynamo_import(), "torch._dynamo" in sys.modules)
+"""
+
+
+def test_a_learners_life_never_imports_torch_dynamo(tmp_path):
+    """init_learner_process keeps torch.optim from importing torch._dynamo (process.skip_dynamo_import):
+    through an agent's construction, its updates and a checkpoint saved and loaded, in a fresh
+    interpreter.  If a torch release wraps its optimizer differently this fails, naming it."""
+    out = subprocess.run([sys.executable, "-c", LEARNER_LIFE, str(Path(__file__).parent), str(tmp_path / "c.pt")],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.split() == ["4", "False"], out.stdout + out.stderr[-2000:]
