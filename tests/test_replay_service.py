@@ -483,9 +483,18 @@ def test_another_runs_writer_can_neither_insert_nor_read_status(tmp_path):
         stranger.add(numbered(0, 100))
         assert not stranger.flush(3)                            # never acknowledged
         assert replay_status(client, cfg, timeout=2.0) is None  # its reply is runA's: refused here
+        # Until the service has counted a refusal: on a loaded machine the first puts can precede
+        # the session's route to the service.  The stranger resends (as runB) inside each flush.
+        deadline = time.monotonic() + 60
+        while True:
+            wire.bind_run("runA")
+            st = _wait_status(client, cfg)
+            wire.bind_run("runB")
+            if st["rejected"].get("wrong_run", 0) >= 1 or time.monotonic() > deadline:
+                break
+            assert not stranger.flush(2)                        # still never acknowledged
         stranger.close(flush_timeout=0)
         wire.bind_run("runA")
-        st = _wait_status(client, cfg)
         assert st["size"] == 0 and st["rejected"].get("wrong_run", 0) >= 1, st
         w = ReplayWriter(client, cfg, actor_id=1)
         w.add(numbered(100, 100))
