@@ -18,7 +18,7 @@ from pathlib import Path
 from rpf.common.config import LearnerConfig, RunConfig, load_config
 from rpf.common.run_dir import RunDir, nominal_transitions, transitions_of_checkpoint
 from rpf.common.tensorboard_log import InOrder, RunBoard
-from rpf.evaluation.outputs import read_history, to_float
+from rpf.evaluation.outputs import one_per_point, read_history, to_float
 
 log = logging.getLogger(__name__)
 
@@ -66,12 +66,8 @@ class EvalBoard:
     def points(self) -> list[tuple[int, dict[str, float | None]]]:
         """(nominal step, scalars) of every evaluated checkpoint in history.csv, in step order."""
         by_step: dict[int, dict[str, dict]] = {}
-        for row in read_history(self.run_dir.eval_history):
-            t = _number(row.get("transitions"))
-            if t is None:
-                continue
-            step = nominal_transitions(int(t), self.interval)
-            by_step.setdefault(step, {}).setdefault(row.get("policy", "greedy"), row)   # the first of a point
+        for (step, policy), row in one_per_point(read_history(self.run_dir.eval_history), self.interval).items():
+            by_step.setdefault(step, {})[policy] = row                                  # the first of a point
         out = []
         for step in sorted(by_step):
             rows = by_step[step]

@@ -26,9 +26,9 @@ from rpf.common.c_v_safe import Threshold, read_run_threshold, resolve
 from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import LearnerConfig, RunConfig, load_config
 from rpf.common.episode_seeds import TEST_SEEDS
-from rpf.common.run_dir import RunDir, nominal_transitions
+from rpf.common.run_dir import RunDir
 from rpf.common.spaces import ACTION_NAMES
-from rpf.evaluation.outputs import read_csv, to_float
+from rpf.evaluation.outputs import one_per_point, read_csv, to_float
 from rpf.evaluation.watch import read_history
 from rpf.highway import render
 
@@ -49,10 +49,9 @@ def collect_histories(run_dirs: list[Path], policy: str = "greedy") -> dict[str,
         interval = load_config(layout.config).learner.checkpoint_every if layout.config.exists() else \
             LearnerConfig().checkpoint_every
         per_algo: dict[str, dict[int, dict]] = defaultdict(dict)
-        for row in sorted(read_history(layout.eval_history), key=lambda r: to_float(r.get("transitions"))):
-            if row.get("policy", "greedy") == policy and row.get("transitions", "") not in ("", "nan"):
-                point = nominal_transitions(int(float(row["transitions"])), interval)
-                per_algo[row["algo"]].setdefault(point, row)
+        for (point, row_policy), row in one_per_point(read_history(layout.eval_history), interval).items():
+            if row_policy == policy:
+                per_algo[row["algo"]][point] = row
         for algo, rows in per_algo.items():
             groups[algo].append(rows)
     return dict(groups)

@@ -16,7 +16,7 @@ from typing import Any
 
 from rpf.common.atomic import atomic_write
 from rpf.common.config import EnvConfig, RunConfig, load_config
-from rpf.common.run_dir import RunDir
+from rpf.common.run_dir import RunDir, nominal_transitions
 
 log = logging.getLogger(__name__)
 CACHE_VERSION = 1
@@ -123,17 +123,19 @@ def read_history(path: Path) -> list[dict[str, str]]:
     return [r for r in read_csv(path) if r.get("checkpoint") and None not in r.values()]
 
 
-def one_per_point(rows: Iterable[dict[str, str]]) -> list[dict[str, str]]:
-    """history.csv rows, one per (nominal evaluation point, policy), in point order: of two rows
-    at one point (a checkpoint written at a stop or update-triggered beside the interval's) the
-    one of fewer transitions, nearest the point, as the figures and TensorBoard keep it."""
+def one_per_point(rows: Iterable[dict[str, str]], interval: int | None = None) -> dict[tuple[int, str], dict[str, str]]:
+    """history.csv rows by (nominal evaluation point, policy), in point order: of two rows at one
+    point (a checkpoint written at a stop or update-triggered beside the interval's) the one of
+    fewer transitions, nearest the point.  The point is common/run_dir.nominal_transitions of the
+    row's transitions with `interval` where given, else the row's nominal_transitions column."""
     kept: dict[tuple[int, str], dict[str, str]] = {}
     for r in sorted(rows, key=lambda r: to_float(r.get("transitions"))):
-        point = r.get("nominal_transitions") or r.get("transitions")
-        if point in (None, "", "nan"):
+        t = to_float(r.get("transitions") if interval else (r.get("nominal_transitions") or r.get("transitions")))
+        if math.isnan(t):
             continue
-        kept.setdefault((int(float(point)), r.get("policy", "greedy")), r)
-    return [kept[k] for k in sorted(kept)]
+        point = nominal_transitions(int(t), interval) if interval else int(t)
+        kept.setdefault((point, r.get("policy", "greedy")), r)
+    return {k: kept[k] for k in sorted(kept)}
 
 
 def to_float(value: Any) -> float:

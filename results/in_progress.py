@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.resumable:
             keep_resumable(layout, out)
         rows = [r for r in read_history(layout.eval_history) if r["policy"] == "greedy"]
-        by_nominal = {int(r["nominal_transitions"]): r for r in one_per_point(rows)}   # the earlier of a point
+        by_nominal = {n: r for (n, _), r in one_per_point(rows).items()}       # the earlier of a point
         print(f"\n{run.name}: {len(rows)} evaluations, newest at {int(rows[-1]['transitions']):,} transitions")
         print("| transitions | collision-free | normalised return | c_v mean | c_v p99 |")
         print("| --- | --- | --- | --- | --- |")

@@ -74,7 +74,7 @@ def history_table(name: str, run: Path) -> None:
     emit(f"\n{name}: evaluation on the test episodes (greedy)")
     emit("| transitions | collision-free | normalised return | c_v mean | c_v p99 |")
     emit("| --- | --- | --- | --- | --- |")
-    rows = [r for r in one_per_point(read_history(RunDir(run).eval_history)) if r.get("policy", "greedy") == "greedy"]
+    rows = [r for (_, policy), r in one_per_point(read_history(RunDir(run).eval_history)).items() if policy == "greedy"]
     for r in rows:
         emit(f"| {int(r['nominal_transitions'] or r['transitions']):,} | {float(r['collision_free_share']):.2f} | "
               f"{float(r['normalised_return']):.3f} | {float(r['cv_mean']):.4f} | {float(r['cv_p99']):.4f} |")

@@ -172,7 +172,8 @@ def test_one_row_per_evaluation_point_the_one_nearest_it():
     rows = [{"checkpoint": f"ckpt_{t:010d}.pt", "transitions": str(t), "nominal_transitions": str(n), "policy": p}
             for t, n in ((1_518_795, 1_500_000), (1_450_003, 1_450_000), (1_500_015, 1_500_000))
             for p in ("greedy", "safe")]
-    kept = one_per_point(rows)
+    kept = list(one_per_point(rows).values())
+    assert list(one_per_point(rows, interval=50_000)) == list(one_per_point(rows))      # same points either way
     assert [(r["transitions"], r["policy"]) for r in kept] == [
         ("1450003", "greedy"), ("1450003", "safe"), ("1500015", "greedy"), ("1500015", "safe")]
 
