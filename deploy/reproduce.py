@@ -9,8 +9,9 @@ Each run of the grid is an ordinary `rpf-train` run in ROOT/<algo>_seed<seed> (5
 the paper's settings unless --set says otherwise), started with --resume whenever its directory
 holds a run already: so the command run again after an interruption, a kill or a reboot goes on
 where each run stopped, and a finished run (its learner reached learner.total_transitions) is
-left alone.  Runs go one after the other, or N at a time (default: one per 4 cores), each on
-ports of its own.  When every run is done, results/make_results.py regenerates the results
+left alone.  Runs go seed-major (seed 0 of every algorithm, then seed 1), the ones already started
+first, one after the other or N at a time (default: one per 4 cores); the second at once listens
+on the configured ports + 10, the third + 20.  When every run is done, results/make_results.py regenerates the results
 (models, curves, calibrations, threshold sweep, OOD, figures, tables.md, the fingerprint) from
 the grid, into results/ or --results-out.  --status prints per run: transitions done, the recent
 rate, the ETA and the newest evaluation.  Ctrl-C (or SIGTERM) stops the running runs cleanly
@@ -102,8 +103,17 @@ def parse_arm(text: str) -> tuple[str, tuple[str, ...]]:
 
 def grid(root: Path, algos: list[str], seeds: list[int],
          arms: list[tuple[str, tuple[str, ...]]] | None = None) -> list[GridRun]:
-    """Every algo x seed (x arm) of the grid, in that order."""
-    return [GridRun(a, s, root, arm, sets) for arm, sets in (arms or [("", ())]) for a in algos for s in seeds]
+    """Every algo x seed (x arm) of the grid, seed-major: seed 0 of every algorithm before seed 1,
+    so the first comparison between the algorithms is there as early as the grid allows."""
+    return [GridRun(a, s, root, arm, sets) for arm, sets in (arms or [("", ())]) for s in seeds for a in algos]
+
+
+def shift_port(endpoint: str, offset: int) -> str:
+    """PROTO/HOST:PORT with PORT + offset (a second run at once listens beside the configured ports)."""
+    head, sep, port = endpoint.rpartition(":")
+    if not sep or not port.isdigit():
+        raise ConfigError(f"endpoint {endpoint!r}: expected PROTO/HOST:PORT to give a second run ports of its own")
+    return f"{head}:{int(port) + offset}"
 
 
 def status_rows(runs: list[GridRun], cfg: RunConfig) -> list[dict]:
@@ -148,9 +158,10 @@ def train_argv(r: GridRun, slot: int, cfg_path: str | None, overrides: list[str]
         argv += ["--config", cfg_path]
     for o in [*overrides, *r.arm_sets]:
         argv += ["--set", o]
-    if slot:                                # a second run at once: ports of its own
-        argv += ["--set", f"transport.replay_listen=tcp/127.0.0.1:{7447 + 10 * slot}",
-                 "--set", f"transport.learner_listen=tcp/127.0.0.1:{7448 + 10 * slot}"]
+    if slot:                                # a second run at once: the configured ports + 10 per slot
+        for key in ("replay_listen", "learner_listen"):
+            eps = ",".join(shift_port(e, 10 * slot) for e in getattr(base.transport, key))
+            argv += ["--set", f"transport.{key}={eps}"]
         if base.metrics.base_port:
             argv += ["--set", f"metrics.base_port={base.metrics.base_port + 100 * slot}"]
     if r.dir.config.exists():
@@ -158,10 +169,17 @@ def train_argv(r: GridRun, slot: int, cfg_path: str | None, overrides: list[str]
     return argv
 
 
+def pending(runs: list[GridRun], cfg: RunConfig) -> list[GridRun]:
+    """The unfinished runs in the order they go: those already started first (what a grid run again
+    was doing goes on before anything new starts), otherwise in grid order."""
+    todo = [r for r in runs if not r.done(cfg)]
+    return sorted(todo, key=lambda r: not r.dir.config.exists())
+
+
 def run_grid(runs: list[GridRun], cfg: RunConfig, cfg_path: str | None, overrides: list[str], parallel: int,
              shutdown: ShutdownFlag) -> int:
     """Every unfinished run, `parallel` at a time; 0 when all are done."""
-    todo = [r for r in runs if not r.done(cfg)]
+    todo = pending(runs, cfg)
     for r in runs:
         if r not in todo:
             log.info("%s: done (%d transitions)", r.name, r.transitions())
