@@ -32,11 +32,13 @@ COLUMNS = (("collision_free_share", "collision-free", ".2f"), ("normalised_retur
 
 
 def points(run: Path) -> dict[int, dict]:
-    """nominal evaluation point -> the greedy history row (the first of a point)."""
+    """nominal evaluation point -> the greedy history row (the first of a point), from a run directory
+    or from its copy under results/runs/ (history.csv and config.toml side by side)."""
     layout = RunDir(run)
     every = load_config(layout.config).learner.checkpoint_every
+    history = layout.eval_history if layout.eval_history.is_file() else run / "history.csv"
     out: dict[int, dict] = {}
-    for r in read_history(layout.eval_history):
+    for r in read_history(history):
         if r.get("policy", "greedy") == "greedy" and r.get("transitions"):
             out.setdefault(nominal_transitions(int(float(r["transitions"])), every), r)
     return out

@@ -11,8 +11,8 @@ RPF and DQN runs: the safe policy on the 100 test episodes over a range of thres
 (results/ood/), the figures (results/figures/), and the fingerprint the reproduction test
 checks (results/expected.json, evaluation/reproduce.py).  Prints the tables RESULTS.md quotes and
 writes them to OUT/tables.md (generated: with two or more seeds per algorithm, the seed spread of
-results/seed_spread.py too).  --out writes all of it elsewhere (the tests do), --episodes
-calibrates and sweeps on the first N test episodes only.
+results/seed_spread.py too; then results/headline.py's table and its three expectations).  --out
+writes all of it elsewhere (the tests do), --episodes calibrates and sweeps on the first N test episodes only.
 
 Every shipped RPF model is calibrated the paper's way (common/c_v_safe.py: twice the mean c_v of
 the chosen action on the test episodes, the paper: settled near 0.01 -> 0.02) and carries its
@@ -117,6 +117,18 @@ def seed_spread_lines(rpf: list[str], dqn: list[str]) -> None:
                 emit(line)
 
 
+def headline_lines(runs: list[str]) -> None:
+    """Issue 25's headline per algorithm and seed, and its three expectations (results/headline.py)."""
+    from headline import headline
+
+    emit()
+    try:
+        for line in headline([Path(r) for r in runs]):
+            emit(line)
+    except SystemExit as e:                 # a run without a greedy evaluation: say so, make the rest
+        emit(f"headline: {e}")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rpf", action="append", required=True, help="an RPF run directory (repeatable)")
@@ -158,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         emit(f"| {r['case']} | {r['agent']} | {r['collision']} | {r['off_road']} | {r['steps']} | "
              f"{r['min_gap']:.1f} | {r['fallbacks']} |")
     seed_spread_lines(a.rpf, a.dqn)
+    headline_lines([*a.rpf, *a.dqn])
     # the output folder itself as the last "run": its ood/ folder gives the OOD figures
     made = make_figures([*(Path(r) for r in [*a.rpf, *a.dqn]), out], out / "figures", cfg, gif=not a.no_gif)
     print(f"\n{len(made)} figures in {out / 'figures'}")
