@@ -71,7 +71,9 @@ def test_the_grid_resumes_after_an_interruption_and_ends_in_results(tmp_path):
     assert read_calibration(results / "models" / "rpf_seed0.pt") is not None
     expected = json.loads((results / "expected.json").read_text())
     assert expected["models"] == {"rpf": "results/models/rpf_seed0.pt", "dqn": "results/models/dqn_seed0.pt"}
-    assert "rpf_seed0: evaluation on the test episodes" in (results / "tables.md").read_text()
+    tables = (results / "tables.md").read_text()
+    assert "rpf_seed0: evaluation on the test episodes" in tables
+    assert "seed 0: RPF overestimation ratio" in tables and "seed 0: RPF normalised return" in tables, tables
     # a finished grid is left alone: nothing started, only the results again
     assert subprocess.run(_argv(tmp_path, "--no-results"), capture_output=True, text=True, timeout=120).returncode == 0
     assert "rpf_seed0: done" in (tmp_path / "grid" / "reproduce.log").read_text()
