@@ -1,12 +1,16 @@
 """Commit a long run's curves while it is still going (the guide: results as they arrive).
 
-    .venv/bin/python results/in_progress.py runs/rpf5m_s0 [...] [--resumable]
+    .venv/bin/python results/in_progress.py runs/rpf5m_s0 [...] [--resumable] [--figures DIR]
     .venv/bin/python results/in_progress.py --restore results/runs/rpf5m_s0 runs/rpf5m_s0
 
 Per run: eval/history.csv, config.toml and a training curve (episodes.csv per 50,000
 transitions) go to results/runs/<run name>/ (the shipped models change only with
 make_results.py); prints the evaluation table RESULTS.md quotes (one row per nominal evaluation
 point; a stop-and-resume adds an extra row at the stop's transition count).
+
+--figures DIR draws the curves over training of the runs given, side by side (the learning curves,
+c_v of the chosen action, value calibration: evaluation/figures.py, as make_results.py draws them
+for finished runs).
 
 --resumable also keeps the run's newest checkpoint (and its c_v_safe calibration) and episodes.csv
 there, ~2 MB, so that a session on another machine can go on with the run: --restore copies them
@@ -22,7 +26,15 @@ import sys
 from pathlib import Path
 
 from rpf.common.c_v_safe import calibration_path
+from rpf.common.config import load_config
 from rpf.common.run_dir import RunDir
+from rpf.evaluation.figures import (
+    collect_histories,
+    plot_cv_evolution,
+    plot_learning_curves,
+    plot_value_calibration,
+    run_threshold,
+)
 from rpf.evaluation.outputs import one_per_point, write_csv
 from rpf.evaluation.watch import read_history
 from rpf.learner.episode_log import training_curve
@@ -37,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--resumable", action="store_true", help="keep the newest checkpoint and episodes.csv too")
     p.add_argument("--restore", action="store_true", help="copy a kept run (FROM) into a run directory (TO)")
     p.add_argument("--out", type=Path, default=RESULTS / "runs", help="where the runs go (default: results/runs)")
+    p.add_argument("--figures", type=Path, help="draw the curves over training of these runs into DIR")
     args = p.parse_args(argv)
     if args.restore:
         return restore(Path(args.runs[0]), Path(args.runs[1]))
@@ -61,7 +74,20 @@ def main(argv: list[str] | None = None) -> int:
             if n % args.every == 0 or n == max(by_nominal):
                 print(f"| {n:,} | {float(r['collision_free_share']):.2f} | {float(r['normalised_return']):.3f} "
                       f"| {float(r['cv_mean']):.3f} | {float(r['cv_p99']):.3f} |")
+    if args.figures:
+        for path in curves(list(map(Path, args.runs)), args.figures):
+            print(f"figure {path}")
     return 0
+
+
+def curves(runs: list[Path], out: Path) -> list[Path]:
+    """The figures over training of runs still going (no models, no OOD cases, no episode GIF)."""
+    cfg = load_config(RunDir(runs[0]).config)
+    groups = collect_histories(runs)
+    out.mkdir(parents=True, exist_ok=True)
+    return [plot_learning_curves(groups, out / "learning_curves.png"),
+            plot_cv_evolution(groups, out / "cv_evolution.png", run_threshold(cfg, runs)),
+            plot_value_calibration(groups, out / "value_calibration.png", cfg.agent.gamma)]
 
 
 def keep_resumable(layout: RunDir, out: Path) -> None:
