@@ -195,6 +195,9 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
                 "fallback_share", "auroc_step_chosen", "auroc_episode", "median_warning_s")
         for row in rows:
             print(json.dumps(io.json_ready({k: row.get(k) for k in keys})))
+        from rpf.evaluation.ood_stats import table_lines
+
+        print("\n".join(table_lines(rows)))
         return 0
     if args.sumo_driver:
         summary = _evaluate_sumo_driver(cfg, out_dir, args, stop, io)

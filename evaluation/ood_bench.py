@@ -164,6 +164,7 @@ class Bench:
         meta = {"rpf": str(self.rpf.path), "dqn": str(self.dqn.path) if self.dqn else None,
                 "instances": self.n, "seed": self.seed, **self.threshold.as_dict(), "sweep": list(SWEEP)}
         write_json(out / "summary.json", {"meta": meta, "rows": rows})
+        (out / "table.md").write_text("\n".join(st.table_lines(rows)) + "\n")
         from rpf.evaluation.ood_figures import bench_figures
 
         bench_figures(out, res, rows, list(self.items), self.threshold.value)

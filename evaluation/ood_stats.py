@@ -106,3 +106,47 @@ def detector_fields(novel: list[dict[str, Any]], in_dist: list[dict[str, Any]]) 
     return {"auroc_step_chosen": auroc(steps(novel, "cv_chosen"), steps(in_dist, "cv_chosen")),
             "auroc_step_max": auroc(steps(novel, "cv_max"), steps(in_dist, "cv_max")),
             "auroc_episode": auroc(episodes(novel), episodes(in_dist))}
+
+
+FAMILY_LABELS = {"in_distribution": "in distribution"}
+TABLE_POLICIES = (("dqn", "DQN"), ("rpf_greedy", "RPF greedy"), ("rpf_safe", "RPF safe"),
+                  ("sumo_driver", "SUMO driver"))
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, (int, float)) and math.isfinite(v)
+
+
+def rate_cell(row: dict[str, Any] | None, name: str = "collision_rate") -> str:
+    """0.010 [0.003, 0.036]: the rate and its Wilson interval (an end at 0 or 1 printed as such)."""
+    if row is None or not _finite(row.get(name)):
+        return "–"
+    lo, hi = row[f"{name}_ci_low"], row[f"{name}_ci_high"]
+    ends = ["0" if v == 0 else "1" if v == 1 else f"{v:.3f}" for v in (lo, hi)]
+    return f"{row[name]:.3f} [{ends[0]}, {ends[1]}]"
+
+
+def table_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """summary.json's rows as the per-family table RESULTS.md quotes: collision (or off-road) rate
+    per policy with its interval; AUROC of RPF greedy's c_v (step chosen / step max / episode), and
+    the share of its conflicts warned of (c_v of the chosen action at c_v_safe) with the median lead."""
+    by = {(r["family"], r["policy"]): r for r in rows}
+    families = list(dict.fromkeys(r["family"] for r in rows))
+    safe = next((r.get("c_v_safe") for r in rows if r["policy"] == "rpf_safe"), None)
+    labels = [f"{label} ({safe:g})" if p == "rpf_safe" and _finite(safe) else label for p, label in TABLE_POLICIES]
+    lines = ["| family | " + " | ".join(labels) + " | AUROC of c_v: step chosen / step max / episode "
+             "| warned before the first conflict |", "|" + " --- |" * (len(labels) + 3)]
+    for f in families:
+        cells = [rate_cell(by.get((f, p))) for p, _ in TABLE_POLICIES]
+        g = by.get((f, "rpf_greedy"), {})
+        aurocs = [g.get(k) for k in ("auroc_step_chosen", "auroc_step_max", "auroc_episode")]
+        auroc_cell = " / ".join(f"{a:.2f}" if _finite(a) else "–" for a in aurocs) if any(map(_finite, aurocs)) \
+            else "–"
+        warned = g.get("warned_share")
+        if f == "in_distribution" or not _finite(warned):
+            warned_cell = "–"
+        else:
+            med = g.get("median_warning_s")
+            warned_cell = f"{warned:.0%}" + (f" (median {med:g} s)" if _finite(med) else "")
+        lines.append(f"| {FAMILY_LABELS.get(f, f)} | " + " | ".join(cells) + f" | {auroc_cell} | {warned_cell} |")
+    return lines

@@ -99,5 +99,20 @@ def test_a_few_real_instances_per_family_with_the_shipped_models(tmp_path):
         assert (tmp_path / "instances" / f"{f}.toml").exists()
     assert by[(IN_DIST, "rpf_greedy")]["instances"] == 4                      # 2 test + 2 fresh episodes
     assert (tmp_path / "roc.png").exists() and (tmp_path / "sweep.png").exists()
+    table = (tmp_path / "table.md").read_text().splitlines()
+    assert table[0].startswith("| family | DQN | RPF greedy | RPF safe (0.098) | SUMO driver |")
+    assert [line.split(" | ")[0] for line in table[2:]] == ["| standstill", "| speeding", "| oncoming",
+                                                            "| in distribution"]
     # resumable: a second run finds every (family, policy) done and only summarises
     assert bench.run(tmp_path, ShutdownFlag(), progress=False) == rows
+
+
+def test_the_table_in_results_md_is_the_one_the_committed_summary_gives():
+    """RESULTS.md quotes ood_bench/earlier_build_seed0's table: it is what table_lines makes of the
+    summary.json beside it, word for word (the 5M models' table is made the same way)."""
+    summary = json.loads((REPO / "results" / "ood_bench" / "earlier_build_seed0" / "summary.json").read_text())
+    lines = st.table_lines(summary["rows"])
+    results_md = (REPO / "results" / "RESULTS.md").read_text()
+    assert "\n".join(lines) in results_md
+    assert lines[2] == ("| standstill | 0.000 [0, 0.019] | 0.010 [0.003, 0.036] | 0.005 [0.001, 0.028] | "
+                        "0.000 [0, 0.019] | 0.52 / 0.65 / 0.64 | 12% (median 1 s) |")
