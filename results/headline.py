@@ -11,7 +11,8 @@ that has both algorithms
   the same greedy policy, evaluation/value_calibration.py);
 - RPF's lane changes per test episode within 2x DQN's;
 - RPF's normalised return >= DQN's;
-each "holds" or "refuted" on the figures printed beside it.  These are the issue's expectations, to
+each "holds" or "refuted" on the figures printed beside it; then, as context (one evaluation is
+noisy), each run's mean and range over its last 5 evaluations up to the point.  These are the issue's expectations, to
 be shown or refuted, not criteria that chose anything.  `updates` is the learner's count: a run
 restored on another machine refills replay to learning_starts without updating (docs/training.md).
 """
@@ -30,6 +31,7 @@ from rpf.evaluation.outputs import to_float
 
 RATIO_MAX = 1.3
 LANE_CHANGE_FACTOR = 2.0
+WINDOW = 5                   # evaluations (250k at the paper's interval) in the context lines
 
 
 def header() -> list[str]:
@@ -70,6 +72,24 @@ def checks(at_point: dict[tuple[str, int], dict]) -> list[str]:
     return out
 
 
+def window_lines(evaluated: dict[tuple[str, int], dict[int, dict]], names: dict[tuple[str, int], str],
+                 point: int, n: int = WINDOW) -> list[str]:
+    """Context for the checks: one evaluation is noisy (DQN's return moves by ~0.1 between points), so
+    per run the mean and range of the three quantities over its last n evaluations up to the point."""
+    out = []
+    for key in sorted(evaluated):
+        pts = sorted(t for t in evaluated[key] if t <= point)[-n:]
+        parts = []
+        for column, label, fmt in (("normalised_return", "normalised return", ".3f"),
+                                   ("lane_changes_per_episode", "lane changes / episode", ".2f"),
+                                   ("overestimation_ratio", "overestimation ratio", ".2f")):
+            vals = [v for t in pts if math.isfinite(v := to_float(evaluated[key][t].get(column)))]
+            if vals:
+                parts.append(f"{label} {sum(vals) / len(vals):{fmt}} ({min(vals):{fmt}}–{max(vals):{fmt}})")
+        out.append(f"{names[key]}, the {len(pts)} evaluations {pts[0]:,}–{pts[-1]:,}: " + ", ".join(parts))
+    return out
+
+
 def headline(runs: list[Path], at: int | None = None) -> list[str]:
     """The lines this script prints (a test reads them)."""
     evaluated: dict[tuple[str, int], dict[int, dict]] = {}
@@ -97,7 +117,8 @@ def headline(runs: list[Path], at: int | None = None) -> list[str]:
     lines += ["", f"At {point:,} transitions, the largest point every run has reached"
               if at is None else f"At {point:,} transitions", *header()]
     lines += [row_line(names[k], point, at_point[k]) for k in sorted(at_point)]
-    return lines + ["", *checks(at_point)]
+    return lines + ["", *checks(at_point), "", "Mean (range) over the last evaluations up to that point:",
+                    *window_lines(evaluated, names, point)]
 
 
 def main(argv: list[str] | None = None) -> int:
