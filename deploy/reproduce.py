@@ -11,11 +11,12 @@ holds a run already: so the command run again after an interruption, a kill or a
 where each run stopped, and a finished run (its learner reached learner.total_transitions) is
 left alone.  Runs go seed-major (seed 0 of every algorithm, then seed 1), the ones already started
 first, one after the other or N at a time (default: one per 4 cores); the second at once listens
-on the configured ports + 10, the third + 20.  When every run is done, results/make_results.py regenerates the results
-(models, curves, calibrations, threshold sweep, OOD, figures, tables.md, the fingerprint) from
-the grid, into results/ or --results-out.  --status prints per run: transitions done, the recent
-rate, the ETA and the newest evaluation.  Ctrl-C (or SIGTERM) stops the running runs cleanly
-(each writes its final checkpoint) and exits 130 (143); a run that fails ends the grid with exit 1.
+on the configured ports + 10, the third + 20.  When every run is done, results/make_results.py
+regenerates the results (models, curves, calibrations, threshold sweep, OOD, figures, tables.md,
+the fingerprint) from the grid, into results/ or --results-out.  --status prints per run:
+transitions done, the recent rate, the ETA and the newest evaluation.  Ctrl-C (or SIGTERM) stops
+the running runs cleanly (each writes its final checkpoint) and exits 130 (143); a run that fails
+ends the grid with exit 1.
 """
 from __future__ import annotations
 
