@@ -12,8 +12,8 @@ that has both algorithms
 - RPF's lane changes per test episode within 2x DQN's;
 - RPF's normalised return >= DQN's;
 each "holds" or "refuted" on the figures printed beside it; then, as context (one evaluation is
-noisy), each run's mean and range over its last 5 evaluations up to the point.  These are the issue's expectations, to
-be shown or refuted, not criteria that chose anything.  `updates` is the learner's count: a run
+noisy), each run's mean and range over its last 5 evaluations up to the point.  These are the
+issue's expectations, to be shown or refuted, not criteria that chose anything.  `updates` is the learner's count: a run
 restored on another machine refills replay to learning_starts without updating (docs/training.md).
 """
 from __future__ import annotations
