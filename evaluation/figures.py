@@ -254,20 +254,26 @@ def run_threshold(cfg: RunConfig, run_dirs: list[Path]) -> Threshold:
     return resolve(cfg.agent)
 
 
+def curves_over_training(run_dirs: list[Path], out_dir: Path, cfg: RunConfig) -> list[Path]:
+    """The learning curves, c_v of the chosen action and value calibration over training, the runs
+    side by side (what results/in_progress.py draws for runs still going); [] without history rows."""
+    groups = collect_histories(run_dirs)
+    if not groups:
+        log.warning("no eval/history.csv rows in %s: no learning curves", [str(d) for d in run_dirs])
+        return []
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return [plot_learning_curves(groups, out_dir / "learning_curves.png"),
+            plot_cv_evolution(groups, out_dir / "cv_evolution.png", run_threshold(cfg, run_dirs)),
+            plot_value_calibration(groups, out_dir / "value_calibration.png", cfg.agent.gamma)]
+
+
 def make_figures(run_dirs: list[Path], out_dir: Path, cfg: RunConfig, gif: bool = True) -> list[Path]:
     """All figures the runs' files allow; returns the paths written.  Opens a HighwayEnv (for
     the test-episode GIF): call it while no other is open in this process."""
     missing = [str(d) for d in run_dirs if not Path(d).is_dir()]
     if missing:
         raise FileNotFoundError(f"run directory not found: {', '.join(missing)}")
-    groups = collect_histories(run_dirs)
-    made: list[Path] = []
-    if groups:
-        made.append(plot_learning_curves(groups, out_dir / "learning_curves.png"))
-        made.append(plot_cv_evolution(groups, out_dir / "cv_evolution.png", run_threshold(cfg, run_dirs)))
-        made.append(plot_value_calibration(groups, out_dir / "value_calibration.png", cfg.agent.gamma))
-    else:
-        log.warning("no eval/history.csv rows in %s: no learning curves", [str(d) for d in run_dirs])
+    made = curves_over_training(run_dirs, out_dir, cfg)
     for d in run_dirs:
         if RunDir(d).ood_dir.is_dir():
             made += ood_figures(RunDir(d).ood_dir, out_dir, cfg, gif)

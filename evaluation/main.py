@@ -187,7 +187,8 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
                       args.bench_seed, args.c_v_safe)
         logger.info("ood-bench: %d instances per family, seed %d, c_v_safe %s", args.instances, args.bench_seed,
                     bench.threshold)
-        rows = bench.run(Path(args.out) if args.out else base.root / "ood_bench", stop, progress=not args.no_progress)
+        bench_out = Path(args.out) if args.out else base.root / "ood_bench"
+        rows = bench.run(bench_out, stop, progress=not args.no_progress)
         if rows is None:
             logger.warning("interrupted by %s: run the same command again to go on", stop.signal_name)
             return stop.exit_code(130)
@@ -195,9 +196,7 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
                 "fallback_share", "auroc_step_chosen", "auroc_episode", "median_warning_s")
         for row in rows:
             print(json.dumps(io.json_ready({k: row.get(k) for k in keys})))
-        from rpf.evaluation.ood_stats import table_lines
-
-        print("\n".join(table_lines(rows)))
+        print((bench_out / "table.md").read_text(), end="")
         return 0
     if args.sumo_driver:
         summary = _evaluate_sumo_driver(cfg, out_dir, args, stop, io)

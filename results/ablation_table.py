@@ -21,8 +21,8 @@ import sys
 from pathlib import Path
 
 from rpf.common.config import load_config
-from rpf.common.run_dir import RunDir, nominal_transitions
-from rpf.evaluation.outputs import read_history, to_float
+from rpf.common.run_dir import RunDir
+from rpf.evaluation.outputs import one_per_point, read_history, to_float
 
 COLUMNS = (("collision_free_share", "collision-free", ".2f"), ("normalised_return", "normalised return", ".3f"),
            ("lane_changes_per_episode", "lane changes / episode", ".2f"),
@@ -37,11 +37,8 @@ def points(run: Path) -> dict[int, dict]:
     layout = RunDir(run)
     every = load_config(layout.config).learner.checkpoint_every
     history = layout.eval_history if layout.eval_history.is_file() else run / "history.csv"
-    out: dict[int, dict] = {}
-    for r in read_history(history):
-        if r.get("policy", "greedy") == "greedy" and r.get("transitions"):
-            out.setdefault(nominal_transitions(int(float(r["transitions"])), every), r)
-    return out
+    return {point: r for (point, policy), r in one_per_point(read_history(history), every).items()
+            if policy == "greedy"}
 
 
 def mean_at(rows: dict[int, dict], at: list[int], column: str) -> float:

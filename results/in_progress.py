@@ -28,13 +28,7 @@ from pathlib import Path
 from rpf.common.c_v_safe import calibration_path
 from rpf.common.config import load_config
 from rpf.common.run_dir import RunDir
-from rpf.evaluation.figures import (
-    collect_histories,
-    plot_cv_evolution,
-    plot_learning_curves,
-    plot_value_calibration,
-    run_threshold,
-)
+from rpf.evaluation.figures import curves_over_training
 from rpf.evaluation.outputs import one_per_point, write_csv
 from rpf.evaluation.watch import read_history
 from rpf.learner.episode_log import training_curve
@@ -75,19 +69,11 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"| {n:,} | {float(r['collision_free_share']):.2f} | {float(r['normalised_return']):.3f} "
                       f"| {float(r['cv_mean']):.3f} | {float(r['cv_p99']):.3f} |")
     if args.figures:
-        for path in curves(list(map(Path, args.runs)), args.figures):
+        runs = list(map(Path, args.runs))
+        for path in curves_over_training(runs, args.figures, load_config(RunDir(runs[0]).config)):
             print(f"figure {path}")
     return 0
 
-
-def curves(runs: list[Path], out: Path) -> list[Path]:
-    """The figures over training of runs still going (no models, no OOD cases, no episode GIF)."""
-    cfg = load_config(RunDir(runs[0]).config)
-    groups = collect_histories(runs)
-    out.mkdir(parents=True, exist_ok=True)
-    return [plot_learning_curves(groups, out / "learning_curves.png"),
-            plot_cv_evolution(groups, out / "cv_evolution.png", run_threshold(cfg, runs)),
-            plot_value_calibration(groups, out / "value_calibration.png", cfg.agent.gamma)]
 
 
 def keep_resumable(layout: RunDir, out: Path) -> None:

@@ -12,7 +12,8 @@ RPF and DQN runs: the safe policy on the 100 test episodes over a range of thres
 checks (results/expected.json, evaluation/reproduce.py).  Prints the tables RESULTS.md quotes and
 writes them to OUT/tables.md (generated: with two or more seeds per algorithm, the seed spread of
 results/seed_spread.py too; then results/headline.py's table and its three expectations).  --out
-writes all of it elsewhere (the tests do), --episodes calibrates and sweeps on the first N test episodes only.
+writes all of it elsewhere (the tests do), --episodes calibrates and sweeps on the first N test
+episodes only.
 
 Every shipped RPF model is calibrated the paper's way (common/c_v_safe.py: twice the mean c_v of
 the chosen action on the test episodes, the paper: settled near 0.01 -> 0.02) and carries its
