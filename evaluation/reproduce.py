@@ -34,6 +34,7 @@ from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import RunConfig
 from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.evaluation.ood_suite import run_ood_suite
+from rpf.evaluation.value_calibration import value_env_config
 from rpf.evaluation.watch import CheckpointEvaluator
 from rpf.highway.env import HighwayEnv
 
@@ -48,6 +49,9 @@ OOD_KEYS = ("case", "agent", "collision", "off_road", "steps", "return", "min_ga
 
 
 REL_TOL = 1e-6          # floats: ample for the 1e-8 drift of another CPU's kernels, far below any real change
+# a decision whose best and runner-up are this close (relative) is a tie at float32 precision: a one-ulp
+# change of every weight moved the mean Q of an action by up to 4.5e-5 relative (DQN; RPF 1.2e-5)
+TIE_TOL = 1e-4
 AGENTS = (("rpf_greedy", "rpf", "greedy"), ("rpf_safe", "rpf", "safe"), ("dqn", "dqn", "greedy"))
 
 
@@ -99,32 +103,81 @@ def compare(got: Any, want: Any, where: str = "") -> list[str]:
     return []
 
 
+def _step_margin(step, rule: str, threshold: float) -> tuple[float, float]:
+    """(q_gap, c_v_gap) of one recorded decision: the best against the runner-up action's mean Q
+    relative to the best (among the actions the safe rule allows, for safe), and for the safe
+    rule the smallest |c_v - c_v_safe| / c_v_safe over all actions (inf where undefined)."""
+    q, cv = np.asarray(step.q_mean), np.asarray(step.cv)
+    allowed = cv < threshold if rule == "safe" else np.ones_like(q, dtype=bool)
+    c_v_gap = math.inf
+    if rule == "safe" and np.isfinite(cv).any():
+        c_v_gap = float(np.nanmin(np.abs(cv - threshold))) / threshold
+    top = np.sort(q[allowed])[::-1]
+    q_gap = float((top[0] - top[1]) / max(abs(top[0]), 1e-12)) if top.size > 1 else math.inf
+    return q_gap, c_v_gap
+
+
+def _actors(rpf_checkpoint: Path, dqn_checkpoint: Path, cfg: RunConfig, threshold):
+    for agent, algo, rule in AGENTS:
+        ck = read_acting_checkpoint(rpf_checkpoint if algo == "rpf" else dqn_checkpoint)
+        yield agent, rule, PolicyActor(ck.net, rule, cfg.agent, c_v_safe=threshold, legal_lanes=ck.legal_lanes)
+
+
 def decision_margins(rpf_checkpoint: Path, dqn_checkpoint: Path, cfg: RunConfig,
                      c_v_safe: float | None = None) -> dict[str, dict[str, float]]:
     """How close the fingerprint's test-episode decisions came to going the other way, per agent:
-    the smallest gap between the best and the runner-up action's score relative to the best
-    (`q_gap`: mean Q for greedy; among the actions the safe rule allows, for safe), and for the
-    safe rule the smallest |c_v - c_v_safe| / c_v_safe over all actions (`c_v_gap`: an action
-    whose c_v sits at the threshold can be allowed on one CPU and not on another)."""
+    the smallest `q_gap` and, for the safe rule, `c_v_gap` of _step_margin over their steps (an
+    action whose c_v sits at the threshold can be allowed on one CPU and not on another)."""
     threshold = resolve(cfg.agent, c_v_safe, read_acting_checkpoint(rpf_checkpoint).calibration)
     out: dict[str, dict[str, float]] = {}
     env = HighwayEnv(cfg.env)
     try:
-        for agent, algo, rule in AGENTS:
-            ck = read_acting_checkpoint(rpf_checkpoint if algo == "rpf" else dqn_checkpoint)
-            actor = PolicyActor(ck.net, rule, cfg.agent, c_v_safe=threshold, legal_lanes=ck.legal_lanes)
+        for agent, rule, actor in _actors(rpf_checkpoint, dqn_checkpoint, cfg, threshold):
             q_gap, c_v_gap = math.inf, math.inf
             for seed in TEST_SEEDS[:N_EPISODES]:
-                res = run_episode(env, actor, seed=seed, record_q=True)
-                for step in res.steps:
-                    q, cv = np.asarray(step.q_mean), np.asarray(step.cv)
-                    allowed = cv < threshold.value if rule == "safe" else np.ones_like(q, dtype=bool)
-                    if rule == "safe" and np.isfinite(cv).any():
-                        c_v_gap = min(c_v_gap, float(np.nanmin(np.abs(cv - threshold.value))) / threshold.value)
-                    top = np.sort(q[allowed])[::-1]
-                    if top.size > 1:
-                        q_gap = min(q_gap, float((top[0] - top[1]) / max(abs(top[0]), 1e-12)))
+                for step in run_episode(env, actor, seed=seed, record_q=True).steps:
+                    q, c = _step_margin(step, rule, threshold.value)
+                    q_gap, c_v_gap = min(q_gap, q), min(c_v_gap, c)
             out[agent] = {"q_gap": q_gap, **({"c_v_gap": c_v_gap} if rule == "safe" else {})}
     finally:
         env.close()
     return out
+
+
+def divergences(reference: tuple[Path, Path], other: tuple[Path, Path], cfg: RunConfig,
+                c_v_safe: float) -> list[dict[str, Any]]:
+    """Where the agents of `other` (RPF, DQN checkpoints) first act differently from those of
+    `reference` in the fingerprint's episodes (the test episodes; for greedy, run on to the value
+    calibration's horizon, which they begin), on this CPU: one dict per differing episode with
+    its agent, seed, step and the reference decision's margin there (min of _step_margin).
+    A margin below TIE_TOL is a tie that rounding decides; a larger one is a change of behaviour."""
+    threshold = resolve(cfg.agent, c_v_safe, None)
+    horizon = max(cfg.env.max_steps, cfg.eval.value_horizon if cfg.eval.value_episodes else 0)
+    env = HighwayEnv(value_env_config(cfg.env, horizon))
+    out: list[dict[str, Any]] = []
+    try:
+        pairs = zip(_actors(*reference, cfg, threshold), _actors(*other, cfg, threshold))
+        for (agent, rule, ref_actor), (_, _, other_actor) in pairs:
+            for i, seed in enumerate(TEST_SEEDS[:N_EPISODES]):
+                steps = horizon if rule == "greedy" and i < cfg.eval.value_episodes else cfg.env.max_steps
+                a = run_episode(env, ref_actor, seed=seed, max_steps=steps, record_q=True).steps
+                b = run_episode(env, other_actor, seed=seed, max_steps=steps, record_q=True).steps
+                t = next((i for i, (x, y) in enumerate(zip(a, b)) if x.action != y.action), None)
+                if t is None and len(a) != len(b):
+                    t = min(len(a), len(b))
+                if t is not None:
+                    margin = min(_step_margin(a[t], rule, threshold.value)) if t < len(a) else math.inf
+                    out.append({"agent": agent, "seed": seed, "step": t, "margin": margin})
+    finally:
+        env.close()
+    return out
+
+
+def unexplained(diffs: list[str], divs: list[dict[str, Any]]) -> list[str]:
+    """The differences of `compare` that no tie explains: those outside the test episodes of an
+    agent that changed an action only where its decision was within TIE_TOL (divergences); a
+    discrete difference of the OOD case, or a float drift without any changed action, stays."""
+    tied = {d["agent"] for d in divs if d["margin"] < TIE_TOL}
+    changed = {d["agent"] for d in divs if d["margin"] >= TIE_TOL}
+    ok = tied - changed
+    return [d for d in diffs if not any(d.startswith(f".test_episodes.{agent}.") for agent in ok)]

@@ -21,7 +21,7 @@ from rpf.common.c_v_safe import calibration_path, file_sha256, read_calibration
 from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import load_config
 from rpf.evaluation.outputs import json_ready
-from rpf.evaluation.reproduce import REL_TOL, compare, decision_margins, fingerprint
+from rpf.evaluation.reproduce import TIE_TOL, compare, decision_margins, divergences, fingerprint, unexplained
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[1]
@@ -45,19 +45,16 @@ def _models(expected: dict) -> tuple[Path, Path]:
 
 
 def _check(got: dict, expected: dict, rpf: Path, dqn: Path, c_v_safe: float | None = None) -> None:
-    """Fail with every difference, and where a discrete one is among them, how close the
-    nearest decisions were (a near-tie of Q or of c_v at the threshold flips on another CPU)."""
+    """Fail with every difference and how close the nearest decisions were: a near-tie of Q or
+    of c_v at the threshold flips on another CPU, and a changed action moves the floats too."""
     got = json.loads(json.dumps(json_ready(got)))
     diffs = compare(got, {k: v for k, v in expected.items() if k != "models"})
     if diffs:
-        discrete = [d for d in diffs if d.endswith("(exact)")]
-        note = ""
-        if discrete:
-            margins = decision_margins(rpf, dqn, _config(expected), c_v_safe)
-            note = (f"\n{len(discrete)} discrete difference(s): the closest decisions of the test episodes, "
-                    f"relative gaps (best vs runner-up mean Q; |c_v - c_v_safe| / c_v_safe): {margins}. "
-                    f"A gap near {REL_TOL:g} means another CPU's rounding can flip that action; a large "
-                    f"one means the code changed what the agents do.")
+        margins = decision_margins(rpf, dqn, _config(expected), c_v_safe)
+        note = (f"\n{sum(d.endswith('(exact)') for d in diffs)} discrete difference(s); the closest decisions "
+                f"of the test episodes, relative gaps (best vs runner-up mean Q; |c_v - c_v_safe| / c_v_safe): "
+                f"{margins}. A gap below {TIE_TOL:g} means another CPU's rounding can flip that action; "
+                f"a large one means the code changed what the agents do.")
         pytest.fail("the shipped numbers differ:\n" + "\n".join(diffs) + note)
 
 
@@ -103,15 +100,14 @@ def test_the_numbers_hold_with_other_cpu_kernels(expected, kernels):
     _check(json.loads(r.stdout.strip().splitlines()[-1]), expected, rpf, dqn)
 
 
-def test_a_last_ulp_change_of_every_weight_still_passes(expected, tmp_path):
-    """Every weight of both models moved by one ulp up or down (np.nextafter, random signs): the
-    kind of change another CPU's rounding makes, on this CPU.  The calibration belongs to the
-    original file, so the threshold is given."""
+def _moved_by_one_ulp(paths: tuple[Path, Path], out_dir: Path) -> tuple[Path, Path]:
+    """Copies of the checkpoints with every weight moved by one ulp up or down (np.nextafter,
+    random signs): the kind of change another CPU's rounding makes, on this CPU."""
     import torch
 
     rng = np.random.default_rng(0)
     moved = []
-    for path in _models(expected):
+    for path in paths:
         data = torch.load(path, map_location="cpu", weights_only=True)
         for key in ("online", "prior"):
             t = data["agent"].get(key)
@@ -119,14 +115,41 @@ def test_a_last_ulp_change_of_every_weight_still_passes(expected, tmp_path):
                 a = t.numpy()
                 towards = np.where(rng.random(a.shape) < 0.5, np.float32(-np.inf), np.float32(np.inf))
                 data["agent"][key] = torch.from_numpy(np.nextafter(a, towards).astype(np.float32))
-        out = tmp_path / path.name
+        out = out_dir / path.name
         torch.save(data, out)
         moved.append(out)
-    got = fingerprint(moved[0], moved[1], _config(expected), expected["c_v_safe"])
+    return moved[0], moved[1]
+
+
+def test_a_last_ulp_change_of_every_weight_changes_only_ties(expected, tmp_path):
+    """With every weight one ulp away the fingerprint still matches, except where an action
+    changed whose decision was a tie at float32 precision (margin < TIE_TOL): the shipped RPF
+    seed 0 has one, episode 1000003 step 74, best and runner-up mean Q 1.9e-7 apart, which the
+    ulps flip.  Any other difference (a float drift with no changed action, an action changed
+    at a real margin, the OOD case) fails.  The calibration belongs to the original file, so the
+    threshold is given."""
+    models = _models(expected)
+    moved = _moved_by_one_ulp(models, tmp_path)
+    got = fingerprint(*moved, _config(expected), expected["c_v_safe"])
     got["c_v_safe_source"] = "calibrated"              # given here, calibrated in the shipped run
     cv = got["test_episodes"]["rpf_greedy"]["cv_mean"]
     assert cv != expected["test_episodes"]["rpf_greedy"]["cv_mean"], "the perturbation changed nothing"
-    _check(got, expected, moved[0], moved[1], expected["c_v_safe"])
+    got = json.loads(json.dumps(json_ready(got)))
+    diffs = compare(got, {k: v for k, v in expected.items() if k != "models"})
+    if diffs:
+        divs = divergences(models, moved, _config(expected), expected["c_v_safe"])
+        left = unexplained(diffs, divs)
+        assert not left, (f"differences no tie (margin < {TIE_TOL:g}) explains: {left}; "
+                          f"the actions that changed: {divs}")
+
+
+def test_a_tie_explains_only_its_agents_differences():
+    diffs = [".test_episodes.rpf_greedy.mean_return: ...", ".test_episodes.dqn.mean_return: ...",
+             ".ood[1].return: ..."]
+    tie = {"agent": "rpf_greedy", "seed": 1, "step": 74, "margin": 2e-7}
+    assert unexplained(diffs, [tie]) == diffs[1:]
+    assert unexplained(diffs, [tie, {**tie, "margin": 10 * TIE_TOL}]) == diffs       # also a real change
+    assert unexplained(diffs, []) == diffs
 
 
 def test_compare_takes_floats_to_the_tolerance_and_the_rest_exactly():
