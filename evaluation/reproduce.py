@@ -16,7 +16,8 @@ in the 8th-9th digit (seen: an AMD EPYC without AVX-512 against the Xeon the num
 on).  So `compare` takes what is discrete (actions' consequences: collisions, steps, lane
 changes, counts, sources) exactly and every float to REL_TOL; where a discrete number differs,
 `decision_margins` says how close the nearest decision was, so a near-tie that flipped an
-action on another CPU reads as that and not as a mystery.
+action on another CPU reads as that and not as a mystery, and `divergences` finds, between two
+versions of the models run on one CPU, the first changed action of each episode and its margin.
 """
 from __future__ import annotations
 
@@ -118,6 +119,7 @@ def _step_margin(step, rule: str, threshold: float) -> tuple[float, float]:
 
 
 def _actors(rpf_checkpoint: Path, dqn_checkpoint: Path, cfg: RunConfig, threshold):
+    """(agent, rule, PolicyActor) for each of AGENTS, in their order."""
     for agent, algo, rule in AGENTS:
         ck = read_acting_checkpoint(rpf_checkpoint if algo == "rpf" else dqn_checkpoint)
         yield agent, rule, PolicyActor(ck.net, rule, cfg.agent, c_v_safe=threshold, legal_lanes=ck.legal_lanes)
@@ -162,7 +164,7 @@ def divergences(reference: tuple[Path, Path], other: tuple[Path, Path], cfg: Run
                 steps = horizon if rule == "greedy" and i < cfg.eval.value_episodes else cfg.env.max_steps
                 a = run_episode(env, ref_actor, seed=seed, max_steps=steps, record_q=True).steps
                 b = run_episode(env, other_actor, seed=seed, max_steps=steps, record_q=True).steps
-                t = next((i for i, (x, y) in enumerate(zip(a, b)) if x.action != y.action), None)
+                t = next((j for j, (x, y) in enumerate(zip(a, b)) if x.action != y.action), None)
                 if t is None and len(a) != len(b):
                     t = min(len(a), len(b))
                 if t is not None:
