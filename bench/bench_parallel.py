@@ -31,9 +31,11 @@ from rpf.common.run_dir import RunDir
 
 def start(system: str, tmp: Path, n_actors: int, learning_starts: int) -> tuple[subprocess.Popen, RunDir]:
     algo, *over = system.split("+")
-    run_dir = RunDir(tmp / f"{len(list(tmp.iterdir()))}-{system.replace('=', '_')}")
+    n = len(list(tmp.iterdir()))             # one number per run: its directory and its own namespace
+    run_dir = RunDir(tmp / f"{n}-{system.replace('=', '_')}")
+    run_dir.root.mkdir(parents=True)         # now, so that a run started next gets the next number
     args = [sys.executable, "-m", "rpf.deploy.launcher", "--no-eval", "--actors", str(n_actors),
-            "--run-dir", str(run_dir.root), *endpoints("benchp" + str(len(list(tmp.iterdir())))),
+            "--run-dir", str(run_dir.root), *endpoints(f"benchp{n}"),
             "--set", f"replay.learning_starts={learning_starts}", "--set", f"agent.algo={algo}",
             "--set", "learner.total_transitions=100000000", "--set", "learner.checkpoint_every=100000000"]
     for item in over:
