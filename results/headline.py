@@ -56,7 +56,7 @@ def checks(at_point: dict[tuple[str, int], dict]) -> list[str]:
     for seed in sorted({s for a, s in at_point if a == "rpf"}):
         rpf = at_point[("rpf", seed)]
         ratio = to_float(rpf.get("overestimation_ratio"))
-        out.append(f"seed {seed}: RPF overestimation ratio {ratio:.2f} <= {RATIO_MAX}: "
+        out.append(f"seed {seed}: RPF overestimation ratio {ratio:.3f} <= {RATIO_MAX}: "
                    + ("holds" if ratio <= RATIO_MAX else "refuted"))
         dqn = at_point.get(("dqn", seed))
         if dqn is None:

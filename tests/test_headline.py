@@ -44,7 +44,7 @@ def test_compared_at_the_largest_common_point_each_expectation_holds_or_is_refut
     assert "| dqn_seed0 | 200,000 | 150,000 | 1.00 | 0.990 | 0.50 | 0.00 | 0.0400 | 0.0700 | 0.80 | – |" in lines
     assert lines[lines.index("") + 1] == "At 150,000 transitions, the largest point every run has reached"
     checks = lines.index("Mean (range) over the last evaluations up to that point:") - 1
-    assert lines[checks - 3:checks] == ["seed 0: RPF overestimation ratio 1.50 <= 1.3: refuted",
+    assert lines[checks - 3:checks] == ["seed 0: RPF overestimation ratio 1.500 <= 1.3: refuted",
                                         "seed 0: RPF lane changes / episode 1.20 within 2x DQN's 0.50: refuted",
                                         "seed 0: RPF normalised return 0.950 >= DQN's 0.990: refuted"]
     assert lines[-2:] == ["dqn_seed0, the 2 evaluations 100,000–150,000: normalised return 0.980 (0.970–0.990), "
@@ -52,7 +52,7 @@ def test_compared_at_the_largest_common_point_each_expectation_holds_or_is_refut
                           "rpf_seed0, the 2 evaluations 100,000–150,000: normalised return 0.985 (0.950–1.020), "
                           "lane changes / episode 0.85 (0.50–1.20), overestimation ratio 1.20 (0.90–1.50)"]
     assert headline.headline([rpf, dqn], at=100_000)[-7:-4] == [
-        "seed 0: RPF overestimation ratio 0.90 <= 1.3: holds",
+        "seed 0: RPF overestimation ratio 0.900 <= 1.3: holds",
         "seed 0: RPF lane changes / episode 0.50 within 2x DQN's 1.00: holds",
         "seed 0: RPF normalised return 1.020 >= DQN's 0.970: holds"]
     assert headline.headline([rpf, dqn], at=200_000)[-1] == "no comparison: 200000 is not evaluated in rpf_seed0"
@@ -60,7 +60,7 @@ def test_compared_at_the_largest_common_point_each_expectation_holds_or_is_refut
 
 def test_a_seed_without_its_dqn_run_says_the_comparison_waits_and_duplicates_are_refused(tmp_path):
     one = _run(tmp_path / "a", "rpf", 1, {50_000: _row(1.1, 0.5, 1.0)})
-    assert headline.headline([one])[-5:-3] == ["seed 1: RPF overestimation ratio 1.10 <= 1.3: holds",
+    assert headline.headline([one])[-5:-3] == ["seed 1: RPF overestimation ratio 1.100 <= 1.3: holds",
                                                "seed 1: no DQN run at this point: the comparisons with DQN wait"]
     with pytest.raises(SystemExit, match="a second rpf run with seed 1"):
         headline.headline([one, _run(tmp_path / "b", "rpf", 1, {50_000: _row(1.0, 0.5, 1.0)})])

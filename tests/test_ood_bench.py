@@ -107,12 +107,20 @@ def test_a_few_real_instances_per_family_with_the_shipped_models(tmp_path):
     assert bench.run(tmp_path, ShutdownFlag(), progress=False) == rows
 
 
-def test_the_table_in_results_md_is_the_one_the_committed_summary_gives():
-    """RESULTS.md quotes ood_bench/earlier_build_seed0's table: it is what table_lines makes of the
-    summary.json beside it, word for word (the 5M models' table is made the same way)."""
-    summary = json.loads((REPO / "results" / "ood_bench" / "earlier_build_seed0" / "summary.json").read_text())
+@pytest.mark.parametrize("name, standstill_row", [
+    ("earlier_build_seed0", "| standstill | 0.000 [0, 0.019] | 0.010 [0.003, 0.036] | 0.005 [0.001, 0.028] | "
+                            "0.000 [0, 0.019] | 0.52 / 0.65 / 0.64 | 12% (median 1 s) |"),
+    ("seed0_5m", "| standstill | 0.015 [0.005, 0.043] | 0.000 [0, 0.019] | 0.000 [0, 0.019] | "
+                 "0.000 [0, 0.019] | 0.68 / 0.66 / 0.76 | 25% (median 2 s) |"),
+])
+def test_the_table_in_results_md_is_the_one_the_committed_summary_gives(name, standstill_row):
+    """RESULTS.md quotes each committed benchmark's table (the shipped models', and this build's 5M
+    seed-0 pair's): it is what table_lines makes of the summary.json beside it, word for word, and
+    the table.md written beside it."""
+    out = REPO / "results" / "ood_bench" / name
+    summary = json.loads((out / "summary.json").read_text())
     lines = st.table_lines(summary["rows"])
     results_md = (REPO / "results" / "RESULTS.md").read_text()
     assert "\n".join(lines) in results_md
-    assert lines[2] == ("| standstill | 0.000 [0, 0.019] | 0.010 [0.003, 0.036] | 0.005 [0.001, 0.028] | "
-                        "0.000 [0, 0.019] | 0.52 / 0.65 / 0.64 | 12% (median 1 s) |")
+    assert (out / "table.md").read_text().strip() == "\n".join(lines).strip()
+    assert lines[2] == standstill_row
