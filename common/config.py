@@ -346,6 +346,28 @@ def membership_p(cfg: RunConfig) -> float:
 RUN_ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{0,64}")
 
 
+def _check_agent_numbers(a: AgentConfig) -> None:
+    """The update's numbers: each in the range where the update it feeds is defined (a NaN fails
+    every comparison, so it fails here too)."""
+    finite = float("inf")
+    checks = (
+        ("prior_scale", 0 <= a.prior_scale < finite, "a finite number >= 0 (0: members without a prior)"),
+        ("gamma", 0 <= a.gamma < 1, "in [0, 1)"),
+        ("lr", 0 < a.lr < finite, "a finite number > 0"),
+        ("batch_size", a.batch_size >= 1, ">= 1"),
+        ("huber_delta", 0 < a.huber_delta < finite, "a finite number > 0"),
+        ("target_update_period", a.target_update_period >= 1, ">= 1 update"),
+        ("eps_start", 0 <= a.eps_start <= 1, "in [0, 1]"),
+        ("eps_end", 0 <= a.eps_end <= 1, "in [0, 1]"),
+        ("eps_decay_steps", a.eps_decay_steps >= 0, ">= 0 transitions"),
+        ("c_v_min", 0 <= a.c_v_min < finite, "a finite number >= 0"),
+        ("torch_threads", a.torch_threads >= 1, ">= 1"),
+    )
+    for key, ok, rule in checks:
+        if not ok:
+            raise ConfigError(f"agent.{key} must be {rule}, got {getattr(a, key)}")
+
+
 def validate(cfg: RunConfig) -> None:
     """Cross-field checks that a type alone cannot express."""
     if cfg.agent.init not in INITS:
@@ -358,6 +380,7 @@ def validate(cfg: RunConfig) -> None:
         raise ConfigError(f"run_id: at most 64 letters, digits, '-' or '_', got {cfg.run_id!r}")
     if cfg.agent.n_members < 1:
         raise ConfigError(f"agent.n_members must be >= 1, got {cfg.agent.n_members}")
+    _check_agent_numbers(cfg.agent)
     if not 0.0 < cfg.replay.p_add <= 1.0:
         raise ConfigError(f"replay.p_add must be in (0, 1], got {cfg.replay.p_add}")
     if cfg.replay.capacity < cfg.agent.batch_size:

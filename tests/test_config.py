@@ -18,6 +18,11 @@ def test_defaults_are_the_papers():
     assert c.agent.k == 10 and c.agent.beta == 50.0
 
 
+def test_an_ensemble_without_a_prior_is_a_valid_config():
+    """beta = 0 (bootstrapped DQN ensemble, the prior-scale ablation's arm) is accepted."""
+    assert load_config(overrides=["agent.prior_scale=0"]).agent.beta == 0.0
+
+
 def test_dqn_means_one_member_no_prior():
     c = load_config(overrides=["agent.algo=dqn"])
     assert c.agent.k == 1 and c.agent.beta == 0.0
@@ -39,6 +44,11 @@ def test_file_then_overrides_and_round_trip(tmp_path):
     ("replay.prefault=maybe", "replay.prefault"), ("agent.algo=ppo", "agent.algo"), ("novalue", "novalue"),
     ("replay.p_add=0", "replay.p_add"), ("agent=3", "agent"),
     ("seed=-1", "seed must be"),
+    ("agent.prior_scale=-1", "agent.prior_scale must be"), ("agent.prior_scale=nan", "agent.prior_scale must be"),
+    ("agent.gamma=1.0", "agent.gamma must be"), ("agent.lr=0", "agent.lr must be"),
+    ("agent.batch_size=0", "agent.batch_size must be"), ("agent.huber_delta=inf", "agent.huber_delta must be"),
+    ("agent.target_update_period=0", "agent.target_update_period must be"),
+    ("agent.eps_end=1.5", "agent.eps_end must be"), ("agent.c_v_min=-0.1", "agent.c_v_min must be"),
 ])
 def test_bad_overrides_name_the_key(override, needle):
     with pytest.raises(ConfigError, match=needle):
