@@ -45,6 +45,7 @@ class StepRecord:
     q_mean: list[float] | None = None
     q_members: np.ndarray | None = None   # [K] each member's Q of the chosen action (None: no network)
     lane_change: int = 0              # a lane change started: its direction (+1 left, -1 right), else 0
+    greedy_action: int | None = None  # with record_q: what greedy on the ensemble mean would have chosen
 
 
 @dataclass
@@ -69,6 +70,13 @@ class EpisodeResult:
     @property
     def fallbacks(self) -> int:
         return sum(s.fell_back for s in self.steps)
+
+    @property
+    def switches(self) -> int:
+        """Decisions that took another action than greedy on the ensemble mean without falling back
+        (the safe rule's other choice among the actions under its threshold); 0 where unrecorded."""
+        return sum(not s.fell_back and s.greedy_action is not None and s.action != s.greedy_action
+                   for s in self.steps)
 
     @property
     def near_collisions(self) -> int:
@@ -142,8 +150,12 @@ def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scena
             rec.q_mean = d.q.mean(axis=0).astype(float).tolist()
             rec.cv = cv_all.astype(float).tolist() if cv_all is not None else [math.nan] * d.q.shape[1]
             lanes = getattr(actor, "legal_lanes", None)
+            mean = d.q.mean(axis=0)
             if lanes is not None:             # an actor on legal actions: the others' c_v is no statistic
-                rec.cv = [c if ok else math.nan for c, ok in zip(rec.cv, legal(obs, lanes))]
+                ok = legal(obs, lanes)
+                rec.cv = [c if good else math.nan for c, good in zip(rec.cv, ok)]
+                mean = np.where(ok, mean, -np.inf)
+            rec.greedy_action = int(np.argmax(mean))
         res.steps.append(rec)
         res.ret += float(reward)
         t += 1

@@ -193,7 +193,7 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
             logger.warning("interrupted by %s: run the same command again to go on", stop.signal_name)
             return stop.exit_code(130)
         keys = ("family", "policy", "instances", "collision_rate", "collision_rate_ci_low", "collision_rate_ci_high",
-                "fallback_share", "auroc_step_chosen", "auroc_episode", "median_warning_s")
+                "fallback_share", "switch_share", "auroc_step_chosen", "auroc_episode", "median_warning_s")
         for row in rows:
             print(json.dumps(io.json_ready({k: row.get(k) for k in keys})))
         print((bench_out / "table.md").read_text(), end="")

@@ -56,6 +56,7 @@ def record(res: EpisodeResult, c_v_safe: float | None, step_length: float) -> di
     cv_chosen = [s.cv_chosen for s in res.steps]
     out = {"collision": bool(res.collision), "off_road": bool(res.off_road), "return": res.ret,
            "steps": res.length, "near_steps": res.near_collisions, "fallbacks": res.fallbacks,
+           "switches": res.switches,
            "first_conflict": conflict, "cv_chosen": cv_chosen,
            # over the actions the model may take (an actor on legal actions recorded the others as NaN)
            "cv_max": [float(np.nanmax(s.cv)) if s.cv is not None and np.isfinite(s.cv).any() else math.nan
@@ -179,7 +180,8 @@ class Bench:
                 cv = st.before(r["cv_chosen"], r["first_conflict"])
                 rows.append({"instance": name, "policy": p, "collision": int(r["collision"]),
                              "off_road": int(r["off_road"]), "near_steps": r["near_steps"], "return": r["return"],
-                             "steps": r["steps"], "fallbacks": r["fallbacks"], "first_conflict": r["first_conflict"],
+                             "steps": r["steps"], "fallbacks": r["fallbacks"], "switches": r.get("switches"),
+                             "first_conflict": r["first_conflict"],
                              "cv_chosen_max_before_conflict": max(cv, default=math.nan), "warning_s": r["warning_s"],
                              **params.get(name, {})})
         return rows

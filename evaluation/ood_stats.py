@@ -74,8 +74,9 @@ def rate_fields(name: str, k: int, n: int) -> dict[str, float]:
 
 
 def policy_row(family: str, policy: str, results: list[dict[str, Any]], c_v_safe: float | None) -> dict[str, Any]:
-    """One summary row: rates with intervals, return, fallbacks, and (a policy with c_v) the
-    median warning time at its c_v_safe."""
+    """One summary row: rates with intervals, return, fallbacks and switches (the safe rule taking
+    another action than greedy's without falling back), and (a policy with c_v) the median warning
+    time at its c_v_safe."""
     n = len(results)
     row: dict[str, Any] = {"family": family, "policy": policy, "instances": n}
     row.update(rate_fields("collision_rate", sum(r["collision"] or r["off_road"] for r in results), n))
@@ -83,6 +84,9 @@ def policy_row(family: str, policy: str, results: list[dict[str, Any]], c_v_safe
     row["mean_return"] = float(np.mean([r["return"] for r in results])) if n else math.nan
     steps = sum(r["steps"] for r in results)
     row["fallback_share"] = sum(r["fallbacks"] for r in results) / steps if steps else math.nan
+    # another action than greedy's without falling back (work files of an older bench lack it: NaN)
+    switches = [r.get("switches") for r in results]
+    row["switch_share"] = (sum(switches) / steps if steps and None not in switches else math.nan)
     row["c_v_safe"] = c_v_safe
     if c_v_safe is not None:
         warnings = [w for r in results if (w := r.get("warning_s")) is not None]

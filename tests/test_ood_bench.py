@@ -98,6 +98,9 @@ def test_a_few_real_instances_per_family_with_the_shipped_models(tmp_path):
         assert 0 <= r["auroc_step_chosen"] <= 1 and (tmp_path / f"{f}.csv").exists()
         assert (tmp_path / "instances" / f"{f}.toml").exists()
     assert by[(IN_DIST, "rpf_greedy")]["instances"] == 4                      # 2 test + 2 fresh episodes
+    # greedy never takes another action than its own; only the safe rule can switch
+    assert all(by[(f, p)]["switch_share"] == 0 for f in (*FAMILIES, IN_DIST) for p in ("rpf_greedy", "dqn"))
+    assert all(0 <= by[(f, p)]["switch_share"] <= 1 for f, p in by if p.startswith("rpf_safe"))
     assert (tmp_path / "roc.png").exists() and (tmp_path / "sweep.png").exists()
     table = (tmp_path / "table.md").read_text().splitlines()
     assert table[0].startswith("| family | DQN | RPF greedy | RPF safe (0.098) | SUMO driver |")
@@ -126,3 +129,31 @@ def test_the_table_in_results_md_is_the_one_the_committed_summary_gives(name, st
     assert "\n".join(lines) in results_md
     assert (out / "table.md").read_text().strip() == "\n".join(lines).strip()
     assert lines[2] == standstill_row
+
+
+def test_the_safe_rule_switches_to_a_worse_action_just_under_its_threshold():
+    """RESULTS.md, 'The OOD benchmark on this build's 5M seed-0 models': in standstill_143 of bench
+    seed 1 the safe policy's own collision starts at t = 11 with a switch, not a fallback: every
+    stay action's c_v is over c_v_safe = 0.058 (the brake's 0.065), a left lane change's under it
+    (0.056), so the rule takes the lane change (mean Q 75.9 against the brake's 85.4).  The margins
+    are ~4% of the threshold, far beyond any CPU's rounding."""
+    rpf_path = REPO / "results" / "runs" / "grid5m" / "rpf_seed0" / "resume" / "ckpt_0005000007.pt"
+    cfg = load_config(REPO / "results" / "runs" / "grid5m" / "rpf_seed0" / "resume" / "config.toml",
+                      ["run_dir=/nonexistent"])
+    bench = Bench(cfg, rpf_path, None, n=144, seed=1)
+    assert bench.threshold.value == 0.058
+    case = bench.items["standstill"][143]
+    actors = bench.policies()
+    env = HighwayEnv(cfg.env)
+    try:
+        res = {p: run_episode(env, actors[p][0], scenario=case.scenario, max_steps=case.steps, record_q=True,
+                              after_reset=lambda: keep_lanes(env.sumo, case.lane_changes_off))
+               for p in ("rpf_greedy", "rpf_safe")}
+    finally:
+        env.close()
+    greedy, safe = res["rpf_greedy"], res["rpf_safe"]
+    assert greedy.switches == 0 and greedy.fallbacks == 0 and not greedy.collision
+    step = safe.steps[11]
+    assert (step.action, step.greedy_action, step.fell_back) == (6, 3, False)          # -1/left for -4/stay
+    assert step.cv[3] > 0.058 > step.cv[6] and step.q_mean[3] > step.q_mean[6] + 5
+    assert safe.switches >= 1 and safe.collision
