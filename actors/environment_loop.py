@@ -147,10 +147,10 @@ def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scena
                          q_members=None if d.q is None else d.q[:, d.action].astype(np.float64),
                          lane_change=ACTIONS[d.action][1] if info["lane_change_started"] else 0)
         if record_q and d.q is not None:
-            rec.q_mean = d.q.mean(axis=0).astype(float).tolist()
+            mean = d.q.mean(axis=0)
+            rec.q_mean = mean.astype(float).tolist()
             rec.cv = cv_all.astype(float).tolist() if cv_all is not None else [math.nan] * d.q.shape[1]
             lanes = getattr(actor, "legal_lanes", None)
-            mean = d.q.mean(axis=0)
             if lanes is not None:             # an actor on legal actions: the others' c_v is no statistic
                 ok = legal(obs, lanes)
                 rec.cv = [c if good else math.nan for c, good in zip(rec.cv, ok)]

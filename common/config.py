@@ -349,18 +349,18 @@ RUN_ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{0,64}")
 def _check_agent_numbers(a: AgentConfig) -> None:
     """The update's numbers: each in the range where the update it feeds is defined (a NaN fails
     every comparison, so it fails here too)."""
-    finite = float("inf")
+    inf = float("inf")
     checks = (
-        ("prior_scale", 0 <= a.prior_scale < finite, "a finite number >= 0 (0: members without a prior)"),
+        ("prior_scale", 0 <= a.prior_scale < inf, "a finite number >= 0 (0: members without a prior)"),
         ("gamma", 0 <= a.gamma < 1, "in [0, 1)"),
-        ("lr", 0 < a.lr < finite, "a finite number > 0"),
+        ("lr", 0 < a.lr < inf, "a finite number > 0"),
         ("batch_size", a.batch_size >= 1, ">= 1"),
-        ("huber_delta", 0 < a.huber_delta < finite, "a finite number > 0"),
+        ("huber_delta", 0 < a.huber_delta < inf, "a finite number > 0"),
         ("target_update_period", a.target_update_period >= 1, ">= 1 update"),
         ("eps_start", 0 <= a.eps_start <= 1, "in [0, 1]"),
         ("eps_end", 0 <= a.eps_end <= 1, "in [0, 1]"),
         ("eps_decay_steps", a.eps_decay_steps >= 0, ">= 0 transitions"),
-        ("c_v_min", 0 <= a.c_v_min < finite, "a finite number >= 0"),
+        ("c_v_min", 0 <= a.c_v_min < inf, "a finite number >= 0"),
         ("torch_threads", a.torch_threads >= 1, ">= 1"),
     )
     for key, ok, rule in checks:
