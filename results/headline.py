@@ -15,6 +15,10 @@ each "holds" or "refuted" on the figures printed beside it; then, as context (on
 noisy), each run's mean and range over its last 5 evaluations up to the point.  These are the
 issue's expectations, to be shown or refuted, not criteria that chose anything.  `updates` is the learner's count: a run
 restored on another machine refills replay to learning_starts without updating (docs/training.md).
+
+--over-training prints instead the runs side by side along training, one row per point of
+OVER_TRAINING (those a run has not reached: –): collision-free share / normalised return, for RPF
+c_v of the chosen action (mean / p99), lane changes per episode and the overestimation ratio.
 """
 from __future__ import annotations
 
@@ -32,6 +36,8 @@ from rpf.evaluation.outputs import to_float
 RATIO_MAX = 1.3
 LANE_CHANGE_FACTOR = 2.0
 WINDOW = 5                   # evaluations (250k at the paper's interval) in the context lines
+OVER_TRAINING = (100_000, 250_000, 500_000, 750_000, 1_000_000, 1_500_000, 2_000_000, 2_500_000, 3_000_000,
+                 3_500_000, 4_000_000, 4_500_000, 5_000_000)
 
 
 def header() -> list[str]:
@@ -90,8 +96,8 @@ def window_lines(evaluated: dict[tuple[str, int], dict[int, dict]], names: dict[
     return out
 
 
-def headline(runs: list[Path], at: int | None = None) -> list[str]:
-    """The lines this script prints (a test reads them)."""
+def _evaluated(runs: list[Path]) -> tuple[dict[tuple[str, int], dict[int, dict]], dict[tuple[str, int], str]]:
+    """(algo, seed) -> its greedy evaluations by nominal point, and -> the run's name."""
     evaluated: dict[tuple[str, int], dict[int, dict]] = {}
     names: dict[tuple[str, int], str] = {}
     for run in runs:
@@ -100,6 +106,32 @@ def headline(runs: list[Path], at: int | None = None) -> list[str]:
         if key in evaluated:
             raise SystemExit(f"{run}: a second {key[0]} run with seed {key[1]}")
         evaluated[key], names[key] = points(run), run.name
+    return evaluated, names
+
+
+def _cell(r: dict) -> str:
+    f = {c: to_float(r.get(c)) for c in ("collision_free_share", "normalised_return", "cv_mean", "cv_p99",
+                                         "lane_changes_per_episode", "overestimation_ratio")}
+    cell = f"{f['collision_free_share']:.2f} / {f['normalised_return']:.3f}"
+    if to_float(r.get("k")) != 1:
+        cell += f", c_v {f['cv_mean']:.3f} / {f['cv_p99']:.3f}"
+    return cell + f", LC {f['lane_changes_per_episode']:.2f}, ratio {f['overestimation_ratio']:.2f}"
+
+
+def over_training(runs: list[Path], at: tuple[int, ...] = OVER_TRAINING) -> list[str]:
+    """The runs side by side along training (RPF before DQN, then by seed)."""
+    evaluated, names = _evaluated(runs)
+    keys = sorted(evaluated, key=lambda k: (k[0] != "rpf", k))
+    lines = ["| transitions | " + " | ".join(names[k] for k in keys) + " |", "|" + " --- |" * (1 + len(keys))]
+    for t in at:
+        lines.append(f"| {t:,} | " + " | ".join(_cell(evaluated[k][t]) if t in evaluated[k] else "–" for k in keys)
+                     + " |")
+    return lines
+
+
+def headline(runs: list[Path], at: int | None = None) -> list[str]:
+    """The lines this script prints (a test reads them)."""
+    evaluated, names = _evaluated(runs)
     empty = [names[k] for k, rows in evaluated.items() if not rows]
     if empty:
         raise SystemExit(f"no greedy evaluation yet in {', '.join(empty)}")
@@ -125,8 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", type=Path, help="run directories (or results/runs/<name> copies)")
     p.add_argument("--at", type=int, help="compare at this nominal point (default: the largest all have reached)")
+    p.add_argument("--over-training", action="store_true", help="the runs side by side along training instead")
     a = p.parse_args(argv)
-    print("\n".join(headline(a.runs, a.at)))
+    print("\n".join(over_training(a.runs) if a.over_training else headline(a.runs, a.at)))
     return 0
 
 

@@ -39,7 +39,8 @@ def main() -> int:
             for rule in rules:
                 actor = PolicyActor(ck.net, rule, rng=np.random.default_rng(0), c_v_safe=c_v_safe,
                                     legal_lanes=ck.legal_lanes)
-                res = run_test_episodes(ev.env, actor, ev.seeds)
+                # the evaluator's env is long enough for the value calibration: end at the test length
+                res = run_test_episodes(ev.env, actor, ev.seeds, max_steps=cfg.env.max_steps)
                 s = summarise(res, ev.sumo_returns)
                 print(f"| {models[algo].name} | {rule} | {s['collision_free_share']:.2f} | "
                       f"{s['normalised_return']:.3f} | {s['mean_return']:.1f} | {s['lane_changes'] / len(res):.2f} |")

@@ -5,7 +5,11 @@
 A long run is stopped and resumed (`--resume`), so its wall time is the sum over its starts: each
 from the launcher's "run <dir>: ..." line to the last line it logged before the next start (the
 gaps between starts, when nothing ran, are not counted).  Prints, per run, the starts, the
-transitions reached, the summed wall time and the mean rate over it.
+transitions the log covers (from the first count it logged: a run restored on another machine
+brings its checkpoints and curves, not its logs, so its log starts at the restore), the summed
+wall time and the mean rate over the covered transitions.  The launcher logs as `__main__` when
+started with `python -m rpf.deploy.launcher` (rpf-reproduce) and as `rpf.deploy.launcher`
+otherwise; both are read.
 """
 from __future__ import annotations
 
@@ -16,9 +20,21 @@ from datetime import datetime
 from pathlib import Path
 
 STAMP = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d),\d+ ")
-START = re.compile(r"rpf\.deploy\.launcher: run \S+(?: \(id \w+\))?: ")
-PROGRESS = re.compile(r"rpf\.deploy\.launcher: (\d+)/(\d+) transitions")
+LAUNCHER = r" train \w+ (?:rpf\.deploy\.launcher|__main__): "
+START = re.compile(LAUNCHER + r"run \S+(?: \(id \w+\))?: ")
+PROGRESS = re.compile(LAUNCHER + r"(\d+)/(\d+) transitions")
 FINISHED = re.compile(r"learner finished: (\d+) transitions")
+# a start's first line, logged just before its "run ..." line: it must not extend the start before
+SERVING = re.compile(r" train \w+ rpf\.common\.metrics: serving Prometheus metrics")
+
+
+def first_count(log: Path) -> int:
+    """The first transition count the log gives: where the logged part of the run begins."""
+    for line in log.read_text(errors="replace").splitlines():
+        p = PROGRESS.search(line)
+        if p:
+            return int(p.group(1))
+    return 0
 
 
 def starts(log: Path) -> list[tuple[datetime, datetime, int]]:
@@ -31,7 +47,7 @@ def starts(log: Path) -> list[tuple[datetime, datetime, int]]:
         t = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S")
         if START.search(line):
             out.append([t, t, out[-1][2] if out else 0])
-        elif out:
+        elif out and not SERVING.search(line):
             out[-1][1] = t
             p = PROGRESS.search(line) or FINISHED.search(line)
             if p:
@@ -43,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("runs", nargs="+", type=Path, help="run directories")
     args = ap.parse_args(argv)
-    print("| run | starts | transitions | wall time | mean rate |")
+    print("| run | starts | transitions logged | wall time | mean rate |")
     print("| --- | --- | --- | --- | --- |")
     for run in args.runs:
         log = run / "logs" / "train.log"
@@ -53,8 +69,12 @@ def main(argv: list[str] | None = None) -> int:
         segs = starts(log)
         wall = sum((b - a).total_seconds() for a, b, _ in segs)
         reached = max((n for _, _, n in segs), default=0)
-        rate = f"{reached / wall:,.0f}/s" if wall > 0 else "-"
-        print(f"| {run} | {len(segs)} | {reached:,} | {wall / 3600:.2f} h | {rate} |")
+        first = first_count(log)
+        # the first progress line comes ~30 s into a start: from 0 a fresh run, else where the log begins
+        begin = 0 if first < 50_000 else first
+        rate = f"{(reached - begin) / wall:,.0f}/s" if wall > 0 else "-"
+        covered = f"{reached:,}" if begin == 0 else f"{begin:,}–{reached:,}"
+        print(f"| {run} | {len(segs)} | {covered} | {wall / 3600:.2f} h | {rate} |")
     return 0
 
 

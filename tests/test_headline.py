@@ -64,3 +64,13 @@ def test_a_seed_without_its_dqn_run_says_the_comparison_waits_and_duplicates_are
                                                "seed 1: no DQN run at this point: the comparisons with DQN wait"]
     with pytest.raises(SystemExit, match="a second rpf run with seed 1"):
         headline.headline([one, _run(tmp_path / "b", "rpf", 1, {50_000: _row(1.0, 0.5, 1.0)})])
+
+
+def test_over_training_puts_the_runs_side_by_side_and_marks_points_not_reached(tmp_path):
+    rpf = _run(tmp_path, "rpf", 0, {100_000: _row(0.9, 0.5, 1.02)})
+    dqn = _run(tmp_path, "dqn", 0, {100_000: _row(0.7, 1.0, 0.97), 250_000: _row(0.8, 0.5, 0.99)})
+    lines = headline.over_training([dqn, rpf], (100_000, 250_000))
+    assert lines == ["| transitions | rpf_seed0 | dqn_seed0 |", "| --- | --- | --- |",
+                     "| 100,000 | 1.00 / 1.020, c_v 0.040 / 0.070, LC 0.50, ratio 0.90 | "
+                     "1.00 / 0.970, LC 1.00, ratio 0.70 |",
+                     "| 250,000 | – | 1.00 / 0.990, LC 0.50, ratio 0.80 |"]

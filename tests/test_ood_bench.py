@@ -87,7 +87,7 @@ def test_a_few_real_instances_per_family_with_the_shipped_models(tmp_path):
                   n=2, seed=0)
     rows = bench.run(tmp_path, ShutdownFlag(), progress=False)
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["meta"]["c_v_safe"] == 0.098 and summary["meta"]["c_v_safe_source"] == "calibrated"
+    assert summary["meta"]["c_v_safe"] == 0.058 and summary["meta"]["c_v_safe_source"] == "calibrated"
     by = {(r["family"], r["policy"]): r for r in rows}
     assert {f for f, _ in by} == {*FAMILIES, IN_DIST}
     assert {"dqn", "rpf_greedy", "rpf_safe", "sumo_driver"} <= {p for _, p in by}
@@ -103,7 +103,7 @@ def test_a_few_real_instances_per_family_with_the_shipped_models(tmp_path):
     assert all(0 <= by[(f, p)]["switch_share"] <= 1 for f, p in by if p.startswith("rpf_safe"))
     assert (tmp_path / "roc.png").exists() and (tmp_path / "sweep.png").exists()
     table = (tmp_path / "table.md").read_text().splitlines()
-    assert table[0].startswith("| family | DQN | RPF greedy | RPF safe (0.098) | SUMO driver |")
+    assert table[0].startswith("| family | DQN | RPF greedy | RPF safe (0.058) | SUMO driver |")
     assert [line.split(" | ")[0] for line in table[2:]] == ["| standstill", "| speeding", "| oncoming",
                                                             "| in distribution"]
     # resumable: a second run finds every (family, policy) done and only summarises

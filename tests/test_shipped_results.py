@@ -65,14 +65,15 @@ def test_shipped_models_are_the_algorithms_they_claim(expected):
 
 
 def test_the_shipped_rpf_models_carry_their_calibrated_c_v_safe(expected):
-    """results/RESULTS.md: 2 x 0.049 -> 0.098 (seed 0), 2 x 0.039 -> 0.077 (seed 1), each for its file."""
-    for name, want in (("rpf_seed0", 0.098), ("rpf_seed1", 0.077)):
+    """results/RESULTS.md, claim 3: 2 x 0.0291 -> 0.058 (seed 0), for its file.  Seed 1's model joins
+    when its run reaches 5M."""
+    for name, want in (("rpf_seed0", 0.058),):
         model = REPO / "results" / "models" / f"{name}.pt"
         cal = read_calibration(model)
         assert cal is not None, f"{calibration_path(model)} is missing or belongs to another file"
         assert (cal.c_v_safe, cal.n_episodes, cal.sha256) == (want, 100, file_sha256(model))
         assert read_acting_checkpoint(model).calibration == cal
-    assert expected["c_v_safe"] == 0.098 and expected["c_v_safe_source"] == "calibrated"
+    assert expected["c_v_safe"] == 0.058 and expected["c_v_safe_source"] == "calibrated"
 
 
 def test_shipped_models_reproduce_the_shipped_numbers(expected):
@@ -123,11 +124,11 @@ def _moved_by_one_ulp(paths: tuple[Path, Path], out_dir: Path) -> tuple[Path, Pa
 
 def test_a_last_ulp_change_of_every_weight_changes_only_ties(expected, tmp_path):
     """With every weight one ulp away the fingerprint still matches, except where an action
-    changed whose decision was a tie at float32 precision (margin < TIE_TOL): the shipped RPF
-    seed 0 has one, episode 1000003 step 74, best and runner-up mean Q 1.9e-7 apart, which the
-    ulps flip.  Any other difference (a float drift with no changed action, an action changed
-    at a real margin, the OOD case) fails.  The calibration belongs to the original file, so the
-    threshold is given."""
+    changed whose decision was a tie at float32 precision (margin < TIE_TOL): the earlier
+    build's RPF seed 0 had one (1.9e-7 apart) that the ulps flipped; this build's closest are
+    4.0e-6 (RPF) and 1.5e-5 (DQN), which they do not flip here.  Any other difference (a float
+    drift with no changed action, an action changed at a real margin, the OOD case) fails.  The
+    calibration belongs to the original file, so the threshold is given."""
     models = _models(expected)
     moved = _moved_by_one_ulp(models, tmp_path)
     got = fingerprint(*moved, _config(expected), expected["c_v_safe"])

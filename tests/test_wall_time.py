@@ -15,6 +15,7 @@ LOG = """\
 2026-12-16 11:00:30,000 train INFO rpf.deploy.launcher: 15000/5000000 transitions, upd/s 0, tr/s 500
 2026-12-16 11:10:00,000 train INFO rpf.deploy.supervisor: stopped replay (exit code 143)
 a line without a time stamp (a traceback, say)
+2026-12-16 11:59:59,999 train INFO rpf.common.metrics: serving Prometheus metrics on http://127.0.0.1:9403/metrics
 2026-12-16 12:00:00,000 train INFO rpf.deploy.launcher: run runs/x (id 0123abcd4567): rpf, 2 actors, 5000000 transitions
 2026-12-16 12:20:00,000 train INFO rpf.deploy.launcher: 900000/5000000 transitions, upd/s 700, tr/s 700
 2026-12-16 12:30:00,000 train INFO rpf.deploy.launcher: learner finished: 5000000 transitions
@@ -30,3 +31,16 @@ def test_starts_are_summed_without_the_gaps_and_the_newest_count_is_kept(tmp_pat
     assert wall_time.main([str(run)]) == 0
     assert f"| {run} | 2 | 5,000,000 | 0.67 h | 2,083/s |" in capsys.readouterr().out
     assert wall_time.main([str(tmp_path / "missing")]) == 1
+
+
+def test_a_log_that_begins_at_a_restore_counts_from_there_in_either_logger_name(tmp_path, capsys):
+    """rpf-reproduce starts the launcher with `python -m`, so it logs as __main__; a run restored on
+    another machine has no log of its earlier part."""
+    run = tmp_path / "y"
+    (run / "logs").mkdir(parents=True)
+    (run / "logs" / "train.log").write_text(
+        "2026-12-21 13:07:44,491 train INFO __main__: run runs/y (id b2332): rpf, 2 actors, 5000000 transitions\n"
+        "2026-12-21 13:08:36,420 train INFO __main__: 2061697/5000000 transitions, upd/s 0, tr/s 372\n"
+        "2026-12-21 14:07:44,000 train INFO __main__: learner finished: 3000000 transitions\n")
+    assert wall_time.main([str(run)]) == 0
+    assert f"| {run} | 1 | 2,061,697–3,000,000 | 1.00 h | 261/s |" in capsys.readouterr().out
