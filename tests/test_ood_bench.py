@@ -132,7 +132,7 @@ def test_the_table_in_results_md_is_the_one_the_committed_summary_gives(name, st
 
 
 def test_the_safe_rule_switches_to_a_worse_action_just_under_its_threshold():
-    """RESULTS.md, 'The OOD benchmark on this build's 5M seed-0 models': in standstill_143 of bench
+    """RESULTS.md, 'The OOD benchmark on the shipped seed-0 models': in standstill_143 of bench
     seed 1 the safe policy's own collision starts at t = 11 with a switch, not a fallback: every
     stay action's c_v is over c_v_safe = 0.058 (the brake's 0.065), a left lane change's under it
     (0.056), so the rule takes the lane change (mean Q 75.9 against the brake's 85.4).  The margins
