@@ -117,6 +117,8 @@ def test_a_few_real_instances_per_family_with_the_shipped_models(tmp_path):
                  "0.000 [0, 0.019] | 0.68 / 0.66 / 0.76 | 25% (median 2 s) |"),
     ("seed0_5m_bench1", "| standstill | 0.035 [0.017, 0.070] | 0.005 [0.001, 0.028] | 0.010 [0.003, 0.036] | "
                         "0.000 [0, 0.019] | 0.71 / 0.69 / 0.82 | 25% (median 2 s) |"),
+    ("seed1_5m", "| standstill | 0.005 [0.001, 0.028] | 0.125 [0.086, 0.178] | "
+                 "0.000 [0, 0.019] | 0.000 [0, 0.019] | 0.85 / 0.77 / 0.80 | 48% (median 9 s) |"),
 ])
 def test_the_table_in_results_md_is_the_one_the_committed_summary_gives(name, standstill_row):
     """RESULTS.md quotes each committed benchmark's table (the shipped models', and this build's 5M

@@ -65,9 +65,9 @@ def test_shipped_models_are_the_algorithms_they_claim(expected):
 
 
 def test_the_shipped_rpf_models_carry_their_calibrated_c_v_safe(expected):
-    """results/RESULTS.md, claim 3: 2 x 0.0291 -> 0.058 (seed 0), for its file.  Seed 1's model joins
-    when its run reaches 5M."""
-    for name, want in (("rpf_seed0", 0.058),):
+    """results/RESULTS.md, claim 3: 2 x 0.0291 -> 0.058 (seed 0), 2 x 0.0305 -> 0.061 (seed 1), each
+    for its file."""
+    for name, want in (("rpf_seed0", 0.058), ("rpf_seed1", 0.061)):
         model = REPO / "results" / "models" / f"{name}.pt"
         cal = read_calibration(model)
         assert cal is not None, f"{calibration_path(model)} is missing or belongs to another file"
