@@ -13,7 +13,11 @@ on to `--transitions` and must finish by itself.  Checked at the end:
 - weight versions applied by each actor never go backwards within one learner origin, and
   origins never go back;
 - each learner kill lost at most one checkpoint interval of updates;
-- training finished (rpf-train exit 0, learner at `--transitions`).
+- training finished (rpf-train exit 0, learner at `--transitions`), with the whole ensemble's
+  final checkpoint (a sharded run's parts assembled at `--transitions`);
+- within `--timeout-s` for the whole run: a run that stops moving is stopped (SIGINT, then
+  SIGKILL to its process group) and reported with each role's last log lines, not left to hang.
+  (A 2-shard run once stood still for good at 24,970 of 25,000: replay/rate_limiter.py.)
 
 `--shards N` (issue 27): N learner shards, each a role of its own (learner, learner-1, ...),
 killed as often as the others; the weight order is checked per actor and shard, the updates
@@ -86,6 +90,38 @@ def pids_of(config: Path, role: str, actor_id: int | None = None) -> list[int]:
     return found
 
 
+def stall_report(run_dir: RunDir, kill_roles: tuple[str, ...], config: Path, lines: int = 6) -> str:
+    """What each role was doing when the bench gave up on the run: its processes, its status file
+    (learners), the last lines of its log.  Why: a run that stops moving is otherwise only a
+    timeout; this names the role that stalled and what it last said."""
+    out = []
+    names = [r for r in kill_roles if r != "actor"] + [f"actor-{i}" for i in range(8)
+                                                        if run_dir.log(f"actor-{i}").exists()]
+    for name in names:
+        role = "actor" if name.startswith("actor") else name
+        actor_id = int(name.split("-")[1]) if name.startswith("actor") else None
+        st = read_status(run_dir, name) if name.startswith("learner") else None
+        fields = {k: st.get(k) for k in ("transitions", "updates", "replay_size", "batches_ready", "uptime_s")} \
+            if st else {}
+        out.append(f"--- {name}: pids {pids_of(config, role, actor_id)} {fields}")
+        try:
+            out += ["    " + line for line in run_dir.log(name).read_text(errors="replace").splitlines()[-lines:]]
+        except FileNotFoundError:
+            out.append("    (no log)")
+    return "\n".join(out)
+
+
+def stop_launcher(launcher: subprocess.Popen, grace_s: float = 120.0) -> int:
+    """SIGINT (rpf-train's clean stop); after `grace_s` SIGKILL to its whole process group."""
+    launcher.send_signal(signal.SIGINT)
+    try:
+        return launcher.wait(grace_s)
+    except subprocess.TimeoutExpired:
+        print(f"rpf-train did not stop within {grace_s:.0f} s of SIGINT: SIGKILL to its process group", flush=True)
+        os.killpg(launcher.pid, signal.SIGKILL)
+        return launcher.wait()
+
+
 def learner_status(run_dir: RunDir) -> dict:
     return read_status(run_dir) or {}
 
@@ -121,7 +157,7 @@ def resumed_updates(log_path: Path, after_line: int) -> int | None:
 
 
 def kill_one(role: str, rng: random.Random, run_dir: RunDir, config: Path, n_actors: int,
-             launcher: subprocess.Popen) -> dict:
+             launcher: subprocess.Popen, deadline: float) -> dict:
     """SIGKILL one process of `role`; wait until it is back and the run moves again."""
     actor_id = rng.randrange(n_actors) if role == "actor" else None
     pids = pids_of(config, role, actor_id)
@@ -143,7 +179,7 @@ def kill_one(role: str, rng: random.Random, run_dir: RunDir, config: Path, n_act
         if role == "eval":
             return True
         return learner_status(run_dir).get("transitions", 0) > before.get("transitions", 0) + 100
-    wait_for(back, RECOVERY_TIMEOUT_S, f"{role} to recover", launcher)
+    wait_for(back, min(RECOVERY_TIMEOUT_S, deadline - time.monotonic()), f"{role} to recover", launcher)
     out = {"role": role, "recovery_s": time.monotonic() - t_kill, "at": before.get("transitions", 0)}
     if learner:
         resumed = resumed_updates(run_dir.log(role), log_lines)
@@ -186,7 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--gap-s", type=float, default=3.0, help="mean seconds between a recovery and the next kill")
     p.add_argument("--run-dir", help="keep the run here (default: a temporary directory)")
-    p.add_argument("--timeout-s", type=float, default=3600.0)
+    p.add_argument("--timeout-s", type=float, default=3600.0,
+                   help="the whole run's limit (kills, recoveries, finishing); then SIGINT and a report")
     args = p.parse_args(argv)
     rng = random.Random(args.seed)
     tmp = tempfile.TemporaryDirectory(prefix="chaos-") if args.run_dir is None else None
@@ -209,12 +246,15 @@ def main(argv: list[str] | None = None) -> int:
         cmd += ["--set", s]
     out = open(root / "chaos-launcher.out", "w")
     t_start = time.monotonic()
-    launcher = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
+    # its own process group: a launcher that does not stop on SIGINT is killed with all its children
+    launcher = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
     config = run_dir.config
     kills: list[dict] = []
     failure = None
     try:
-        wait_for(lambda: learner_status(run_dir).get("updates", 0) > 500, 600, "learning to start", launcher)
+        deadline = t_start + args.timeout_s        # every wait below counts against it
+        wait_for(lambda: learner_status(run_dir).get("updates", 0) > 500, min(600.0, args.timeout_s),
+                 "learning to start", launcher)
         order: list[str] = []
         while len(order) < args.kills_per_role * len(kill_roles):
             order += rng.sample(kill_roles, len(kill_roles))
@@ -223,16 +263,19 @@ def main(argv: list[str] | None = None) -> int:
             if learner_status(run_dir).get("transitions", 0) > 0.9 * args.transitions:
                 failure = f"the run neared its end after {len(kills)} kills: give more --transitions"
                 break
-            kills.append(kill_one(role, rng, run_dir, config, args.actors, launcher))
+            kills.append(kill_one(role, rng, run_dir, config, args.actors, launcher, deadline))
             k = kills[-1]
             print(f"  killed {role:<9} at {k['at']:>7,} transitions, recovered in {k['recovery_s']:5.1f} s"
                   + (f", {k['updates_lost']} updates lost" if role.startswith("learner") else ""), flush=True)
-        code = launcher.wait(timeout=max(60.0, args.timeout_s - (time.monotonic() - t_start)))
+        code = launcher.wait(timeout=max(1.0, deadline - time.monotonic()))
     except (RuntimeError, subprocess.TimeoutExpired) as e:
-        failure = failure or str(e)
-        launcher.send_signal(signal.SIGINT)
-        code = launcher.wait(120)
+        failure = failure or (f"rpf-train did not finish within --timeout-s {args.timeout_s:.0f} s"
+                              if isinstance(e, subprocess.TimeoutExpired) else str(e))
+        print(f"\n{failure}; the roles at that moment:\n{stall_report(run_dir, kill_roles, config)}", flush=True)
+        code = stop_launcher(launcher)
     finally:
+        if launcher.poll() is None:          # an exception of our own (Ctrl-C): nothing left running
+            stop_launcher(launcher)
         out.close()
     wall = time.monotonic() - t_start
     finished = code == 0 and re.search(r"learners? finished", (root / "chaos-launcher.out").read_text(errors="replace"))
@@ -249,6 +292,12 @@ def main(argv: list[str] | None = None) -> int:
     interval_updates = checkpoint_every * 1.0 + 1000
     lost_updates = [k["updates_lost"] for k in kills if k["role"].startswith("learner")
                     and k.get("updates_lost") is not None]
+
+    # a sharded run's last parts are named by --transitions, so they assemble (LearnerWorker._final_milestone)
+    newest = run_dir.list_checkpoints()[-1:]
+    final_name = newest[0][1].name if newest else "none"
+    final_ok = bool(newest) and (newest[0][0] == args.transitions if args.shards > 1
+                                 else newest[0][0] >= args.transitions)
 
     print(f"\nchaos: rpf-train, {args.actors} actors, K=10, {args.shards} learner shard(s), {args.transitions} "
           f"transitions, {len(kills)} SIGKILLs, wall {wall:.0f} s")
@@ -269,6 +318,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{checkpoint_every} transitions + error buffer)": all(u <= interval_updates for u in lost_updates)
         and len(lost_updates) == sum(k["role"].startswith("learner") for k in kills),
         f"training finished by itself (rpf-train exit {code})": finished,
+        f"the whole ensemble's final checkpoint: {final_name}": final_ok,
     }
     print(f"stored but never acknowledged (an actor killed before its ack arrived): {never_acked}")
     for text, ok in checks.items():

@@ -361,6 +361,16 @@ class LearnerWorker:
                 self._write_status()
                 last_status = now
 
+    def _final_milestone(self) -> int | None:
+        """A shard that reached the run's end names its last checkpoint by total_transitions, as
+        every other shard does, so the parts assemble.  Why not its own count: the shards' counts
+        can differ by a few transitions (each counts on from where it was when a restarted replay
+        first answered it: RunTransitions), and parts named 25,003 and 25,041 never make one
+        ensemble.  (The real count is inside the checkpoint.)  Unsharded, or stopped early: None,
+        the checkpoint named by its own count."""
+        total = self.cfg.learner.total_transitions
+        return total if self.shard.sharded and self.c.transitions >= total else None
+
     def unsaved(self) -> bool:
         """True if anything happened since the newest checkpoint (written or resumed from).
         Judged by the counters, not by a file's existence: after a resume the transition count
@@ -371,7 +381,7 @@ class LearnerWorker:
     def close(self) -> None:
         """No longer ready; final checkpoint and status, then the transport."""
         clear_ready(self.run_dir, self.shard.name)
-        if self.unsaved() and self.checkpoint() is None:
+        if self.unsaved() and self.checkpoint(self._final_milestone()) is None:
             self.final_checkpoint_failed = True
         self._write_status()
         if self.board is not None:

@@ -8,7 +8,10 @@ served batches of its shard's members only.  A dropped link is closed
 by the sampler thread, between two sends (`_pick`): the credit thread that supersedes it
 must not undeclare a publisher, or unmap slots, that a send in progress is using.  Credits are idempotent (consumed so
 far + window), so a lost or repeated credit does no harm and a restarted service
-resynchronises from the next one; a learner silent for `expiry_s` is dropped.  A learner
+resynchronises from the next one; a learner silent for `expiry_s` is dropped.  A shard with no
+learner for `expiry_s` (none since this service started, or since its last was dropped) is not
+live, and `on_shard_live(shard, False)` says so; its next learner's credit makes it live again
+(the rate limiter's live shards: replay/rate_limiter.py).  A learner
 that offers shared-memory slots on this host gets its batches there (batch_slots.py).
 """
 from __future__ import annotations
@@ -52,7 +55,8 @@ class LearnerRegistry:
 
     def __init__(self, transport: Transport | None, keys: Keys, k: int, batch_size: int,
                  expiry_s: float = 10.0, with_prior: bool = False,
-                 on_connect: Callable[[SampleCreditMsg], None] | None = None, shards: int = 1):
+                 on_connect: Callable[[SampleCreditMsg], None] | None = None, shards: int = 1,
+                 on_shard_live: Callable[[int, bool], None] | None = None):
         self._transport, self._keys, self._k, self._b = transport, keys, k, batch_size
         self._with_prior, self._on_connect = with_prior, on_connect
         self._expiry = expiry_s
@@ -60,6 +64,9 @@ class LearnerRegistry:
         self._links: dict[str, LearnerLink] = {}
         self._retired: list[LearnerLink] = []    # superseded, closed by the sampler in _pick
         self.epochs = [0] * shards           # the newest learner epoch seen, per shard
+        self._on_shard_live = on_shard_live
+        self.live = [True] * shards          # a learner of the shard seen within expiry_s
+        self._shard_seen = [time.monotonic()] * shards
         self._cv = threading.Condition()
 
     @property
@@ -103,7 +110,9 @@ class LearnerRegistry:
                          msg.updates if msg.updates >= 0 else "unknown")
             ln.received, ln.window = max(ln.received, msg.received), msg.window
             ln.sent = max(ln.sent, ln.received)       # a restarted service resynchronises here
-            ln.last_seen = time.monotonic()
+            ln.last_seen = self._shard_seen[msg.shard] = time.monotonic()
+            if not self.live[msg.shard]:
+                self._set_live(msg.shard, True)
             if msg.shm_name and not ln.shm_tried:
                 ln.shm_tried = True
                 ln.slots = self._attach(msg, ln.shard.k if ln.shard is not None else self._k)
@@ -137,10 +146,22 @@ class LearnerRegistry:
         for lid in [i for i, ln in self._links.items() if now - ln.last_seen > self._expiry]:
             log.info("learner %s silent for %.0f s: dropped", lid, self._expiry)
             self._links.pop(lid).close()
+        for i in range(self.shards):
+            if self.live[i] and now - self._shard_seen[i] > self._expiry:
+                self._set_live(i, False)
         ready = [ln for ln in self._links.values() if ln.sent - ln.received < ln.window]
         if eligible is not None and len(ready) > 1:
             ready = [ln for ln in ready if eligible(ln)] or ready
         return min(ready, key=lambda ln: ln.sent - ln.received) if ready else None
+
+    def _set_live(self, shard: int, live: bool) -> None:
+        """Lock held."""
+        self.live[shard] = live
+        if self.shards > 1:
+            log.info("shard %d %s", shard, "is live again" if live else
+                     f"has had no learner for {self._expiry:.0f} s: it no longer holds back inserts")
+        if self._on_shard_live is not None:
+            self._on_shard_live(shard, live)
 
     def next_with_credit(self, timeout: float,
                          eligible: Callable[[LearnerLink], bool] | None = None) -> LearnerLink | None:

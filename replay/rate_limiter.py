@@ -15,9 +15,15 @@ never block and samples only wait for min_size_to_sample.
 
 Learner shards (common/shards.py): each shard draws batches of its own members, and each
 shard's count obeys the sample bound on its own; a transition counts as consumed (`samples`,
-which bounds inserts) when every shard has had its batch: the smallest shard count.  So a slow
-or absent shard holds actors back exactly as a slow learner does, and a fast one waits for
-inserts; with one shard this is the limiter as it was.
+which bounds inserts) when every live shard has had its batch: the smallest count among the
+shards whose learner is there.  So a slow shard, or one whose learner restarts, holds actors back
+exactly as a slow learner does, and a fast one waits for inserts.  A shard with no learner for
+longer than a restart (the replay's learner expiry: one that finished, or one gone for good) stops
+holding them back (`set_live`): otherwise a shard that finished at its count of the run's
+transitions would keep the others, still short of theirs, from ever getting the inserts they
+need (the chaos run's deadlock, shards whose counts differed by 33 after a replay restart).  When
+no shard is live, all count, so a run whose only learner is away waits for it as before; with one
+shard this is the limiter as it was.
 """
 from __future__ import annotations
 
@@ -48,6 +54,7 @@ class RateLimiter:
         self.inserts = 0
         self.deletes = 0
         self.shard_samples = [0] * int(shards)      # batches drawn by each shard
+        self.live = [True] * int(shards)            # whose learner is there (set_live)
         self._cv = threading.Condition()
         self._cancelled = False
         self._insert_want = 0          # >0 while an inserter waits for this many (await_insertable)
@@ -59,8 +66,10 @@ class RateLimiter:
 
     @property
     def samples(self) -> int:
-        """Samples every shard has had (the one count with one shard)."""
-        return min(self.shard_samples)
+        """Samples every live shard has had (the one count with one shard; all shards' when none
+        is live)."""
+        live = [n for n, up in zip(self.shard_samples, self.live, strict=True) if up]
+        return min(live or self.shard_samples)
 
     @property
     def shards(self) -> int:
@@ -103,6 +112,12 @@ class RateLimiter:
             self.shard_samples[shard] += n
             if self._insert_want and self.insertable(self._insert_want) >= self._insert_want:
                 self._cv.notify_all()
+
+    def set_live(self, shard: int, live: bool) -> None:
+        """Whether `shard`'s learner is there: only live shards bound inserts (module docstring)."""
+        with self._cv:
+            self.live[shard] = bool(live)
+            self._cv.notify_all()
 
     def reconcile_samples(self, samples: int, shard: int = 0) -> int:
         """Set a shard's sample count to what its learner really applied (its update count when
@@ -196,4 +211,4 @@ class RateLimiter:
 
     def __repr__(self) -> str:
         return (f"RateLimiter(spi={self.spi}, min_size={self.min_size}, range=[{self.min_diff}, "
-                f"{self.max_diff}], inserts={self.inserts}, samples={self.shard_samples})")
+                f"{self.max_diff}], inserts={self.inserts}, samples={self.shard_samples}, live={self.live})")

@@ -91,7 +91,7 @@ class ReplayService(DurableState):
         self._writers: dict[int, WriterState] = {}
         self._pending: collections.deque[tuple[int, int, Transitions, bytes]] = collections.deque()
         self.learners = LearnerRegistry(None, self.keys, self.k, self.batch_size, LEARNER_EXPIRY_S, self.with_prior,
-                                        self._learner_connected, cfg.learner.shards)
+                                        self._learner_connected, cfg.learner.shards, self.limiter.set_live)
         self._transport: Transport | None = None
         self._subs: list[Subscription] = []
         self._threads: list[threading.Thread] = []
@@ -386,7 +386,8 @@ class ReplayService(DurableState):
     def start(self, transport: Transport) -> None:
         self._transport = transport
         self.learners = LearnerRegistry(transport, self.keys, self.k, self.batch_size, LEARNER_EXPIRY_S,
-                                        self.with_prior, self._learner_connected, self.cfg.learner.shards)
+                                        self.with_prior, self._learner_connected, self.cfg.learner.shards,
+                                        self.limiter.set_live)
         self._subs = [transport.subscribe(self.keys.replay_insert, self.handle_insert),
                       transport.subscribe(self.keys.replay_credit, self.handle_credit),
                       transport.queryable(self.keys.replay_status,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from rpf.common.keys import Keys
 from rpf.common.wire import SampleCreditMsg
+from rpf.replay import learner_registry
 from rpf.replay.learner_registry import LearnerRegistry
 
 
@@ -106,3 +107,25 @@ def test_a_shard_the_limiter_holds_does_not_hold_up_the_others():
         reg.mark_sent(ln)
     # s1's window is full: the one with credit is picked even if not eligible (the sampler waits on it)
     assert reg.next_with_credit(0.0, eligible=lambda ln: ln.shard.index == 1).learner_id == "s0"
+
+
+def test_a_shard_without_a_learner_for_the_expiry_is_not_live_until_its_next_credit(monkeypatch):
+    """The rate limiter's live shards (replay/rate_limiter.py): a shard is live while one of its
+    learners was heard within expiry_s, counted from the service's start for one never heard."""
+    clock = [100.0]
+    monkeypatch.setattr(learner_registry.time, "monotonic", lambda: clock[0])
+    changes = []
+    reg = LearnerRegistry(RecordingTransport(), Keys("t"), k=10, batch_size=4, expiry_s=10.0, shards=2,
+                          on_shard_live=lambda shard, live: changes.append((shard, live)))
+    reg.on_credit(shard_credit("s0", 1, 0))
+    assert reg.next_with_credit(0.0).learner_id == "s0" and changes == [] and reg.live == [True, True]
+    clock[0] = 106.0
+    reg.on_credit(shard_credit("s0", 1, 0))                     # s0 keeps crediting; s1 never comes
+    clock[0] = 110.5
+    reg.next_with_credit(0.0)
+    assert changes == [(1, False)] and reg.live == [True, False]
+    clock[0] = 116.5
+    assert reg.next_with_credit(0.0) is None                    # s0 silent too: dropped, not live
+    assert changes == [(1, False), (0, False)] and reg.describe() == {}
+    reg.on_credit(shard_credit("s1", 2, 1))                     # a learner of shard 1 (re)starts
+    assert changes[-1] == (1, True) and reg.live == [False, True]

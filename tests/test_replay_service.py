@@ -584,3 +584,43 @@ def test_a_replay_that_restored_nothing_lets_a_resumed_learner_train_after_the_r
     assert all(b is not None for b in got)
     assert svc.limiter.samples >= 5050 and svc.buffer.size == 600
     it.close()
+
+
+@pytest.mark.slow
+def test_a_shard_that_finished_first_lets_the_other_train_to_its_end(running):
+    """The chaos run's deadlock over real Zenoh: shard 1's learner stops (it reached its count of
+    the run first) behind shard 0, which stands at its sample bound.  Inserts, bounded by the
+    slowest shard, stopped for good.  Now, once shard 1 has had no learner for the expiry (10 s),
+    shard 0's count alone bounds inserts: the writer's rest is stored and shard 0 trains on."""
+    cfg, svc, client = running("learner.shards=2", "replay.error_buffer=100")   # bounds [400, 600]
+    shard1 = dataclasses.replace(cfg, learner=dataclasses.replace(cfg.learner, shard=1))
+    t = client()
+    w = ReplayWriter(t, cfg, actor_id=0)
+    for j in range(6):
+        w.add(numbered(j * 100, 100, cfg.agent.k))
+    assert w.flush(20) and svc.limiter.inserts == 600              # stage 1 and the ratio's slack
+    it0, it1 = BatchIterator(t, cfg, prefetch=4), BatchIterator(t, shard1, prefetch=4)
+    got0 = 0
+    while it0.next(timeout=2.0) is not None:
+        got0 += 1
+    assert got0 == 200 and svc.limiter.shard_samples[0] == 200      # 600 inserts - min_diff 400: at the bound
+    for _ in range(50):
+        assert it1.next(timeout=10) is not None
+    it1.close()                                                     # shard 1 is done, 150 behind
+    seen = []
+
+    def train_on() -> None:                                         # shard 0 trains on meanwhile
+        while len(seen) < 300 and (b := it0.next(timeout=30.0)) is not None:
+            seen.append(b)
+    consumer = threading.Thread(target=train_on)
+    consumer.start()
+    for j in range(6, 9):
+        w.add(numbered(j * 100, 100, cfg.agent.k))
+    t0 = time.monotonic()
+    assert w.flush(60), f"inserts still held by the finished shard: {svc.limiter!r}"
+    assert time.monotonic() - t0 > 5                                # held while shard 1 could come back
+    consumer.join(60)
+    assert svc.limiter.inserts == 900 and svc.limiter.live == [True, False]
+    assert len(seen) == 300 and it0.last.inserts == 900            # shard 0 to its bound again (500), at 900
+    assert it0.next(timeout=2.0) is None and svc.limiter.shard_samples[0] == 500
+    it0.close()

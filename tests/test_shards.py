@@ -246,3 +246,26 @@ def test_rpf_train_starts_every_shard_and_rpf_learner_assembles_a_copied_set(tmp
         save_checkpoint(run.shard_checkpoint(100, sh.shard.index, 2), sh, {"transitions": 100, "updates": 0})
     assert learner_main(["--assemble", "--shard", "0/2", "--set", f"run_dir={run.root}"]) == 0
     assert run.latest_checkpoint() == run.checkpoint(100)
+
+
+def test_a_shard_that_finished_first_does_not_keep_the_others_from_their_end():
+    """The chaos run's deadlock (bench_chaos.py, CI): after a replay restart the shards' counts of
+    the run differed by 33; shard 1 reached total_transitions first and exited with the fewest
+    samples, and inserts, bounded by the slowest shard, stopped for good, with shard 0 at its
+    sample bound 30 short of its end.  A shard with no learner (set_live False) no longer bounds
+    inserts; with none live, all do, as before."""
+    rl = RateLimiter(1.0, 10, 5.0, shards=2)
+    rl.record_insert(30)
+    for _ in range(25):
+        rl.record_sample(1, 0)                                  # shard 0 at its bound: 30 - 5
+    for _ in range(15):
+        rl.record_sample(1, 1)                                  # shard 1 behind, and then it is gone
+    assert not rl.can_sample(1, 0) and rl.insertable(100) == 0  # the deadlock: nobody can move
+    rl.set_live(1, False)
+    assert rl.samples == 25 and rl.insertable(100) == 10        # shard 0's count alone bounds inserts
+    rl.record_insert(10)
+    assert rl.can_sample(1, 0)                                  # and shard 0 trains on to its end
+    rl.set_live(0, False)
+    assert rl.samples == 15 and rl.insertable(100) == 0         # nobody there: every shard counts
+    rl.set_live(1, True)
+    assert rl.samples == 15 and "live=[False, True]" in repr(rl)
