@@ -159,3 +159,33 @@ def test_the_safe_rule_switches_to_a_worse_action_just_under_its_threshold():
     assert (step.action, step.greedy_action, step.fell_back) == (6, 3, False)          # -1/left for -4/stay
     assert step.cv[3] > 0.058 > step.cv[6] and step.q_mean[3] > step.q_mean[6] + 5
     assert safe.switches >= 1 and safe.collision
+
+
+def test_seed_1s_greedy_standstill_collisions_replay_as_read_in_results_md(tmp_path):
+    """RESULTS.md, 'The OOD benchmark on the seed-1 pair': results/standstill_collisions.py
+    replays the 25 standstill instances where seed 1's greedy RPF policy collided; each collides
+    again, every one in the ego's own lane with no lane change (too gentle braking, not a cut-in),
+    and neither the safe policy nor the seed-0 model's greedy policy collides on any.  The
+    committed CSV is the script's output; its discrete columns must come out again (the floats
+    are rounded there and depend on the CPU's kernels only past that)."""
+    import csv
+    import subprocess
+    import sys
+
+    out = tmp_path / "collisions.csv"
+    r = subprocess.run([sys.executable, str(REPO / "results" / "standstill_collisions.py"),
+                        "--bench", str(REPO / "results" / "ood_bench" / "seed1_5m"),
+                        "--checkpoint", str(REPO / "results" / "models" / "rpf_seed1.pt"),
+                        "--config", str(REPO / "results" / "runs" / "grid5m" / "rpf_seed1" / "resume" / "config.toml"),
+                        "--other", str(REPO / "results" / "models" / "rpf_seed0.pt"), "--out", str(out)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "25 rpf_greedy collisions of standstill" in r.stdout and "25 collide again" in r.stdout
+    assert "by lane_changes: {0: 25}" in r.stdout and "rpf_safe collides on them: 0;" in r.stdout
+    assert "the other model's greedy policy collides on them: 0" in r.stdout
+    discrete = ("instance", "collided_again", "what", "where", "lane_changes", "brakes_last5",
+                "rpf_safe_collision", "other_greedy_collision")
+    got, want = ([{k: row[k] for k in discrete} for row in csv.DictReader(open(p))]
+                 for p in (out, REPO / "results" / "ood_bench" / "seed1_5m" / "greedy_collisions.csv"))
+    assert got == want
+    assert all(row["where"].startswith("own lane") for row in got)
