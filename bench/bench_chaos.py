@@ -13,8 +13,8 @@ on to `--transitions` and must finish by itself.  Checked at the end:
 - weight versions applied by each actor never go backwards within one learner origin, and
   origins never go back;
 - each learner kill lost at most one checkpoint interval of updates;
-- training finished (rpf-train exit 0, learner at `--transitions`), with the whole ensemble's
-  final checkpoint (a sharded run's parts assembled at `--transitions`);
+- training finished (rpf-train exit 0, learner at `--transitions`), and the newest checkpoint of
+  the whole ensemble holds its end (a sharded run's last parts assembled);
 - within `--timeout-s` for the whole run: a run that stops moving is stopped (SIGINT, then
   SIGKILL to its process group) and reported with each role's last log lines, not left to hang.
   (A 2-shard run once stood still for good at 24,970 of 25,000: replay/rate_limiter.py.)
@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from rpf.common.audit import read_acked, read_weights
+from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import load_config
 from rpf.common.run_dir import RunDir
 from rpf.common.transport import free_tcp_port
@@ -293,11 +294,12 @@ def main(argv: list[str] | None = None) -> int:
     lost_updates = [k["updates_lost"] for k in kills if k["role"].startswith("learner")
                     and k.get("updates_lost") is not None]
 
-    # a sharded run's last parts are named by --transitions, so they assemble (LearnerWorker._final_milestone)
+    # the newest whole-ensemble checkpoint holds the run's end: with shards, their last parts share a
+    # name (an interval's, or --transitions: LearnerWorker._final_milestone), so they assemble
     newest = run_dir.list_checkpoints()[-1:]
-    final_name = newest[0][1].name if newest else "none"
-    final_ok = bool(newest) and (newest[0][0] == args.transitions if args.shards > 1
-                                 else newest[0][0] >= args.transitions)
+    final_at = read_acting_checkpoint(newest[0][1]).extra.get("transitions", 0) if newest else 0
+    final_name = f"{newest[0][1].name} at {final_at} transitions" if newest else "none"
+    final_ok = final_at >= args.transitions
 
     print(f"\nchaos: rpf-train, {args.actors} actors, K=10, {args.shards} learner shard(s), {args.transitions} "
           f"transitions, {len(kills)} SIGKILLs, wall {wall:.0f} s")

@@ -2,7 +2,7 @@
 every role (an actor, replay, each learner shard, the evaluator) is SIGKILLed twice at random
 moments; it must finish with every acknowledged transition in the buffer exactly once, weight
 versions monotonic per learner origin and shard, at most a checkpoint interval of updates lost
-per shard kill, the assembled final checkpoint there.  (An unsharded learner's kill:
+per shard kill, and the whole ensemble's newest checkpoint at the run's end.  (An unsharded learner's kill:
 test_training_e2e.py.)  CI once timed out here: the run stood still at 24,970 of 25,000 with
 shard 1 finished first (replay/rate_limiter.py, live shards); the bench now stops a run at
 --timeout-s and names what each role last did, well inside the test's timeout.
