@@ -606,6 +606,7 @@ def test_a_shard_that_finished_first_lets_the_other_train_to_its_end(running):
     assert got0 == 200 and svc.limiter.shard_samples[0] == 200      # 600 inserts - min_diff 400: at the bound
     for _ in range(50):
         assert it1.next(timeout=10) is not None
+    t_done = time.monotonic()
     it1.close()                                                     # shard 1 is done, 150 behind
     seen = []
 
@@ -616,9 +617,10 @@ def test_a_shard_that_finished_first_lets_the_other_train_to_its_end(running):
     consumer.start()
     for j in range(6, 9):
         w.add(numbered(j * 100, 100, cfg.agent.k))
-    t0 = time.monotonic()
     assert w.flush(60), f"inserts still held by the finished shard: {svc.limiter!r}"
-    assert time.monotonic() - t0 > 5                                # held while shard 1 could come back
+    # held until shard 1 had been silent for the expiry (10 s after its last credit, made before
+    # t_done): a lower bound, which a slower machine only lengthens
+    assert time.monotonic() - t_done > 5
     consumer.join(60)
     assert svc.limiter.inserts == 900 and svc.limiter.live == [True, False]
     assert len(seen) == 300 and it0.last.inserts == 900            # shard 0 to its bound again (500), at 900
