@@ -91,13 +91,12 @@ def pids_of(config: Path, role: str, actor_id: int | None = None) -> list[int]:
     return found
 
 
-def stall_report(run_dir: RunDir, kill_roles: tuple[str, ...], config: Path, lines: int = 6) -> str:
+def stall_report(run_dir: RunDir, kill_roles: tuple[str, ...], config: Path, n_actors: int, lines: int = 6) -> str:
     """What each role was doing when the bench gave up on the run: its processes, its status file
     (learners), the last lines of its log.  Why: a run that stops moving is otherwise only a
     timeout; this names the role that stalled and what it last said."""
     out = []
-    names = [r for r in kill_roles if r != "actor"] + [f"actor-{i}" for i in range(8)
-                                                        if run_dir.log(f"actor-{i}").exists()]
+    names = [r for r in kill_roles if r != "actor"] + [f"actor-{i}" for i in range(n_actors)]
     for name in names:
         role = "actor" if name.startswith("actor") else name
         actor_id = int(name.split("-")[1]) if name.startswith("actor") else None
@@ -272,7 +271,8 @@ def main(argv: list[str] | None = None) -> int:
     except (RuntimeError, subprocess.TimeoutExpired) as e:
         failure = failure or (f"rpf-train did not finish within --timeout-s {args.timeout_s:.0f} s"
                               if isinstance(e, subprocess.TimeoutExpired) else str(e))
-        print(f"\n{failure}; the roles at that moment:\n{stall_report(run_dir, kill_roles, config)}", flush=True)
+        report = stall_report(run_dir, kill_roles, config, args.actors)
+        print(f"\n{failure}; the roles at that moment:\n{report}", flush=True)
         code = stop_launcher(launcher)
     finally:
         if launcher.poll() is None:          # an exception of our own (Ctrl-C): nothing left running

@@ -29,10 +29,15 @@ from rpf.actors.environment_loop import EpisodeResult, run_episode
 from rpf.common.config import EnvConfig, load_config
 from rpf.common.spaces import ACTION_NAMES, SAFE_ACTION
 from rpf.evaluation.ood_bench import Bench
+from rpf.evaluation.ood_families import STOPPED
 from rpf.evaluation.ood_suite import keep_lanes
 from rpf.highway.env import HighwayEnv
 
-STOPPED_DESIRED = 0.01           # the queue's cars want 0.001 m/s (ood_families.STOPPED)
+
+def body(v: dict) -> tuple[float, float]:
+    """A vehicle's extent along the road: x is its front bumper, behind it for forward traffic,
+    ahead of it for oncoming (highway/trajectory.py's frames)."""
+    return (v["x"] - v["length"], v["x"]) if v["direction"] > 0 else (v["x"], v["x"] + v["length"])
 
 
 def collider(res: EpisodeResult, cfg: EnvConfig) -> dict[str, Any]:
@@ -40,19 +45,20 @@ def collider(res: EpisodeResult, cfg: EnvConfig) -> dict[str, Any]:
     where it was (the ego's lane or the next, ahead or behind by body centres) and what it was
     (the stopped queue, a 15 m/s slow car, background traffic)."""
     ego, *others = res.frames[-1]["vehicles"]
-    best, best_d = None, float("inf")
+    ego_lo, ego_hi = body(ego)
+    best, best_d, best_centre = None, float("inf"), 0.0
     for v in others:
-        # longitudinal gap between bodies (x is the front bumper), lateral gap between bodies
-        gap = max(v["x"] - v["length"] - ego["x"], ego["x"] - ego["length"] - v["x"], 0.0)
+        lo, hi = body(v)
+        gap = max(lo - ego_hi, ego_lo - hi, 0.0)          # longitudinal gap between bodies, then lateral
         d = gap + max(abs(v["y"] - ego["y"]) - (v["width"] + ego["width"]) / 2, 0.0)
         if d < best_d:
-            best, best_d = v, d
+            best, best_d, best_centre = v, d, (lo + hi) / 2
     if best is None:
         return {"what": "none", "where": "-", "gap_m": float("nan")}
-    what = ("stopped queue" if best["desired"] < STOPPED_DESIRED else
+    what = ("stopped queue" if best["desired"] < 10 * STOPPED else     # SUMO's speed factor: not exact
             "slow car (15 m/s)" if abs(best["desired"] - 15.0) < 1e-6 else "background")
     lane = "own lane" if abs(best["y"] - ego["y"]) < cfg.lane_width / 2 else "next lane"
-    ahead = best["x"] - best["length"] / 2 > ego["x"] - ego["length"] / 2
+    ahead = best_centre > (ego_lo + ego_hi) / 2
     return {"what": what, "where": f"{lane}, {'ahead' if ahead else 'behind'}", "gap_m": round(best_d, 2)}
 
 
