@@ -18,9 +18,9 @@ from typing import Any
 import numpy as np
 
 from rpf.actors.environment_loop import EpisodeResult
-from rpf.common.c_v_safe import Threshold
 from rpf.common.metric_names import ACTOR, NEAR_REASONS, Metric
 from rpf.common.metrics import BulkHistogram, ProcessMetrics
+from rpf.policy.threshold import Threshold
 
 log = logging.getLogger(__name__)
 RATE_WINDOW_S = 10.0

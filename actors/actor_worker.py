@@ -21,21 +21,21 @@ from rpf.actors.actor_metrics import ActorMetrics
 from rpf.actors.environment_loop import EpisodeResult, run_episode
 from rpf.actors.policy_actor import PolicyActor
 from rpf.actors.weights_client import WeightsClient
-from rpf.common.audit import AckAudit
-from rpf.common.batches import Transitions
 from rpf.common.cli import EXIT_BAD_CONFIG, config_parser, parse_config
 from rpf.common.config import RunConfig, actor_entropy
-from rpf.common.episode_seeds import TRAINING_SEED_LIMIT, check_training_seed
-from rpf.common.keys import Keys
 from rpf.common.logs import setup_logging
 from rpf.common.metrics import MetricsError, ProcessMetrics
 from rpf.common.run_dir import RunDir
 from rpf.common.shutdown import ShutdownFlag
-from rpf.common.transport import Transport
-from rpf.common.wire import EpisodeStatsMsg, StatusMsg, bind_run, encode
 from rpf.highway.env import HighwayEnv
+from rpf.highway.episode_seeds import TRAINING_SEED_LIMIT, check_training_seed
 from rpf.replay.adder import TransitionAdder
 from rpf.replay.client import ReplayWriter
+from rpf.wire.audit import AckAudit
+from rpf.wire.batches import Transitions
+from rpf.wire.keys import Keys
+from rpf.wire.messages import EpisodeStatsMsg, StatusMsg, bind_run, encode
+from rpf.wire.transport import Transport
 
 log = logging.getLogger(__name__)
 

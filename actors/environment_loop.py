@@ -2,7 +2,7 @@
 
 Every episode of the system runs here, so the `info` keys of HighwayEnv are tallied in one
 place and every number (training statistics, test results, OOD traces, recorded pictures)
-comes out of the same code path.  The actor (common/core.Actor) chooses; a training actor
+comes out of the same code path.  The actor (actors/core.Actor) chooses; a training actor
 hands each step to its adder in `observe`, an evaluating actor has none.
 
 Per step: actor.update() (new weights, if any), actor.select_action(obs), env.step,
@@ -20,14 +20,13 @@ from typing import Any
 
 import numpy as np
 
-from rpf.common.acting import confidence, ensemble_stats
-from rpf.common.core import Actor
-from rpf.common.legal_actions import legal
+from rpf.actors.core import Actor
 from rpf.common.shutdown import ShutdownFlag
-from rpf.common.spaces import ACTIONS
 from rpf.highway.env import HighwayEnv
 from rpf.highway.scenario import Scenario
 from rpf.highway.trajectory import ego_gaps, read_frame
+from rpf.policy import confidence, ensemble_stats
+from rpf.policy.spaces import ACTIONS
 
 
 @dataclass(slots=True)
@@ -147,15 +146,11 @@ def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scena
                          q_members=None if d.q is None else d.q[:, d.action].astype(np.float64),
                          lane_change=ACTIONS[d.action][1] if info["lane_change_started"] else 0)
         if record_q and d.q is not None:
-            mean = d.q.mean(axis=0)
-            rec.q_mean = mean.astype(float).tolist()
-            rec.cv = cv_all.astype(float).tolist() if cv_all is not None else [math.nan] * d.q.shape[1]
-            lanes = getattr(actor, "legal_lanes", None)
-            if lanes is not None:             # an actor on legal actions: the others' c_v is no statistic
-                ok = legal(obs, lanes)
-                rec.cv = [c if good else math.nan for c, good in zip(rec.cv, ok)]
-                mean = np.where(ok, mean, -np.inf)
-            rec.greedy_action = int(np.argmax(mean))
+            rec.q_mean = d.q.mean(axis=0).astype(float).tolist()
+            cv = cv_all.astype(float).tolist() if cv_all is not None else [math.nan] * d.q.shape[1]
+            # an illegal action's c_v is no statistic of the decision (policy/legal_actions.py)
+            rec.cv = cv if d.legal is None else [c if ok else math.nan for c, ok in zip(cv, d.legal)]
+            rec.greedy_action = d.greedy
         res.steps.append(rec)
         res.ret += float(reward)
         t += 1

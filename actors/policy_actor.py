@@ -5,7 +5,7 @@ observe / update).  Training: rule "member" (RPF: one member drawn uniformly per
 greedy on Q_k) or "epsilon" (DQN: epsilon-greedy with epsilon from the run's transition
 count), with an adder and a variable client.  Evaluation: rule "greedy" (argmax of the
 ensemble mean) or "safe" (SPEC §3's deployed policy), with neither.  How an action follows
-from Q is common/acting.choose_action, the one definition.
+from Q is policy/rules.choose_action, the one definition.
 """
 from __future__ import annotations
 
@@ -13,21 +13,21 @@ from collections.abc import Callable
 
 import numpy as np
 
-from rpf.common.acting import ActingNetwork, Decision, check_rule_fits, choose_action, epsilon
-from rpf.common.c_v_safe import Threshold, resolve
+from rpf.actors.core import Adder, VariableClient
 from rpf.common.config import AgentConfig
-from rpf.common.core import Adder, VariableClient
-from rpf.common.legal_actions import canonical
-from rpf.common.spaces import SAFE_ACTION
+from rpf.policy import ActingNetwork, Decision, check_rule_fits, choose_action, epsilon
+from rpf.policy.legal_actions import canonical
+from rpf.policy.spaces import SAFE_ACTION
+from rpf.policy.threshold import Threshold, resolve
 
 
 class PolicyActor:
     """Chooses with `rule` on the ensemble `net`; stores through `adder` when it has one.
 
     `c_v_safe`: the threshold of the safe rule and of the confidence and c_v statistics: a
-    Threshold (resolved by the caller: common/c_v_safe.resolve), a plain number (taken as an
+    Threshold (resolved by the caller: policy/threshold.resolve), a plain number (taken as an
     override), or None (agent.c_v_safe if set, else the paper's 0.02).  `legal_lanes`: the
-    road's lanes where only legal actions are chosen (common/legal_actions.py; agent.legal_actions,
+    road's lanes where only legal actions are chosen (policy/legal_actions.py; agent.legal_actions,
     or a checkpoint trained so: ActingCheckpoint.legal_lanes), None: every action."""
 
     def __init__(self, net: ActingNetwork | None, rule: str, cfg: AgentConfig | None = None, *,
@@ -74,7 +74,7 @@ class PolicyActor:
         self.net = net
         self.version = version
 
-    # --- common/core.Actor ---------------------------------------------------------------
+    # --- actors/core.Actor ---------------------------------------------------------------
     def observe_first(self, obs: np.ndarray) -> None:
         if self.net is None:
             raise RuntimeError(f"actor {self.name!r} has no weights yet")
@@ -100,7 +100,7 @@ class PolicyActor:
         if self.adder is not None:
             prior = None
             if self._prior_s is not None and not (truncated and not terminated):
-                # The transition carries p_k(s) and p_k(s') (common/batches.py); s' is the next
+                # The transition carries p_k(s) and p_k(s') (wire/batches.py); s' is the next
                 # state chosen on, so its Q is kept for select_action.  A terminal s' is never
                 # bootstrapped from: zeros.
                 if terminated:

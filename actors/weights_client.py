@@ -1,7 +1,7 @@
 """The actor's variable client: the newest weights of every learner shard, acted on as one ensemble.
 
 Unsharded (learner.shards = 1) a WeightsMsg holds the whole ensemble and is applied as it comes.
-With N shards (common/shards.py) each shard broadcasts its members on its own key (a latest-only
+With N shards (wire/shards.py) each shard broadcasts its members on its own key (a latest-only
 inbox per shard keeps each one's newest), and the client assembles the ensemble from the newest
 part of every shard.  Each part's (learner epoch, version) is tracked on its own: a newer epoch
 of a shard (a restarted or resumed shard) replaces that shard's part, an older one is refused.
@@ -22,12 +22,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from rpf.actors.policy_actor import PolicyActor
-from rpf.common.c_v_safe import Threshold
-from rpf.common.keys import Keys
 from rpf.common.logs import RateLimitedLog
-from rpf.common.shards import Shard
-from rpf.common.transport import Transport
-from rpf.common.wire import WeightsMsg, WireError, decode
+from rpf.policy.threshold import Threshold
+from rpf.wire.keys import Keys
+from rpf.wire.messages import WeightsMsg, WireError, decode
+from rpf.wire.shards import Shard
+from rpf.wire.transport import Transport
 
 log = logging.getLogger("rpf.actor")
 
@@ -165,7 +165,7 @@ class WeightsClient:
     def _follow_threshold(self, msg: WeightsMsg) -> None:
         current = self._actor.threshold
         if msg.c_v_safe > 0 and (current.value, current.source) != (msg.c_v_safe, msg.c_v_safe_source):
-            # the run's threshold, which the learner follows (common/c_v_safe.RunThreshold)
+            # the run's threshold, which the learner follows (policy/threshold.RunThreshold)
             self._actor.set_threshold(Threshold(msg.c_v_safe, msg.c_v_safe_source, "the run's, from the learner"))
             log.info("counting c_v against c_v_safe %s", self._actor.threshold)
 

@@ -8,7 +8,7 @@ supervisor's restart and for the run to move again (the recovery time).  Then th
 on to `--transitions` and must finish by itself.  Checked at the end:
 
 - every transition an actor had acknowledged is in the restored buffer exactly once (the
-  actors' audit records against the buffer's `source` column: common/audit.py); lost and
+  actors' audit records against the buffer's `source` column: wire/audit.py); lost and
   duplicated must be 0;
 - weight versions applied by each actor never go backwards within one learner origin, and
   origins never go back;
@@ -45,13 +45,13 @@ from pathlib import Path
 
 import numpy as np
 
-from rpf.common.audit import read_acked, read_weights
-from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import load_config
 from rpf.common.run_dir import RunDir
-from rpf.common.transport import free_tcp_port
 from rpf.deploy.launcher import read_status
+from rpf.policy.acting_checkpoint import read_acting_checkpoint
 from rpf.replay.service import ReplayService
+from rpf.wire.audit import read_acked, read_weights
+from rpf.wire.transport import free_tcp_port
 
 ROLES = ("actor", "replay", "learner", "eval")
 MODULES = {"actor": "rpf.actors.actor_worker", "replay": "rpf.replay.service",
@@ -59,7 +59,7 @@ MODULES = {"actor": "rpf.actors.actor_worker", "replay": "rpf.replay.service",
 
 
 def roles(shards: int) -> tuple[str, ...]:
-    """The roles killed: learner shards i > 0 are 'learner-<i>' (common/shards.py names)."""
+    """The roles killed: learner shards i > 0 are 'learner-<i>' (wire/shards.py names)."""
     return ("actor", "replay", "learner", *(f"learner-{i}" for i in range(1, shards)), "eval")
 
 

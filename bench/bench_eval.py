@@ -13,11 +13,11 @@ import time
 from pathlib import Path
 
 from rpf.common.config import ALGOS, AgentConfig, RunConfig
-from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.common.run_dir import RunDir
-from rpf.evaluation.ood_suite import run_ood_suite
+from rpf.evaluation.evaluator import CheckpointEvaluator
+from rpf.evaluation.ood.suite import run_ood_suite
 from rpf.evaluation.outputs import sumo_driver_returns
-from rpf.evaluation.watch import CheckpointEvaluator
+from rpf.highway.episode_seeds import TEST_SEEDS
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.checkpoint import save_checkpoint
 

@@ -17,16 +17,15 @@ import time
 import numpy as np
 import torch
 
-from rpf.common import spaces
-from rpf.common.acting import ActingNetwork, ensemble_stats
-from rpf.common.batches import SampledBatch
 from rpf.common.config import AgentConfig
-from rpf.common.legal_actions import canonical_reference, legal
-from rpf.common.shards import Shard
 from rpf.learner import adam_step, kernels
 from rpf.learner import network as net
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.process import init_learner_process
+from rpf.policy import ActingNetwork, ensemble_stats, spaces
+from rpf.policy.legal_actions import canonical_reference, legal
+from rpf.wire.batches import SampledBatch
+from rpf.wire.shards import Shard
 
 
 def realistic_obs(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -41,8 +40,8 @@ def realistic_obs(rng: np.random.Generator, n: int) -> np.ndarray:
     veh = np.stack([x, rng.choice([-1, -0.5, 0, 0.5, 1], (n, 25)), rng.uniform(-0.5, 1, (n, 25)),
                     rng.choice([0, 0, 0, 0, 1, -1], (n, 25))], axis=-1)
     present = np.arange(25)[None] < n_veh[:, None]
-    o[:, 3:103] = (veh * present[..., None]).reshape(n, 100)
-    o[:, 103:] = present
+    o[:, spaces.VEHICLES] = (veh * present[..., None]).reshape(n, spaces.N_SLOTS * spaces.N_VEHICLE_FEATURES)
+    o[:, spaces.MASK] = present
     return o
 
 
@@ -110,12 +109,15 @@ class SingleQNet(torch.nn.Module):
     def __init__(self):
         super().__init__()
         nn = torch.nn
-        self.veh = nn.Sequential(nn.Linear(4, 32), nn.ReLU(), nn.Linear(32, 32), nn.ReLU())
-        self.mlp = nn.Sequential(nn.Linear(35, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, 11))
+        veh, hv, h = spaces.N_VEHICLE_FEATURES, spaces.HIDDEN_VEHICLE, spaces.HIDDEN
+        self.veh = nn.Sequential(nn.Linear(veh, hv), nn.ReLU(), nn.Linear(hv, hv), nn.ReLU())
+        self.mlp = nn.Sequential(nn.Linear(hv + spaces.N_EGO_FEATURES, h), nn.ReLU(), nn.Linear(h, h), nn.ReLU(),
+                                 nn.Linear(h, spaces.N_HEAD))
 
     def forward(self, obs):
-        h = (self.veh(obs[:, 3:103].reshape(-1, 25, 4)) * obs[:, 103:, None]).amax(1)
-        o = self.mlp(torch.cat((h, obs[:, :3]), 1))
+        vehicles = obs[:, spaces.VEHICLES].reshape(-1, spaces.N_SLOTS, spaces.N_VEHICLE_FEATURES)
+        h = (self.veh(vehicles) * obs[:, spaces.MASK, None]).amax(1)
+        o = self.mlp(torch.cat((h, obs[:, spaces.EGO]), 1))
         return o[:, :1] + o[:, 1:] - o[:, 1:].mean(1, keepdim=True)
 
 

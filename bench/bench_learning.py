@@ -22,15 +22,15 @@ import numpy as np
 from rpf.actors.environment_loop import run_test_episodes
 from rpf.actors.policy_actor import FunctionActor
 from rpf.common.config import ALGOS, EnvConfig
-from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.common.metrics import free_base_port
 from rpf.common.run_dir import RunDir
-from rpf.common.spaces import N_ACTIONS
-from rpf.common.transport import free_tcp_port
 from rpf.evaluation.outputs import sumo_driver_returns
 from rpf.evaluation.summaries import summarise
 from rpf.highway.env import HighwayEnv
+from rpf.highway.episode_seeds import TEST_SEEDS
 from rpf.learner.episode_log import training_curve
+from rpf.policy.spaces import N_ACTIONS
+from rpf.wire.transport import free_tcp_port
 
 
 def random_actor(seed: int = 0) -> FunctionActor:

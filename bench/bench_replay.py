@@ -33,7 +33,7 @@ import numpy as np
 
 
 def overrides(port: int, run_dir: str, prefetch: int, extra: tuple[str, ...] = ()) -> list[str]:
-    from rpf.common.transport import free_tcp_port
+    from rpf.wire.transport import free_tcp_port
     return [f"transport.replay_listen=tcp/127.0.0.1:{port}", f"transport.namespace=bench{port}",
             f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}",
             f"run_dir={run_dir}", "replay.samples_per_insert=0", "replay.learning_starts=1000",
@@ -45,7 +45,7 @@ WAL_VARIANTS = {"no write-ahead log": ("replay.wal=false",), "log, no fsync": ("
 
 
 def transitions(n: int, seed: int):
-    from rpf.common.batches import Transitions
+    from rpf.wire.batches import Transitions
     rng = np.random.default_rng(seed)
     return Transitions(obs=rng.uniform(-1, 1, (n, 128)).astype(np.float32), action=rng.integers(0, 10, n),
                        reward=rng.normal(size=n).astype(np.float32),
@@ -56,8 +56,8 @@ def transitions(n: int, seed: int):
 
 def writer_main(ov: list[str], idx: int, n_msgs: int, msg: int, start, out) -> None:
     from rpf.common.config import load_config
-    from rpf.common.transport import Transport
     from rpf.replay.client import ReplayWriter
+    from rpf.wire.transport import Transport
     cfg = load_config(None, ov)
     with Transport.for_role(cfg.transport, "actor") as t:
         t.wait_for_peers(1, 20)
@@ -75,8 +75,8 @@ def writer_main(ov: list[str], idx: int, n_msgs: int, msg: int, start, out) -> N
 
 def learner_main(ov: list[str], seconds: float, update_ms: float, shm: bool, out) -> None:
     from rpf.common.config import load_config
-    from rpf.common.transport import Transport
     from rpf.replay.client import BatchIterator
+    from rpf.wire.transport import Transport
     cfg = load_config(None, ov)
     with Transport.for_role(cfg.transport, "learner") as t:
         t.wait_for_peers(1, 20)
@@ -120,8 +120,8 @@ def cpu_seconds(pid: int) -> float:
 
 def status(ov: list[str]) -> dict:
     from rpf.common.config import load_config
-    from rpf.common.transport import Transport
     from rpf.replay.client import replay_status
+    from rpf.wire.transport import Transport
     cfg = load_config(None, ov)
     with Transport.for_role(cfg.transport, "client") as t:
         t.wait_for_peers(1, 20)
@@ -189,7 +189,7 @@ def ingest(ov: list[str], n_writers: int, total: int, msg: int, ctx) -> tuple[fl
 
 def wal_cost(args: argparse.Namespace, ctx, rounds: int = 2) -> None:
     """Ingest without and with the write-ahead log, a service process per variant, in rounds."""
-    from rpf.common.transport import free_tcp_port
+    from rpf.wire.transport import free_tcp_port
     rates: dict[str, list[float]] = {v: [] for v in WAL_VARIANTS}
     for _ in range(rounds):
         for name, extra in WAL_VARIANTS.items():
@@ -213,8 +213,8 @@ def wal_cost(args: argparse.Namespace, ctx, rounds: int = 2) -> None:
 
 def replay_bench(args: argparse.Namespace) -> None:
     """Sections 1-3 against `python -m rpf.replay.service` processes."""
-    from rpf.common.transport import free_tcp_port
     from rpf.replay.buffer import ReplayBuffer
+    from rpf.wire.transport import free_tcp_port
     ctx = mp.get_context("spawn")
     print(f"cpus: {os.cpu_count()}  bytes/transition in replay (K=10, with prior outputs): "
           f"{ReplayBuffer(1, 10, with_prior=True).bytes_per_transition}")

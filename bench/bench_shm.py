@@ -46,7 +46,7 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
-from rpf.common.transport import Publisher, Subscription, Transport, free_tcp_port
+from rpf.wire.transport import Publisher, Subscription, Transport, free_tcp_port
 
 VARIANTS = ("zenoh-tcp", "zenoh", "slots", "zenoh-shm")
 FILL = 500_000                       # transitions in the service's buffer (ReplayConfig.capacity)
@@ -61,7 +61,7 @@ def bench_transport(listen: list[str], connect: list[str], shm: bool = True,
     like Transport(listen, connect), the production config.
 
     zenoh is imported here, not at module level, on purpose: this is a measurement of an
-    alternative, not production code, and common/transport.py has no knob for the SHM switch
+    alternative, not production code, and wire/transport.py has no knob for the SHM switch
     (`shm`: transport/shared_memory/enabled), no way to put a ZBytes(ZShmMut) (`shm_publish`),
     nor to tell whether a received payload was SHM (`shm_payloads` counts those)."""
     import zenoh
@@ -128,7 +128,7 @@ def overrides(port: int, run_dir: str, prefetch: int, fill: int) -> list[str]:
 def random_transitions(n: int, per_msg: int = 1000) -> Iterator:
     """n valid transitions in messages of per_msg, 8 distinct ones repeated (only where the
     batches are gathered from matters here, and making 500 MB of random numbers is slow)."""
-    from rpf.common.batches import Transitions
+    from rpf.wire.batches import Transitions
     rng = np.random.default_rng(0)
     m = per_msg
     distinct = [Transitions(obs=rng.uniform(-1, 1, (m, 128)).astype(np.float32), action=rng.integers(0, 10, m),
@@ -146,8 +146,8 @@ def service_main(variant: str, ov: list[str]) -> None:
     Its own process tree like production's (subprocess, not a multiprocessing child: those
     share one resource tracker with the learner, which then mis-tracks the slots segment)."""
     from rpf.common.config import load_config
-    from rpf.common.wire import TransitionsMsg, encode
     from rpf.replay.service import ReplayService
+    from rpf.wire.messages import TransitionsMsg, encode
     cfg = load_config(None, ov)
     service = ReplayService(cfg, restore=False)
     for seq, t in enumerate(random_transitions(cfg.replay.capacity), 1):        # the real insert path, no Zenoh
@@ -259,10 +259,10 @@ def breakdown(fill: int = FILL, reps: int = 300) -> None:
     import zenoh
     import zenoh.shm as zshm
 
-    from rpf.common.batches import FIELD_DTYPES
-    from rpf.common.wire import SampledBatchMsg, SampledSlotMsg, decode, encode
     from rpf.replay.batch_slots import BatchSlots
     from rpf.replay.buffer import ReplayBuffer
+    from rpf.wire.batches import FIELD_DTYPES
+    from rpf.wire.messages import SampledBatchMsg, SampledSlotMsg, decode, encode
     buf = ReplayBuffer(fill, 10)
     for t in random_transitions(fill):
         buf.add(t)

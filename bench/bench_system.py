@@ -28,14 +28,14 @@ import time
 from pathlib import Path
 
 from rpf.common.config import load_config, save_config
-from rpf.common.keys import Keys
 from rpf.common.metrics import free_base_port
 from rpf.common.run_dir import RunDir
-from rpf.common.transport import Transport, free_tcp_port
-from rpf.common.wire import StatusMsg, WeightsMsg, decode, encode
 from rpf.deploy.deploy_rates import cpu_seconds
 from rpf.deploy.wait_ready import NotReadyError, wait_ready
 from rpf.learner.agent import EnsembleAgent
+from rpf.wire.keys import Keys
+from rpf.wire.messages import StatusMsg, WeightsMsg, decode, encode
+from rpf.wire.transport import Transport, free_tcp_port
 
 
 def endpoints(ns: str) -> list[str]:

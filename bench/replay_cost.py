@@ -25,8 +25,8 @@ from bench_replay import cpu_seconds, overrides, start_service, status, transiti
 def drain_main(ov: list[str], seconds: float, out) -> None:
     """A learner that takes every batch it is given for `seconds` (no update)."""
     from rpf.common.config import load_config
-    from rpf.common.transport import Transport
     from rpf.replay.client import BatchIterator
+    from rpf.wire.transport import Transport
     cfg = load_config(None, ov)
     with Transport.for_role(cfg.transport, "learner") as t:
         t.wait_for_peers(1, 20)
@@ -40,7 +40,7 @@ def drain_main(ov: list[str], seconds: float, out) -> None:
 
 
 def service_cost(n_writers: int, seconds: float, msg: int, prefetch: int) -> None:
-    from rpf.common.transport import free_tcp_port
+    from rpf.wire.transport import free_tcp_port
     ctx = mp.get_context("spawn")
     run_dir = tempfile.mkdtemp(prefix="bench_replay_cost_")
     ov = overrides(free_tcp_port(), run_dir, prefetch)

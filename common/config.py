@@ -81,13 +81,13 @@ class AgentConfig:
     eps_start: float = 1.0
     eps_end: float = 0.05
     eps_decay_steps: int = 1_000_000
-    # The safe policy's threshold (common/c_v_safe.py).  0: the model's calibrated one (the run's
+    # The safe policy's threshold (policy/threshold.py).  0: the model's calibrated one (the run's
     # newest during training), or the paper's 0.02 where nothing is calibrated; > 0: this value everywhere.
     c_v_safe: float = 0.0
     c_v_min: float = 0.01
     torch_threads: int = 1
     init: str = "keras"                  # "keras" (SPEC §5, the authors' fans) or "torch" (nn.Linear's default)
-    # only one of exactly equivalent actions is offered (common/legal_actions.py): to the actors'
+    # only one of exactly equivalent actions is offered (policy/legal_actions.py): to the actors'
     # choice and the Double-DQN argmax and max on s'.  The default since issue 25's ablation (arm L2
     # won, docs/SPEC.md §6), for DQN too; false: every action, as the build before it
     legal_actions: bool = True
@@ -153,7 +153,7 @@ class ActorConfig:
     max_shard_lag: int = 2000               # learner shards: act on an ensemble only if its parts' versions
                                             # (updates) are this close (actors/weights_client.py)
     # append a digest of every acknowledged transition and each applied weights version to
-    # RUN_DIR/audit/ (common/audit.py): the chaos test's end-to-end exactly-once check
+    # RUN_DIR/audit/ (wire/audit.py): the chaos test's end-to-end exactly-once check
     audit_acked: bool = False
 
 
@@ -166,13 +166,13 @@ class LearnerConfig:
                                             # shared-memory batches of a co-located replay, x86-64,
                                             # and agent.torch_threads = 1)
     shards: int = 1                         # learner processes the K members are split over
-                                            # (common/shards.py); rpf-train starts them all
+                                            # (wire/shards.py); rpf-train starts them all
     shard: int = 0                          # which one this process is (rpf-learner --shard i/N)
 
 
 @dataclass
 class EvalConfig:
-    """rpf-eval.  The test episodes are fixed (common/episode_seeds.py); the periodic evaluator
+    """rpf-eval.  The test episodes are fixed (highway/episode_seeds.py); the periodic evaluator
     evaluates every checkpoint, so learner.checkpoint_every is the evaluation interval."""
     n_episodes: int = 100
     policy: str = "greedy"                  # "greedy" (mean Q) or "safe"
@@ -207,7 +207,7 @@ class MetricsConfig:
 @dataclass
 class RunConfig:
     run_dir: str = "runs/default"
-    # Every wire message carries it and every role refuses another run's (common/wire.py).
+    # Every wire message carries it and every role refuses another run's (wire/messages.py).
     # rpf-train makes one for a new run and keeps it in the run's config.toml; "" = unnamed
     # (processes started by hand or by compose with the same config still agree on it).
     run_id: str = ""

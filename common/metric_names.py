@@ -21,12 +21,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from rpf.common.wire_fields import REASONS
-
 COUNTER, GAUGE, HISTOGRAM = "counter", "gauge", "histogram"
 
 # 1-2-5 per decade from 1e-3 to 1e2 (log-spaced).  The share of chosen actions at or above the
-# threshold is not read off a bucket: the threshold is the model's (common/c_v_safe.py), so the
+# threshold is not read off a bucket: the threshold is the model's (policy/threshold.py), so the
 # actors count it themselves (rpf_actor_chosen_action_cv_above_safe_total).
 CV_BUCKETS = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0)
 RETURN_BUCKETS = (-100, -50, -20, -10, 0, 10, 20, 30, 40, 50, 60, 70, 80, 90, 95, 100)
@@ -79,12 +77,12 @@ REPLAY = (
       "Time the rate limiter held back the inserter (side=insert) or the sampler (side=sample).",
       lambda s: {"insert": s["insert_wait_s"], "sample": s["sample_wait_s"]}, ("side",)),
     M("rpf_replay_rejected_messages_total", COUNTER, "Insert messages refused as invalid, by decode reason.",
-      lambda s: {r: s["rejected"].get(r, 0) for r in sorted({*REASONS, *s["rejected"]})}, ("reason",)),
+      lambda s: dict(sorted(s["rejected"].items())), ("reason",)),
     M("rpf_replay_rejected_credit_messages_total", COUNTER, "Sample credits refused as invalid, by decode reason.",
-      lambda s: {r: s["rejected_credits"].get(r, 0) for r in sorted({*REASONS, *s["rejected_credits"]})},
+      lambda s: dict(sorted(s["rejected_credits"].items())),
       ("reason",)),
     M("rpf_replay_rejected_control_messages_total", COUNTER, "Control messages refused as invalid, by decode "
-      "reason.", lambda s: {r: s["rejected_control"].get(r, 0) for r in sorted({*REASONS, *s["rejected_control"]})},
+      "reason.", lambda s: dict(sorted(s["rejected_control"].items())),
       ("reason",)),
     M("rpf_replay_overload_messages_total", COUNTER, "Insert messages dropped because too many were queued "
       "(their writers resend them).", "overload"),
@@ -212,7 +210,7 @@ EVAL = (
     M("rpf_eval_q_above_bound_share", GAUGE, "Share of the members' Q of the chosen test actions above "
       "1/(1-gamma), the largest possible return.", "q_above_bound_share", _BY_POLICY),
     M("rpf_eval_c_v_safe_calibrated", GAUGE, "The last greedy evaluation's calibration: 2 x its mean c_v of the "
-      "chosen action, to 2 significant digits (common/c_v_safe.py).", "c_v_safe_calibrated"),
+      "chosen action, to 2 significant digits (policy/threshold.py).", "c_v_safe_calibrated"),
     M("rpf_eval_duration_seconds", GAUGE, "Wall time of the last evaluation.", "wall_s", _BY_POLICY),
     M("rpf_eval_evaluations_total", COUNTER, "Checkpoint evaluations done by this process.", "evaluations",
       _BY_POLICY),

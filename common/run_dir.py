@@ -8,12 +8,12 @@ a rename in one would silently break another.  All of them ask `RunDir`.
     RUN_DIR/config.toml                          resolved config (what the run used)
     RUN_DIR/logs/<process>.log                   one log per process
     RUN_DIR/checkpoints/ckpt_<transitions:010d>.pt    the whole ensemble (a sharded run's: assembled)
-    RUN_DIR/checkpoints/shards/ckpt_<T>.shard<i>of<N>.pt   learner shard i's members (common/shards.py)
+    RUN_DIR/checkpoints/shards/ckpt_<T>.shard<i>of<N>.pt   learner shard i's members (wire/shards.py)
     RUN_DIR/replay/snapshot.bin                  the replay service's snapshot
     RUN_DIR/episodes.csv                         every training episode (the learner writes it)
     RUN_DIR/status/<role>.json                   live counters (status/learner.json)
     RUN_DIR/status/<role>.ready                  written by a service once it serves (launcher's readiness check)
-    RUN_DIR/status/c_v_safe.json                 the run's newest c_v_safe calibration (common/c_v_safe.py)
+    RUN_DIR/status/c_v_safe.json                 the run's newest c_v_safe calibration (policy/threshold.py)
     RUN_DIR/checkpoints/<stem>.c_v_safe.json     a checkpoint's calibration, beside it
     RUN_DIR/eval/history.csv                     one row per evaluated checkpoint (rpf-eval --watch)
     RUN_DIR/eval/<checkpoint stem>/<policy>/     summary.json, episodes.csv, steps.csv

@@ -38,6 +38,8 @@ RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml
  && pip install -q -r /tmp/requirements.txt && rm /tmp/requirements.txt
 
 COPY common/ common/
+COPY policy/ policy/
+COPY wire/ wire/
 COPY replay/ replay/
 COPY learner/ learner/
 COPY highway/ highway/

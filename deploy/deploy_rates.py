@@ -21,7 +21,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from rpf.common.transport import free_tcp_port
+from rpf.wire.transport import free_tcp_port
 
 SETTINGS = {"replay.learning_starts": "2000", "replay.capacity": "100000", "learner.checkpoint_every": "2000",
             "learner.total_transitions": "100000000", "eval.n_episodes": "5"}

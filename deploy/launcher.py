@@ -31,13 +31,13 @@ from rpf.common.logs import setup_logging
 from rpf.common.metric_names import SUPERVISOR
 from rpf.common.metrics import MetricsError, ProcessMetrics
 from rpf.common.run_dir import RunDir
-from rpf.common.shards import all_shards
 from rpf.common.shutdown import ShutdownFlag
 from rpf.deploy.metrics_ports import check_free, check_listen_free, describe, metrics_ports
 from rpf.deploy.progress import SteadyRate, progress_fields
 from rpf.deploy.supervisor import ChildSpec, Supervisor
 from rpf.deploy.wait_ready import NotReadyError, wait_ready
 from rpf.evaluation.outputs import read_history
+from rpf.wire.shards import all_shards
 
 log = logging.getLogger(__name__)
 PROGRESS_LOG_S = 30.0

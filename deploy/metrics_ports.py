@@ -14,7 +14,7 @@ import re
 
 from rpf.common.config import ConfigError, RunConfig
 from rpf.common.metrics import endpoint_url, port_is_free
-from rpf.common.transport import shard_endpoints
+from rpf.wire.transport import shard_endpoints
 
 OFFSETS = {"replay": 0, "learner": 1, "eval": 2, "train": 3}
 ACTOR_OFFSET = 10

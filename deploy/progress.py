@@ -57,7 +57,7 @@ class SteadyRate:
 def progress_fields(st: dict, eta_s: float | None = None) -> dict[str, str]:
     """The live line: updates/s, stored transitions/s, env steps/s (episode-end granularity),
     recent return, collision share, median c_v of the chosen actions, the share of steps at or
-    above the run's c_v_safe, and that threshold with its source (common/c_v_safe.py); the ETA
+    above the run's c_v_safe, and that threshold with its source (policy/threshold.py); the ETA
     from the steady rate."""
     return {"upd/s": _fmt(st.get("updates_per_s"), ".0f"),
             "tr/s": _fmt(st.get("transitions_per_s"), ".0f"),

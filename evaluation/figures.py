@@ -22,15 +22,14 @@ from typing import Any
 
 import numpy as np
 
-from rpf.common.c_v_safe import Threshold, read_run_threshold, resolve
-from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import LearnerConfig, RunConfig, load_config
-from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.common.run_dir import RunDir
-from rpf.common.spaces import ACTION_NAMES
-from rpf.evaluation.outputs import one_per_point, read_csv, to_float
-from rpf.evaluation.watch import read_history
+from rpf.evaluation.outputs import one_per_point, read_csv, read_history, to_float
 from rpf.highway import render
+from rpf.highway.episode_seeds import TEST_SEEDS
+from rpf.policy.acting_checkpoint import read_acting_checkpoint
+from rpf.policy.spaces import ACTION_NAMES
+from rpf.policy.threshold import Threshold, read_run_threshold, resolve
 
 plt = render.plt
 log = logging.getLogger(__name__)

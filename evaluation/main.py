@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
-    from rpf.common.checkpoint_file import read_acting_checkpoint
+    from rpf.policy.acting_checkpoint import read_acting_checkpoint
 
     for flag in ("checkpoint", "dqn_checkpoint"):
         value = getattr(args, flag)
@@ -139,8 +139,9 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
         if not run_dir.root.is_dir():
             raise FileNotFoundError(f"--watch {run_dir.root}: no such run directory")
         cfg = io.resolve_config(run_dir, args.config, args.overrides)
+        from rpf.evaluation.evaluator import CheckpointEvaluator
         from rpf.evaluation.metrics import serve_eval_metrics
-        from rpf.evaluation.watch import CheckpointEvaluator, watch
+        from rpf.evaluation.watch import watch
 
         rule = args.policy or cfg.eval.policy
         rules = (rule, "safe") if rule == "greedy" and cfg.eval.safe_policy else (rule,)
@@ -167,7 +168,7 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
     cfg = io.resolve_config(run_dir, args.config, args.overrides)
     base = run_dir or RunDir(ckpt.resolve().parent if ckpt else Path.cwd())
     if args.ood:
-        from rpf.evaluation.ood_suite import run_ood_suite
+        from rpf.evaluation.ood.suite import run_ood_suite
 
         cases = [c.strip() for c in args.cases.split(",") if c.strip()] if args.cases else None
         out = run_ood_suite(cfg, ckpt, Path(args.dqn_checkpoint) if args.dqn_checkpoint else None,
@@ -181,7 +182,7 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
     if args.calibrate:
         return _calibrate(cfg, ckpt, out_dir, args, stop, logger)
     if args.ood_bench:
-        from rpf.evaluation.ood_bench import Bench
+        from rpf.evaluation.ood.bench import Bench
 
         bench = Bench(cfg, ckpt, Path(args.dqn_checkpoint) if args.dqn_checkpoint else None, args.instances,
                       args.bench_seed, args.c_v_safe)
@@ -201,7 +202,7 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
     if args.sumo_driver:
         summary = _evaluate_sumo_driver(cfg, out_dir, args, stop, io)
     else:
-        from rpf.evaluation.watch import CheckpointEvaluator
+        from rpf.evaluation.evaluator import CheckpointEvaluator
 
         evaluator = CheckpointEvaluator(cfg, _cache_dir(cfg, out_dir), args.episodes,
                                         progress=not args.no_progress, stop=stop)
@@ -219,8 +220,8 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
 def _calibrate(cfg, ckpt: Path, out_dir: Path, args: argparse.Namespace, stop: ShutdownFlag, logger) -> int:
     from dataclasses import asdict
 
-    from rpf.common.c_v_safe import calibration_path
-    from rpf.evaluation.watch import CheckpointEvaluator
+    from rpf.evaluation.evaluator import CheckpointEvaluator
+    from rpf.policy.threshold import calibration_path
 
     evaluator = CheckpointEvaluator(cfg, _cache_dir(cfg, out_dir), args.episodes, progress=not args.no_progress,
                                     stop=stop)
@@ -245,8 +246,8 @@ def _evaluate_sumo_driver(cfg, out_dir: Path, args: argparse.Namespace, stop: Sh
     """SUMO's driver through the agents' code path: its normalised return must be 1.0."""
     from rpf.actors.environment_loop import run_test_episodes
     from rpf.actors.policy_actor import SumoDriverActor
+    from rpf.evaluation.evaluator import eval_seeds
     from rpf.evaluation.summaries import episode_rows, summarise
-    from rpf.evaluation.watch import eval_seeds
     from rpf.highway.env import HighwayEnv
 
     seeds = eval_seeds(args.episodes or cfg.eval.n_episodes)

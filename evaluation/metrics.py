@@ -27,7 +27,7 @@ class EvalMetrics:
     def __init__(self, metrics: ProcessMetrics, rules: tuple[str, ...] = ("greedy",)):
         self._lock = threading.Lock()
         self.last: dict[str, dict[str, float]] = {}
-        self.sources: dict[str, str] = {}          # policy -> source of its c_v_safe (common/c_v_safe.SOURCES)
+        self.sources: dict[str, str] = {}          # policy -> source of its c_v_safe (policy/threshold.SOURCES)
         self.calibrated: float | None = None       # the newest greedy evaluation's calibration
         self.evaluations = {r: 0 for r in rules}
         metrics.add(self.read, EVAL)

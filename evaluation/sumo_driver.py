@@ -18,10 +18,10 @@ from rpf.actors import environment_loop
 from rpf.actors.policy_actor import SumoDriverActor
 from rpf.common.cli import EXIT_BAD_CONFIG, config_parser, parse_config
 from rpf.common.config import EnvConfig
-from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.common.logs import setup_logging
 from rpf.common.shutdown import ShutdownFlag
 from rpf.highway.env import HighwayEnv
+from rpf.highway.episode_seeds import TEST_SEEDS
 
 log = logging.getLogger(__name__)
 

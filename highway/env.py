@@ -8,7 +8,7 @@ cost nothing (with env.lc_cost_mid_change, the authors' rule, each costs r_lc). 
 ego_driver="sumo" the ego is SUMO's own Krauss/LC2013 truck (tau = t_gap)
 and the action is ignored: the SUMO driver baseline, scored by the same reward code.
 
-Observation: common/spaces.py layout, built by `build_observation` (x = front bumper x,
+Observation: policy/spaces.py layout, built by `build_observation` (x = front bumper x,
 y = lateral offset from the centre of forward lane 0, v = signed longitudinal velocity,
 lane-change state = sgn(lateral motion), 0 once a vehicle sits on a lane centre).
 The per-step geometry (observation, overlaps, near collisions) is highway/observation.py.
@@ -25,12 +25,12 @@ import gymnasium
 import numpy as np
 
 from rpf.common.config import ConfigError, EnvConfig, env_config
-from rpf.common.episode_seeds import TRAINING_SEED_LIMIT
-from rpf.common.spaces import ACTIONS, N_ACTIONS, OBS_DIM
+from rpf.highway.episode_seeds import TRAINING_SEED_LIMIT
 from rpf.highway.observation import build_observation, detect_near_collisions, ego_overlaps
 from rpf.highway.scenario import EGO_ID as EGO
 from rpf.highway.scenario import Scenario, ScenarioError, generate_training_scenario, insert_scenario, validate_scenario
 from rpf.highway.sumo_net import SumoSimulation
+from rpf.policy.spaces import ACTIONS, N_ACTIONS, OBS_DIM
 
 ENV_ID = "rpf/Highway-v0"
 EGO_DRIVERS = ("agent", "sumo")

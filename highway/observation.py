@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from rpf.common.config import EnvConfig
-from rpf.common.spaces import MASK, N_SLOTS, OBS_DIM
+from rpf.policy.spaces import MASK, N_SLOTS, OBS_DIM
 
 
 def lane_span(y: float, width: float, lane_width: float) -> tuple[int, int]:
@@ -80,7 +80,7 @@ def py_overlaps(y: float, half_width: float, band_lo: float, band_hi: float) -> 
 
 
 def build_observation(x: list, y: list, v: list, lat: list, cfg: EnvConfig) -> np.ndarray:
-    """SPEC §2's normalised state in common/spaces.py's layout: vehicles within sensor_range
+    """SPEC §2's normalised state in policy/spaces.py's layout: vehicles within sensor_range
     (|x_i - x0|), nearest first, at most N_SLOTS; empty slots all 0 with mask 0; clipped.
     (A float64 array assigned into the float32 buffer rounds exactly as the list would, at
     under half the cost.)"""

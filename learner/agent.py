@@ -17,7 +17,7 @@ present vehicles only; the loss above and its gradient are one compiled kernel
 (losses.double_dqn_loss_and_grad); then the hand-written backward of the online pass's s
 half (tested against autograd) into a flat .grad that one compiled Adam loop steps
 (learner/adam_step.py, over torch.optim.Adam's state).  The prior's outputs come with the
-batch (SampledBatch.prior: the actors computed them to act, common/batches.py); a batch
+batch (SampledBatch.prior: the actors computed them to act, wire/batches.py); a batch
 without them gets a third pass, the prior on [s' | s].
 
 Each step: its fast code / its executable reference / the test that holds them equal (tests/):
@@ -26,7 +26,7 @@ Each step: its fast code / its executable reference / the test that holds them e
         test_target_helper::test_helper_outputs_equal_the_learners_own_pass_and_updates_stay_identical
 - online pass on [s' | s]:  fast_pass.MemberPass.forward / network.head_outputs
                             / test_fast_pass::test_forward_and_gradients_equal_autograd
-- prior on s and s':        SampledBatch.prior (the actors' common/acting.ActingNetwork), else a prior pass
+- prior on s and s':        SampledBatch.prior (the actors' policy/ActingNetwork), else a prior pass
                             / network.forward_members
                             / test_acting::test_acting_network_equals_the_torch_network_with_prior
 - target, loss, dL/dQ:      losses.double_dqn_loss_and_grad (numba) / losses.double_dqn_loss with autograd
@@ -51,14 +51,14 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from rpf.common import spaces
-from rpf.common.batches import BatchError, SampledBatch
 from rpf.common.config import ALGOS, AgentConfig
-from rpf.common.legal_actions import legal
-from rpf.common.shards import Shard, select_members
 from rpf.learner import adam_step, losses
 from rpf.learner import network as net
 from rpf.learner.fast_pass import MemberPass, Weights
+from rpf.policy import acting_state, spaces
+from rpf.policy.legal_actions import legal
+from rpf.wire.batches import BatchError, SampledBatch
+from rpf.wire.shards import Shard, select_members
 
 
 @dataclass
@@ -77,7 +77,7 @@ class EnsembleAgent:
     def __init__(self, cfg: AgentConfig, seed: int = 0, n_lanes: int = 3, shard: Shard | None = None):
         """`seed`: the initialisation's torch seed (common/config.agent_seed of the run seed).
         `n_lanes`: the road's (env.n_lanes), for the legal actions of s' (agent.legal_actions).
-        `shard`: a learner shard's members only (common/shards.py), drawn as the whole ensemble's
+        `shard`: a learner shard's members only (wire/shards.py), drawn as the whole ensemble's
         init and sliced, so that every member starts as it would unsharded."""
         if cfg.algo not in ALGOS:
             raise ValueError(f"agent.algo must be one of {ALGOS}, got {cfg.algo!r}")
@@ -87,7 +87,7 @@ class EnsembleAgent:
             raise ValueError(f"{self.shard} does not fit agent.k = {cfg.k}")
         self.k = k = self.shard.k
         self.beta = float(cfg.beta)
-        self.legal_lanes = n_lanes if cfg.legal_actions else None   # common/legal_actions.py
+        self.legal_lanes = n_lanes if cfg.legal_actions else None   # policy/legal_actions.py
         self.has_prior = self.beta != 0.0
         gen = torch.Generator().manual_seed(int(seed))
         self.online = torch.nn.Parameter(self._own(net.init_flat(cfg.k, gen, cfg.init)))
@@ -213,7 +213,7 @@ class EnsembleAgent:
         # The fixed prior's Q_k on s and s'.
         prior_s, prior_next = self._prior_q(b, both, prior_outputs)
         # Double-DQN target, Huber loss per member, and dLoss/d(online head output on s).
-        # (agent.legal_actions: a* among the actions legal in s', common/legal_actions.py)
+        # (agent.legal_actions: a* among the actions legal in s', policy/legal_actions.py)
         legal_next = None if self.legal_lanes is None else legal(next_obs.numpy(), self.legal_lanes)
         res = losses.double_dqn_loss_and_grad(
             online_out=online_out, target_next=target_next, prior_next=prior_next, prior_s=prior_s,
@@ -238,11 +238,8 @@ class EnsembleAgent:
     def acting_state(self) -> dict[str, np.ndarray]:
         """Online + prior weights for actors: {"online.w1": [K,4,32], ..., "prior.w1": ...},
         float32 C-contiguous copies, plus "beta" (a 0-d array)."""
-        out = net.named_arrays(self.online, self.k, "online.")
-        if self.has_prior:
-            out.update(net.named_arrays(self.prior, self.k, "prior."))
-        out["beta"] = np.array(self.beta, dtype=np.float32)
-        return out
+        return acting_state(self.online.detach().numpy(),
+                            self.prior.detach().numpy() if self.has_prior else None, self.k, self.beta)
 
     # --- resuming (file handling and validation: learner/checkpoint.py) ----------------
     def state_dict(self) -> dict:

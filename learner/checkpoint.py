@@ -17,12 +17,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from rpf.common import spaces
 from rpf.common.atomic import atomic_write
 from rpf.common.checkpoint_file import FORMAT, CheckpointError, read_checkpoint
 from rpf.common.run_dir import RunDir
-from rpf.common.shards import join_members, select_members
 from rpf.learner.agent import EnsembleAgent
+from rpf.policy import spaces
+from rpf.wire.shards import join_members, select_members
 
 __all__ = ["CheckpointError", "assemble_complete", "assemble_shards", "load_checkpoint", "read_checkpoint",
            "save_checkpoint"]

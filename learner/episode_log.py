@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from rpf.common.logs import RateLimitedLog
-from rpf.common.wire import EpisodeStatsMsg, WireError, decode
+from rpf.wire.messages import EpisodeStatsMsg, WireError, decode
 
 log = logging.getLogger(__name__)
 

@@ -30,10 +30,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from rpf.common import spaces
-from rpf.common.spaces import N_SLOTS, N_VEHICLE_FEATURES, OBS_DIM
 from rpf.learner import adam_step, kernels
 from rpf.learner import network as net
+from rpf.policy import spaces
+from rpf.policy.spaces import N_SLOTS, N_VEHICLE_FEATURES, OBS_DIM
 
 HV = spaces.HIDDEN_VEHICLE
 _warmed_up = False

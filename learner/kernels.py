@@ -22,7 +22,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from rpf.common.spaces import EGO, MASK, N_ACTIONS, N_SLOTS, N_VEHICLE_FEATURES, VEHICLES
+from rpf.policy.spaces import EGO, MASK, N_ACTIONS, N_SLOTS, N_VEHICLE_FEATURES, VEHICLES
 
 F = N_VEHICLE_FEATURES
 V0, M0, N_EGO = VEHICLES.start, MASK.start, EGO.stop

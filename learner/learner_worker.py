@@ -21,20 +21,15 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from rpf.common.atomic import atomic_write
-from rpf.common.c_v_safe import RunThreshold
 from rpf.common.cli import EXIT_BAD_CONFIG, config_error, config_parser, parse_config
 from rpf.common.config import ALGOS, ConfigError, RunConfig, agent_seed
-from rpf.common.keys import Keys
 from rpf.common.logs import RateLimitedLog, setup_logging
 from rpf.common.metric_names import LEARNER, UPDATE_BUCKETS
 from rpf.common.metrics import BulkHistogram, MetricsError, ProcessMetrics
 from rpf.common.readiness import clear_ready, mark_ready
 from rpf.common.role_lock import RoleLock, RoleLockError
 from rpf.common.run_dir import RunDir, nominal_transitions
-from rpf.common.shards import Shard, parse_shard_spec, shard_of
 from rpf.common.shutdown import ShutdownFlag
-from rpf.common.transport import Transport
-from rpf.common.wire import ControlMsg, StatusMsg, WeightsMsg, bind_run, encode
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.checkpoint import CheckpointError, assemble_complete, load_checkpoint, save_checkpoint
 from rpf.learner.episode_log import EpisodeLog
@@ -42,7 +37,12 @@ from rpf.learner.process import init_learner_process
 from rpf.learner.target_helper import TargetHelper
 from rpf.learner.target_helper import supported as target_helper_supported
 from rpf.learner.training_board import TrainingBoard
+from rpf.policy.threshold import RunThreshold
 from rpf.replay.client import BatchIterator, replay_status
+from rpf.wire.keys import Keys
+from rpf.wire.messages import ControlMsg, StatusMsg, WeightsMsg, bind_run, encode
+from rpf.wire.shards import Shard, parse_shard_spec, shard_of
+from rpf.wire.transport import Transport
 
 log = logging.getLogger(__name__)
 
@@ -128,7 +128,7 @@ class LearnerWorker:
     def __init__(self, cfg: RunConfig, shutdown: ShutdownFlag, resume: bool, metrics: ProcessMetrics | None = None):
         self.cfg, self.shutdown = cfg, shutdown
         self.run_dir = RunDir(cfg.run_dir)
-        self.shard = shard_of(cfg)          # its members (common/shards.py); the whole ensemble unsharded
+        self.shard = shard_of(cfg)          # its members (wire/shards.py); the whole ensemble unsharded
         for d in (self.run_dir.checkpoints, self.run_dir.status_dir) + (
                 (self.run_dir.shard_checkpoints,) if self.shard.sharded else ()):
             d.mkdir(parents=True, exist_ok=True)
@@ -411,7 +411,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--algo", choices=ALGOS, help="shorthand for --set agent.algo=...")
     p.add_argument("--shard", type=_shard_arg, metavar="I/N",
                    help="this process is learner shard I of N (shorthand for --set learner.shard=I "
-                        "--set learner.shards=N; common/shards.py)")
+                        "--set learner.shards=N; wire/shards.py)")
     p.add_argument("--assemble", action="store_true",
                    help="assemble the whole ensemble's checkpoints from the shards' parts in run_dir "
                         "(every complete set, e.g. after copying the parts of shards on other hosts), then exit")

@@ -22,10 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from rpf.common.batches import BatchError
-from rpf.common.spaces import N_ACTIONS, N_HEAD
 from rpf.learner import kernels
 from rpf.learner import network as net
+from rpf.policy.spaces import N_ACTIONS, N_HEAD
+from rpf.wire.batches import BatchError
 
 
 @dataclass

@@ -17,12 +17,10 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import torch
 
-from rpf.common.acting import named_arrays as _named_arrays
 from rpf.common.config import INITS
-from rpf.common.spaces import (
+from rpf.policy.spaces import (
     EGO,
     HIDDEN_VEHICLE,
     LAYER_SHAPES,
@@ -128,8 +126,3 @@ def forward_shared(p: dict[str, torch.Tensor], obs: torch.Tensor) -> torch.Tenso
         raise ValueError(f"obs must be [B, {OBS_DIM}], got shape {tuple(obs.shape)}")
     k = p["w1"].shape[0]
     return forward_members(p, obs.unsqueeze(0).expand(k, -1, -1)).transpose(0, 1)
-
-
-def named_arrays(flat: torch.Tensor, k: int, prefix: str) -> dict[str, np.ndarray]:
-    """Name-major flat -> {prefix + name: float32 C-contiguous [K, *shape] copy} (common/acting.py's split)."""
-    return _named_arrays(flat.detach().numpy(), k, prefix)

@@ -19,11 +19,11 @@ from dataclasses import dataclass
 
 import torch
 
-from rpf.common import spaces
-from rpf.common.batches import SampledBatch
-from rpf.common.legal_actions import legal
 from rpf.learner import losses
 from rpf.learner import network as net
+from rpf.policy import spaces
+from rpf.policy.legal_actions import legal
+from rpf.wire.batches import SampledBatch
 
 
 def reference_loss(agent, online: torch.Tensor, batch: SampledBatch) -> torch.Tensor:

@@ -43,11 +43,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from rpf.common import spaces
 from rpf.common.config import AgentConfig
 from rpf.learner import network as net
 from rpf.learner.fast_pass import MemberPass, Weights
 from rpf.learner.process import init_learner_process
+from rpf.policy import spaces
 from rpf.replay.client import BatchSlots  # the slots a learner offers (replay/batch_slots.py)
 
 if TYPE_CHECKING:

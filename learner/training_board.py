@@ -11,10 +11,10 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from rpf.common.acting import epsilon
 from rpf.common.config import RunConfig, save_config_text
 from rpf.common.run_dir import RunDir
 from rpf.common.tensorboard_log import RunBoard
+from rpf.policy import epsilon
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +40,7 @@ SCALARS = {
 }
 
 
-# a learner shard other than 0 (common/shards.py): its own speed, under train/shard_<i>/
+# a learner shard other than 0 (wire/shards.py): its own speed, under train/shard_<i>/
 SHARD_SCALARS = ("updates_per_s", "batch_wait_share")
 
 

@@ -12,8 +12,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from rpf.common.batches import FIELD_DTYPES, Transitions
-from rpf.common.spaces import OBS_DIM
+from rpf.policy.spaces import OBS_DIM
+from rpf.wire.batches import FIELD_DTYPES, Transitions
 
 
 class TransitionAdder:

@@ -22,8 +22,8 @@ from multiprocessing import resource_tracker, shared_memory
 
 import numpy as np
 
-from rpf.common.batches import FIELD_DTYPES, PRIOR_DTYPE, SampledBatch
-from rpf.common.spaces import N_ACTIONS, OBS_DIM
+from rpf.policy.spaces import N_ACTIONS, OBS_DIM
+from rpf.wire.batches import FIELD_DTYPES, PRIOR_DTYPE, SampledBatch
 
 _MAGIC = 0x5250465F534C4F54            # "RPF_SLOT"
 _HEADER = 128                          # magic, k, b, n_slots, with_prior (int64); 32-byte token at 64

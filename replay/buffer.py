@@ -13,7 +13,7 @@ no per-member index bookkeeping to update on insert or overwrite.  Where a membe
 share is tiny (q_k < 1/64) an exact O(size) scan of its bit column is used instead.
 
 With `with_prior` (RPF) each slot also keeps the transition's prior outputs for all K
-members ([K, 2, 10], sent by the actor: common/batches.py), and a sampled batch gives each
+members ([K, 2, 10], sent by the actor: wire/batches.py), and a sampled batch gives each
 member its own.
 """
 from __future__ import annotations
@@ -25,10 +25,10 @@ from typing import Any
 
 import numpy as np
 
-from rpf.common.audit import ROW_BITS as SOURCE_ROW_BITS  # source[:, 1] = seq << 16 | row
-from rpf.common.batches import FIELD_DTYPES, PRIOR_DTYPE, SampledBatch, Transitions
-from rpf.common.spaces import N_ACTIONS, OBS_DIM
+from rpf.policy.spaces import N_ACTIONS, OBS_DIM
 from rpf.replay import sample_kernels
+from rpf.wire.audit import ROW_BITS as SOURCE_ROW_BITS  # source[:, 1] = seq << 16 | row
+from rpf.wire.batches import FIELD_DTYPES, PRIOR_DTYPE, SampledBatch, Transitions
 
 
 class BufferNotReady(RuntimeError):

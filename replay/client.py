@@ -24,12 +24,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from rpf.common.batches import FIELD_DTYPES, SampledBatch, Transitions
 from rpf.common.config import RunConfig
-from rpf.common.keys import Keys
-from rpf.common.shards import shard_of
-from rpf.common.transport import PublishError, Transport
-from rpf.common.wire import (
+from rpf.replay.batch_slots import BatchSlots, host_id
+from rpf.wire.batches import FIELD_DTYPES, SampledBatch, Transitions
+from rpf.wire.keys import Keys
+from rpf.wire.messages import (
     InsertAckMsg,
     SampleCreditMsg,
     SampledBatchMsg,
@@ -40,7 +39,8 @@ from rpf.common.wire import (
     decode,
     encode,
 )
-from rpf.replay.batch_slots import BatchSlots, host_id
+from rpf.wire.shards import shard_of
+from rpf.wire.transport import PublishError, Transport
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +57,7 @@ class ReplayWriter:
         if self.window < 1:
             raise ValueError(f"writer window must be >= 1, got {self.window}")
         self.writer_id = secrets.randbits(62) | 1
-        self._on_stored = on_stored             # (writer id, [(seq, rows)]) each ack covers (common/audit.py)
+        self._on_stored = on_stored             # (writer id, [(seq, rows)]) each ack covers (wire/audit.py)
         keys = Keys(cfg.transport.namespace)
         self._pub = transport.publisher(keys.replay_insert)
         self._cv = threading.Condition()
@@ -198,7 +198,7 @@ class BatchIterator:
         self._start_updates = start_updates       # the learner's updates before its first batch (-1: unknown)
         self._epoch = epoch                       # the learner process's; the service serves the newest
         self._credit_every = max(1, self.prefetch // 4)
-        self.shard = shard_of(cfg)                # batches of this learner shard's members (common/shards.py)
+        self.shard = shard_of(cfg)                # batches of this learner shard's members (wire/shards.py)
         self._slots = (BatchSlots.create(self.shard.k, cfg.agent.batch_size, self.prefetch + 1, cfg.agent.beta != 0.0)
                        if shared_memory else None)
         self._host = host_id()

@@ -1,7 +1,7 @@
 """The replay service's side of the sample protocol: learners, their credits, their path.
 
 A learner is known by the id in its SampleCreditMsg.  Only the newest learner epoch of each
-shard (common/shards.py) is served: a learner with a newer one drops the older ones' links of
+shard (wire/shards.py) is served: a learner with a newer one drops the older ones' links of
 its shard, whose credits are then refused (two learners of one shard would otherwise split its
 samples); a credit naming another shard count than the run's is refused too.  Each link is
 served batches of its shard's members only.  A dropped link is closed
@@ -22,11 +22,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from rpf.common.keys import Keys
-from rpf.common.shards import Shard
-from rpf.common.transport import Publisher, Transport
-from rpf.common.wire import SampleCreditMsg
 from rpf.replay.batch_slots import BatchSlots, host_id
+from rpf.wire.keys import Keys
+from rpf.wire.messages import SampleCreditMsg
+from rpf.wire.shards import Shard
+from rpf.wire.transport import Publisher, Transport
 
 log = logging.getLogger("rpf.replay")
 

@@ -14,11 +14,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rpf.common.config import RunConfig, membership_p, replay_entropy
-from rpf.common.wire import TransitionsMsg, WireError, decode
 from rpf.replay.buffer import ReplayBuffer
 from rpf.replay.rate_limiter import RateLimiter
 from rpf.replay.snapshot import SnapshotError, load_replay_state, save_replay_state
 from rpf.replay.wal import WALError, WriteAheadLog, read_records
+from rpf.wire.messages import TransitionsMsg, WireError, decode
 
 log = logging.getLogger("rpf.replay")
 

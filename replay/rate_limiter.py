@@ -13,7 +13,7 @@ Reverb (rate_limiter.cc / rate_limiters.py):
 Here one sample is one K-member batch.  samples_per_insert <= 0 means "no limit": inserts
 never block and samples only wait for min_size_to_sample.
 
-Learner shards (common/shards.py): each shard draws batches of its own members, and each
+Learner shards (wire/shards.py): each shard draws batches of its own members, and each
 shard's count obeys the sample bound on its own; a transition counts as consumed (`samples`,
 which bounds inserts) when every live shard has had its batch: the smallest count among the
 shards whose learner is there.  So a slow shard, or one whose learner restarts, holds actors back

@@ -117,8 +117,8 @@ def gather_rows(idx, obs, next_obs, action, reward, terminated, weight_version, 
 def warm_up() -> None:
     """Compile or load every signature the service uses (each mask word size; the gather with and
     without prior outputs), so the first batch a learner waits for is not the compile."""
-    from rpf.common.batches import FIELD_DTYPES, PRIOR_DTYPE
-    from rpf.common.spaces import N_ACTIONS, OBS_DIM
+    from rpf.policy.spaces import N_ACTIONS, OBS_DIM
+    from rpf.wire.batches import FIELD_DTYPES, PRIOR_DTYPE
     for dt in (np.uint8, np.uint16, np.uint32, np.uint64):
         mask = np.ones(4, dt)
         first_hits(np.zeros((1, 2), np.int64), mask, np.zeros(1, dt), 1, np.zeros((1, 1), np.int64))

@@ -25,20 +25,26 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from rpf.common.batches import Transitions
 from rpf.common.cli import EXIT_BAD_CONFIG, config_error, config_parser, parse_config
 from rpf.common.config import ConfigError, RunConfig, membership_p, replay_entropy
-from rpf.common.keys import Keys
 from rpf.common.logs import RateLimitedLog, setup_logging
 from rpf.common.metric_names import REPLAY
 from rpf.common.metrics import MetricsError, ProcessMetrics
 from rpf.common.readiness import clear_ready, mark_ready
 from rpf.common.role_lock import RoleLock, RoleLockError
 from rpf.common.run_dir import RunDir
-from rpf.common.shards import Shard
 from rpf.common.shutdown import ShutdownFlag
-from rpf.common.transport import Subscription, Transport
-from rpf.common.wire import (
+from rpf.replay import sample_kernels
+from rpf.replay.buffer import ReplayBuffer
+from rpf.replay.learner_registry import LearnerRegistry
+from rpf.replay.persistence import DurableState, ReplayCounters, WriterState
+from rpf.replay.rate_limiter import RateLimiter
+from rpf.replay.snapshot import SnapshotError
+from rpf.replay.wal import WALError, WriteAheadLog, segments
+from rpf.wire.batches import Transitions
+from rpf.wire.fields import REASONS
+from rpf.wire.keys import Keys
+from rpf.wire.messages import (
     ControlMsg,
     InsertAckMsg,
     SampleCreditMsg,
@@ -51,13 +57,8 @@ from rpf.common.wire import (
     decode,
     encode,
 )
-from rpf.replay import sample_kernels
-from rpf.replay.buffer import ReplayBuffer
-from rpf.replay.learner_registry import LearnerRegistry
-from rpf.replay.persistence import DurableState, ReplayCounters, WriterState
-from rpf.replay.rate_limiter import RateLimiter
-from rpf.replay.snapshot import SnapshotError
-from rpf.replay.wal import WALError, WriteAheadLog, segments
+from rpf.wire.shards import Shard
+from rpf.wire.transport import Subscription, Transport
 
 log = logging.getLogger("rpf.replay")
 LEARNER_EXPIRY_S = 10.0
@@ -80,7 +81,7 @@ class ReplayService(DurableState):
         self.counters = ReplayCounters()
         self.limiter = RateLimiter(r.samples_per_insert, max(1, r.learning_starts), r.error_buffer,
                                    cfg.learner.shards)
-        # RPF: every slot keeps the prior outputs its actor sent (common/batches.py)
+        # RPF: every slot keeps the prior outputs its actor sent (wire/batches.py)
         self.with_prior = cfg.agent.beta != 0.0
         self.buffer = ReplayBuffer(r.capacity, self.k, membership_p(cfg), replay_entropy(cfg.seed),
                                    with_prior=self.with_prior)
@@ -460,6 +461,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def with_every_reason(status: dict) -> dict:
+    """The status with every rejection reason (wire/fields.REASONS) counted, zeros included, so
+    that each reason's Prometheus series exists before its first rejection."""
+    out = dict(status)
+    for key in ("rejected", "rejected_credits", "rejected_control"):
+        out[key] = {r: 0 for r in REASONS} | status[key]
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, cfg = parse_config(parser, argv)
@@ -488,7 +498,7 @@ def main(argv: list[str] | None = None) -> int:
     except MetricsError as e:
         log.error("cannot start: %s", e)
         return 1
-    metrics.add(service.status, REPLAY)
+    metrics.add(lambda: with_every_reason(service.status()), REPLAY)
     run_dir = RunDir(cfg.run_dir)
     transport = Transport.for_role(cfg.transport, "replay")
     try:

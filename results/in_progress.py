@@ -25,13 +25,12 @@ import shutil
 import sys
 from pathlib import Path
 
-from rpf.common.c_v_safe import calibration_path
 from rpf.common.config import load_config
 from rpf.common.run_dir import RunDir
 from rpf.evaluation.figures import curves_over_training
-from rpf.evaluation.outputs import one_per_point, write_csv
-from rpf.evaluation.watch import read_history
+from rpf.evaluation.outputs import one_per_point, read_history, write_csv
 from rpf.learner.episode_log import training_curve
+from rpf.policy.threshold import calibration_path
 
 RESULTS = Path(__file__).resolve().parent
 

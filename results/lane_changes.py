@@ -17,10 +17,10 @@ import numpy as np
 
 from rpf.actors.environment_loop import run_test_episodes
 from rpf.actors.policy_actor import PolicyActor
-from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import load_config
+from rpf.evaluation.evaluator import CheckpointEvaluator
 from rpf.evaluation.summaries import summarise
-from rpf.evaluation.watch import CheckpointEvaluator
+from rpf.policy.acting_checkpoint import read_acting_checkpoint
 
 RESULTS = Path(__file__).resolve().parent
 

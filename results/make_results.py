@@ -9,13 +9,13 @@ episodes.csv is summarised per 10,000 transitions (training_curve.csv).  Then, w
 RPF and DQN runs: the safe policy on the 100 test episodes over a range of thresholds
 (threshold_sweep.csv), the OOD suite with DQN, RPF greedy and RPF safe at the chosen c_v_safe
 (results/ood/), the figures (results/figures/), and the fingerprint the reproduction test
-checks (results/expected.json, evaluation/reproduce.py).  Prints the tables RESULTS.md quotes and
+checks (results/expected.json, evaluation/fingerprint.py).  Prints the tables RESULTS.md quotes and
 writes them to OUT/tables.md (generated: with two or more seeds per algorithm, the seed spread of
 results/seed_spread.py too; then results/headline.py's table and its three expectations).  --out
 writes all of it elsewhere (the tests do), --episodes calibrates and sweeps on the first N test
 episodes only.
 
-Every shipped RPF model is calibrated the paper's way (common/c_v_safe.py: twice the mean c_v of
+Every shipped RPF model is calibrated the paper's way (policy/threshold.py: twice the mean c_v of
 the chosen action on the test episodes, the paper: settled near 0.01 -> 0.02) and carries its
 threshold beside it (models/<name>.c_v_safe.json); the OOD suite and the fingerprint use the first
 RPF model's, unless --c-v-safe gives one.
@@ -28,16 +28,16 @@ import shutil
 import sys
 from pathlib import Path
 
-from rpf.common.c_v_safe import Calibration
-from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import load_config
 from rpf.common.run_dir import RunDir
+from rpf.evaluation.evaluator import CheckpointEvaluator
 from rpf.evaluation.figures import collect_histories, make_figures
-from rpf.evaluation.ood_suite import run_ood_suite
-from rpf.evaluation.outputs import json_ready, one_per_point, write_csv
-from rpf.evaluation.reproduce import fingerprint
-from rpf.evaluation.watch import CheckpointEvaluator, read_history
+from rpf.evaluation.fingerprint import fingerprint
+from rpf.evaluation.ood.suite import run_ood_suite
+from rpf.evaluation.outputs import json_ready, one_per_point, read_history, write_csv
 from rpf.learner.episode_log import training_curve
+from rpf.policy.acting_checkpoint import read_acting_checkpoint
+from rpf.policy.threshold import Calibration
 
 RESULTS = Path(__file__).resolve().parent
 _tables: list[str] = []
@@ -82,7 +82,7 @@ def history_table(name: str, run: Path) -> None:
 
 
 def calibrate(models: list[Path], cfg, out: Path, episodes: int | None) -> dict[Path, Calibration]:
-    """Each shipped RPF model's c_v_safe, the paper's way, stored beside it (common/c_v_safe.py)."""
+    """Each shipped RPF model's c_v_safe, the paper's way, stored beside it (policy/threshold.py)."""
     ev = CheckpointEvaluator(cfg, out / "cache", episodes)
     try:
         return {m: ev.calibrate(m) for m in models}

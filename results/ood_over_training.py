@@ -19,7 +19,7 @@ from pathlib import Path
 
 from rpf.common.config import load_config
 from rpf.common.run_dir import RunDir
-from rpf.evaluation.ood_suite import run_ood_suite
+from rpf.evaluation.ood.suite import run_ood_suite
 from rpf.evaluation.outputs import write_csv
 
 RESULTS = Path(__file__).resolve().parent
@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--at", help="comma-separated transition counts (default: every 1M and the newest)")
     p.add_argument("--c-v-safe", type=float,
                    help="the safe policy's threshold (default: each checkpoint's calibration, else agent.c_v_safe "
-                        "or the paper's 0.02: common/c_v_safe.py)")
+                        "or the paper's 0.02: policy/threshold.py)")
     a = p.parse_args(argv)
     rpf = RunDir(a.rpf)
     cfg = load_config(rpf.config)

@@ -4,7 +4,7 @@ evaluation's noise (issue 27: learning with learner shards unchanged).
     .venv/bin/python results/paired_eval.py runs/shards_learning/shards1 runs/shards_learning/shards2 \
         [--points 200000,250000,300000] [--policy greedy]
 
-Both runs are evaluated on the same fixed test episodes (common/episode_seeds.py), so each
+Both runs are evaluated on the same fixed test episodes (highway/episode_seeds.py), so each
 episode of run B has its counterpart in run A: the difference in return is paired, and the noise
 of the comparison is that of the test episodes' sample.  The criterion, fixed before the runs it
 judges: over the evaluation points --points pooled (n paired episodes),

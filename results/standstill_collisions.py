@@ -27,11 +27,11 @@ from typing import Any
 
 from rpf.actors.environment_loop import EpisodeResult, run_episode
 from rpf.common.config import EnvConfig, load_config
-from rpf.common.spaces import ACTION_NAMES, SAFE_ACTION
-from rpf.evaluation.ood_bench import Bench
-from rpf.evaluation.ood_families import STOPPED
-from rpf.evaluation.ood_suite import keep_lanes
+from rpf.evaluation.ood.bench import Bench
+from rpf.evaluation.ood.families import STOPPED
+from rpf.evaluation.ood.suite import keep_lanes
 from rpf.highway.env import HighwayEnv
+from rpf.policy.spaces import ACTION_NAMES, SAFE_ACTION
 
 
 def body(v: dict) -> tuple[float, float]:

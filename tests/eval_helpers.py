@@ -14,10 +14,10 @@ import torch
 
 from rpf.common.config import AgentConfig, load_config, save_config
 from rpf.common.run_dir import RunDir
-from rpf.common.spaces import N_ACTIONS
 from rpf.highway.env import HighwayEnv
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.checkpoint import save_checkpoint
+from rpf.policy.spaces import N_ACTIONS
 
 
 def new_agent(algo: str = "rpf", seed: int = 0, overrides: dict | None = None) -> EnsembleAgent:

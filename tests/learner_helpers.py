@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from rpf.common.batches import SampledBatch
-from rpf.common.spaces import MASK, N_SLOTS, OBS_DIM
 from rpf.learner import network as net
+from rpf.policy.spaces import MASK, N_SLOTS, OBS_DIM
+from rpf.wire.batches import SampledBatch
 
 
 def make_batch(k: int, b: int, seed: int, p_terminal: float = 0.2) -> SampledBatch:

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rpf.common.batches import Transitions
+from rpf.wire.batches import Transitions
 
 
 def numbered_prior(start: int, n: int, k: int) -> np.ndarray:

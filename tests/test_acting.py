@@ -1,12 +1,15 @@
-"""The acting model (common/acting.py): uncertainty math and the action rules on hand-made Q,
-epsilon, the numpy acting network against the torch one."""
+"""The policy room: uncertainty math and the action rules (policy/rules.py) on hand-made Q,
+epsilon, the numpy acting network (policy/network.py) against the torch one."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
 
-from rpf.common.acting import (
+from rpf.common.config import ALGOS, AgentConfig
+from rpf.learner import network as net
+from rpf.learner.agent import EnsembleAgent
+from rpf.policy import (
     ActingNetwork,
     WeightsError,
     acting_state,
@@ -15,14 +18,17 @@ from rpf.common.acting import (
     confidence,
     ensemble_stats,
     epsilon,
-    epsilon_greedy,
-    greedy_action,
-    safe_action,
 )
-from rpf.common.config import ALGOS, AgentConfig
-from rpf.common.spaces import MASK, N_SLOTS, OBS_DIM, SAFE_ACTION, VEHICLES
-from rpf.learner import network as net
-from rpf.learner.agent import EnsembleAgent
+from rpf.policy.spaces import MASK, N_SLOTS, OBS_DIM, SAFE_ACTION, VEHICLES
+
+
+def safe(q: np.ndarray, c_v_safe: float) -> tuple[int, bool]:
+    d = choose_action(q, "safe", c_v_safe=c_v_safe)
+    return d.action, d.fell_back
+
+
+def eps_greedy(q_member: np.ndarray, eps: float, rng: np.random.Generator) -> int:
+    return choose_action(q_member[None], "epsilon", eps=eps, rng=rng).action
 
 
 def q_from(columns: dict[int, list[float]], k: int = 4, base: float = 10.0) -> np.ndarray:
@@ -47,18 +53,18 @@ def test_stats_use_population_std_and_abs_mean():
 
 def test_safe_rule_falls_back_when_every_action_is_uncertain():
     q = np.array([[10.0 + i for i in range(10)], [12.0 + i for i in range(10)]])   # every c_v >= 0.05
-    assert safe_action(q, 0.02) == (SAFE_ACTION, True)
+    assert safe(q, 0.02) == (SAFE_ACTION, True)
 
 
 def test_safe_rule_prefers_the_best_certain_action_over_a_better_uncertain_one():
     q = q_from({5: [30.0, 10.0, 30.0, 10.0],          # mean 20, c_v 0.5: unsafe
                 2: [15.0, 15.1, 14.9, 15.0],          # mean 15, c_v ~0.005: safe and best of the safe
                 3: [5.0, 5.0, 5.0, 5.0]})
-    assert greedy_action(q.mean(axis=0)) == 5
-    assert safe_action(q, 0.02) == (2, False)
+    assert choose_action(q, "greedy").action == 5 and choose_action(q, "safe", c_v_safe=0.02).greedy == 5
+    assert safe(q, 0.02) == (2, False)
     # the threshold is strict: c_v == c_v_safe does not qualify
     c_v2 = ensemble_stats(q)[2][2]
-    assert safe_action(q, c_v2)[0] != 2
+    assert safe(q, c_v2)[0] != 2
 
 
 def test_confidence_is_one_at_c_v_min_and_zero_at_c_v_safe():
@@ -80,11 +86,11 @@ def test_epsilon_schedule_is_linear_then_flat():
 def test_epsilon_greedy_extremes():
     rng = np.random.default_rng(0)
     q = np.arange(10.0)
-    assert all(epsilon_greedy(q, 0.0, rng) == 9 for _ in range(50))
-    counts = np.bincount([epsilon_greedy(q, 1.0, rng) for _ in range(5000)], minlength=10)
+    assert all(eps_greedy(q, 0.0, rng) == 9 for _ in range(50))
+    counts = np.bincount([eps_greedy(q, 1.0, rng) for _ in range(5000)], minlength=10)
     assert counts.min() > 400 and counts.max() < 600                 # uniform
     with pytest.raises(ValueError, match="epsilon"):
-        epsilon_greedy(q, 1.5, rng)
+        eps_greedy(q, 1.5, rng)
 
 
 def _obs(n: int, seed: int) -> np.ndarray:
@@ -106,7 +112,6 @@ def test_acting_network_equals_the_torch_network_with_prior(algo):
         ref = net.forward_shared(agent.online_params(), t)
         if agent.has_prior:
             ref = ref + agent.beta * net.forward_shared(agent.prior_params(), t)
-    np.testing.assert_allclose(acting.q_values_batch(obs), ref.numpy(), atol=1e-4, rtol=1e-5)
     for i in range(len(obs)):
         np.testing.assert_allclose(acting.q_values(obs[i]), ref[i].numpy(), atol=1e-4, rtol=1e-5)
 
@@ -117,8 +122,8 @@ def test_acting_network_ignores_absent_slots():
     other = obs.copy()
     absent = np.repeat(other[:, MASK] == 0, 4, axis=1)
     other[:, VEHICLES] = np.where(absent, 0.77, other[:, VEHICLES])
-    np.testing.assert_array_equal(acting.q_values_batch(obs), acting.q_values_batch(other))
-    np.testing.assert_array_equal(acting.q_values(obs[2]), acting.q_values(other[2]))
+    for i in range(len(obs)):
+        np.testing.assert_array_equal(acting.q_values(obs[i]), acting.q_values(other[i]))
 
 
 def test_acting_state_is_validated_with_the_bad_name():
@@ -148,7 +153,7 @@ def test_action_rules_on_a_real_network():
     assert choose_action(q, "member", member=1).action == int(np.argmax(q[1]))
     assert choose_action(q, "greedy").action == int(np.argmax(q.mean(0)))
     d = choose_action(q, "safe", c_v_safe=cfg.c_v_safe)
-    assert (d.action, d.fell_back) == safe_action(q, cfg.c_v_safe) and d.q is q
+    assert (d.action, d.fell_back) == safe(q, cfg.c_v_safe) and d.q is q
     assert choose_action(q[:1], "epsilon", eps=0.0, rng=np.random.default_rng(0)).action == int(np.argmax(q[0]))
     with pytest.raises(ValueError, match="member"):
         choose_action(q, "member", member=3)
@@ -179,3 +184,24 @@ def test_acting_state_from_flat_vectors_matches_the_learner_layout():
         acting_state(agent.online.detach().numpy()[:-1], None, 3, 0.0)
     with pytest.raises(WeightsError, match="prior"):
         acting_state(agent.online.detach().numpy(), None, 3, 50.0)
+
+
+def test_every_decision_carries_the_greedy_action_and_the_legal_set():
+    q = q_from({5: [30.0, 10.0, 30.0, 10.0], 2: [15.0, 15.1, 14.9, 15.0]})
+    everything = np.arange(10)
+    for rule, kw in (("member", {"member": 1}), ("greedy", {}), ("safe", {"c_v_safe": 0.02}),
+                     ("epsilon", {"eps": 0.0, "rng": np.random.default_rng(0)})):
+        d = choose_action(q, rule, **kw)
+        assert d.greedy == 5 and d.legal.all() and d.q is q
+        d = choose_action(q, rule, canon=np.where(everything == 5, 2, everything), **kw)   # 5 is 2 here
+        assert d.greedy == 2 and not d.legal[5] and d.legal.sum() == 9 and d.action != 5
+
+
+def test_the_safe_fallback_is_a_safes_legal_equivalent_and_the_same_with_every_action_legal():
+    q = np.array([[10.0 + i for i in range(10)], [12.0 + i for i in range(10)]])   # every c_v >= 0.05
+    assert safe(q, 0.02) == (SAFE_ACTION, True)
+    standing = np.array([0, 1, 0, 0, 4, 5, 4, 7, 8, 7])       # -1 and -4 are 0 when standing still
+    d = choose_action(q, "safe", c_v_safe=0.02, canon=standing)
+    assert (d.action, d.fell_back) == (0, True)
+    d = choose_action(q, "safe", c_v_safe=0.02, canon=np.arange(10))
+    assert (d.action, d.fell_back) == (SAFE_ACTION, True)

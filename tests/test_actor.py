@@ -9,11 +9,11 @@ from rpf.actors.actor_worker import episode_stats, next_training_seed, training_
 from rpf.actors.environment_loop import run_episode
 from rpf.actors.weights_client import WeightsClient
 from rpf.common.config import RunConfig
-from rpf.common.legal_actions import legal
-from rpf.common.wire import WeightsMsg
 from rpf.highway.env import HighwayEnv
 from rpf.learner.agent import EnsembleAgent
+from rpf.policy.legal_actions import legal
 from rpf.replay.adder import TransitionAdder
+from rpf.wire.messages import WeightsMsg
 
 
 def _actor(algo: str = "rpf", actor_id: int = 0, capacity: int = 1000):
@@ -89,7 +89,7 @@ def test_dqn_actor_explores_with_epsilon_from_the_run_transition_count():
         _episodes(env, actor, 5)
         r = type(sent[0]).concat(sent)
         sent.clear()
-        # greedy among the legal actions (agent.legal_actions, the default: common/legal_actions.py)
+        # greedy among the legal actions (agent.legal_actions, the default: policy/legal_actions.py)
         def greedy_of(o):
             return int(np.argmax(np.where(legal(o, 3), actor.net.q_values(o)[0], -np.inf)))
         greedy_r = np.array([greedy_of(o) for o in r.obs])

@@ -10,10 +10,10 @@ import numpy as np
 from rpf.actors.actor_worker import training_actor
 from rpf.actors.weights_client import WeightsClient
 from rpf.common.config import load_config
-from rpf.common.keys import Keys
-from rpf.common.transport import Transport
-from rpf.common.wire import SCHEMA_VERSION, WeightsMsg, encode
 from rpf.learner.agent import EnsembleAgent
+from rpf.wire.keys import Keys
+from rpf.wire.messages import SCHEMA_VERSION, WeightsMsg, encode
+from rpf.wire.transport import Transport
 
 N_BAD = 10_000
 

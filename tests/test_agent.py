@@ -11,15 +11,14 @@ import pytest
 import torch
 
 from learner_helpers import make_batch
-from rpf.common import spaces
-from rpf.common.acting import ActingNetwork, ensemble_stats
-from rpf.common.batches import BatchError, SampledBatch
 from rpf.common.config import AgentConfig
-from rpf.common.spaces import MASK, OBS_DIM
 from rpf.learner import network as net
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.process import init_learner_process
 from rpf.learner.reference import reference_step
+from rpf.policy import ActingNetwork, ensemble_stats, spaces
+from rpf.policy.spaces import MASK, OBS_DIM
+from rpf.wire.batches import BatchError, SampledBatch
 
 
 @pytest.mark.parametrize("algo,given", [("rpf", True), ("rpf", False), ("dqn", False)])
@@ -180,8 +179,8 @@ def test_ensemble_learns_known_values_and_is_uncertain_off_its_data(learner_proc
                                   terminated=np.ones((k, b), bool), weight_version=np.zeros((k, b), np.int64),
                                   index=idx + n_per_member * np.arange(k)[:, None]))
     acting = ActingNetwork(agent.acting_state())
-    inside = acting.q_values_batch(_cluster(rng, 50, -0.3))
-    outside = acting.q_values_batch(_cluster(rng, 50, 0.7))
+    inside = np.stack([acting.q_values(o) for o in _cluster(rng, 50, -0.3)])
+    outside = np.stack([acting.q_values(o) for o in _cluster(rng, 50, 0.7)])
     np.testing.assert_allclose(inside.mean(axis=1), np.broadcast_to(5.0 + np.arange(10), (50, 10)), atol=0.3)
     c_in, c_out = ensemble_stats(inside)[2].mean(), ensemble_stats(outside)[2].mean()
     assert c_in < 0.01 and c_out > 5 * c_in, (c_in, c_out)

@@ -197,10 +197,10 @@ def test_prefault_keeps_the_stored_values():
 
 
 def test_audit_records_expand_to_the_rows_the_buffer_names_as_their_source(tmp_path):
-    """The chaos test's two sides agree: an actor's ack records (common/audit.py) and the
+    """The chaos test's two sides agree: an actor's ack records (wire/audit.py) and the
     buffer's `source` column name the same (writer, seq << 16 | row) pairs, parts included."""
     from replay_helpers import numbered
-    from rpf.common.audit import AckAudit, read_acked
+    from rpf.wire.audit import AckAudit, read_acked
     buf = ReplayBuffer(100, 3, with_prior=True)
     t = numbered(0, 30, 3)
     buf.add(t.slice(0, 10), writer_id=9, seq=4, first_row=0)     # one message stored in two parts

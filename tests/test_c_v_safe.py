@@ -6,7 +6,8 @@ from dataclasses import replace
 
 import pytest
 
-from rpf.common.c_v_safe import (
+from rpf.common.config import AgentConfig, ConfigError, load_config
+from rpf.policy.threshold import (
     PAPER_C_V_SAFE,
     Calibration,
     CalibrationError,
@@ -21,7 +22,6 @@ from rpf.common.c_v_safe import (
     write_calibration,
     write_run_threshold,
 )
-from rpf.common.config import AgentConfig, ConfigError, load_config
 
 
 def _cal(path, value=0.098, transitions=50_000) -> Calibration:

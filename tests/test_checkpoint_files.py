@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from eval_helpers import new_agent, save_run_checkpoint
-from rpf.common.checkpoint_file import FORMAT, CheckpointError, read_acting_checkpoint, read_checkpoint
+from rpf.common.checkpoint_file import FORMAT, CheckpointError, read_checkpoint
 from rpf.evaluation.main import main
+from rpf.policy.acting_checkpoint import read_acting_checkpoint
 
 
 class _RunsCode:

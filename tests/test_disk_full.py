@@ -17,12 +17,12 @@ import pytest
 from replay_helpers import numbered
 from rpf.common.config import load_config
 from rpf.common.shutdown import ShutdownFlag
-from rpf.common.transport import Transport, free_tcp_port
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.checkpoint import load_checkpoint
 from rpf.learner.learner_worker import LearnerWorker
 from rpf.replay.client import ReplayWriter
 from rpf.replay.service import ReplayService
+from rpf.wire.transport import Transport, free_tcp_port
 
 pytestmark = pytest.mark.slow      # real processes (make test-fast leaves them out)
 

@@ -11,10 +11,9 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from rpf.common.config import EnvConfig
-from rpf.common.episode_seeds import TEST_SEEDS, TRAINING_SEED_LIMIT, check_training_seed
-from rpf.common.spaces import EGO, MASK, N_SLOTS, OBS_DIM, VEHICLES
 from rpf.highway import sumo_net
 from rpf.highway.env import ENV_ID, HighwayEnv, SimulationError, build_observation
+from rpf.highway.episode_seeds import TEST_SEEDS, TRAINING_SEED_LIMIT, check_training_seed
 from rpf.highway.scenario import (
     EgoSpec,
     Scenario,
@@ -23,6 +22,7 @@ from rpf.highway.scenario import (
     generate_training_scenario,
     validate_scenario,
 )
+from rpf.policy.spaces import EGO, MASK, N_SLOTS, OBS_DIM, VEHICLES
 
 CFG = EnvConfig()
 LANE0_Y = -8.0   # world y of forward lane 0's centre in the shipped network

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from rpf.common.config import EnvConfig
-from rpf.evaluation.ood_suite import CASES, keep_lanes
+from rpf.evaluation.ood.suite import CASES, keep_lanes
 from rpf.highway import sumo_net
 from rpf.highway.env import HighwayEnv, SimulationError
 from rpf.highway.scenario import EgoSpec, Scenario, VehicleSpec

@@ -16,15 +16,16 @@ import pytest
 from eval_helpers import new_agent, save_run_checkpoint, write_run_config
 from rpf.actors.environment_loop import EpisodeResult, run_episode, run_test_episodes
 from rpf.actors.policy_actor import PolicyActor, SumoDriverActor
-from rpf.common.c_v_safe import calibrated_value, calibration_path, read_calibration, read_run_threshold
 from rpf.common.config import EnvConfig, load_config
-from rpf.common.episode_seeds import TEST_SEEDS
-from rpf.common.spaces import N_ACTIONS, SAFE_ACTION
+from rpf.evaluation.evaluator import CheckpointEvaluator
 from rpf.evaluation.main import main
-from rpf.evaluation.outputs import one_per_point, read_csv, sumo_driver_returns
+from rpf.evaluation.outputs import one_per_point, read_csv, read_history, sumo_driver_returns
 from rpf.evaluation.summaries import cv_stats, summarise
-from rpf.evaluation.watch import CheckpointEvaluator, append_history, read_history
+from rpf.evaluation.watch import append_history
 from rpf.highway.env import HighwayEnv
+from rpf.highway.episode_seeds import TEST_SEEDS
+from rpf.policy.spaces import N_ACTIONS, SAFE_ACTION
+from rpf.policy.threshold import calibrated_value, calibration_path, read_calibration, read_run_threshold
 
 REPO = Path(__file__).resolve().parents[1]
 

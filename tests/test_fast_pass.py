@@ -8,10 +8,10 @@ import pytest
 import torch
 
 from learner_helpers import random_obs, stacked
-from rpf.common import spaces
-from rpf.common.spaces import MASK, OBS_DIM, VEHICLES
 from rpf.learner import network as net
 from rpf.learner.fast_pass import MemberPass
+from rpf.policy import spaces
+from rpf.policy.spaces import MASK, OBS_DIM, VEHICLES
 
 K, B = 3, 7
 

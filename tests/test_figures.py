@@ -9,10 +9,12 @@ from PIL import Image
 from eval_helpers import collect_random_transitions, short_real_run
 from rpf.common.config import EnvConfig, load_config
 from rpf.common.shutdown import ShutdownFlag
+from rpf.evaluation.evaluator import CheckpointEvaluator
 from rpf.evaluation.figures import across_runs, collect_histories
 from rpf.evaluation.main import main
-from rpf.evaluation.ood_suite import run_ood_suite
-from rpf.evaluation.watch import CheckpointEvaluator, read_history, watch
+from rpf.evaluation.ood.suite import run_ood_suite
+from rpf.evaluation.outputs import read_history
+from rpf.evaluation.watch import watch
 from rpf.highway import render
 
 

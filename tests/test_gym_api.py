@@ -19,9 +19,9 @@ from gymnasium.utils.env_checker import check_env
 from gymnasium.wrappers import RecordVideo
 
 from rpf.common.config import ConfigError, EnvConfig, load_config
-from rpf.common.spaces import MASK
 from rpf.highway.env import ENV_ID, HighwayEnv
 from rpf.highway.render import RENDER_SIZE_PX, FrameRenderer
+from rpf.policy.spaces import MASK
 
 
 def test_gym_make_takes_the_env_config_fields():

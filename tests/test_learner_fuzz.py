@@ -10,12 +10,12 @@ import msgpack
 import numpy as np
 import pytest
 
-from rpf.common.batches import SampledBatch
 from rpf.common.config import load_config
-from rpf.common.transport import Transport, free_tcp_port
-from rpf.common.wire import SCHEMA_VERSION, EpisodeStatsMsg, SampledBatchMsg, encode
 from rpf.learner.episode_log import EpisodeLog
 from rpf.replay.client import BatchIterator
+from rpf.wire.batches import SampledBatch
+from rpf.wire.messages import SCHEMA_VERSION, EpisodeStatsMsg, SampledBatchMsg, encode
+from rpf.wire.transport import Transport, free_tcp_port
 
 N_BAD = 10_000
 

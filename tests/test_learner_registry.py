@@ -2,10 +2,10 @@
 the same behaviour over real Zenoh is in test_replay_service.py."""
 from __future__ import annotations
 
-from rpf.common.keys import Keys
-from rpf.common.wire import SampleCreditMsg
 from rpf.replay import learner_registry
 from rpf.replay.learner_registry import LearnerRegistry
+from rpf.wire.keys import Keys
+from rpf.wire.messages import SampleCreditMsg
 
 
 class RecordingPublisher:

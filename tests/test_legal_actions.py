@@ -1,4 +1,4 @@
-"""Legal actions (common/legal_actions.py, agent.legal_actions): the equivalences read off the
+"""Legal actions (policy/legal_actions.py, agent.legal_actions): the equivalences read off the
 observation are the env's own, the rules choose among legal actions only, and the learner's
 target takes its argmax among the legal actions of s' exactly as the reference does."""
 from __future__ import annotations
@@ -9,12 +9,12 @@ import pytest
 from eval_helpers import new_agent, save_run_checkpoint
 from learner_helpers import make_batch
 from rpf.actors.policy_actor import PolicyActor
-from rpf.common.acting import choose_action
-from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import AgentConfig, EnvConfig
-from rpf.common.legal_actions import canonical, legal
-from rpf.common.spaces import OBS_DIM, SAFE_ACTION
 from rpf.highway.env import HighwayEnv
+from rpf.policy import choose_action
+from rpf.policy.acting_checkpoint import read_acting_checkpoint
+from rpf.policy.legal_actions import canonical, legal
+from rpf.policy.spaces import OBS_DIM, SAFE_ACTION
 
 
 def _obs(lane: float, speed: float) -> np.ndarray:
@@ -125,7 +125,7 @@ def test_a_checkpoint_remembers_its_legal_actions_and_evaluation_acts_so(tmp_pat
 def test_the_table_lookup_equals_the_rules_applied_in_turn():
     """canonical/legal look a state's row up by its three flags; canonical_reference applies the
     rules one after the other (its executable reference).  Every flag combination, on 3 and 4 lanes."""
-    from rpf.common.legal_actions import canonical_reference
+    from rpf.policy.legal_actions import canonical_reference
     rng = np.random.default_rng(0)
     obs = rng.uniform(-1, 1, (4, 500, 128)).astype(np.float32)
     for n_lanes in (3, 4):

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from rpf.common.batches import BatchError
-from rpf.common.spaces import N_ACTIONS, N_HEAD
 from rpf.learner import losses
 from rpf.learner import network as net
+from rpf.policy.spaces import N_ACTIONS, N_HEAD
+from rpf.wire.batches import BatchError
 
 K, B, GAMMA = 3, 16, 0.99
 

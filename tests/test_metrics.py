@@ -19,20 +19,21 @@ from metrics_helpers import GET_PROMTOOL, PROMTOOL, promtool_check_metrics, samp
 
 from rpf.actors.actor_metrics import ActorMetrics
 from rpf.actors.environment_loop import EpisodeResult, StepRecord
-from rpf.common.batches import Transitions
-from rpf.common.c_v_safe import Threshold
 from rpf.common.config import ConfigError, load_config
 from rpf.common.metric_names import COUNTER, CV_BUCKETS, HISTOGRAM, REPLAY, ROLES, SUPERVISOR
 from rpf.common.metrics import BulkHistogram, MetricsError, ProcessMetrics
-from rpf.common.transport import free_tcp_port
-from rpf.common.wire import TransitionsMsg, encode
 from rpf.deploy.launcher import child_specs
 from rpf.deploy.metrics_ports import check_free, metrics_ports
 from rpf.deploy.supervisor import ChildSpec, Supervisor
 from rpf.evaluation.metrics import EvalMetrics
+from rpf.evaluation.outputs import read_history
 from rpf.evaluation.summaries import summarise
-from rpf.evaluation.watch import append_history, read_history
-from rpf.replay.service import ReplayService
+from rpf.evaluation.watch import append_history
+from rpf.policy.threshold import Threshold
+from rpf.replay.service import ReplayService, with_every_reason
+from rpf.wire.batches import Transitions
+from rpf.wire.messages import TransitionsMsg, encode
+from rpf.wire.transport import free_tcp_port
 
 REPO = Path(__file__).resolve().parents[1]
 needs_promtool = pytest.mark.skipif(PROMTOOL is None, reason=GET_PROMTOOL)
@@ -150,7 +151,7 @@ def test_replay_service_state_exported(tmp_path):
     svc.handle_insert(encode(TransitionsMsg(0, 1, t, 42)))
     assert svc.process_one(1.0)
     m = ProcessMetrics("replay", cfg.metrics)
-    m.add(svc.status, REPLAY)
+    m.add(lambda: with_every_reason(svc.status()), REPLAY)     # as rpf-replay registers it
     s = samples(m.text())
     assert s[("rpf_replay_size_transitions", ())] == 150 and s[("rpf_replay_inserted_transitions_total", ())] == 150
     assert s[("rpf_replay_rejected_messages_total", (("reason", "malformed"),))] == 1

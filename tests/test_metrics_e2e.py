@@ -21,7 +21,7 @@ import pytest
 from metrics_helpers import GET_PROMTOOL, PROMTOOL, promtool_check_metrics, samples
 
 from rpf.common.metrics import free_base_port
-from rpf.common.transport import free_tcp_port
+from rpf.wire.transport import free_tcp_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 REPO = Path(__file__).resolve().parents[1]

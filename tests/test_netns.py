@@ -207,7 +207,7 @@ def _strangers(hosts: TwoHosts, base: list[str], sec: dict[str, list[str]], repl
         conf = _config(base, extra, d / f"{name}.toml")
         procs[name] = (conf, hosts.run(hosts.actor, ["-m", "rpf.actors.actor_worker", "--config", str(conf),
                                                      "--actor-id", str(20 + i)], d / f"{name}.log"))
-    query = ("import sys; from rpf.common.config import load_config; from rpf.common.transport import Transport; "
+    query = ("import sys; from rpf.common.config import load_config; from rpf.wire.transport import Transport; "
              "from rpf.replay.client import replay_status; cfg = load_config(sys.argv[1], []); "
              "t = Transport.for_role(cfg.transport, 'client'); print('status:', replay_status(t, cfg, timeout=3)); "
              "t.close()")

@@ -12,13 +12,13 @@ from eval_helpers import new_agent, save_run_checkpoint
 from rpf.actors.environment_loop import run_episode
 from rpf.actors.policy_actor import FunctionActor
 from rpf.common.config import RunConfig
-from rpf.common.spaces import MASK, VEHICLES
-from rpf.evaluation.ood_suite import CASES, keep_lanes, run_ood_suite
+from rpf.evaluation.ood.suite import CASES, keep_lanes, run_ood_suite
 from rpf.evaluation.outputs import read_csv
 from rpf.highway.env import HighwayEnv
 from rpf.highway.scenario import ONCOMING
 from rpf.highway.sumo_net import ROAD_SPEED_LIMIT
 from rpf.highway.trajectory import read_frame, road_layout, sumo_lane_centres
+from rpf.policy.spaces import MASK, VEHICLES
 
 CFG = RunConfig()
 

@@ -1,4 +1,4 @@
-"""The OOD benchmark (evaluation/ood_families.py, ood_stats.py, ood_bench.py): seeded generators
+"""The OOD benchmark (evaluation/ood/families.py, ood_stats.py, ood_bench.py): seeded generators
 of valid scenes outside the training ranges, its statistics, and a few real instances per family."""
 from __future__ import annotations
 
@@ -13,13 +13,13 @@ from rpf.actors.environment_loop import run_episode
 from rpf.actors.policy_actor import FunctionActor
 from rpf.common.config import EnvConfig, load_config
 from rpf.common.shutdown import ShutdownFlag
-from rpf.common.spaces import SAFE_ACTION
-from rpf.evaluation import ood_stats as st
-from rpf.evaluation.ood_bench import IN_DIST, Bench
-from rpf.evaluation.ood_cases import parse_cases
-from rpf.evaluation.ood_families import FAMILIES, instances, to_toml
-from rpf.evaluation.ood_suite import keep_lanes
+from rpf.evaluation.ood import stats as st
+from rpf.evaluation.ood.bench import IN_DIST, Bench
+from rpf.evaluation.ood.cases import parse_cases
+from rpf.evaluation.ood.families import FAMILIES, instances, to_toml
+from rpf.evaluation.ood.suite import keep_lanes
 from rpf.highway.env import HighwayEnv
+from rpf.policy.spaces import SAFE_ACTION
 
 REPO = Path(__file__).resolve().parents[1]
 CFG = EnvConfig()

@@ -13,11 +13,11 @@ import tomli_w
 
 from eval_helpers import new_agent, save_run_checkpoint
 from rpf.common.config import RunConfig
-from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.evaluation import main as eval_main
-from rpf.evaluation.ood_cases import BUILTIN_CASES_FILE, CaseFileError, check_cases, load_cases, parse_cases
-from rpf.evaluation.ood_suite import CASES, run_ood_suite
+from rpf.evaluation.ood.cases import BUILTIN_CASES_FILE, CaseFileError, check_cases, load_cases, parse_cases
+from rpf.evaluation.ood.suite import CASES, run_ood_suite
 from rpf.evaluation.outputs import read_csv
+from rpf.highway.episode_seeds import TEST_SEEDS
 from rpf.highway.scenario import VehicleSpec, generate_training_scenario
 
 CFG = RunConfig()

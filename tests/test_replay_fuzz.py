@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from replay_helpers import numbered as _numbered
-from rpf.common.batches import Transitions
 from rpf.common.config import load_config
-from rpf.common.transport import Transport, free_tcp_port
-from rpf.common.wire import SCHEMA_VERSION, TransitionsMsg, encode
 from rpf.replay.client import ReplayWriter, replay_status
 from rpf.replay.service import ReplayService
+from rpf.wire.batches import Transitions
+from rpf.wire.messages import SCHEMA_VERSION, TransitionsMsg, encode
+from rpf.wire.transport import Transport, free_tcp_port
 
 N = 20  # transitions per message
 MAX_BYTES = 64 * 1024
@@ -261,7 +261,7 @@ def _mutated_small(rng, good: dict) -> bytes:
 
 
 def _decodes(raw: bytes, cls):
-    from rpf.common.wire import WireError, decode
+    from rpf.wire.messages import WireError, decode
     try:
         return decode(raw, cls, 1 << 16)
     except WireError:
@@ -272,7 +272,7 @@ def test_credit_and_control_fuzz_10000_each_with_good_ones_interleaved(tmp_path)
     """Replay's other subscribed keys: sample credits and control messages.  Bad ones never
     create a learner, move a credit or request a snapshot; each is counted by reason; the
     good ones interleaved all take effect."""
-    from rpf.common.wire import ControlMsg, SampleCreditMsg
+    from rpf.wire.messages import ControlMsg, SampleCreditMsg
     svc = ReplayService(cfg_for(tmp_path), restore=False)
     rng = np.random.default_rng(11)
     good_credit = msgpack.unpackb(encode(SampleCreditMsg("learner-a", 0, 4, updates=0, epoch=5)), raw=False)

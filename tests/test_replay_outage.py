@@ -13,14 +13,14 @@ import time
 import pytest
 
 from rpf.common.config import load_config, save_config
-from rpf.common.keys import Keys
 from rpf.common.run_dir import RunDir
-from rpf.common.transport import Transport, free_tcp_port
-from rpf.common.wire import StatusMsg, WeightsMsg, decode, encode
 from rpf.deploy.deploy_rates import cpu_seconds
 from rpf.deploy.wait_ready import wait_ready
 from rpf.learner.agent import EnsembleAgent
 from rpf.replay.client import replay_status
+from rpf.wire.keys import Keys
+from rpf.wire.messages import StatusMsg, WeightsMsg, decode, encode
+from rpf.wire.transport import Transport, free_tcp_port
 
 OUTAGE_S = 120.0
 pytestmark = pytest.mark.slow

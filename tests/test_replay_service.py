@@ -15,16 +15,16 @@ import numpy as np
 import pytest
 
 from replay_helpers import numbered as _numbered
-from rpf.common.batches import Transitions
 from rpf.common.config import load_config
 from rpf.common.readiness import clear_ready, mark_ready
 from rpf.common.run_dir import RunDir
-from rpf.common.transport import Transport, free_tcp_port
-from rpf.common.wire import TransitionsMsg, encode
 from rpf.deploy.wait_ready import wait_ready
 from rpf.replay.client import BatchIterator, ReplayWriter, replay_status
 from rpf.replay.service import ReplayService
 from rpf.replay.snapshot import SnapshotError
+from rpf.wire.batches import Transitions
+from rpf.wire.messages import TransitionsMsg, encode
+from rpf.wire.transport import Transport, free_tcp_port
 
 
 def numbered(start: int, n: int, k: int = 10) -> Transitions:
@@ -468,7 +468,7 @@ def test_a_second_replay_or_learner_on_one_run_directory_is_refused(tmp_path):
 @pytest.mark.slow
 def test_another_runs_writer_can_neither_insert_nor_read_status(tmp_path):
     """A real service process of run 'runA'; this process plays a stranger run, then runA."""
-    from rpf.common import wire
+    from rpf.wire import messages as wire
     port = free_tcp_port()
     args = [f"transport.replay_listen=tcp/127.0.0.1:{port}", f"transport.namespace=r{port}",
             f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}", f"run_dir={tmp_path}",

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from rpf.common.c_v_safe import read_calibration
 from rpf.common.run_dir import RunDir
-from rpf.common.transport import free_tcp_port
+from rpf.policy.threshold import read_calibration
+from rpf.wire.transport import free_tcp_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 TINY = {"replay.learning_starts": 500, "replay.capacity": 20000, "replay.prefault": "false",

@@ -12,16 +12,16 @@ import torch
 
 from rpf.actors.weights_client import WeightsClient
 from rpf.common.config import AgentConfig, ConfigError, RunConfig, validate
-from rpf.common.keys import Keys
 from rpf.common.run_dir import RunDir
-from rpf.common.shards import Shard, join_members, parse_shard_spec, select_members
-from rpf.common.spaces import flat_size
-from rpf.common.wire import WeightsMsg, encode
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.checkpoint import CheckpointError, assemble_complete, load_checkpoint, save_checkpoint
 from rpf.learner.process import init_learner_process
+from rpf.policy.spaces import flat_size
 from rpf.replay.buffer import ReplayBuffer
 from rpf.replay.rate_limiter import RateLimiter
+from rpf.wire.keys import Keys
+from rpf.wire.messages import WeightsMsg, encode
+from rpf.wire.shards import Shard, join_members, parse_shard_spec, select_members
 from tests.learner_helpers import make_batch
 from tests.replay_helpers import numbered
 
@@ -122,7 +122,7 @@ def test_shard_checkpoints_assemble_into_one_that_resumes_an_unsharded_learner_a
         assert torch.equal(sh.online.detach(), select_members(whole.online.detach(), 10, sh.shard.lo, sh.shard.hi))
         assert sh.updates == whole.updates
     # a part is not a model to act on, nor another shard's to resume
-    from rpf.common.checkpoint_file import read_acting_checkpoint
+    from rpf.policy.acting_checkpoint import read_acting_checkpoint
     with pytest.raises(CheckpointError, match="one learner shard's part"):
         read_acting_checkpoint(run.shard_checkpoint(50_000, 1, 2))
     with pytest.raises(CheckpointError, match="members"):
@@ -183,7 +183,7 @@ class _Inboxes:
 class _Actor:
     def __init__(self):
         self.version, self.weights, self.global_steps = -1, None, 0
-        from rpf.common.c_v_safe import Threshold
+        from rpf.policy.threshold import Threshold
         self.threshold = Threshold(0.02, "paper", "")
 
     def set_weights(self, version, weights):
@@ -222,7 +222,7 @@ def test_actors_assemble_the_shards_parts_and_hold_a_mix_whose_parts_are_too_far
 
 def test_each_shard_listens_on_its_own_port_and_actors_connect_to_all():
     from rpf.common.config import TransportConfig
-    from rpf.common.transport import role_endpoints, shard_endpoints
+    from rpf.wire.transport import role_endpoints, shard_endpoints
     assert shard_endpoints(["tcp/127.0.0.1:7448", "tls/host:7448", "tcp/0.0.0.0:0"], 2) == \
         ["tcp/127.0.0.1:7450", "tls/host:7450", "tcp/0.0.0.0:0"]
     t = TransportConfig(replay_listen=["tcp/h:7447"], learner_listen=["tcp/h:7448"], connect=["tcp/x:1"])

@@ -3,7 +3,7 @@
 Evaluation is deterministic, so a change to the env, the acting model or the evaluation code
 that moves any number the results report fails here; regenerate results/ then (docs/benchmarks.md:
 results/make_results.py) and say why in the change.  What is discrete is compared exactly, floats
-to evaluation/reproduce.REL_TOL: another CPU's kernels move c_v in the 8th-9th digit (an AMD EPYC
+to evaluation/fingerprint.REL_TOL: another CPU's kernels move c_v in the 8th-9th digit (an AMD EPYC
 without AVX-512 did: OPENBLAS_CORETYPE=Haswell reproduces its numbers here), and such a drift is
 no change of the results."""
 from __future__ import annotations
@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rpf.common.c_v_safe import calibration_path, file_sha256, read_calibration
-from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import load_config
+from rpf.evaluation.fingerprint import TIE_TOL, compare, decision_margins, divergences, fingerprint, unexplained
 from rpf.evaluation.outputs import json_ready
-from rpf.evaluation.reproduce import TIE_TOL, compare, decision_margins, divergences, fingerprint, unexplained
+from rpf.policy.acting_checkpoint import read_acting_checkpoint
+from rpf.policy.threshold import calibration_path, file_sha256, read_calibration
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[1]
@@ -89,7 +89,7 @@ def test_the_numbers_hold_with_other_cpu_kernels(expected, kernels):
     passes: floats drift in the last digits, nothing discrete moves."""
     env = {**os.environ, **dict(kv.split("=", 1) for kv in kernels.split())}
     code = ("import json, sys\nfrom pathlib import Path\nfrom rpf.common.config import load_config\n"
-            "from rpf.evaluation.outputs import json_ready\nfrom rpf.evaluation.reproduce import fingerprint\n"
+            "from rpf.evaluation.outputs import json_ready\nfrom rpf.evaluation.fingerprint import fingerprint\n"
             "rpf, dqn, config = sys.argv[1:4]\n"
             "cfg = load_config(config, ['run_dir=/nonexistent'])\n"
             "print(json.dumps(json_ready(fingerprint(Path(rpf), Path(dqn), cfg))))\n")

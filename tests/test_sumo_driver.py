@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from rpf.common.config import EnvConfig
-from rpf.common.episode_seeds import TEST_SEEDS
 from rpf.common.shutdown import ShutdownFlag
 from rpf.evaluation import sumo_driver
 from rpf.evaluation.sumo_driver import run_sumo_driver_episode, run_sumo_driver_episodes
 from rpf.highway.env import HighwayEnv
+from rpf.highway.episode_seeds import TEST_SEEDS
 
 CFG = EnvConfig()
 

@@ -145,8 +145,8 @@ def test_the_learner_worker_starts_the_helper_unless_configured_off(tmp_path):
     none beside a multi-threaded learner either (their threads would contend for the cores)."""
     from rpf.common.config import load_config
     from rpf.common.shutdown import ShutdownFlag
-    from rpf.common.transport import free_tcp_port
     from rpf.learner.learner_worker import LearnerWorker
+    from rpf.wire.transport import free_tcp_port
 
     for i, (wanted, threads, on) in enumerate(((True, 1, True), (False, 1, False), (True, 2, False))):
         port = free_tcp_port()

@@ -20,9 +20,9 @@ from pathlib import Path
 
 import pytest
 
-from rpf.common.c_v_safe import read_calibration, read_run_threshold
 from rpf.common.run_dir import RunDir
-from rpf.common.transport import free_tcp_port
+from rpf.policy.threshold import read_calibration, read_run_threshold
+from rpf.wire.transport import free_tcp_port
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(420)]
 
@@ -138,7 +138,7 @@ def test_rpf_run_survives_actor_sigkill_and_resumes(tmp_path):
     with open(run_dir / "eval" / "history.csv") as f:
         evaluated = {r["checkpoint"] for r in csv.DictReader(f) if r["policy"] == "greedy"}
     assert {c.name for c in ckpts} <= evaluated, log[-3000:]
-    # ... and calibrated each: its c_v_safe beside it, the newest is the run's (common/c_v_safe.py)
+    # ... and calibrated each: its c_v_safe beside it, the newest is the run's (policy/threshold.py)
     assert all(read_calibration(c) is not None for c in ckpts)
     cal = read_run_threshold(RunDir(run_dir).c_v_safe)
     assert cal is not None and cal.checkpoint == ckpts[-1].name and cal == read_calibration(ckpts[-1])
@@ -354,7 +354,7 @@ def test_sharded_run_survives_a_shard_sigkill_and_evaluates_the_assembled_ensemb
     rd = RunDir(run_dir)
     whole = [t for t, _ in rd.list_checkpoints()]
     assert whole and whole[-1] == 5000 and set(whole) <= set(rd.list_shard_checkpoints(2)), whole
-    from rpf.common.checkpoint_file import read_acting_checkpoint
+    from rpf.policy.acting_checkpoint import read_acting_checkpoint
 
     ck = read_acting_checkpoint(rd.checkpoint(5000))
     assert ck.k == 10 and ck.extra["shards"] == 2

@@ -12,7 +12,7 @@ import pytest
 from security_helpers import make_ca, make_credentials, make_server_cert
 
 from rpf.common.config import MetricsConfig, RunConfig, TransportConfig
-from rpf.common.transport import Transport, free_tcp_port, role_endpoints
+from rpf.wire.transport import Transport, free_tcp_port, role_endpoints
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.slow]
 

@@ -11,9 +11,8 @@ import pytest
 from eval_helpers import new_agent, save_run_checkpoint
 from rpf.actors.environment_loop import EpisodeResult, StepRecord, run_episode
 from rpf.actors.policy_actor import PolicyActor
-from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import EnvConfig, load_config
-from rpf.common.episode_seeds import TEST_SEEDS
+from rpf.evaluation.evaluator import CheckpointEvaluator
 from rpf.evaluation.value_calibration import (
     VALUE_ROAD_M,
     discounted,
@@ -21,8 +20,9 @@ from rpf.evaluation.value_calibration import (
     step_values,
     value_env_config,
 )
-from rpf.evaluation.watch import CheckpointEvaluator
 from rpf.highway.env import HighwayEnv
+from rpf.highway.episode_seeds import TEST_SEEDS
+from rpf.policy.acting_checkpoint import read_acting_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 

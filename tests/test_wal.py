@@ -16,11 +16,11 @@ import pytest
 from replay_helpers import numbered
 from rpf.common.config import load_config
 from rpf.common.shutdown import ShutdownFlag
-from rpf.common.transport import Transport, free_tcp_port
-from rpf.common.wire import ControlMsg, TransitionsMsg, encode
 from rpf.replay.client import ReplayWriter, replay_status
 from rpf.replay.service import HEARTBEAT_S, ReplayService
 from rpf.replay.wal import WALError, WriteAheadLog, read_records, segments
+from rpf.wire.messages import ControlMsg, TransitionsMsg, encode
+from rpf.wire.transport import Transport, free_tcp_port
 
 
 def test_records_round_trip_a_torn_tail_is_cut_and_older_damage_refused(tmp_path):

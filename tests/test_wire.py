@@ -7,9 +7,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from rpf.common import wire
-from rpf.common.batches import FIELD_DTYPES, SampledBatch, Transitions
-from rpf.common.wire import SCHEMA_VERSION, WireError, decode, encode
+from rpf.wire import messages as wire
+from rpf.wire.batches import FIELD_DTYPES, SampledBatch, Transitions
+from rpf.wire.messages import SCHEMA_VERSION, WireError, decode, encode
 
 
 def transitions(n: int = 5, seed: int = 0) -> Transitions:
@@ -84,9 +84,9 @@ def test_weights_round_trip():
 
 def test_weights_of_a_real_agent_round_trip_with_0d_beta():
     """The acting state holds beta as a 0-d array; it must come back 0-d and load in an actor."""
-    from rpf.common.acting import ActingNetwork
     from rpf.common.config import AgentConfig
     from rpf.learner.agent import EnsembleAgent
+    from rpf.policy import ActingNetwork
 
     agent = EnsembleAgent(AgentConfig(n_members=3))
     state = agent.acting_state()

@@ -1,7 +1,7 @@
 """What bench/bench_shm.py relies on about Zenoh's shared memory (eclipse-zenoh 1.10).
 
 Two sessions over loopback TCP: an explicit ShmProvider put arrives byte-exact as a ZShm;
-with Zenoh's defaults (what common/transport.py opens) a large plain put also arrives as a
+with Zenoh's defaults (what wire/transport.py opens) a large plain put also arrives as a
 ZShm once the lazy SHM set-up is done (transport_optimization); with SHM off on the sending
 side it never does.  If a Zenoh upgrade changes this, the bench's reading changes too.
 """
@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rpf.common.transport import free_tcp_port, tcp_endpoint
+from rpf.wire.transport import free_tcp_port, tcp_endpoint
 
 _spec = importlib.util.spec_from_file_location(
     "bench_shm", Path(__file__).resolve().parents[1] / "bench" / "bench_shm.py")

@@ -3,11 +3,11 @@
     rpf-eval --ood-bench --checkpoint RPF --dqn-checkpoint DQN [--instances 200] [--bench-seed 0]
              [--out results/ood_bench]
 
-Every instance of each family (evaluation/ood_families.py: standstill, speeding, oncoming; and
+Every instance of each family (evaluation/ood/families.py: standstill, speeding, oncoming; and
 in distribution, the first min(100, instances) test episodes and `instances` fresh
 training-distribution episodes) is run with every policy: DQN greedy, RPF greedy on the ensemble
 mean, RPF safe at the model's calibrated c_v_safe and at the sweep's thresholds (SWEEP x that
-value), and the SUMO driver.  Per family and policy (evaluation/ood_stats.py): the collision (or
+value), and the SUMO driver.  Per family and policy (evaluation/ood/stats.py): the collision (or
 off-road) rate and near-collision rate with Wilson 95% intervals, mean return, fallback share; for
 RPF also the AUROC of c_v between the family and in distribution, and the warning time before the
 first conflict.  The sweep gives one curve per family: collision rate against the in-distribution
@@ -17,7 +17,7 @@ Resumable: each (family, policy) is a file under OUT/work/, written when done, s
 (Ctrl-C) and started again runs only what is missing.  Writes OUT/instances/<family>.toml (every
 instance as a case: `rpf-eval --ood --cases-file OUT/instances/standstill.toml --cases
 standstill_017` replays one), OUT/<family>.csv (a row per instance and policy), OUT/summary.json
-(the rows) and the ROC and sweep figures (evaluation/ood_figures.py).
+(the rows) and the ROC and sweep figures (evaluation/ood/figures.py).
 """
 from __future__ import annotations
 
@@ -32,16 +32,16 @@ import numpy as np
 from rpf.actors.environment_loop import EpisodeResult, run_episode
 from rpf.actors.policy_actor import PolicyActor, SumoDriverActor
 from rpf.common.atomic import atomic_write
-from rpf.common.c_v_safe import Threshold, resolve
-from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import RunConfig
-from rpf.common.episode_seeds import TEST_SEEDS, TRAINING_SEED_LIMIT
 from rpf.common.shutdown import ShutdownFlag
-from rpf.evaluation import ood_stats as st
-from rpf.evaluation.ood_families import FAMILIES, instances, to_toml
-from rpf.evaluation.ood_suite import keep_lanes
+from rpf.evaluation.ood import stats as st
+from rpf.evaluation.ood.families import FAMILIES, instances, to_toml
+from rpf.evaluation.ood.suite import keep_lanes
 from rpf.evaluation.outputs import json_ready, write_csv, write_json
 from rpf.highway.env import HighwayEnv
+from rpf.highway.episode_seeds import TEST_SEEDS, TRAINING_SEED_LIMIT
+from rpf.policy.acting_checkpoint import read_acting_checkpoint
+from rpf.policy.threshold import Threshold, resolve
 
 log = logging.getLogger(__name__)
 IN_DIST = "in_distribution"
@@ -166,7 +166,7 @@ class Bench:
                 "instances": self.n, "seed": self.seed, **self.threshold.as_dict(), "sweep": list(SWEEP)}
         write_json(out / "summary.json", {"meta": meta, "rows": rows})
         (out / "table.md").write_text("\n".join(st.table_lines(rows)) + "\n")
-        from rpf.evaluation.ood_figures import bench_figures
+        from rpf.evaluation.ood.figures import bench_figures
 
         bench_figures(out, res, rows, list(self.items), self.threshold.value)
         return rows

@@ -2,7 +2,7 @@
 
 `Transitions` is what an actor sends: N transitions, one array per field.
 `SampledBatch` is what the learner trains on: for every member k its own B transitions,
-arrays shaped [K, B, ...].  The wire format (common/wire.py) encodes exactly these.
+arrays shaped [K, B, ...].  The wire format (wire/messages.py) encodes exactly these.
 
 `prior` (RPF only, None otherwise): the fixed prior's Q values p_k(s), p_k(s') of the
 transition.  Why they travel with it: the actor computed p_k(s) for every member anyway to
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rpf.common.spaces import N_ACTIONS, OBS_DIM
+from rpf.policy.spaces import N_ACTIONS, OBS_DIM
 
 
 class BatchError(ValueError):

@@ -56,7 +56,7 @@ def shard_endpoints(endpoints: Iterable[str], shard: int) -> list[str]:
 
 def role_endpoints(cfg: TransportConfig, role: str, shard: int = 0, shards: int = 1) -> tuple[list[str], list[str]]:
     """(listen, connect) for a role: services listen on theirs, everyone connects to them.
-    `shard` of `shards`: learner shards (common/shards.py), each listening on its own endpoints."""
+    `shard` of `shards`: learner shards (wire/shards.py), each listening on its own endpoints."""
     if role == "replay":
         return list(cfg.replay_listen), list(cfg.connect)
     if role == "learner":

@@ -30,14 +30,14 @@ import numpy as np
 
 from rpf.actors.environment_loop import run_episode
 from rpf.actors.policy_actor import PolicyActor
-from rpf.common.c_v_safe import resolve
-from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import RunConfig
-from rpf.common.episode_seeds import TEST_SEEDS
-from rpf.evaluation.ood_suite import run_ood_suite
+from rpf.evaluation.evaluator import CheckpointEvaluator
+from rpf.evaluation.ood.suite import run_ood_suite
 from rpf.evaluation.value_calibration import value_env_config
-from rpf.evaluation.watch import CheckpointEvaluator
 from rpf.highway.env import HighwayEnv
+from rpf.highway.episode_seeds import TEST_SEEDS
+from rpf.policy.acting_checkpoint import read_acting_checkpoint
+from rpf.policy.threshold import resolve
 
 N_EPISODES = 5
 OOD_CASE = "standstill"
@@ -59,7 +59,7 @@ AGENTS = (("rpf_greedy", "rpf", "greedy"), ("rpf_safe", "rpf", "safe"), ("dqn", 
 def fingerprint(rpf_checkpoint: Path, dqn_checkpoint: Path, cfg: RunConfig,
                 c_v_safe: float | None = None) -> dict[str, Any]:
     """{"test_episodes": {agent: summary subset}, "ood": [case x agent rows]} for the two checkpoints.
-    The threshold: `c_v_safe`, else the RPF model's calibration (common/c_v_safe.resolve).
+    The threshold: `c_v_safe`, else the RPF model's calibration (policy/threshold.resolve).
     Opens HighwayEnvs one after the other: call it while no other is open in this process."""
     threshold = resolve(cfg.agent, c_v_safe, read_acting_checkpoint(rpf_checkpoint).calibration)
     c_v_safe = threshold.value

@@ -1,6 +1,6 @@
 """The out-of-distribution cases of SPEC §4 and the runner that reports them.
 
-The cases are data (evaluation/ood_cases.py): the built-in standstill, speeding and oncoming are
+The cases are data (evaluation/ood/cases.py): the built-in standstill, speeding and oncoming are
 evaluation/data/ood_cases.toml (positions as in the authors' public code, run_trained_agent.py;
 that file says why each vehicle is where it is), and `cases_file` runs a user's file the
 same way.  Each case runs with each agent: DQN (greedy), RPF greedy on the mean, RPF with the
@@ -18,14 +18,14 @@ from typing import Any
 
 from rpf.actors.environment_loop import EpisodeResult, run_episode
 from rpf.actors.policy_actor import PolicyActor
-from rpf.common.c_v_safe import Threshold, resolve
-from rpf.common.checkpoint_file import read_acting_checkpoint
 from rpf.common.config import RunConfig
-from rpf.common.spaces import ACTION_NAMES, N_ACTIONS
-from rpf.evaluation.ood_cases import OODCase, builtin_cases, check_cases, load_cases
+from rpf.evaluation.ood.cases import OODCase, builtin_cases, check_cases, load_cases
 from rpf.evaluation.outputs import write_csv, write_json
 from rpf.highway.env import HighwayEnv
 from rpf.highway.trajectory import ego_gaps, road_layout
+from rpf.policy.acting_checkpoint import read_acting_checkpoint
+from rpf.policy.spaces import ACTION_NAMES, N_ACTIONS
+from rpf.policy.threshold import Threshold, resolve
 
 log = logging.getLogger(__name__)
 CASES: dict[str, OODCase] = builtin_cases()
@@ -69,7 +69,7 @@ def case_report(case: OODCase, agent_name: str, res: EpisodeResult, cfg: RunConf
 
 def ood_agents(rpf_path: Path, dqn_path: Path | None, c_v_safe: float | None = None,
                cfg: RunConfig | None = None) -> tuple[Threshold, list[tuple[str, PolicyActor]]]:
-    """The threshold (`c_v_safe` if given, else as common/c_v_safe.resolve finds it for the RPF
+    """The threshold (`c_v_safe` if given, else as policy/threshold.resolve finds it for the RPF
     model) and the agents: DQN greedy (if given), RPF greedy on the mean, RPF with the safe policy."""
     rpf = read_acting_checkpoint(rpf_path)
     if rpf.k < 2:
@@ -107,9 +107,9 @@ def run_ood_suite(cfg: RunConfig, rpf_path: Path, dqn_path: Path | None, out_dir
                   cases: list[str] | None = None, c_v_safe: float | None = None,
                   steps: int | None = None, cases_file: Path | None = None) -> list[dict[str, Any]]:
     """Every case x agent; writes out_dir/<case>_<agent>.{json,csv} and out_dir/summary.json.
-    `cases_file`: a TOML file of cases (evaluation/ood_cases.py) instead of the built-in ones;
+    `cases_file`: a TOML file of cases (evaluation/ood/cases.py) instead of the built-in ones;
     `cases` picks some of them by name.  `c_v_safe`: the threshold, else the RPF model's own
-    (common/c_v_safe.resolve); each report says which."""
+    (policy/threshold.resolve); each report says which."""
     chosen = select_cases(cfg, cases, cases_file)
     threshold, agents = ood_agents(rpf_path, dqn_path, c_v_safe, cfg)
     log.info("c_v_safe %s", threshold)

@@ -15,7 +15,7 @@ from typing import Protocol
 
 import numpy as np
 
-from rpf.common.acting import Decision
+from rpf.policy import Decision
 
 
 class Adder(Protocol):
@@ -24,7 +24,7 @@ class Adder(Protocol):
     def add(self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray,
             terminated: bool, truncated: bool, weight_version: int, prior: np.ndarray | None = None) -> bool:
         """Take one step; True if it will be stored.  `prior`: [K, 2, 10] the fixed prior's
-        p_k(s), p_k(s') (RPF; see common/batches.py)."""
+        p_k(s), p_k(s') (RPF; see wire/batches.py)."""
         ...
 
     def end_episode(self) -> None:

@@ -11,7 +11,7 @@ that map to themselves.  With agent.legal_actions the actors choose among legal 
 every stored action is legal, and the learner's Double-DQN target takes its argmax over the
 legal actions of s'.
 
-Everything follows from the observation (common/spaces.py), exactly: the ego's lateral position
+Everything follows from the observation (policy/spaces.py), exactly: the ego's lateral position
 is at a lane centre except during a change (it moves a quarter lane per step), and its speed
 feature is exactly -1 or 1 at the bounds.  Checked against the env's own lane-change counter
 (tests/test_legal_actions.py).
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rpf.common.spaces import ACTIONS, EGO, N_ACTIONS, STAY
+from rpf.policy.spaces import ACTIONS, EGO, N_ACTIONS, STAY
 
 
 def _index(acc: float, lat: int) -> int:

@@ -30,6 +30,7 @@ from typing import Any
 
 from rpf.common.atomic import atomic_write
 from rpf.common.config import AgentConfig
+from rpf.common.run_dir import RunDir
 
 log = logging.getLogger(__name__)
 PAPER_C_V_SAFE = 0.02                 # SPEC §3: the paper's threshold, 2 x its settled level 0.01
@@ -184,3 +185,34 @@ class RunThreshold:
             except CalibrationError as e:
                 log.warning("keeping c_v_safe %s: %s", self._threshold, e)
         return self._threshold
+
+
+# ------------------------------------------------------------------ calibrating a model
+def calibrates_to(k: int, rule: str, cv_mean: float | None) -> float | None:
+    """What an evaluation of a K-member model with `rule` calibrates c_v_safe to (its mean c_v of
+    the chosen action `cv_mean`): greedy evaluations of ensembles only, else None."""
+    if rule != "greedy" or k < 2 or cv_mean is None or not (math.isfinite(cv_mean) and cv_mean > 0):
+        return None
+    return calibrated_value(cv_mean)
+
+
+def calibration_of(summary: dict[str, Any], path: Path) -> Calibration | None:
+    """The Calibration a greedy evaluation's summary gives the checkpoint at `path` (None: none)."""
+    if summary.get("c_v_safe_calibrated") is None:
+        return None
+    return Calibration(c_v_safe=summary["c_v_safe_calibrated"], cv_mean=float(summary["cv_mean"]),
+                       n_episodes=int(summary["n_episodes"]), checkpoint=Path(path).name,
+                       transitions=summary.get("transitions"), sha256=file_sha256(Path(path)))
+
+
+def record_calibration(run_dir: RunDir, cal: Calibration, path: Path) -> None:
+    """During training: the checkpoint's calibration beside it, and the run's threshold
+    (status/c_v_safe.json) when this checkpoint is the newest calibrated."""
+    write_calibration(path, cal)
+    try:
+        current = read_run_threshold(run_dir.c_v_safe)
+    except CalibrationError as e:
+        log.warning("replacing a damaged run threshold: %s", e)
+        current = None
+    if current is None or (cal.transitions or 0) >= (current.transitions or 0):
+        write_run_threshold(run_dir.c_v_safe, cal)

@@ -4,7 +4,7 @@ Why shards: the K members are independent learners (each its own data, target, p
 optimiser state), so they split over N learner processes with no communication between them;
 one learner process on one core bounded the whole system (issue 27).  Shard i of N owns the
 contiguous members [i*K//N, (i+1)*K//N): contiguous, so its part of every name-major flat
-tensor (common/spaces.flat_size) is one block per layer, and N = 1 is exactly the unsharded
+tensor (policy/spaces.flat_size) is one block per layer, and N = 1 is exactly the unsharded
 learner.  Everything that names members by index (replay's masks and prior outputs, the
 weights actors assemble, checkpoints) uses `member_range` from here.
 """
@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from rpf.common.spaces import LAYER_SHAPES
+from rpf.policy.spaces import LAYER_SHAPES
 
 _SPEC = re.compile(r"^(\d+)/(\d+)$")
 

@@ -28,11 +28,11 @@ from pathlib import Path
 from typing import Any
 
 from rpf.common.config import EnvConfig
-from rpf.common.spaces import N_ACTIONS
 from rpf.highway.scenario import DIRECTIONS, FORWARD, EgoSpec, Scenario, ScenarioError, VehicleSpec, validate_scenario
 from rpf.highway.sumo_net import NETWORKS
+from rpf.policy.spaces import N_ACTIONS
 
-BUILTIN_CASES_FILE = Path(__file__).resolve().parent / "data" / "ood_cases.toml"
+BUILTIN_CASES_FILE = Path(__file__).resolve().parents[1] / "data" / "ood_cases.toml"
 CASE_NAME = re.compile(r"[A-Za-z0-9_-]+")
 DEFAULT_PICTURE_TIME, DEFAULT_VIEW = 10, (-60.0, 340.0)
 _CASE_KEYS = {"description", "network", "steps", "ego", "vehicles", "picture_time", "view", "plotted_actions"}

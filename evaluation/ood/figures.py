@@ -4,8 +4,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from rpf.evaluation import ood_stats as st
 from rpf.evaluation.figures import save_figure
+from rpf.evaluation.ood import stats as st
 from rpf.highway import render
 
 plt = render.plt

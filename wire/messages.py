@@ -21,11 +21,11 @@ from typing import Any, ClassVar
 import msgpack
 import numpy as np
 
-from rpf.common.batches import FIELD_DTYPES, PRIOR_DTYPE, BatchError, SampledBatch, Transitions
-from rpf.common.c_v_safe import SOURCES as THRESHOLD_SOURCES
 from rpf.common.config import ALGOS
-from rpf.common.spaces import N_ACTIONS, OBS_DIM
-from rpf.common.wire_fields import (
+from rpf.policy.spaces import N_ACTIONS, OBS_DIM
+from rpf.policy.threshold import SOURCES as THRESHOLD_SOURCES
+from rpf.wire.batches import FIELD_DTYPES, PRIOR_DTYPE, BatchError, SampledBatch, Transitions
+from rpf.wire.fields import (
     REASONS,
     WireError,
     get_field,
@@ -178,9 +178,9 @@ class WeightsMsg(Message):
     one origin, since a learner resumed from a checkpoint counts again from that checkpoint's
     version; a newer origin supersedes an older one (a second learner, or an old one still
     running, is then ignored by actors instead of their flipping between the two).
-    `c_v_safe`, `c_v_safe_source`: the run's threshold (common/c_v_safe.py) that actors count their
+    `c_v_safe`, `c_v_safe_source`: the run's threshold (policy/threshold.py) that actors count their
     episodes' c_v against; 0 and "" where the sender has none (receivers then resolve their own).
-    `member0`, `k_total`: a learner shard's (common/shards.py) message holds members
+    `member0`, `k_total`: a learner shard's (wire/shards.py) message holds members
     member0 .. member0 + k - 1 of the ensemble's k_total (0: k, an unsharded learner's)."""
     TYPE: ClassVar[str] = "weights"
     version: int
@@ -310,7 +310,7 @@ class SampleCreditMsg(Message):
     limiter's sample count when a learner connects (a restarted learner resumed from a
     checkpoint lost the updates since; a restarted service lost its batches in flight).
     `epoch`: the learner process's (WeightsMsg.origin); the service serves the newest epoch of
-    each shard only.  `shard` of `shards`: which members the learner owns (common/shards.py);
+    each shard only.  `shard` of `shards`: which members the learner owns (wire/shards.py);
     the service serves it batches of those members only."""
     TYPE: ClassVar[str] = "sample_credit"
     learner_id: str
