@@ -139,8 +139,8 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
         if not run_dir.root.is_dir():
             raise FileNotFoundError(f"--watch {run_dir.root}: no such run directory")
         cfg = io.resolve_config(run_dir, args.config, args.overrides)
+        from rpf.evaluation.eval_metrics import serve_eval_metrics
         from rpf.evaluation.evaluator import CheckpointEvaluator
-        from rpf.evaluation.metrics import serve_eval_metrics
         from rpf.evaluation.watch import watch
 
         rule = args.policy or cfg.eval.policy

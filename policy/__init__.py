@@ -2,7 +2,7 @@
 broadcast share.  numpy only: it imports neither torch nor Zenoh (tests/test_rooms.py).
 
     spaces          the observation and action layout, the network's layer shapes
-    network         the acting network: every member's Q of one state (ActingNetwork, acting_state)
+    acting_network  the acting network: every member's Q of one state (ActingNetwork, acting_state)
     legal_actions   which actions are exactly the same in a state (agent.legal_actions)
     uncertainty     the ensemble's statistics on Q: mean, std, c_v; the continuous confidence
     threshold       c_v_safe: which value applies (resolve) and a model's calibration
@@ -13,7 +13,7 @@ broadcast share.  numpy only: it imports neither torch nor Zenoh (tests/test_roo
 Every place a change of the network touches (layers, widths, activations, the dueling head, the
 pool), each checked against the others by tests/test_network_places.py:
     policy/spaces.py          LAYER_SHAPES and the widths: the layout every other place reads
-    policy/network.py         ActingNetwork: the numpy forward actors act with
+    policy/acting_network.py         ActingNetwork: the numpy forward actors act with
     learner/network.py        the torch forward (forward_members, head_outputs) and the init
     learner/fast_pass.py      the update's forward and hand-made backward
     learner/kernels.py        the compiled vehicle branch (layer 1, the pool) and the loss kernels
@@ -21,7 +21,7 @@ pool), each checked against the others by tests/test_network_places.py:
     learner/target_helper.py  the target pass's shared outputs [K, B, N_HEAD]
     bench/bench_learner.py    SingleQNet, the CleanRL-style network the update is compared with
 """
-from rpf.policy.network import (
+from rpf.policy.acting_network import (
     ActingNetwork,
     WeightsError,
     acting_state,

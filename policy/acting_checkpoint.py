@@ -15,7 +15,7 @@ import numpy as np
 from rpf.common.checkpoint_file import CheckpointError, read_checkpoint
 from rpf.common.config import ALGOS
 from rpf.common.run_dir import transitions_of_checkpoint
-from rpf.policy.network import ActingNetwork, WeightsError, acting_state
+from rpf.policy.acting_network import ActingNetwork, WeightsError, acting_state
 from rpf.policy.spaces import LAYER_SHAPES, flat_size
 from rpf.policy.threshold import Calibration, CalibrationError, read_calibration
 

@@ -1,5 +1,5 @@
 """The policy room: uncertainty math and the action rules (policy/rules.py) on hand-made Q,
-epsilon, the numpy acting network (policy/network.py) against the torch one."""
+epsilon, the numpy acting network (policy/acting_network.py) against the torch one."""
 from __future__ import annotations
 
 import numpy as np

@@ -25,7 +25,7 @@ from rpf.common.metrics import BulkHistogram, MetricsError, ProcessMetrics
 from rpf.deploy.launcher import child_specs
 from rpf.deploy.metrics_ports import check_free, metrics_ports
 from rpf.deploy.supervisor import ChildSpec, Supervisor
-from rpf.evaluation.metrics import EvalMetrics
+from rpf.evaluation.eval_metrics import EvalMetrics
 from rpf.evaluation.outputs import read_history
 from rpf.evaluation.summaries import summarise
 from rpf.evaluation.watch import append_history

@@ -115,7 +115,7 @@ def test_the_checker_sees_a_forbidden_import(tmp_path):
 
 ACTING_MODULES = ["rpf.actors.actor_worker", "rpf.evaluation.main", "rpf.evaluation.watch",
                   "rpf.evaluation.evaluator", "rpf.evaluation.summaries", "rpf.evaluation.outputs",
-                  "rpf.evaluation.ood.suite", "rpf.evaluation.ood.bench", "rpf.evaluation.metrics",
+                  "rpf.evaluation.ood.suite", "rpf.evaluation.ood.bench", "rpf.evaluation.eval_metrics",
                   "rpf.evaluation.fingerprint", "rpf.evaluation.sumo_driver",
                   "rpf.actors.environment_loop", "rpf.actors.policy_actor", "rpf.highway.env",
                   "rpf.common.checkpoint_file",
@@ -148,3 +148,16 @@ def test_reading_a_checkpoint_builds_no_learner(tmp_path):
                  "print(ck.algo, ck.k, ck.beta, ck.transitions, "
                  "sorted(m for m in sys.modules if m.startswith('rpf.learner') or m == 'numba'))")
     assert out.split() == ["rpf", "10", "50.0", "50000", "[]"]
+
+
+def test_no_module_name_shadows_another_or_the_standard_library():
+    """A module's name says what it is once: no two modules of the repository share one, and none
+    is a standard-library name (an `import x` or a traceback then names one thing)."""
+    seen: dict[str, list[str]] = {}
+    for folder in (*ROOMS, "bench", "results", "examples"):
+        for path in sorted((REPO / folder).rglob("*.py")):
+            if path.stem != "__init__":
+                seen.setdefault(path.stem, []).append(str(path.relative_to(REPO)))
+    twice = {n: ps for n, ps in seen.items() if len(ps) > 1}
+    stdlib = sorted(n for n in seen if n in sys.stdlib_module_names)
+    assert not twice and not stdlib, f"shared names {twice}, standard-library names {stdlib}"

@@ -17,7 +17,7 @@ Resumable: each (family, policy) is a file under OUT/work/, written when done, s
 (Ctrl-C) and started again runs only what is missing.  Writes OUT/instances/<family>.toml (every
 instance as a case: `rpf-eval --ood --cases-file OUT/instances/standstill.toml --cases
 standstill_017` replays one), OUT/<family>.csv (a row per instance and policy), OUT/summary.json
-(the rows) and the ROC and sweep figures (evaluation/ood/figures.py).
+(the rows) and the ROC and sweep figures (evaluation/ood/bench_figures.py).
 """
 from __future__ import annotations
 
@@ -166,7 +166,7 @@ class Bench:
                 "instances": self.n, "seed": self.seed, **self.threshold.as_dict(), "sweep": list(SWEEP)}
         write_json(out / "summary.json", {"meta": meta, "rows": rows})
         (out / "table.md").write_text("\n".join(st.table_lines(rows)) + "\n")
-        from rpf.evaluation.ood.figures import bench_figures
+        from rpf.evaluation.ood.bench_figures import bench_figures
 
         bench_figures(out, res, rows, list(self.items), self.threshold.value)
         return rows
