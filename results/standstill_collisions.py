@@ -7,7 +7,7 @@ not how: whether the ego drives into the stopped queue in its own lane, cuts int
 beside it, or is hit from behind; whether it braked; what the safe policy did instead and when.
 
     python results/standstill_collisions.py --bench results/ood_bench/seed1_5m \\
-        --checkpoint results/models/rpf_seed1.pt --config results/runs/grid5m/rpf_seed1/resume/config.toml \\
+        --checkpoint results/models/rpf_seed1.pt --config results/runs/grid5m/rpf_seed1/config.toml \\
         [--policy rpf_greedy] [--compare rpf_safe] [--other results/models/rpf_seed0.pt] [--out FILE]
 
 Prints one line per colliding instance and a summary (the kinds counted); `--out` writes the

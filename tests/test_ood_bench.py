@@ -139,9 +139,8 @@ def test_the_safe_rule_switches_to_a_worse_action_just_under_its_threshold():
     stay action's c_v is over c_v_safe = 0.058 (the brake's 0.065), a left lane change's under it
     (0.056), so the rule takes the lane change (mean Q 75.9 against the brake's 85.4).  The margins
     are ~4% of the threshold, far beyond any CPU's rounding."""
-    rpf_path = REPO / "results" / "runs" / "grid5m" / "rpf_seed0" / "resume" / "ckpt_0005000007.pt"
-    cfg = load_config(REPO / "results" / "runs" / "grid5m" / "rpf_seed0" / "resume" / "config.toml",
-                      ["run_dir=/nonexistent"])
+    rpf_path = REPO / "results" / "models" / "rpf_seed0.pt"        # the grid's final checkpoint, shipped
+    cfg = load_config(REPO / "results" / "runs" / "grid5m" / "rpf_seed0" / "config.toml", ["run_dir=/nonexistent"])
     bench = Bench(cfg, rpf_path, None, n=144, seed=1)
     assert bench.threshold.value == 0.058
     case = bench.items["standstill"][143]
@@ -176,7 +175,7 @@ def test_seed_1s_greedy_standstill_collisions_replay_as_read_in_results_md(tmp_p
     r = subprocess.run([sys.executable, str(REPO / "results" / "standstill_collisions.py"),
                         "--bench", str(REPO / "results" / "ood_bench" / "seed1_5m"),
                         "--checkpoint", str(REPO / "results" / "models" / "rpf_seed1.pt"),
-                        "--config", str(REPO / "results" / "runs" / "grid5m" / "rpf_seed1" / "resume" / "config.toml"),
+                        "--config", str(REPO / "results" / "runs" / "grid5m" / "rpf_seed1" / "config.toml"),
                         "--other", str(REPO / "results" / "models" / "rpf_seed0.pt"), "--out", str(out)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
