@@ -2,7 +2,8 @@
 
 Why one module: the threshold is a property of a trained model, not a constant (SPEC §6).  The
 paper chose c_v_safe = 0.02 as twice the level its agent's c_v of the chosen action settled at
-(0.01); this build's models settle at 0.04-0.05, where a literal 0.02 flags nearly every step.
+(0.01); this build's models settle at ~0.03 (the shipped seed 0 calibrated to 0.058), where a
+literal 0.02 flags nearly every step.
 So a model is calibrated the paper's way (`calibrated_value`: twice the mean c_v of the chosen
 action, greedy on the ensemble mean, over the test episodes, to two significant digits) and the
 result is stored beside its checkpoint (CKPT_STEM.c_v_safe.json, with the checkpoint's sha256 so a
@@ -87,7 +88,7 @@ def check_threshold(value: Any, what: str = "c_v_safe") -> float:
 
 
 def calibrated_value(cv_mean: float) -> float:
-    """CALIBRATION_FACTOR x cv_mean to two significant digits (2 x 0.0489 -> 0.098; the paper: 0.02)."""
+    """CALIBRATION_FACTOR x cv_mean to two significant digits (shipped seed 0: 2 x 0.0291 -> 0.058; the paper: 0.02)."""
     if not (math.isfinite(cv_mean) and cv_mean > 0):
         raise ValueError(f"cannot calibrate on a mean c_v of {cv_mean!r} (an ensemble's c_v is positive and finite)")
     raw = CALIBRATION_FACTOR * cv_mean
