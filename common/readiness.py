@@ -5,7 +5,7 @@ subprocess and holds no Zenoh session (a process must never fork after opening o
 its subscribers and queryables are declared and it serves, a service writes
 RUN_DIR/status/<role>.ready (`RunDir.ready_marker`) atomically, a JSON object
 {"role", "pid", "endpoints"}, and removes it on a clean stop if it is still its own.  The
-launcher takes a marker only with its child's pid (deploy/readiness.wait_ready), so one left
+launcher takes a marker only with its child's pid (deploy/wait_ready.wait_ready), so one left
 behind by a crashed earlier run, or written by another instance, never counts.
 """
 from __future__ import annotations

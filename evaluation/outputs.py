@@ -1,6 +1,6 @@
 """Evaluation's inputs and outputs: the run's config, the cached SUMO-driver returns, and the
 CSV/JSON files written into the run directory (whose layout is common/run_dir.py's).
-A checkpoint's acting weights are read by common/checkpoint_file.read_acting_checkpoint.
+A checkpoint's acting weights are read by policy/acting_checkpoint.read_acting_checkpoint.
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """The fixed test episodes (SPEC §4) and the rule that keeps training seeds apart from them.
 
-An episode is fully determined by its seed (actors/scenario.generate_training_scenario).
+An episode is fully determined by its seed (highway/scenario.generate_training_scenario).
 The 100 test seeds are TEST_SEED_BASE .. TEST_SEED_BASE+99;
 training seeds are drawn from [0, TRAINING_SEED_LIMIT) = [0, 1_000_000), so the two sets
 are disjoint: no test episode is ever used in training.

@@ -26,7 +26,7 @@ Each step: its fast code / its executable reference / the test that holds them e
         test_target_helper::test_helper_outputs_equal_the_learners_own_pass_and_updates_stay_identical
 - online pass on [s' | s]:  fast_pass.MemberPass.forward / network.head_outputs
                             / test_fast_pass::test_forward_and_gradients_equal_autograd
-- prior on s and s':        SampledBatch.prior (the actors' policy/ActingNetwork), else a prior pass
+- prior on s and s':        SampledBatch.prior (the actors' policy/acting_network.ActingNetwork), else a prior pass
                             / network.forward_members
                             / test_acting::test_acting_network_equals_the_torch_network_with_prior
 - target, loss, dL/dQ:      losses.double_dqn_loss_and_grad (numba) / losses.double_dqn_loss with autograd

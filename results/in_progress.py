@@ -1,7 +1,7 @@
 """Commit a long run's curves while it is still going (the guide: results as they arrive).
 
-    .venv/bin/python results/in_progress.py runs/rpf5m_s0 [...] [--resumable] [--figures DIR]
-    .venv/bin/python results/in_progress.py --restore results/runs/rpf5m_s0 runs/rpf5m_s0
+    .venv/bin/python results/in_progress.py runs/rpf_seed0 [...] [--resumable] [--figures DIR]
+    .venv/bin/python results/in_progress.py --restore results/runs/rpf_seed0 runs/rpf_seed0
 
 Per run: eval/history.csv, config.toml and a training curve (episodes.csv per 50,000
 transitions) go to results/runs/<run name>/ (the shipped models change only with

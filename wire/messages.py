@@ -229,7 +229,7 @@ class WeightsMsg(Message):
 
 @dataclass
 class EpisodeStatsMsg(Message):
-    """Actor -> learner/metrics: one finished training episode."""
+    """Actor -> learner (key learner/episodes; episodes.csv): one finished training episode."""
     TYPE: ClassVar[str] = "episode_stats"
     actor_id: int
     episode: int
