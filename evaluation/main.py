@@ -101,13 +101,13 @@ def main(argv: list[str] | None = None) -> int:
     # Imported here so --help and usage errors stay fast (SUMO, matplotlib).
     from rpf.common.checkpoint_file import CheckpointError
     from rpf.common.metrics import MetricsError
-    from rpf.evaluation import outputs as io
+    from rpf.evaluation import outputs
     from rpf.highway.env import SimulationError
     from rpf.highway.scenario import ScenarioError
 
     stop = ShutdownFlag()
     try:
-        return _run(args, logger, stop, io)
+        return _run(args, logger, stop, outputs)
     except ConfigError as e:
         return config_error(parser, e)
     except (CheckpointError, ScenarioError, SimulationError, FileNotFoundError, ValueError, MetricsError) as e:
@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
-def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
+def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, outputs) -> int:
     from rpf.policy.acting_checkpoint import read_acting_checkpoint
 
     for flag in ("checkpoint", "dqn_checkpoint"):
@@ -126,7 +126,7 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
             read_acting_checkpoint(value)        # fail fast on a corrupt file, before any SUMO run
     if args.figures:
         run_dirs = [Path(d) for d in args.figures]
-        cfg = io.resolve_config(RunDir(run_dirs[0]) if run_dirs[0].is_dir() else None, args.config, args.overrides)
+        cfg = outputs.resolve_config(RunDir(run_dirs[0]) if run_dirs[0].is_dir() else None, args.config, args.overrides)
         from rpf.evaluation.figures import make_figures
 
         made = make_figures(run_dirs, Path(args.out) if args.out else RunDir(run_dirs[0]).figures_dir, cfg,
@@ -138,7 +138,7 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
         run_dir = RunDir(args.watch)
         if not run_dir.root.is_dir():
             raise FileNotFoundError(f"--watch {run_dir.root}: no such run directory")
-        cfg = io.resolve_config(run_dir, args.config, args.overrides)
+        cfg = outputs.resolve_config(run_dir, args.config, args.overrides)
         from rpf.evaluation.eval_metrics import serve_eval_metrics
         from rpf.evaluation.evaluator import CheckpointEvaluator
         from rpf.evaluation.watch import watch
@@ -165,7 +165,7 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
         return stop.exit_code()            # 0 only when the watch ended by itself (the run finished, --once)
     ckpt = Path(args.checkpoint) if args.checkpoint else None
     run_dir = RunDir(args.run_dir) if args.run_dir else (RunDir.of_checkpoint(ckpt) if ckpt else None)
-    cfg = io.resolve_config(run_dir, args.config, args.overrides)
+    cfg = outputs.resolve_config(run_dir, args.config, args.overrides)
     base = run_dir or RunDir(ckpt.resolve().parent if ckpt else Path.cwd())
     if args.ood:
         from rpf.evaluation.ood.suite import run_ood_suite
@@ -176,7 +176,7 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
                             cases_file=Path(args.cases_file) if args.cases_file else None)
         for row in out:
             keys = ("case", "agent", "collision", "off_road", "steps", "min_gap", "fallbacks")
-            print(json.dumps(io.json_ready({k: row[k] for k in keys})))
+            print(json.dumps(outputs.json_ready({k: row[k] for k in keys})))
         return 0
     out_dir = Path(args.out) if args.out else base.eval_dir
     if args.calibrate:
@@ -196,11 +196,11 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
         keys = ("family", "policy", "instances", "collision_rate", "collision_rate_ci_low", "collision_rate_ci_high",
                 "fallback_share", "switch_share", "auroc_step_chosen", "auroc_episode", "median_warning_s")
         for row in rows:
-            print(json.dumps(io.json_ready({k: row.get(k) for k in keys})))
+            print(json.dumps(outputs.json_ready({k: row.get(k) for k in keys})))
         print((bench_out / "table.md").read_text(), end="")
         return 0
     if args.sumo_driver:
-        summary = _evaluate_sumo_driver(cfg, out_dir, args, stop, io)
+        summary = _evaluate_sumo_driver(cfg, out_dir, args, stop, outputs)
     else:
         from rpf.evaluation.evaluator import CheckpointEvaluator
 
@@ -213,7 +213,7 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, io) -> int:
     if summary is None:
         logger.warning("interrupted by %s", stop.signal_name)
         return stop.exit_code(130)
-    print(json.dumps(io.json_ready({k: v for k, v in summary.items() if k != "seeds"})))
+    print(json.dumps(outputs.json_ready({k: v for k, v in summary.items() if k != "seeds"})))
     return 0
 
 
@@ -242,7 +242,7 @@ def _cache_dir(cfg, default: Path) -> Path:
     return Path(cfg.eval.cache_dir) if cfg.eval.cache_dir else default
 
 
-def _evaluate_sumo_driver(cfg, out_dir: Path, args: argparse.Namespace, stop: ShutdownFlag, io) -> dict | None:
+def _evaluate_sumo_driver(cfg, out_dir: Path, args: argparse.Namespace, stop: ShutdownFlag, outputs) -> dict | None:
     """SUMO's driver through the agents' code path: its normalised return must be 1.0."""
     from rpf.actors.environment_loop import run_test_episodes
     from rpf.actors.policy_actor import SumoDriverActor
@@ -251,7 +251,7 @@ def _evaluate_sumo_driver(cfg, out_dir: Path, args: argparse.Namespace, stop: Sh
     from rpf.highway.env import HighwayEnv
 
     seeds = eval_seeds(args.episodes or cfg.eval.n_episodes)
-    returns = io.sumo_driver_returns(cfg.env, seeds, _cache_dir(cfg, out_dir), progress=not args.no_progress)
+    returns = outputs.sumo_driver_returns(cfg.env, seeds, _cache_dir(cfg, out_dir), progress=not args.no_progress)
     env = HighwayEnv(cfg.env, ego_driver="sumo")
     try:
         results = run_test_episodes(env, SumoDriverActor(), seeds, progress=not args.no_progress, stop=stop,
@@ -262,8 +262,8 @@ def _evaluate_sumo_driver(cfg, out_dir: Path, args: argparse.Namespace, stop: Sh
         return None
     summary = {"checkpoint": None, "algo": "sumo_driver", "policy": "sumo", "seeds": seeds}
     summary.update(summarise(results, returns))
-    io.write_json(out_dir / "sumo_driver" / "summary.json", summary)
-    io.write_csv(out_dir / "sumo_driver" / "episodes.csv", episode_rows(results, returns))
+    outputs.write_json(out_dir / "sumo_driver" / "summary.json", summary)
+    outputs.write_csv(out_dir / "sumo_driver" / "episodes.csv", episode_rows(results, returns))
     return summary
 
 
