@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from rpf.common.cli import config_error, config_parser
@@ -116,6 +117,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, outputs) -> int:
+    """Checks the checkpoint files, then runs the one mode asked for.  `outputs` is
+    rpf.evaluation.outputs, passed in because main imports it late (--help stays fast)."""
     from rpf.policy.acting_checkpoint import read_acting_checkpoint
 
     for flag in ("checkpoint", "dqn_checkpoint"):
@@ -124,100 +127,101 @@ def _run(args: argparse.Namespace, logger, stop: ShutdownFlag, outputs) -> int:
             raise FileNotFoundError(f"--{flag.replace('_', '-')} {value}: no such file")
         if value is not None:
             read_acting_checkpoint(value)        # fail fast on a corrupt file, before any SUMO run
-    if args.figures:
-        run_dirs = [Path(d) for d in args.figures]
-        cfg = outputs.resolve_config(RunDir(run_dirs[0]) if run_dirs[0].is_dir() else None, args.config, args.overrides)
-        from rpf.evaluation.figures import make_figures
+    # argparse makes the mode flags exclusive; none of them: evaluate --checkpoint (main checked it is there)
+    mode = next((m for m in _MODES if m != "evaluate" and getattr(args, m)), "evaluate")
+    return _MODES[mode](args, logger, stop, outputs)
 
-        made = make_figures(run_dirs, Path(args.out) if args.out else RunDir(run_dirs[0]).figures_dir, cfg,
-                            gif=not args.no_gif)
-        for p in made:
-            print(p)
-        return 0
-    if args.watch:
-        run_dir = RunDir(args.watch)
-        if not run_dir.root.is_dir():
-            raise FileNotFoundError(f"--watch {run_dir.root}: no such run directory")
-        cfg = outputs.resolve_config(run_dir, args.config, args.overrides)
-        from rpf.evaluation.eval_metrics import serve_eval_metrics
-        from rpf.evaluation.evaluator import CheckpointEvaluator
-        from rpf.evaluation.watch import watch
 
-        rule = args.policy or cfg.eval.policy
-        rules = (rule, "safe") if rule == "greedy" and cfg.eval.safe_policy else (rule,)
-        metrics, ev_metrics = serve_eval_metrics(cfg, run_dir, rules)     # metrics.port: --watch only
-        evaluator = CheckpointEvaluator(cfg, _cache_dir(cfg, run_dir.eval_dir), args.episodes,
-                                        progress=False, stop=stop)
-        board = None
-        if cfg.tensorboard.enabled:
-            from rpf.evaluation.board import EvalBoard
+def _figures(args: argparse.Namespace, logger, stop: ShutdownFlag, outputs) -> int:
+    run_dirs = [Path(d) for d in args.figures]
+    cfg = outputs.resolve_config(RunDir(run_dirs[0]) if run_dirs[0].is_dir() else None, args.config, args.overrides)
+    from rpf.evaluation.figures import make_figures
 
-            board = EvalBoard(cfg, run_dir)
-        try:
-            n = watch(run_dir.root, evaluator, stop, args.poll_s if args.poll_s is not None else cfg.eval.poll_s,
-                      once=args.once, rule=rule, on_summary=ev_metrics.on_summary, board=board)
-        finally:
-            evaluator.close()
-            metrics.close()
-            if board is not None:
-                board.close()
-        logger.info("watch ends after %d evaluations%s", n, f" ({stop.signal_name})" if stop.signal_name else "")
-        return stop.exit_code()            # 0 only when the watch ended by itself (the run finished, --once)
-    ckpt = Path(args.checkpoint) if args.checkpoint else None
-    run_dir = RunDir(args.run_dir) if args.run_dir else (RunDir.of_checkpoint(ckpt) if ckpt else None)
-    cfg = outputs.resolve_config(run_dir, args.config, args.overrides)
-    base = run_dir or RunDir(ckpt.resolve().parent if ckpt else Path.cwd())
-    if args.ood:
-        from rpf.evaluation.ood.suite import run_ood_suite
-
-        cases = [c.strip() for c in args.cases.split(",") if c.strip()] if args.cases else None
-        out = run_ood_suite(cfg, ckpt, Path(args.dqn_checkpoint) if args.dqn_checkpoint else None,
-                            Path(args.out) if args.out else base.ood_dir, cases, args.c_v_safe, args.ood_steps,
-                            cases_file=Path(args.cases_file) if args.cases_file else None)
-        for row in out:
-            keys = ("case", "agent", "collision", "off_road", "steps", "min_gap", "fallbacks")
-            print(json.dumps(outputs.json_ready({k: row[k] for k in keys})))
-        return 0
-    out_dir = Path(args.out) if args.out else base.eval_dir
-    if args.calibrate:
-        return _calibrate(cfg, ckpt, out_dir, args, stop, logger)
-    if args.ood_bench:
-        from rpf.evaluation.ood.bench import Bench
-
-        bench = Bench(cfg, ckpt, Path(args.dqn_checkpoint) if args.dqn_checkpoint else None, args.instances,
-                      args.bench_seed, args.c_v_safe)
-        logger.info("ood-bench: %d instances per family, seed %d, c_v_safe %s", args.instances, args.bench_seed,
-                    bench.threshold)
-        bench_out = Path(args.out) if args.out else base.root / "ood_bench"
-        rows = bench.run(bench_out, stop, progress=not args.no_progress)
-        if rows is None:
-            logger.warning("interrupted by %s: run the same command again to go on", stop.signal_name)
-            return stop.exit_code(130)
-        keys = ("family", "policy", "instances", "collision_rate", "collision_rate_ci_low", "collision_rate_ci_high",
-                "fallback_share", "switch_share", "auroc_step_chosen", "auroc_episode", "median_warning_s")
-        for row in rows:
-            print(json.dumps(outputs.json_ready({k: row.get(k) for k in keys})))
-        print((bench_out / "table.md").read_text(), end="")
-        return 0
-    if args.sumo_driver:
-        summary = _evaluate_sumo_driver(cfg, out_dir, args, stop, outputs)
-    else:
-        from rpf.evaluation.evaluator import CheckpointEvaluator
-
-        evaluator = CheckpointEvaluator(cfg, _cache_dir(cfg, out_dir), args.episodes,
-                                        progress=not args.no_progress, stop=stop)
-        try:
-            summary = evaluator.evaluate(ckpt, args.policy or cfg.eval.policy, args.c_v_safe, out_dir)
-        finally:
-            evaluator.close()
-    if summary is None:
-        logger.warning("interrupted by %s", stop.signal_name)
-        return stop.exit_code(130)
-    print(json.dumps(outputs.json_ready({k: v for k, v in summary.items() if k != "seeds"})))
+    made = make_figures(run_dirs, Path(args.out) if args.out else RunDir(run_dirs[0]).figures_dir, cfg,
+                        gif=not args.no_gif)
+    for p in made:
+        print(p)
     return 0
 
 
-def _calibrate(cfg, ckpt: Path, out_dir: Path, args: argparse.Namespace, stop: ShutdownFlag, logger) -> int:
+def _watch(args: argparse.Namespace, logger, stop: ShutdownFlag, outputs) -> int:
+    run_dir = RunDir(args.watch)
+    if not run_dir.root.is_dir():
+        raise FileNotFoundError(f"--watch {run_dir.root}: no such run directory")
+    cfg = outputs.resolve_config(run_dir, args.config, args.overrides)
+    from rpf.evaluation.eval_metrics import serve_eval_metrics
+    from rpf.evaluation.evaluator import CheckpointEvaluator
+    from rpf.evaluation.watch import watch
+
+    rule = args.policy or cfg.eval.policy
+    rules = (rule, "safe") if rule == "greedy" and cfg.eval.safe_policy else (rule,)
+    metrics, ev_metrics = serve_eval_metrics(cfg, run_dir, rules)     # metrics.port: --watch only
+    evaluator = CheckpointEvaluator(cfg, _cache_dir(cfg, run_dir.eval_dir), args.episodes,
+                                    progress=False, stop=stop)
+    board = None
+    if cfg.tensorboard.enabled:
+        from rpf.evaluation.board import EvalBoard
+
+        board = EvalBoard(cfg, run_dir)
+    try:
+        n = watch(run_dir.root, evaluator, stop, args.poll_s if args.poll_s is not None else cfg.eval.poll_s,
+                  once=args.once, rule=rule, on_summary=ev_metrics.on_summary, board=board)
+    finally:
+        evaluator.close()
+        metrics.close()
+        if board is not None:
+            board.close()
+    logger.info("watch ends after %d evaluations%s", n, f" ({stop.signal_name})" if stop.signal_name else "")
+    return stop.exit_code()            # 0 only when the watch ended by itself (the run finished, --once)
+
+
+def _target(args: argparse.Namespace, outputs):
+    """The config, the checkpoint (None: --sumo-driver alone) and the RunDir that takes the outputs:
+    --run-dir, else the checkpoint's run, else its folder (no checkpoint: the working directory)."""
+    ckpt = Path(args.checkpoint) if args.checkpoint else None
+    run_dir = RunDir(args.run_dir) if args.run_dir else (RunDir.of_checkpoint(ckpt) if ckpt else None)
+    cfg = outputs.resolve_config(run_dir, args.config, args.overrides)
+    return cfg, ckpt, run_dir or RunDir(ckpt.resolve().parent if ckpt else Path.cwd())
+
+
+def _ood(args: argparse.Namespace, logger, stop: ShutdownFlag, outputs) -> int:
+    cfg, ckpt, base = _target(args, outputs)
+    from rpf.evaluation.ood.suite import run_ood_suite
+
+    cases = [c.strip() for c in args.cases.split(",") if c.strip()] if args.cases else None
+    out = run_ood_suite(cfg, ckpt, Path(args.dqn_checkpoint) if args.dqn_checkpoint else None,
+                        Path(args.out) if args.out else base.ood_dir, cases, args.c_v_safe, args.ood_steps,
+                        cases_file=Path(args.cases_file) if args.cases_file else None)
+    for row in out:
+        keys = ("case", "agent", "collision", "off_road", "steps", "min_gap", "fallbacks")
+        print(json.dumps(outputs.json_ready({k: row[k] for k in keys})))
+    return 0
+
+
+def _ood_bench(args: argparse.Namespace, logger, stop: ShutdownFlag, outputs) -> int:
+    cfg, ckpt, base = _target(args, outputs)
+    from rpf.evaluation.ood.bench import Bench
+
+    bench = Bench(cfg, ckpt, Path(args.dqn_checkpoint) if args.dqn_checkpoint else None, args.instances,
+                  args.bench_seed, args.c_v_safe)
+    logger.info("ood-bench: %d instances per family, seed %d, c_v_safe %s", args.instances, args.bench_seed,
+                bench.threshold)
+    bench_out = Path(args.out) if args.out else base.root / "ood_bench"
+    rows = bench.run(bench_out, stop, progress=not args.no_progress)
+    if rows is None:
+        logger.warning("interrupted by %s: run the same command again to go on", stop.signal_name)
+        return stop.exit_code(130)
+    keys = ("family", "policy", "instances", "collision_rate", "collision_rate_ci_low", "collision_rate_ci_high",
+            "fallback_share", "switch_share", "auroc_step_chosen", "auroc_episode", "median_warning_s")
+    for row in rows:
+        print(json.dumps(outputs.json_ready({k: row.get(k) for k in keys})))
+    print((bench_out / "table.md").read_text(), end="")
+    return 0
+
+
+def _calibrate(args: argparse.Namespace, logger, stop: ShutdownFlag, outputs) -> int:
+    cfg, ckpt, base = _target(args, outputs)
+    out_dir = Path(args.out) if args.out else base.eval_dir
     from dataclasses import asdict
 
     from rpf.evaluation.evaluator import CheckpointEvaluator
@@ -238,12 +242,10 @@ def _calibrate(cfg, ckpt: Path, out_dir: Path, args: argparse.Namespace, stop: S
     return 0
 
 
-def _cache_dir(cfg, default: Path) -> Path:
-    return Path(cfg.eval.cache_dir) if cfg.eval.cache_dir else default
-
-
-def _evaluate_sumo_driver(cfg, out_dir: Path, args: argparse.Namespace, stop: ShutdownFlag, outputs) -> dict | None:
+def _sumo_driver(args: argparse.Namespace, logger, stop: ShutdownFlag, outputs) -> int:
     """SUMO's driver through the agents' code path: its normalised return must be 1.0."""
+    cfg, _, base = _target(args, outputs)
+    out_dir = Path(args.out) if args.out else base.eval_dir
     from rpf.actors.environment_loop import run_test_episodes
     from rpf.actors.policy_actor import SumoDriverActor
     from rpf.evaluation.evaluator import eval_seeds
@@ -259,12 +261,44 @@ def _evaluate_sumo_driver(cfg, out_dir: Path, args: argparse.Namespace, stop: Sh
     finally:
         env.close()
     if len(results) < len(seeds):
-        return None
+        return _print_summary(None, logger, stop, outputs)
     summary = {"checkpoint": None, "algo": "sumo_driver", "policy": "sumo", "seeds": seeds}
     summary.update(summarise(results, returns))
     outputs.write_json(out_dir / "sumo_driver" / "summary.json", summary)
     outputs.write_csv(out_dir / "sumo_driver" / "episodes.csv", episode_rows(results, returns))
-    return summary
+    return _print_summary(summary, logger, stop, outputs)
+
+
+def _evaluate(args: argparse.Namespace, logger, stop: ShutdownFlag, outputs) -> int:
+    cfg, ckpt, base = _target(args, outputs)
+    out_dir = Path(args.out) if args.out else base.eval_dir
+    from rpf.evaluation.evaluator import CheckpointEvaluator
+
+    evaluator = CheckpointEvaluator(cfg, _cache_dir(cfg, out_dir), args.episodes,
+                                    progress=not args.no_progress, stop=stop)
+    try:
+        summary = evaluator.evaluate(ckpt, args.policy or cfg.eval.policy, args.c_v_safe, out_dir)
+    finally:
+        evaluator.close()
+    return _print_summary(summary, logger, stop, outputs)
+
+
+def _print_summary(summary: dict | None, logger, stop: ShutdownFlag, outputs) -> int:
+    """The summary as one JSON line (without its seeds); None means the run was interrupted."""
+    if summary is None:
+        logger.warning("interrupted by %s", stop.signal_name)
+        return stop.exit_code(130)
+    print(json.dumps(outputs.json_ready({k: v for k, v in summary.items() if k != "seeds"})))
+    return 0
+
+
+def _cache_dir(cfg, default: Path) -> Path:
+    return Path(cfg.eval.cache_dir) if cfg.eval.cache_dir else default
+
+
+# Each mode flag (its argparse dest) to its function; "evaluate" (--checkpoint alone) comes last, the fallback.
+_MODES: dict[str, Callable[..., int]] = {"figures": _figures, "watch": _watch, "ood": _ood, "ood_bench": _ood_bench,
+                                        "calibrate": _calibrate, "sumo_driver": _sumo_driver, "evaluate": _evaluate}
 
 
 def cli() -> None:
