@@ -37,10 +37,10 @@ class SumoDriverResult:
     events: dict[str, int] = field(default_factory=dict)
 
 
-def run_episode(env: HighwayEnv, seed: int) -> SumoDriverResult:
+def run_sumo_driver_on_env(env: HighwayEnv, seed: int) -> SumoDriverResult:
     """One episode on an env built with ego_driver='sumo', through the one episode loop."""
     if env.ego_driver != "sumo":
-        raise ValueError(f"run_episode needs HighwayEnv(ego_driver='sumo'), got {env.ego_driver!r}")
+        raise ValueError(f"run_sumo_driver_on_env needs HighwayEnv(ego_driver='sumo'), got {env.ego_driver!r}")
     r = environment_loop.run_episode(env, SumoDriverActor(), seed=seed)
     return SumoDriverResult(seed=int(seed), ret=r.ret, length=r.length, collision=r.collision,
                             events={"near_time_gap": r.near_time_gap, "near_emergency_brake": r.near_emergency_brake,
@@ -52,10 +52,10 @@ def run_sumo_driver_episode(seed: int, env_cfg: EnvConfig | None = None,
     """The SUMO driver on the episode of `seed`.  Pass `env` (ego_driver='sumo') to reuse one;
     otherwise one is opened and closed here (libsumo allows one per process)."""
     if env is not None:
-        return run_episode(env, seed)
+        return run_sumo_driver_on_env(env, seed)
     own = HighwayEnv(env_cfg, ego_driver="sumo")
     try:
-        return run_episode(own, seed)
+        return run_sumo_driver_on_env(own, seed)
     finally:
         own.close()
 
@@ -75,7 +75,7 @@ def run_sumo_driver_episodes(seeds: Iterable[int], env_cfg: EnvConfig | None = N
         for seed in it:
             if stop is not None and stop.requested:
                 break
-            results.append(run_episode(env, seed))
+            results.append(run_sumo_driver_on_env(env, seed))
     finally:
         env.close()
     return results

@@ -70,7 +70,7 @@ def test_run_episode_refuses_an_agent_env():
     env = HighwayEnv(CFG)
     try:
         with pytest.raises(ValueError, match="ego_driver='sumo'"):
-            sumo_driver.run_episode(env, 0)
+            sumo_driver.run_sumo_driver_on_env(env, 0)
     finally:
         env.close()
 
