@@ -89,11 +89,11 @@ def policy_row(family: str, policy: str, results: list[dict[str, Any]], c_v_safe
     row["switch_share"] = (sum(switches) / steps if steps and None not in switches else math.nan)
     row["c_v_safe"] = c_v_safe
     if c_v_safe is not None:
-        warnings = [w for r in results if (w := r.get("warning_s")) is not None]
+        warning_times = [w for r in results if (w := r.get("warning_s")) is not None]
         conflicts = sum(r["first_conflict"] is not None for r in results)
         row["conflicts"] = conflicts
-        row["warned_share"] = len(warnings) / conflicts if conflicts else math.nan
-        row["median_warning_s"] = float(np.median(warnings)) if warnings else math.nan
+        row["warned_share"] = len(warning_times) / conflicts if conflicts else math.nan
+        row["median_warning_s"] = float(np.median(warning_times)) if warning_times else math.nan
     return row
 
 
