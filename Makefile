@@ -1,4 +1,6 @@
-# The two commands of the README. Each creates .venv and installs what it needs.
+# The commands of README.md (setup, train, reproduce, test, test-fast, lint) and of docs/deployment.md
+# (deploy-test, deploy-up, deploy-clean), and clean.  Each that runs Python creates .venv first and
+# installs what it needs; torch==2.13.0 comes from whatever index pip is configured to use.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -39,7 +41,7 @@ clean:
 	rm -rf $(VENV) build *.egg-info
 
 # The compose stack (deploy/docker-compose.yml) under podman for a few minutes, with its figures
-# (README "Deployment"): root; installs podman, runc, docker-compose, debootstrap when missing and
+# (docs/deployment.md): root; installs podman, runc, docker-compose, debootstrap when missing and
 # builds the images when needed.  deploy-up runs the stack until Ctrl-C; deploy-clean removes the images.
 deploy-test: $(STAMP)
 	deploy/install_tools.sh
