@@ -1,6 +1,6 @@
-"""The docs stay true to the code: the README is one page that links every page of docs/, every
-configuration key is in the reference and every key there exists, and every file the pages
-name is in the repository."""
+"""The docs stay true to the code: the README is one page that links every page of docs/, and
+every configuration key is in the reference and every key there exists.  That every repository
+path the pages (and docstrings) name exists: tests/test_doc_paths.py."""
 from __future__ import annotations
 
 import dataclasses
@@ -10,7 +10,6 @@ from pathlib import Path
 from rpf.common.config import RunConfig
 
 REPO = Path(__file__).resolve().parents[1]
-PAGES = [REPO / "README.md", REPO / "ARCHITECTURE.md", *sorted((REPO / "docs").glob("*.md"))]
 
 
 def _keys(obj, prefix: str = "") -> set[str]:
@@ -36,14 +35,3 @@ def test_the_configuration_reference_lists_every_key_and_only_keys_that_exist():
     assert keys - listed == set(), f"docs/configuration.md lacks {sorted(keys - listed)}"
     assert listed - keys == set(), f"docs/configuration.md lists keys that do not exist: {sorted(listed - keys)}"
 
-
-def test_every_file_the_pages_name_exists():
-    """Backticked repository paths (`common/config.py`, `deploy/rules.yml`, `tests/test_x.py`)."""
-    rooms = "common|highway|actors|evaluation|replay|learner|deploy|tests|bench|results|examples|docs|\\.ci"
-    pattern = re.compile(rf"`((?:{rooms})/[\w./-]+\.(?:py|md|yml|toml|sh|conf|csv|json|txt|xml))`")
-    missing = []
-    for page in PAGES:
-        for path in pattern.findall(page.read_text()):
-            if "*" not in path and "<" not in path and not (REPO / path).exists():
-                missing.append(f"{page.relative_to(REPO)}: {path}")
-    assert not missing, "pages name files that are not there:\n" + "\n".join(missing)

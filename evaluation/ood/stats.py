@@ -1,5 +1,5 @@
 """The OOD benchmark's statistics: rates with Wilson intervals, AUROC of c_v as a detector, the
-warning time, and the rows of results/ood_bench/summary.json (evaluation/ood/bench.py runs it).
+warning time, and the rows of results/ood_bench/<run>/summary.json (evaluation/ood/bench.py runs it).
 
 Why these: users of uncertainty-aware RL judge a detector over many generated cases, by the
 collision rate a threshold leaves and the in-distribution fallbacks it costs, and by the area
