@@ -201,7 +201,7 @@ class MetricsConfig:
     host: str = "127.0.0.1"                 # bind address; 0.0.0.0 only where a scraper on another host needs it
     port: int = 0                           # this process's port; 0: no endpoint
     base_port: int = 9400                   # rpf-train: replay base, learner +1, eval +2, launcher +3,
-                                            # actor i +10+i; 0: none
+                                            # actor i +10+i, learner shard i > 0 +200+i; 0: none
 
 
 @dataclass
