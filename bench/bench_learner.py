@@ -11,11 +11,11 @@ it, the setup of a learner process.  Bounded: about a minute (--quick: ~20 s).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 
 import numpy as np
 import torch
+from learner_bench_kit import make_batches, realistic_obs, with_prior
 
 from rpf.common.config import AgentConfig
 from rpf.learner import adam_step, kernels
@@ -26,34 +26,6 @@ from rpf.policy import ActingNetwork, ensemble_stats, spaces
 from rpf.policy.legal_actions import canonical_reference, legal
 from rpf.wire.batches import SampledBatch
 from rpf.wire.shards import Shard
-
-
-def realistic_obs(rng: np.random.Generator, n: int) -> np.ndarray:
-    """States shaped like the highway's: lane centres, speeds 15-25 m/s, 3-25 vehicles filled
-    nearest first, relative lanes in steps of 0.5, few lane changes."""
-    o = np.zeros((n, spaces.OBS_DIM), np.float32)
-    o[:, 0] = rng.choice([-1.0, 0.0, 1.0], n)
-    o[:, 1] = rng.uniform(0.2, 1.0, n)
-    n_veh = rng.integers(3, 26, n)
-    x = rng.uniform(-1, 1, (n, 25))
-    x = np.take_along_axis(x, np.argsort(np.abs(x), axis=1), axis=1)
-    veh = np.stack([x, rng.choice([-1, -0.5, 0, 0.5, 1], (n, 25)), rng.uniform(-0.5, 1, (n, 25)),
-                    rng.choice([0, 0, 0, 0, 1, -1], (n, 25))], axis=-1)
-    present = np.arange(25)[None] < n_veh[:, None]
-    o[:, spaces.VEHICLES] = (veh * present[..., None]).reshape(n, spaces.N_SLOTS * spaces.N_VEHICLE_FEATURES)
-    o[:, spaces.MASK] = present
-    return o
-
-
-def make_batches(rng: np.random.Generator, k: int, b: int, n: int) -> list[SampledBatch]:
-    out = []
-    for _ in range(n):
-        obs, nxt = realistic_obs(rng, k * b).reshape(k, b, -1), realistic_obs(rng, k * b).reshape(k, b, -1)
-        out.append(SampledBatch(obs=obs, action=rng.integers(0, 10, (k, b)),
-                                reward=rng.uniform(0, 1, (k, b)).astype(np.float32),
-                                next_obs=nxt, terminated=rng.random((k, b)) < 0.02,
-                                weight_version=np.zeros((k, b), np.int64), index=np.zeros((k, b), np.int64)))
-    return out
 
 
 def interleaved(fns: dict, rounds: int, per: int) -> dict[str, float]:
@@ -141,16 +113,6 @@ def cleanrl_dqn_update(cfg: AgentConfig):
 def tensors(b: SampledBatch, member: int | None = None) -> dict[str, torch.Tensor]:
     t = {f: torch.from_numpy(getattr(b, f)) for f in ("obs", "action", "reward", "next_obs", "terminated")}
     return {f: v[member] for f, v in t.items()} if member is not None else t
-
-
-def with_prior(agent: EnsembleAgent, batches: list[SampledBatch]) -> list[SampledBatch]:
-    """The batches with the prior outputs a run's batches carry (the actors computed them)."""
-    out = []
-    for b in batches:
-        with torch.no_grad():
-            p = [net.forward_members(agent.prior_params(), torch.from_numpy(x)) for x in (b.obs, b.next_obs)]
-        out.append(dataclasses.replace(b, prior=np.ascontiguousarray(torch.stack(p, dim=2).numpy())))
-    return out
 
 
 def with_target(agent: EnsembleAgent, batches: list[SampledBatch]) -> list[tuple[SampledBatch, torch.Tensor]]:

@@ -28,7 +28,7 @@ import numpy as np
 
 
 def _updater(k: int, seconds: float, ready, results, name: str) -> None:
-    import bench_learner
+    from learner_bench_kit import make_batches, with_prior
 
     from rpf.common.config import AgentConfig
     from rpf.learner.agent import EnsembleAgent
@@ -37,7 +37,7 @@ def _updater(k: int, seconds: float, ready, results, name: str) -> None:
     init_learner_process(cfg)
     agent = EnsembleAgent(cfg)
     rng = np.random.default_rng(int(name[1:]))
-    batches = bench_learner.with_prior(agent, bench_learner.make_batches(rng, k, 32, 4))
+    batches = with_prior(agent, make_batches(rng, k, 32, 4))
     for i in range(30):
         agent.update(batches[i % len(batches)])
     ready.wait()                     # every updater warm: all start together
@@ -86,7 +86,7 @@ def measure(ks: list[int], seconds: float, load: float) -> float:
 def main(argv: list[str] | None = None) -> int:
     import os
     import sys
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))   # bench_learner; spawn passes sys.path on
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))   # learner_bench_kit; spawn passes sys.path on
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=6.0)
     p.add_argument("--rounds", type=int, default=3)

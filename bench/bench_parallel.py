@@ -24,7 +24,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench_system import endpoints, read_status
+from system_bench_kit import endpoints, read_status
 
 from rpf.common.run_dir import RunDir
 

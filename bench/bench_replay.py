@@ -10,10 +10,13 @@
    copies every put over 3 KB into its own SHM pool; bench_shm.py shows it.)
 3. the same learner with a simulated update (a busy wait of --update-ms per batch): the
    share of its time spent waiting for batches.
-4. bench_shm.py: the bespoke slots against Zenoh's SHM (zenoh.shm.ShmProvider) and plain TCP,
-   interleaved rounds, one table (--shm-only: just this; --shm-rounds 0: skip it).
-5. replay_cost.py: the service's CPU per transition at the paper's ratio (goal <= 0.15 ms), and
-   the per-batch kernels against their numpy reference (--cost-only: just this).
+4. bench_shm.py, run as its own process: the bespoke slots against Zenoh's SHM
+   (zenoh.shm.ShmProvider) and plain TCP, interleaved rounds, one table (--shm-only: just this;
+   --shm-rounds 0: skip it).
+5. replay_cost.py, run as its own process: the service's CPU per transition at the paper's ratio
+   (goal <= 0.15 ms), and the per-batch kernels against their numpy reference (--cost-only: just
+   this).
+The pieces this bench shares with replay_cost.py are in replay_bench_kit.py (not a bench).
 Targets (brief): >= 200,000 transitions/s; >= 2,000 batches/s; wait <= 5% of a 2.5 ms update.
 Usage: python bench/bench_replay.py [--writers 2] [--transitions 300000] [--seconds 5] [--shm-only]
 """
@@ -28,49 +31,16 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
+from replay_bench_kit import cpu_seconds, overrides, start_service, status, writer_main
 
-
-def overrides(port: int, run_dir: str, prefetch: int, extra: tuple[str, ...] = ()) -> list[str]:
-    from rpf.wire.transport import free_tcp_port
-    return [f"transport.replay_listen=tcp/127.0.0.1:{port}", f"transport.namespace=bench{port}",
-            f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}",
-            f"run_dir={run_dir}", "replay.samples_per_insert=0", "replay.learning_starts=1000",
-            "replay.snapshot_interval_s=0", "replay.writer_window=8", f"replay.prefetch={prefetch}", *extra]
+HERE = Path(__file__).resolve().parent
 
 
 WAL_VARIANTS = {"no write-ahead log": ("replay.wal=false",), "log, no fsync": ("replay.wal_fsync=false",),
                 "log + fsync per ack group (default)": ()}
-
-
-def transitions(n: int, seed: int):
-    from rpf.wire.batches import Transitions
-    rng = np.random.default_rng(seed)
-    return Transitions(obs=rng.uniform(-1, 1, (n, 128)).astype(np.float32), action=rng.integers(0, 10, n),
-                       reward=rng.normal(size=n).astype(np.float32),
-                       next_obs=rng.uniform(-1, 1, (n, 128)).astype(np.float32),
-                       terminated=rng.random(n) < 0.01, weight_version=np.zeros(n, np.int64),
-                       prior=rng.normal(size=(n, 10, 2, 10)).astype(np.float32))
-
-
-def writer_main(ov: list[str], idx: int, n_msgs: int, msg: int, start, out) -> None:
-    from rpf.common.config import load_config
-    from rpf.replay.client import ReplayWriter
-    from rpf.wire.transport import Transport
-    cfg = load_config(None, ov)
-    with Transport.for_role(cfg.transport, "actor") as t:
-        t.wait_for_peers(1, 20)
-        w = ReplayWriter(t, cfg, actor_id=idx)
-        w.add(transitions(msg, idx))               # warm the path before the clock starts
-        w.flush(20)
-        batch = transitions(msg, idx + 100)
-        start.wait()
-        t0 = time.perf_counter()
-        for _ in range(n_msgs):
-            w.add(batch)
-        w.flush(120)
-        out.put((t0, time.perf_counter(), w.blocked_s, w.resends))
 
 
 def learner_main(ov: list[str], seconds: float, update_ms: float, shm: bool, out) -> None:
@@ -112,27 +82,6 @@ def learner_main(ov: list[str], seconds: float, update_ms: float, shm: bool, out
         it.close()
 
 
-def cpu_seconds(pid: int) -> float:
-    """user + system CPU seconds of a process so far (Linux /proc)."""
-    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def status(ov: list[str]) -> dict:
-    from rpf.common.config import load_config
-    from rpf.replay.client import replay_status
-    from rpf.wire.transport import Transport
-    cfg = load_config(None, ov)
-    with Transport.for_role(cfg.transport, "client") as t:
-        t.wait_for_peers(1, 20)
-        for _ in range(100):
-            st = replay_status(t, cfg, timeout=1.0)
-            if st:
-                return st
-            time.sleep(0.1)
-    raise RuntimeError("replay service does not answer")
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--writers", type=int, default=2)
@@ -147,24 +96,25 @@ def main() -> None:
     ap.add_argument("--shm-seconds", type=float, default=3.0, help="per variant and round in 4.")
     ap.add_argument("--shm-fill", type=int, default=500_000, help="transitions in the buffer in 4.")
     args = ap.parse_args()
+    cost = ["--writers", str(args.writers), "--seconds", str(args.seconds * 3), "--msg", str(args.msg),
+            "--prefetch", str(args.prefetch)]
     if args.cost_only:
-        import replay_cost  # a sibling file, like bench_shm
-        return replay_cost.main(args)
+        return run_bench("replay_cost.py", cost)
     if not args.shm_only:
         replay_bench(args)
     if args.shm_rounds > 0:
-        import bench_shm  # a sibling file: bench/ is sys.path[0] when run as a script
-        bench_shm.compare(args.shm_rounds, args.shm_seconds, args.prefetch, args.shm_fill)
-        bench_shm.breakdown(args.shm_fill)
+        run_bench("bench_shm.py", ["--rounds", str(args.shm_rounds), "--seconds", str(args.shm_seconds),
+                                   "--prefetch", str(args.prefetch), "--fill", str(args.shm_fill)])
     if not args.shm_only:
-        import replay_cost
-        replay_cost.main(args)
+        run_bench("replay_cost.py", cost)
 
 
-def start_service(ov: list[str], run_dir: str):
-    log = open(os.path.join(run_dir, "service.log"), "a")
-    return subprocess.Popen([sys.executable, "-m", "rpf.replay.service", "--no-restore",
-                             *sum((["--set", o] for o in ov), [])], stdout=log, stderr=subprocess.STDOUT), log
+def run_bench(script: str, argv: list[str]) -> None:
+    """Another bench of bench/ as its own process (benches do not import each other), its output here."""
+    sys.stdout.flush()
+    code = subprocess.run([sys.executable, str(HERE / script), *argv]).returncode
+    if code != 0:
+        raise SystemExit(f"{script} exited with {code}")
 
 
 def ingest(ov: list[str], n_writers: int, total: int, msg: int, ctx) -> tuple[float, str]:

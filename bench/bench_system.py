@@ -18,7 +18,6 @@ Usage: python bench/bench_system.py [--actor-seconds 30] [--system-seconds 120] 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import subprocess
@@ -27,23 +26,16 @@ import tempfile
 import time
 from pathlib import Path
 
+from system_bench_kit import endpoints, read_status
+
 from rpf.common.config import load_config, save_config
-from rpf.common.metrics import free_base_port
 from rpf.common.run_dir import RunDir
 from rpf.deploy.deploy_rates import cpu_seconds
 from rpf.deploy.wait_ready import NotReadyError, wait_ready
 from rpf.learner.agent import EnsembleAgent
 from rpf.wire.keys import Keys
 from rpf.wire.messages import StatusMsg, WeightsMsg, decode, encode
-from rpf.wire.transport import Transport, free_tcp_port
-
-
-def endpoints(ns: str) -> list[str]:
-    """Free Zenoh ports and a free /metrics block (as in a real run, but never meeting another run on 9400)."""
-    return ["--set", f"transport.replay_listen=tcp/127.0.0.1:{free_tcp_port()}",
-            "--set", f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}",
-            "--set", f"transport.namespace={ns}",
-            "--set", f"metrics.base_port={free_base_port([0, 1, 2, 3, *range(10, 26), 201])}"]
+from rpf.wire.transport import Transport
 
 
 def actor_alone(seconds: float, tmp: Path) -> None:
@@ -92,13 +84,6 @@ def actor_alone(seconds: float, tmp: Path) -> None:
             p.wait(30)
         pub.close()
         learner.close()
-
-
-def read_status(run_dir: RunDir, name: str = "learner") -> dict:
-    try:
-        return json.loads(run_dir.status(name).read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
-        return {}
 
 
 def helpers(learner_pid: int | None, name: str = "learner") -> dict[str, int]:

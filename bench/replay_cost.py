@@ -9,9 +9,12 @@
 2. The per-batch work in process, the compiled kernels against their numpy reference (the code
    before them), interleaved rounds, same buffer: sampling the indices and gathering the batch
    into a slot, microseconds of CPU per batch and the ratio.
+bench_replay.py runs it as its section 5 (with `--cost-only`, alone).
+Usage: python bench/replay_cost.py [--writers 2] [--seconds 15] [--msg 100] [--prefetch 8]
 """
 from __future__ import annotations
 
+import argparse
 import multiprocessing as mp
 import shutil
 import signal
@@ -19,7 +22,7 @@ import tempfile
 import time
 
 import numpy as np
-from bench_replay import cpu_seconds, overrides, start_service, status, transitions, writer_main
+from replay_bench_kit import cpu_seconds, overrides, start_service, status, transitions, writer_main
 
 
 def drain_main(ov: list[str], seconds: float, out) -> None:
@@ -110,6 +113,16 @@ def kernel_vs_reference(fill: int = 200_000, rounds: int = 5, reps: int = 2000) 
         slots.close()
 
 
-def main(args) -> None:
-    service_cost(args.writers, args.seconds * 3, args.msg, args.prefetch)
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--writers", type=int, default=2, help="writer processes inserting at full speed")
+    ap.add_argument("--seconds", type=float, default=15.0, help="the measured window of 1.")
+    ap.add_argument("--msg", type=int, default=100, help="transitions per message (ActorConfig.send_every)")
+    ap.add_argument("--prefetch", type=int, default=8, help="batches in flight (ReplayConfig.prefetch)")
+    args = ap.parse_args(argv)
+    service_cost(args.writers, args.seconds, args.msg, args.prefetch)
     kernel_vs_reference()
+
+
+if __name__ == "__main__":
+    main()

@@ -73,6 +73,8 @@ def _states(n: int, seed: int) -> np.ndarray:
 
 
 def _bench_learner():
+    if str(REPO / "bench") not in sys.path:          # as when the bench runs: its helper modules are siblings
+        sys.path.insert(0, str(REPO / "bench"))
     spec = importlib.util.spec_from_file_location("bench_learner_under_test", REPO / "bench" / "bench_learner.py")
     mod = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = mod
