@@ -69,6 +69,42 @@ def test_out_of_range_options_are_refused_naming_the_key(options, words):
     assert words in str(err.value)
 
 
+FRESH_MAKE = """
+import json, sys
+import gymnasium as gym
+assert not [m for m in sys.modules if m == "rpf" or m.startswith("rpf.")]
+try:
+    gym.make("rpf/Highway-v0")
+    bare = "made"
+except gym.error.NamespaceNotFound as e:
+    bare = str(e)
+env = gym.make("rpf.highway.env:rpf/Highway-v0", max_steps=3)
+obs, info = env.reset(seed=0)
+*_, term, trunc, _ = env.step(1)
+made = [env.spec.id, type(env.unwrapped).__module__, obs.shape[0]]
+env.close()
+again = gym.make("rpf/Highway-v0", max_steps=3)          # registered by the first call now
+again.close()
+envs = gym.make_vec("rpf.highway.env:rpf/Highway-v0", num_envs=2, vectorization_mode="sync")
+n = envs.reset(seed=0)[0].shape
+envs.close()
+print(json.dumps({"bare": bare, "made": made, "vec": list(n)}))
+"""
+
+
+def test_the_module_id_form_makes_the_env_in_a_fresh_interpreter(tmp_path):
+    """docs/environment.md, "Use the environment": Gymnasium 1.x loads no entry-point plugins, so
+    in a fresh interpreter that has imported nothing of rpf the bare id is unknown, and
+    "rpf.highway.env:rpf/Highway-v0" imports the registering module and makes the env (gym.make
+    and gym.make_vec); after it the bare id works in that process."""
+    done = subprocess.run([sys.executable, "-c", FRESH_MAKE], capture_output=True, text=True, timeout=240,
+                          cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert "Namespace rpf not found" in result["bare"], result
+    assert result["made"] == [ENV_ID, "rpf.highway.env", 128]
+    assert result["vec"] == [2, 128]
+
 def test_check_env_passes_on_an_env_made_by_gym_make():
     """check_env makes further envs from the spec (one per render mode, one to close): they
     run on TraCI next to this one on libsumo."""
