@@ -152,8 +152,8 @@ def test_action_rules_on_a_real_network():
     q = net_.q_values(obs)
     assert choose_action(q, "member", member=1).action == int(np.argmax(q[1]))
     assert choose_action(q, "greedy").action == int(np.argmax(q.mean(0)))
-    d = choose_action(q, "safe", c_v_safe=cfg.c_v_safe)
-    assert (d.action, d.fell_back) == safe(q, cfg.c_v_safe) and d.q is q
+    d = choose_action(q, "safe", c_v_safe=0.02)
+    assert (d.action, d.fell_back) == safe(q, 0.02) and d.q is q
     assert choose_action(q[:1], "epsilon", eps=0.0, rng=np.random.default_rng(0)).action == int(np.argmax(q[0]))
     with pytest.raises(ValueError, match="member"):
         choose_action(q, "member", member=3)
