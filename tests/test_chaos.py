@@ -7,9 +7,10 @@ test_training_e2e.py.)  CI once timed out here: the run stood still at 24,970 of
 shard 1 finished first (replay/rate_limiter.py, live shards); the bench now stops a run at
 --timeout-s and names what each role last did, well inside the test's timeout.
 
-25,000 transitions: the ten kills are over by ~7,500 (measured on 2 cores beside two training
+18,000 transitions: the ten kills are over by ~7,500 (measured on 2 cores beside two training
 runs); the rest only shows the run finishing by itself, and bench_chaos stops with a failure
-named if the kills come near the end (0.9 x --transitions)."""
+named if the kills come near the end (0.9 x --transitions = 16,200).  The long chaos run (5 kills
+per role, 100,000 transitions) is a benchmark: docs/benchmarks.md."""
 from __future__ import annotations
 
 import re
@@ -25,7 +26,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]     # ~3 min on 2 qui
 
 def test_short_chaos_run_loses_nothing_acknowledged(tmp_path):
     r = subprocess.run([sys.executable, str(REPO / "bench" / "bench_chaos.py"), "--kills-per-role", "2",
-                        "--transitions", "25000", "--gap-s", "1.5", "--run-dir", str(tmp_path), "--seed", "1",
+                        "--transitions", "18000", "--gap-s", "1.5", "--run-dir", str(tmp_path), "--seed", "1",
                         "--shards", "2", "--timeout-s", "900"],      # a stall is reported by the bench, not killed
                        capture_output=True, text=True, timeout=1150)
     out = r.stdout + r.stderr

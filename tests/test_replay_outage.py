@@ -1,7 +1,12 @@
-"""An actor process whose replay service is gone for two minutes: it waits and retries without
+"""An actor process whose replay service is gone for OUTAGE_S: it waits and retries without
 crashing, spinning or growing; when replay comes back (a new process, restored from its log)
 what the actor held is stored and it goes on.  Real processes: rpf-replay and rpf-actor; this
-test publishes the weights a learner would."""
+test publishes the weights a learner would.
+
+Why 45 s and not longer: the outage has to outlast every retry period on the actor's side, and
+the longest is Zenoh's reconnect backoff (4 s at most) and the writer's resend (1 s here), so 45 s
+is ten of the longest; a longer outage only repeats the same waits (it was 120 s until the suite
+had to fit 10 minutes)."""
 from __future__ import annotations
 
 import os
@@ -22,7 +27,7 @@ from rpf.wire.keys import Keys
 from rpf.wire.messages import StatusMsg, WeightsMsg, decode, encode
 from rpf.wire.transport import Transport, free_tcp_port
 
-OUTAGE_S = 120.0
+OUTAGE_S = 45.0
 pytestmark = pytest.mark.slow
 
 
@@ -34,7 +39,7 @@ def _rss_mb(pid: int) -> float:
     raise AssertionError("no VmRSS")
 
 
-def test_actor_waits_out_a_two_minute_replay_outage_without_spinning_or_growing(tmp_path):
+def test_actor_waits_out_a_replay_outage_without_spinning_or_growing(tmp_path):
     port = free_tcp_port()
     cfg = load_config(None, [f"run_dir={tmp_path}", f"transport.replay_listen=tcp/127.0.0.1:{port}",
                              f"transport.learner_listen=tcp/127.0.0.1:{free_tcp_port()}",
