@@ -45,6 +45,7 @@ class StepRecord:
     q_members: np.ndarray | None = None   # [K] each member's Q of the chosen action (None: no network)
     lane_change: int = 0              # a lane change started: its direction (+1 left, -1 right), else 0
     greedy_action: int | None = None  # with record_q: what greedy on the ensemble mean would have chosen
+    candidates: list[bool] | None = None  # with record_q: the actions the rule took the best of
 
 
 @dataclass
@@ -151,6 +152,7 @@ def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scena
             # an illegal action's c_v is no statistic of the decision (policy/legal_actions.py)
             rec.cv = cv if d.legal is None else [c if ok else math.nan for c, ok in zip(cv, d.legal)]
             rec.greedy_action = d.greedy
+            rec.candidates = None if d.candidates is None else d.candidates.tolist()
         res.steps.append(rec)
         res.ret += float(reward)
         t += 1

@@ -106,10 +106,11 @@ def compare(got: Any, want: Any, where: str = "") -> list[str]:
 
 def _step_margin(step, rule: str, threshold: float) -> tuple[float, float]:
     """(q_gap, c_v_gap) of one recorded decision: the best against the runner-up action's mean Q
-    relative to the best (among the actions the safe rule allows, for safe), and for the safe
+    relative to the best, among the actions its rule chose from (the Decision's candidates: the
+    legal ones, and for safe those under the threshold), and for the safe
     rule the smallest |c_v - c_v_safe| / c_v_safe over all actions (inf where undefined)."""
     q, cv = np.asarray(step.q_mean), np.asarray(step.cv)
-    allowed = cv < threshold if rule == "safe" else np.ones_like(q, dtype=bool)
+    allowed = np.asarray(step.candidates, dtype=bool)          # what the rule chose among (policy/rules.py)
     c_v_gap = math.inf
     if rule == "safe" and np.isfinite(cv).any():
         c_v_gap = float(np.nanmin(np.abs(cv - threshold))) / threshold
