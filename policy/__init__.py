@@ -9,6 +9,7 @@ broadcast share.  numpy only: it imports neither torch nor Zenoh (tests/test_roo
     rules           the action rules and the one `choose_action`, whose Decision carries the greedy
                     action and the legal set
     acting_checkpoint  the acting ensemble of a checkpoint file (read without building a learner)
+    detectors       uncertainty detectors side by side (c_v, std, ..., input range): scores, fit, budget
 
 Every place a change of the network touches (layers, widths, activations, the dueling head, the
 pool), each checked against the others by tests/test_network_places.py:
