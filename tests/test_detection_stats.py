@@ -49,10 +49,10 @@ def test_paired_difference_is_zero_for_one_detector_and_positive_for_a_better_on
 def test_threshold_at_fpr_flags_at_most_that_share_of_negatives():
     neg = np.arange(100.0)                               # 0 .. 99
     assert threshold_at_fpr(neg, 0.01) == 98.0 and np.mean(neg > 98.0) == 0.01
-    assert threshold_at_fpr(neg, 0.05) == 94.0 and threshold_at_fpr(neg, 0.0) == 99.0
+    assert threshold_at_fpr(neg, 0.05) == 94.0 and threshold_at_fpr(neg, 0.001) == 99.0
     assert tpr_at_fpr([99.5, 98.5, 50.0, 10.0], neg, 0.01) == 0.5
-    assert threshold_at_fpr([1.0, np.inf, np.nan], 0.0) == np.inf
-    with pytest.raises(ValueError, match="false-positive"):
+    assert threshold_at_fpr([1.0, np.inf, np.nan], 0.4) == np.inf
+    with pytest.raises(ValueError, match="budget"):
         threshold_at_fpr(neg, 1.0)
 
 

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from rpf.evaluation.ood.stats import auroc
+from rpf.policy.detectors import threshold_at_budget
 
 N_BOOT = 2000
 
@@ -76,14 +77,12 @@ def paired_auroc_difference(pos_a: Sequence[float], pos_b: Sequence[float], neg_
 
 def threshold_at_fpr(negative: Sequence[float], fpr: float) -> float:
     """The smallest threshold t from the negatives' scores with share(negative > t) <= fpr (a
-    score above t is flagged); inf counts as the largest, NaN is left out."""
-    if not 0.0 <= fpr < 1.0:
-        raise ValueError(f"a false-positive rate must be in [0, 1), got {fpr}")
-    neg = np.sort(_clean(negative))
+    score above t is flagged): policy/detectors.threshold_at_budget, the one definition, on the
+    negatives without NaN (inf counts as the largest)."""
+    neg = _clean(negative)
     if neg.size == 0:
         raise ValueError("no negative scores to set a threshold on")
-    allowed = math.floor(fpr * neg.size + 1e-9)             # negatives that may lie above t
-    return float(neg[neg.size - 1 - allowed])
+    return threshold_at_budget(neg, fpr)
 
 
 def tpr_at_fpr(positive: Sequence[float], negative: Sequence[float], fpr: float) -> float:
