@@ -16,9 +16,13 @@ import numpy as np
 from rpf.actors.core import Adder, VariableClient
 from rpf.common.config import AgentConfig
 from rpf.policy import ActingNetwork, Decision, check_rule_fits, choose_action, epsilon
+from rpf.policy.detectors import Fitted, legal_and_safe, per_action
 from rpf.policy.legal_actions import canonical
+from rpf.policy.rules import SafeRule, SafeState
 from rpf.policy.spaces import SAFE_ACTION
 from rpf.policy.threshold import Threshold, resolve
+
+NEEDS_FIT = ("std_offset", "input_range", "combined")   # detectors with fitted constants
 
 
 class PolicyActor:
@@ -28,12 +32,15 @@ class PolicyActor:
     Threshold (resolved by the caller: policy/threshold.resolve), a plain number (taken as an
     override), or None (agent.c_v_safe if set, else the paper's 0.02).  `legal_lanes`: the
     road's lanes where only legal actions are chosen (policy/legal_actions.py; agent.legal_actions,
-    or a checkpoint trained so: ActingCheckpoint.legal_lanes), None: every action."""
+    or a checkpoint trained so: ActingCheckpoint.legal_lanes), None: every action.  `safe_rule`: the
+    safe rule's named variant (policy/rules.SafeRule; None: the paper's rule on c_v at c_v_safe),
+    reading its detector (policy/detectors.py) with the constants `detectors` fitted for the model."""
 
     def __init__(self, net: ActingNetwork | None, rule: str, cfg: AgentConfig | None = None, *,
                  rng: np.random.Generator | None = None, adder: Adder | None = None,
                  variable_client: VariableClient | None = None, c_v_safe: float | Threshold | None = None,
-                 name: str = "", legal_lanes: int | None = None):
+                 name: str = "", legal_lanes: int | None = None, safe_rule: SafeRule | None = None,
+                 detectors: Fitted | None = None):
         self.expect = None if cfg is None else (cfg.k, float(np.float32(cfg.beta)))   # (K, beta) weights must have
         self.cfg = cfg or AgentConfig()
         self.rule = rule
@@ -47,6 +54,12 @@ class PolicyActor:
         self.net, self.rng, self.adder, self.variable_client = net, rng, adder, variable_client
         self.name = name or rule
         self.legal_lanes = legal_lanes
+        if safe_rule is not None and rule != "safe":
+            raise ValueError(f"a safe rule ({safe_rule.name}) needs rule 'safe', not {rule!r}")
+        if safe_rule is not None and safe_rule.detector in NEEDS_FIT and detectors is None:
+            raise ValueError(f"detector {safe_rule.detector!r} needs constants fitted for the model (detectors=)")
+        self.safe_rule, self.detectors = safe_rule, detectors
+        self._safe_state = SafeState()
         self.version = -1          # version of the weights acted with (set by the variable client)
         self.member = 0            # the episode's member (rule "member")
         self.env_steps = 0
@@ -80,6 +93,7 @@ class PolicyActor:
             raise RuntimeError(f"actor {self.name!r} has no weights yet")
         if self.rule == "member":
             self.member = int(self.rng.integers(self.net.k))
+        self._safe_state = SafeState()
 
     def select_action(self, obs: np.ndarray) -> Decision:
         nxt, self._next = self._next, None
@@ -91,8 +105,15 @@ class PolicyActor:
             q = self.net.q_values(obs)                  # evaluation: nothing is stored
         eps = epsilon(max(self.global_steps, self.env_steps), self.cfg) if self.rule == "epsilon" else 0.0
         canon = None if self.legal_lanes is None else canonical(obs, self.legal_lanes)
-        return choose_action(q, self.rule, member=self.member, eps=eps, rng=self.rng, c_v_safe=self.c_v_safe,
-                             canon=canon)
+        u = None
+        if self.safe_rule is not None:
+            legal, a_safe = (None, SAFE_ACTION) if canon is None else legal_and_safe(canon)
+            u = per_action(self.safe_rule.detector, q, obs, legal, self.detectors, safe_action=a_safe)
+        d = choose_action(q, self.rule, member=self.member, eps=eps, rng=self.rng, c_v_safe=self.c_v_safe,
+                          canon=canon, safe=self.safe_rule, u=u, state=self._safe_state)
+        if d.state is not None:
+            self._safe_state = d.state
+        return d
 
     def observe(self, obs: np.ndarray, decision: Decision, reward: float, next_obs: np.ndarray,
                 terminated: bool, truncated: bool) -> None:

@@ -200,21 +200,19 @@ def _ood(args: argparse.Namespace, logger, stop: ShutdownFlag, outputs) -> int:
 
 def _ood_bench(args: argparse.Namespace, logger, stop: ShutdownFlag, outputs) -> int:
     cfg, ckpt, base = _target(args, outputs)
-    from rpf.evaluation.ood.bench import Bench
+    from rpf.evaluation.ood.benchmark import Benchmark, run
 
-    bench = Bench(cfg, ckpt, Path(args.dqn_checkpoint) if args.dqn_checkpoint else None, args.instances,
-                  args.bench_seed, args.c_v_safe)
+    if not args.dqn_checkpoint:
+        logger.error("--ood-bench needs --dqn-checkpoint: DQN is a baseline of every comparison")
+        return 2
+    bench = Benchmark(cfg, ckpt, Path(args.dqn_checkpoint), args.instances, args.bench_seed, args.c_v_safe)
     logger.info("ood-bench: %d instances per family, seed %d, c_v_safe %s", args.instances, args.bench_seed,
                 bench.threshold)
     bench_out = Path(args.out) if args.out else base.root / "ood_bench"
-    rows = bench.run(bench_out, stop, progress=not args.no_progress)
-    if rows is None:
+    summary = run(bench, bench_out, stop, progress=not args.no_progress)
+    if summary is None:
         logger.warning("interrupted by %s: run the same command again to go on", stop.signal_name)
         return stop.exit_code(130)
-    keys = ("family", "policy", "instances", "collision_rate", "collision_rate_ci_low", "collision_rate_ci_high",
-            "fallback_share", "switch_share", "auroc_step_chosen", "auroc_episode", "median_warning_s")
-    for row in rows:
-        print(json.dumps(outputs.json_ready({k: row.get(k) for k in keys})))
     print((bench_out / "table.md").read_text(), end="")
     return 0
 
