@@ -308,3 +308,48 @@ def run(bench: Benchmark, out: Path, stop: ShutdownFlag, progress: bool = True) 
         if bar is not None:
             bar.close()
     return bench_scores.summarise(bench, out, groups)
+
+
+def non_inferiority(bench: Benchmark, out: Path, rule: SafeRule, n: int, stop: ShutdownFlag,
+                    progress: bool = True) -> dict[str, Any] | None:
+    """The winner against RPF greedy on `n` fresh in-distribution episodes (seeds NEGATIVE_SEED_BASE
+    + 100,000 x bench seed + 50,000 on, none starting in conflict): collisions, the share of
+    decisions departing from greedy, mean return and its ratio to greedy's; OUT/non_inferiority.json."""
+    from rpf.policy.detectors import read_detectors
+
+    fitted = read_detectors(bench.rpf.path)
+    env = HighwayEnv(bench.cfg.env, ego_driver="sumo")
+    try:
+        base = NEGATIVE_SEED_BASE + 100_000 * bench.seed + 50_000
+        seeds, skipped = precheck.clean_seeds(range(base, base + 50_000), n, env)
+    finally:
+        env.close()
+    items = [Item(f"seed_{s}", seed=s) for s in seeds]
+    name = policy_name(rule)
+    actors = {"rpf_greedy": bench.base_policies()["rpf_greedy"], name: bench.candidate_policies([rule], fitted)[name]}
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=2 * len(items), unit="episode", desc="non-inferiority")
+    env = HighwayEnv(bench.cfg.env)
+    try:
+        res = {}
+        for p, actor in actors.items():
+            got = bench.rollouts(env, actor, items, False, stop, bar)
+            if got is None:
+                return None
+            res[p] = got[0]
+    finally:
+        env.close()
+        if bar is not None:
+            bar.close()
+    g, w = res["rpf_greedy"], res[name]
+    ret_g, ret_w = float(np.mean([r["return"] for r in g])), float(np.mean([r["return"] for r in w]))
+    summary = {"policy": name, "rule": dataclasses.asdict(rule), "episodes": len(items), "skipped_in_conflict": skipped,
+               "collisions": sum(r["collision"] or r["off_road"] for r in w),
+               "greedy_collisions": sum(r["collision"] or r["off_road"] for r in g),
+               "departure_share": sum(r["departures"] for r in w) / max(1, sum(r["steps"] for r in w)),
+               "mean_return": ret_w, "greedy_mean_return": ret_g, "return_ratio": ret_w / ret_g if ret_g else math.nan}
+    with atomic_write(out / "non_inferiority.json", "w") as fh:
+        fh.write(json.dumps(json_ready(summary), indent=1) + "\n")
+    return summary
