@@ -112,9 +112,12 @@ def _check_env_fits(env: HighwayEnv, actor: Actor) -> None:
 def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scenario: Scenario | None = None,
                 max_steps: int | None = None,
                 record_q: bool = False, record_frames: bool = False,
-                after_reset: Callable[[], None] | None = None) -> EpisodeResult:
+                after_reset: Callable[[], None] | None = None,
+                before_step: Callable[[int], None] | None = None) -> EpisodeResult:
     """One episode: test or training episode `seed`, or `scenario` placed exactly.  `after_reset`
-    runs once after placement (e.g. to switch off lane changes of scenario vehicles in libsumo).
+    runs once after placement (e.g. to switch off lane changes of scenario vehicles in libsumo);
+    `before_step(t)` before each env step, after the decision of time t (e.g. a case's scripted
+    events: evaluation/ood/cases.apply_events).
     `max_steps` ends the episode earlier than the env's own limit.  With `record_frames` every
     world state is kept (read from the env's SUMO) and the minimum gaps are computed."""
     _check_env_fits(env, actor)
@@ -140,6 +143,8 @@ def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scena
             cv_chosen = float(cv_all[d.action])
             if c_v_safe is not None and c_v_min is not None:
                 conf = float(confidence(cv_chosen, c_v_min, c_v_safe))
+        if before_step is not None:
+            before_step(t)
         next_obs, reward, terminated, truncated, info = env.step(d.action)
         actor.observe(obs, d, reward, next_obs, terminated, truncated)
         near = info["near_collision"]
