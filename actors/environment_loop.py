@@ -46,6 +46,8 @@ class StepRecord:
     lane_change: int = 0              # a lane change started: its direction (+1 left, -1 right), else 0
     greedy_action: int | None = None  # with record_q: what greedy on the ensemble mean would have chosen
     candidates: list[bool] | None = None  # with record_q: the actions the rule took the best of
+    q_all: np.ndarray | None = None   # with record_q: float32 [K, A], every member's Q of every action
+    obs: np.ndarray | None = None     # with record_q: the observation decided on (any detector rescores)
 
 
 @dataclass
@@ -158,6 +160,7 @@ def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scena
             rec.cv = cv if d.legal is None else [c if ok else math.nan for c, ok in zip(cv, d.legal)]
             rec.greedy_action = d.greedy
             rec.candidates = None if d.candidates is None else d.candidates.tolist()
+            rec.q_all, rec.obs = np.array(d.q, dtype=np.float32), np.array(obs, dtype=np.float32)
         res.steps.append(rec)
         res.ret += float(reward)
         t += 1
