@@ -1,7 +1,7 @@
 """The safe rule decided as SPEC §6 registered it (2026-12-24), from the benchmark of both pairs.
 
-    python results/safe_rule_decision.py results/ood_bench/seed0_b10 results/ood_bench/seed1_b10 \\
-        [--non-inferiority 1000] [--out results/ood_bench/safe_rule_decision.json]
+    python results/safe_rule_decision.py results/ood_bench/<seed-0 pair> results/ood_bench/<seed-1 pair> \\
+        [--non-inferiority 1000] [--out <decision.json>]
 
 Reads each pair's summary.json (evaluation/ood/benchmark.py), applies the criteria in their order
 (eligible: no collision caused by the rule and never more collisions than DQN or greedy RPF on a
