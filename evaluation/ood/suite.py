@@ -19,7 +19,7 @@ from typing import Any
 from rpf.actors.environment_loop import EpisodeResult, run_episode
 from rpf.actors.policy_actor import PolicyActor
 from rpf.common.config import RunConfig
-from rpf.evaluation.ood.cases import OODCase, builtin_cases, check_cases, load_cases
+from rpf.evaluation.ood.cases import OODCase, apply_events, builtin_cases, check_cases, load_cases
 from rpf.evaluation.outputs import write_csv, write_json
 from rpf.highway.env import HighwayEnv
 from rpf.highway.trajectory import ego_gaps, road_layout
@@ -40,9 +40,11 @@ def keep_lanes(ls: Any, indices: Iterable[int]) -> None:
 
 def run_case(env: HighwayEnv, case: OODCase, agent: PolicyActor, cfg: RunConfig,
              steps: int | None = None) -> EpisodeResult:
-    """One OOD case with one agent, recording Q, c_v and the world state every step."""
+    """One OOD case with one agent, recording Q, c_v and the world state every step; its scripted
+    events (a generated instance's braking or lane change) applied."""
     return run_episode(env, agent, scenario=case.scenario, max_steps=steps or case.steps, record_q=True,
-                       record_frames=True, after_reset=lambda: keep_lanes(env.sumo, case.lane_changes_off))
+                       record_frames=True, after_reset=lambda: keep_lanes(env.sumo, case.lane_changes_off),
+                       before_step=lambda t: apply_events(env.sumo, case, t))
 
 
 def case_report(case: OODCase, agent_name: str, res: EpisodeResult, cfg: RunConfig,
