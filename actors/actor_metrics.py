@@ -20,6 +20,7 @@ import numpy as np
 from rpf.actors.environment_loop import EpisodeResult
 from rpf.common.metric_names import ACTOR, NEAR_REASONS, Metric
 from rpf.common.metrics import BulkHistogram, ProcessMetrics
+from rpf.policy.rules import rule_label
 from rpf.policy.threshold import Threshold
 
 log = logging.getLogger(__name__)
@@ -95,7 +96,8 @@ class ActorMetrics:
             c.update({name: list(v) for name, v in self.tally.items()})
             c.update(near=dict(self.near), cv_nonfinite=self.cv_nonfinite, cv_above_safe=self.cv_above_safe,
                      c_v_safe=None if self.threshold is None else self.threshold.value,
-                     c_v_safe_source=None if self.threshold is None else self.threshold.source)
+                     c_v_safe_source=None if self.threshold is None else self.threshold.source,
+                     safe_rule=rule_label(None))
         c.update(returns=self.returns, lengths=self.lengths, cv=self.cv,
                  recent_steps_per_s=self.recent_steps_per_s())
         return c

@@ -60,6 +60,11 @@ def _threshold(s: dict) -> dict[str, float] | None:
     return None if value is None or not source else {source: value}
 
 
+def _named(key: str) -> Callable[[dict], dict[str, float] | None]:
+    """{s[key]: 1.0}: an info gauge whose label names what is in use; None while unnamed."""
+    return lambda s: {str(s[key]): 1.0} if s.get(key) else None
+
+
 def _since(time_key: str) -> Callable[[dict], float]:
     return lambda s: s["now"] - (s.get(time_key) or s["started"])
 
@@ -170,6 +175,8 @@ ACTOR = (
       "above the run's c_v_safe (rpf_actor_c_v_safe; non-finite ones included).", "cv_above_safe", ("actor",)),
     M("rpf_actor_c_v_safe", GAUGE, "The c_v_safe the actor counts against (the learner broadcasts the run's: "
       "source override, calibrated or paper).", _threshold, ("actor", "source")),
+    M("rpf_actor_safe_rule_info", GAUGE, "The safe rule the actor's c_v counts are read against: "
+      "kind/detector/fallback (policy/rules.rule_label); value 1.", _named("safe_rule"), ("actor", "rule")),
     M("rpf_actor_env_steps_total", COUNTER, "Environment steps.", "env_steps", ("actor",)),
     M("rpf_actor_env_steps_per_second", GAUGE, "Environment steps per second over the last ~10 s of episodes.",
       "recent_steps_per_s", ("actor",)),
@@ -209,6 +216,8 @@ EVAL = (
       "last greedy evaluation (evaluation/value_calibration.py; 1: calibrated).", "overestimation_ratio", _BY_POLICY),
     M("rpf_eval_q_above_bound_share", GAUGE, "Share of the members' Q of the chosen test actions above "
       "1/(1-gamma), the largest possible return.", "q_above_bound_share", _BY_POLICY),
+    M("rpf_eval_safe_rule_info", GAUGE, "The rule of the safe policy's evaluations: kind/detector/fallback "
+      "(policy/rules.rule_label); value 1.", _named("safe_rule"), ("rule",)),
     M("rpf_eval_c_v_safe_calibrated", GAUGE, "The last greedy evaluation's calibration: 2 x its mean c_v of the "
       "chosen action, to 2 significant digits (policy/threshold.py).", "c_v_safe_calibrated"),
     M("rpf_eval_duration_seconds", GAUGE, "Wall time of the last evaluation.", "wall_s", _BY_POLICY),

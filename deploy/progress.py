@@ -57,7 +57,8 @@ class SteadyRate:
 def progress_fields(st: dict, eta_s: float | None = None) -> dict[str, str]:
     """The live line: updates/s, stored transitions/s, env steps/s (episode-end granularity),
     recent return, collision share, median c_v of the chosen actions, the share of steps at or
-    above the run's c_v_safe, and that threshold with its source (policy/threshold.py); the ETA
+    above the run's c_v_safe, and the safe rule in use with that threshold and its source
+    (policy/rules.rule_label, policy/threshold.py); the ETA
     from the steady rate."""
     return {"upd/s": _fmt(st.get("updates_per_s"), ".0f"),
             "tr/s": _fmt(st.get("transitions_per_s"), ".0f"),
@@ -66,6 +67,7 @@ def progress_fields(st: dict, eta_s: float | None = None) -> dict[str, str]:
             "col": _fmt(st.get("recent_collision_share"), ".2f"),
             "cv": _fmt(st.get("recent_cv_median"), ".4f"),
             "cv>safe": _fmt(st.get("recent_cv_above_safe"), ".2f"),
-            "c_v_safe": "-" if st.get("c_v_safe") is None else f"{st['c_v_safe']:g} ({st.get('c_v_safe_source')})",
+            "safe": "-" if st.get("c_v_safe") is None else
+            f"{st.get('safe_rule', 'paper/cv/brake')} {st['c_v_safe']:g} ({st.get('c_v_safe_source')})",
             "ep": str(st.get("episodes", 0)),
             "eta": fmt_duration(eta_s)}

@@ -11,6 +11,7 @@ from rpf.common.metric_names import EVAL
 from rpf.common.metrics import ProcessMetrics
 from rpf.common.run_dir import RunDir
 from rpf.evaluation.outputs import read_history
+from rpf.policy.rules import rule_label
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +59,7 @@ class EvalMetrics:
             out["c_v_safe"] = {(p, self.sources[p]): v["c_v_safe"] for p, v in self.last.items()
                                if v["c_v_safe"] is not None and self.sources.get(p)}
             out["c_v_safe_calibrated"] = self.calibrated
+            out["safe_rule"] = rule_label(None)
             out["evaluations"] = dict(self.evaluations)
         return out
 

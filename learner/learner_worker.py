@@ -37,6 +37,7 @@ from rpf.learner.process import init_learner_process
 from rpf.learner.target_helper import TargetHelper
 from rpf.learner.target_helper import supported as target_helper_supported
 from rpf.learner.training_board import TrainingBoard
+from rpf.policy.rules import rule_label
 from rpf.policy.threshold import RunThreshold
 from rpf.replay.client import BatchIterator, replay_status
 from rpf.wire.keys import Keys
@@ -263,7 +264,8 @@ class LearnerWorker:
         s = asdict(self.c)
         s.update(self.rates)
         threshold = self.c_v_safe.current()
-        s.update(c_v_safe=threshold.value, c_v_safe_source=threshold.source, c_v_safe_detail=threshold.detail)
+        s.update(c_v_safe=threshold.value, c_v_safe_source=threshold.source, c_v_safe_detail=threshold.detail,
+                 safe_rule=rule_label(None))
         s.update(self.episodes.summary())
         s.update(shard=self.shard.index, shards=self.shard.count, members=[self.shard.lo, self.shard.hi])
         w = self.batches.wait_stats()

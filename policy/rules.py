@@ -67,6 +67,12 @@ class SafeRule:
         return f"{self.kind}/{self.detector}" + (f"+hyst{self.leave:g}x{self.hold}" if self.leave is not None else "")
 
 
+def rule_label(safe: SafeRule | None, fallback: str = "brake") -> str:
+    """<kind>/<detector>[+hyst]/<fallback> of a safe rule (None: the default, the paper's rule on
+    c_v): what metrics, TensorBoard, the progress line and the benchmark call the rule in use."""
+    return f"{(safe or SafeRule()).name}/{fallback}"
+
+
 @dataclass(frozen=True)
 class SafeState:
     """What a hysteresis rule carries from one decision to the next (a new episode starts calm)."""

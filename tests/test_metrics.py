@@ -37,7 +37,8 @@ from rpf.wire.transport import free_tcp_port
 
 REPO = Path(__file__).resolve().parents[1]
 needs_promtool = pytest.mark.skipif(PROMTOOL is None, reason=GET_PROMTOOL)
-LABELS = {"actor", "member", "reason", "side", "child", "policy", "source"}   # each with a bounded set of values
+LABELS = {"actor", "member", "reason", "side", "child", "policy", "source",
+          "rule"}   # each with a bounded set of values (rule: policy/rules.rule_label of a few candidates)
 
 
 def test_metric_tables_follow_prometheus_conventions_and_docs_list_them():
@@ -103,6 +104,7 @@ def test_actor_metrics_tally_episodes_by_member_and_pass_promtool():
     assert s[("rpf_actor_chosen_action_cv_nonfinite_total", actor)] == 1
     assert s[("rpf_actor_chosen_action_cv_above_safe_total", actor)] == 3          # 0.03 (at), inf, 2.0
     assert s[("rpf_actor_c_v_safe", (("actor", "3"), ("source", "calibrated")))] == 0.03   # not the K=1 one
+    assert s[("rpf_actor_safe_rule_info", (("actor", "3"), ("rule", "paper/cv/brake")))] == 1     # the rule in use
     assert s[("rpf_actor_episode_return_bucket", (("actor", "3"), ("le", "0.0")))] == 1
     assert ("rpf_actor_episode_return_sum", actor) not in s          # returns can be negative (OpenMetrics)
     assert s[("rpf_actor_episode_length_steps_sum", actor)] == 107

@@ -59,9 +59,10 @@ def test_progress_fields_before_and_after_data():
     f = progress_fields({"updates_per_s": 241.4, "transitions_per_s": 240.6, "env_steps_per_s": 250.2,
                          "recent_return": 31.25, "recent_collision_share": 0.2, "recent_cv_median": 0.01234,
                          "recent_cv_above_safe": 0.25, "episodes": 7, "c_v_safe": 0.098,
-                         "c_v_safe_source": "calibrated"})
+                         "c_v_safe_source": "calibrated", "safe_rule": "paper/cv/brake"})
     assert f == {"upd/s": "241", "tr/s": "241", "env/s": "250", "ret": "31.2", "col": "0.20",
-                 "cv": "0.0123", "cv>safe": "0.25", "c_v_safe": "0.098 (calibrated)", "ep": "7", "eta": "-"}
+                 "cv": "0.0123", "cv>safe": "0.25", "safe": "paper/cv/brake 0.098 (calibrated)", "ep": "7",
+                 "eta": "-"}
     assert progress_fields({}, 3 * 3600 + 125)["eta"] == "3h02m" and fmt_duration(75) == "1m15s"
 
 
