@@ -18,6 +18,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from rpf.evaluation.ood import detection_stats as ds
+
 BUDGET, RETURN_FLOOR, SAFETY_RATE = 0.001, 0.995, 0.03
 
 
@@ -83,6 +85,15 @@ def main(argv: list[str] | None = None) -> int:
     for r in table:
         print(f"| {r['policy']} | {r['collisions_caused_by_rule']} | {', '.join(r['more_than_a_baseline_on']) or '-'} "
               f"| {r['eligible']} | {r['in_distribution_ok']} | {r['safety_collisions']} | {r['safety_return']:.1f} |")
+    print("\nexact McNemar on the same instances, Holm over the safety families (reported, not a criterion):")
+    for seed, s in zip(args.pairs, summaries):
+        for ref in ("rpf_greedy", "dqn"):
+            for p in [r["policy"] for r in table]:
+                rows = [r for r in s["rows"] if r["policy"] == p and r["family"] in safety]
+                adjusted = ds.holm([r[f"mcnemar_p_vs_{ref}"] for r in rows])
+                cells = [f"{r['family']} {r[f'only_this_vs_{ref}']}:{r[f'only_{ref}']} p={a:.3g}"
+                         for r, a in zip(rows, adjusted)]
+                print(f"  {seed.name} {p} vs {ref}: " + "; ".join(cells))
     ranked = [r for r in table if r["eligible"] and r["in_distribution_ok"] and r["policy"] != "rpf_safe"]
     decision: dict[str, Any] = {"safety_families": safety, "table": table, "winner": None, "non_inferiority": []}
     if args.non_inferiority:

@@ -8,7 +8,9 @@ interval, each ensemble detector a paired bootstrap difference against the input
 and TPR at 1% and 5% in-distribution FPR is reported.  A conflict is warned of when the detector
 reached its threshold >= WARN_S before the first conflict (near collision or collision) at or after
 the novel element was observed.  Policies: collision (or off-road) rates with Wilson intervals,
-exact McNemar on the same instances against RPF greedy and DQN, Holm over the families.
+exact McNemar on the same instances against RPF greedy and DQN, and `*_holm` Holm-adjusted over all
+of this benchmark's families (more conservative than SPEC §6's Holm over the safety families,
+which results/safe_rule_decision.py applies: only it knows both seeds' safety families).
 """
 from __future__ import annotations
 
