@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from rpf.common.atomic import atomic_write
+from rpf.policy.rules import greedy_actions
 from rpf.policy.spaces import EGO, MASK, N_SLOTS, N_VEHICLE_FEATURES, OBS_DIM, SAFE_ACTION, VEHICLES
 from rpf.policy.threshold import file_sha256
 from rpf.policy.uncertainty import ensemble_stats
@@ -145,7 +146,7 @@ class _Batch:
     """One batch of decisions; shares mean, greedy and each detector's per-action values."""
 
     def __init__(self, q, obs, legal, fitted: Fitted | None, safe_action, *, offsets=None, input_range=None):
-        q = np.asarray(q, dtype=np.float64)
+        raw, q = q, np.asarray(q, dtype=np.float64)
         if q.ndim < 2 or 0 in q.shape[-2:]:
             raise ValueError(f"q must be [..., K, A] with K, A >= 1, got shape {q.shape}")
         self.q, self.batch, self.k, n = q, q.shape[:-2], q.shape[-2], q.shape[-1]
@@ -162,7 +163,7 @@ class _Batch:
         self.offsets = offsets or (fitted.offsets if fitted else None)
         self.input_range = input_range or (fitted.input_range if fitted else None)
         self.mean, self.std, self.c_v = ensemble_stats(q)
-        self.greedy = np.argmax(np.where(self.legal, self.mean, -np.inf), axis=-1)
+        self.greedy = greedy_actions(raw, self.legal)          # as choose_action takes it (q's own dtype)
         self._values: dict[str, np.ndarray] = {}
 
     def per_action(self, name: str) -> np.ndarray:

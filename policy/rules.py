@@ -93,6 +93,16 @@ class Decision:
     state: SafeState | None = None    # the safe rule's state after this decision (hysteresis)
 
 
+def greedy_actions(q: np.ndarray, legal: np.ndarray | None = None) -> np.ndarray:
+    """The greedy action of every state of q [..., K, A]: the argmax of the ensemble mean over the
+    legal actions (legal [..., A]; None: all), ties to the lowest index, the mean taken in q's own
+    dtype.  The one definition: choose_action, the detectors and the benchmark all call it."""
+    mean = np.asarray(q).mean(axis=-2)
+    if legal is not None:
+        mean = np.where(legal, mean, -np.inf)
+    return np.argmax(mean, axis=-1)
+
+
 def epsilon(step: int, cfg: AgentConfig) -> float:
     """DQN exploration rate: linear from eps_start to eps_end over eps_decay_steps, then flat."""
     if step < 0:
@@ -120,7 +130,7 @@ def choose_action(q: np.ndarray, rule: str, *, member: int = 0, eps: float = 0.0
     def best(scores: np.ndarray, allowed: np.ndarray = legal) -> int:
         return int(np.argmax(np.where(allowed, scores, -np.inf)))
 
-    greedy = best(q.mean(axis=0))
+    greedy = int(greedy_actions(q, legal))
     fell_back = False
     if rule == "member":
         if not 0 <= member < q.shape[0]:

@@ -29,7 +29,7 @@ from rpf.evaluation.outputs import write_json
 from rpf.policy.budget import RecordedDecision, theta_at_budget
 from rpf.policy.detectors import DETECTORS, legal_and_safe, per_action, scores
 from rpf.policy.legal_actions import canonical
-from rpf.policy.rules import SafeRule
+from rpf.policy.rules import SafeRule, greedy_actions
 from rpf.policy.spaces import SAFE_ACTION
 
 WINDOW = 10                      # decisions per episode window (1 s each)
@@ -51,8 +51,7 @@ def budget_rules(calibration: Path, fitted, lanes: int | None, candidates, budge
     q, obs, episode = a["q"], a["obs"], a["episode"]
     canon = _canon(obs, lanes)
     legal, a_safe = (None, SAFE_ACTION) if canon is None else legal_and_safe(canon)
-    mean = q.mean(axis=1)
-    greedy = np.argmax(np.where(a["legal"], mean, -np.inf), axis=-1)
+    greedy = greedy_actions(q, a["legal"])
     out = []
     for kind, detector, hyst in candidates:
         u = per_action(detector, q, obs, legal, fitted, safe_action=a_safe)
