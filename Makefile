@@ -25,14 +25,16 @@ reproduce: $(STAMP)
 	$(BIN)/rpf-reproduce $(ARGS)
 
 # the whole suite; first the Debian tools its tests use, where root and apt allow (else they skip, named)
+# Two workers, a test file each at a time (--dist loadfile): most slow tests wait on processes they
+# started rather than compute, so two share the 2 cores well (docs/testing.md); PYTEST_ARGS=-n0: serial.
 test: $(STAMP)
 	tests/install_tools.sh
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -n 2 --dist loadfile $(PYTEST_ARGS)
 
 # the edit-test loop: everything but the tests marked slow (multi-process runs, chaos, netns, outage,
 # end-to-end, the shipped results)
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -m "not slow" -n 2 --dist loadfile $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
