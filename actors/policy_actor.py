@@ -14,9 +14,10 @@ from collections.abc import Callable
 import numpy as np
 
 from rpf.actors.core import Adder, VariableClient
-from rpf.common.config import AgentConfig
+from rpf.common.config import AgentConfig, EnvConfig
 from rpf.policy import ActingNetwork, Decision, check_rule_fits, choose_action, epsilon
 from rpf.policy.detectors import Fitted, legal_and_safe, per_action
+from rpf.policy.fallbacks import fallback_action
 from rpf.policy.legal_actions import canonical
 from rpf.policy.rules import SafeRule, SafeState
 from rpf.policy.spaces import SAFE_ACTION
@@ -40,7 +41,7 @@ class PolicyActor:
                  rng: np.random.Generator | None = None, adder: Adder | None = None,
                  variable_client: VariableClient | None = None, c_v_safe: float | Threshold | None = None,
                  name: str = "", legal_lanes: int | None = None, safe_rule: SafeRule | None = None,
-                 detectors: Fitted | None = None):
+                 detectors: Fitted | None = None, env_cfg: EnvConfig | None = None):
         self.expect = None if cfg is None else (cfg.k, float(np.float32(cfg.beta)))   # (K, beta) weights must have
         self.cfg = cfg or AgentConfig()
         self.rule = rule
@@ -58,7 +59,9 @@ class PolicyActor:
             raise ValueError(f"a safe rule ({safe_rule.name}) needs rule 'safe', not {rule!r}")
         if safe_rule is not None and safe_rule.detector in NEEDS_FIT and detectors is None:
             raise ValueError(f"detector {safe_rule.detector!r} needs constants fitted for the model (detectors=)")
-        self.safe_rule, self.detectors = safe_rule, detectors
+        if safe_rule is not None and safe_rule.fallback != "brake" and env_cfg is None:
+            raise ValueError(f"the {safe_rule.fallback} fallback needs the env's constants (env_cfg=)")
+        self.safe_rule, self.detectors, self.env_cfg = safe_rule, detectors, env_cfg
         self._safe_state = SafeState()
         self.version = -1          # version of the weights acted with (set by the variable client)
         self.member = 0            # the episode's member (rule "member")
@@ -105,12 +108,13 @@ class PolicyActor:
             q = self.net.q_values(obs)                  # evaluation: nothing is stored
         eps = epsilon(max(self.global_steps, self.env_steps), self.cfg) if self.rule == "epsilon" else 0.0
         canon = None if self.legal_lanes is None else canonical(obs, self.legal_lanes)
-        u = None
+        u = fb = None
         if self.safe_rule is not None:
             legal, a_safe = (None, SAFE_ACTION) if canon is None else legal_and_safe(canon)
             u = per_action(self.safe_rule.detector, q, obs, legal, self.detectors, safe_action=a_safe)
+            fb = fallback_action(self.safe_rule.fallback, obs, self.env_cfg, canon)
         d = choose_action(q, self.rule, member=self.member, eps=eps, rng=self.rng, c_v_safe=self.c_v_safe,
-                          canon=canon, safe=self.safe_rule, u=u, state=self._safe_state)
+                          canon=canon, safe=self.safe_rule, u=u, state=self._safe_state, fallback_action=fb)
         if d.state is not None:
             self._safe_state = d.state
         return d

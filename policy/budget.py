@@ -26,6 +26,7 @@ class RecordedDecision:
     q: np.ndarray
     u: np.ndarray
     canon: np.ndarray | None = None
+    fallback: int | None = None       # the rule's fallback action here (policy/fallbacks.py; None: brake)
 
 
 def departure_share(rule: SafeRule, episodes: Sequence[Sequence[RecordedDecision]]) -> float:
@@ -35,7 +36,7 @@ def departure_share(rule: SafeRule, episodes: Sequence[Sequence[RecordedDecision
     for episode in episodes:
         state = SafeState()
         for d in episode:
-            out = choose_action(d.q, "safe", safe=rule, u=d.u, canon=d.canon, state=state)
+            out = choose_action(d.q, "safe", safe=rule, u=d.u, canon=d.canon, state=state, fallback_action=d.fallback)
             state = out.state
             departed += out.action != out.greedy
             n += 1

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rpf.common.config import AgentConfig
+from rpf.policy.fallbacks import FALLBACKS
 from rpf.policy.spaces import SAFE_ACTION
 from rpf.policy.uncertainty import ensemble_stats
 
@@ -48,8 +49,11 @@ class SafeRule:
     detector: str = "cv"
     leave: float | None = None
     hold: int = 0
+    fallback: str = "brake"           # policy/fallbacks.FALLBACKS
 
     def __post_init__(self) -> None:
+        if self.fallback not in FALLBACKS:
+            raise ValueError(f"fallback must be one of {FALLBACKS}, got {self.fallback!r}")
         if self.kind not in SAFE_KINDS:
             raise ValueError(f"safe rule kind must be one of {SAFE_KINDS}, got {self.kind!r}")
         if isinstance(self.theta, bool) or not (math.isfinite(self.theta) and self.theta > 0):
@@ -67,10 +71,12 @@ class SafeRule:
         return f"{self.kind}/{self.detector}" + (f"+hyst{self.leave:g}x{self.hold}" if self.leave is not None else "")
 
 
-def rule_label(safe: SafeRule | None, fallback: str = "brake") -> str:
+def rule_label(safe: SafeRule | None) -> str:
     """<kind>/<detector>[+hyst]/<fallback> of a safe rule (None: the default, the paper's rule on
-    c_v): what metrics, TensorBoard, the progress line and the benchmark call the rule in use."""
-    return f"{(safe or SafeRule()).name}/{fallback}"
+    c_v with the brake fallback): what metrics, TensorBoard, the progress line and the benchmark
+    call the rule in use."""
+    safe = safe or SafeRule()
+    return f"{safe.name}/{safe.fallback}"
 
 
 @dataclass(frozen=True)
@@ -114,12 +120,13 @@ def epsilon(step: int, cfg: AgentConfig) -> float:
 def choose_action(q: np.ndarray, rule: str, *, member: int = 0, eps: float = 0.0,
                   rng: np.random.Generator | None = None, c_v_safe: float | None = None,
                   canon: np.ndarray | None = None, safe: SafeRule | None = None, u: np.ndarray | None = None,
-                  state: SafeState | None = None) -> Decision:
+                  state: SafeState | None = None, fallback_action: int | None = None) -> Decision:
     """The action of `rule` (ACTION_RULES) from Q [K, A], among the legal actions of `canon` [A]
     (an action is legal when it is its own equivalent; None: all are).  Ties go to the lowest index.
     "safe" follows `safe` (None: the paper's rule at c_v_safe) on the uncertainty `u` [A] of its
-    detector (None: c_v of q); its fallback is a_safe's legal equivalent; `state` is the previous
-    decision's Decision.state (hysteresis; None: calm)."""
+    detector (None: c_v of q); its fallback is a_safe's legal equivalent, or `fallback_action`, the
+    action of the rule's own fallback in this state (policy/fallbacks.fallback_action; needed for
+    any but brake); `state` is the previous decision's Decision.state (hysteresis; None: calm)."""
     q = np.asarray(q)
     n_actions = q.shape[-1]
     if canon is None:
@@ -149,6 +156,10 @@ def choose_action(q: np.ndarray, rule: str, *, member: int = 0, eps: float = 0.0
             if c_v_safe is None:
                 raise ValueError("the safe rule needs a threshold c_v_safe or a SafeRule")
             safe = SafeRule("paper", float(c_v_safe))
+        if fallback_action is not None:
+            fallback = int(fallback_action)
+        elif safe.fallback != "brake":
+            raise ValueError(f"the {safe.fallback} fallback needs its action in this state (fallback_action=)")
         mean = q.mean(axis=0)
         if u is None:
             u = ensemble_stats(q)[2]

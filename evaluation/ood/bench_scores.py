@@ -22,14 +22,16 @@ from typing import Any
 
 import numpy as np
 
+from rpf.common.config import EnvConfig
 from rpf.evaluation.ood import detection_stats as ds
 from rpf.evaluation.ood import stats as st
 from rpf.evaluation.ood.families import ALL_FAMILIES
 from rpf.evaluation.outputs import write_json
 from rpf.policy.budget import RecordedDecision, theta_at_budget
 from rpf.policy.detectors import DETECTORS, legal_and_safe, per_action, scores
+from rpf.policy.fallbacks import fallback_action
 from rpf.policy.legal_actions import canonical
-from rpf.policy.rules import SafeRule, greedy_actions
+from rpf.policy.rules import SafeRule, greedy_actions, rule_label
 from rpf.policy.spaces import SAFE_ACTION
 
 WINDOW = 10                      # decisions per episode window (1 s each)
@@ -42,9 +44,11 @@ def _canon(obs: np.ndarray, lanes: int | None) -> np.ndarray | None:
     return None if lanes is None else canonical(obs, lanes)
 
 
-def budget_rules(calibration: Path, fitted, lanes: int | None, candidates, budget: float) -> list[SafeRule]:
-    """Each candidate (kind, detector, hysteresis) with theta set to `budget` on the calibration
-    episodes' recorded decisions (policy/budget.theta_at_budget: the rule itself, run over them)."""
+def budget_rules(calibration: Path, fitted, lanes: int | None, candidates, budget: float,
+                 env: EnvConfig) -> list[SafeRule]:
+    """Each candidate (kind, detector, hysteresis, fallback) with theta set to `budget` on the
+    calibration episodes' recorded decisions (policy/budget.theta_at_budget: the rule itself, run
+    over them, its fallback's action computed in each state)."""
     from rpf.evaluation.ood.benchmark import candidate_rule, load_work
 
     *_, a = load_work(calibration)
@@ -52,25 +56,26 @@ def budget_rules(calibration: Path, fitted, lanes: int | None, candidates, budge
     canon = _canon(obs, lanes)
     legal, a_safe = (None, SAFE_ACTION) if canon is None else legal_and_safe(canon)
     greedy = greedy_actions(q, a["legal"])
+    n = len(q)
     out = []
-    for kind, detector, hyst in candidates:
+    for kind, detector, hyst, fallback in candidates:
         u = per_action(detector, q, obs, legal, fitted, safe_action=a_safe)
+        fb = np.array([fallback_action(fallback, obs[i], env, None if canon is None else canon[i]) for i in range(n)])
         eps: dict[int, list[RecordedDecision]] = {}
-        for i in range(len(q)):
+        for i in range(n):
             c = None if canon is None else canon[i]
-            eps.setdefault(int(episode[i]), []).append(RecordedDecision(q[i], u[i], c))
+            eps.setdefault(int(episode[i]), []).append(RecordedDecision(q[i], u[i], c, int(fb[i])))
         if kind == "lcb":
-            fb = np.full(len(q), SAFE_ACTION) if canon is None else canon[:, SAFE_ACTION]
-            d = q[np.arange(len(q)), :, greedy] - q[np.arange(len(q)), :, fb]
+            d = q[np.arange(n), :, greedy] - q[np.arange(n), :, fb]
             with np.errstate(divide="ignore", invalid="ignore"):
                 z = d.mean(axis=1) / d.std(axis=1)
             values = z[np.isfinite(z) & (z > 0)]
         else:
-            values = u[np.arange(len(q)), greedy]
+            values = u[np.arange(n), greedy]
             values = values[np.isfinite(values) & (values > 0)]
         values = np.unique(np.concatenate([values, np.nextafter(values, np.inf), np.nextafter(values, 0)]))
-        theta, _ = theta_at_budget(candidate_rule(kind, detector, hyst), list(eps.values()), budget, values)
-        out.append(candidate_rule(kind, detector, hyst, theta))
+        theta, _ = theta_at_budget(candidate_rule(kind, detector, hyst, fallback), list(eps.values()), budget, values)
+        out.append(candidate_rule(kind, detector, hyst, fallback, theta))
     return out
 
 
@@ -166,7 +171,7 @@ def summarise(bench, out: Path, groups: dict) -> dict[str, Any]:
     for path in sorted(work_dir.glob("*.json")):
         group, policy, rows, arrays = load_work(path)
         by.setdefault(group, {})[policy] = (rows, arrays)
-    rules = {f"rpf_safe:{SafeRule(**r).name}/brake": SafeRule(**r)
+    rules = {f"rpf_safe:{rule_label(SafeRule(**r))}": SafeRule(**r)
              for r in json.loads((out / "rules.json").read_text())}
     rows, det_rows = [], []
     for f in [*ALL_FAMILIES, "negatives"]:

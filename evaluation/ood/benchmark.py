@@ -48,16 +48,20 @@ from rpf.evaluation.outputs import json_ready
 from rpf.highway.env import HighwayEnv
 from rpf.highway.episode_seeds import TEST_SEEDS
 from rpf.policy.acting_checkpoint import read_acting_checkpoint
-from rpf.policy.rules import SafeRule
+from rpf.policy.rules import SafeRule, rule_label
 from rpf.policy.threshold import Threshold, resolve
 
 log = logging.getLogger(__name__)
 NEGATIVE_SEED_BASE = 3_000_000          # training seeds are < 1,000,000, test seeds 1,000,000 ..
 BUDGET = 0.001                          # a candidate may depart from greedy on <= 0.1% of decisions
-# The candidates, fixed in SPEC §6 before the runs: (kind, detector, hysteresis (leave, hold) or None)
-CANDIDATES: tuple[tuple[str, str, tuple[float, int] | None], ...] = (
-    ("paper", "cv", None), ("gate", "cv", None), ("gate", "std_offset", None), ("gate", "combined", None),
-    ("lcb", "std_d", None), ("gate", "combined", (0.5, 3)))
+# The candidates, fixed in SPEC §6 before the runs: (kind, detector, hysteresis (leave, hold) or None,
+# fallback); the first registration's six (bench seed 10) with `brake`, the second's (bench seed 11)
+# add the `follow` fallback (policy/fallbacks.py)
+CANDIDATES: tuple[tuple[str, str, tuple[float, int] | None, str], ...] = (
+    ("paper", "cv", None, "brake"), ("gate", "cv", None, "brake"), ("gate", "std_offset", None, "brake"),
+    ("gate", "combined", None, "brake"), ("lcb", "std_d", None, "brake"), ("gate", "combined", (0.5, 3), "brake"),
+    ("gate", "cv", None, "follow"), ("gate", "std_offset", None, "follow"), ("paper", "cv", None, "follow"))
+FIRST_REGISTRATION_SEED = 10          # its candidates were the first six: a run at that seed runs only them
 TWIN_POLICIES = ("dqn", "rpf_greedy", "sumo_driver")
 RECORDED = "rpf_greedy"
 
@@ -70,13 +74,20 @@ class Item:
     seed: int | None = None
 
 
-def candidate_rule(kind: str, detector: str, hysteresis: tuple[float, int] | None, theta: float = 1.0) -> SafeRule:
+def candidate_rule(kind: str, detector: str, hysteresis: tuple[float, int] | None, fallback: str = "brake",
+                   theta: float = 1.0) -> SafeRule:
     leave, hold = hysteresis if hysteresis else (None, 0)
-    return SafeRule(kind, theta, detector, leave, hold)
+    return SafeRule(kind, theta, detector, leave, hold, fallback)
 
 
-def policy_name(rule: SafeRule, fallback: str = "brake") -> str:
-    return f"rpf_safe:{rule.name}/{fallback}"
+def candidates_for(bench_seed: int) -> tuple[tuple[str, str, tuple[float, int] | None, str], ...]:
+    """The candidates a run at `bench_seed` evaluates: the first registration's six at its seed (so
+    that its committed results regenerate), every registered one elsewhere."""
+    return CANDIDATES[:6] if bench_seed == FIRST_REGISTRATION_SEED else CANDIDATES
+
+
+def policy_name(rule: SafeRule) -> str:
+    return f"rpf_safe:{rule_label(rule)}"
 
 
 def novel_ids(case: OODCase) -> list[str]:
@@ -169,7 +180,7 @@ class Benchmark:
     def candidate_policies(self, rules: list[SafeRule], fitted) -> dict[str, Any]:
         a, rpf = self.cfg.agent, self.rpf
         return {policy_name(r): PolicyActor(rpf.net, "safe", a, c_v_safe=self.threshold, legal_lanes=rpf.legal_lanes,
-                                            safe_rule=r, detectors=fitted) for r in rules}
+                                            safe_rule=r, detectors=fitted, env_cfg=self.cfg.env) for r in rules}
 
     # ---------------------------------------------------------------- running
     def rollouts(self, env: HighwayEnv, actor: Any, items: list[Item], record: bool, stop: ShutdownFlag,
@@ -257,7 +268,8 @@ def run(bench: Benchmark, out: Path, stop: ShutdownFlag, progress: bool = True) 
         groups = bench.items(env, out)
     finally:
         env.close()
-    per_group = {g: len(TWIN_POLICIES) if g.endswith("_twin") else 4 + len(CANDIDATES) for g in groups}
+    candidates = candidates_for(bench.seed)
+    per_group = {g: len(TWIN_POLICIES) if g.endswith("_twin") else 4 + len(candidates) for g in groups}
     total = sum(len(groups[g]) * k for g, k in per_group.items() if g != "calibration")
     bar = None
     if progress:
@@ -289,7 +301,8 @@ def run(bench: Benchmark, out: Path, stop: ShutdownFlag, progress: bool = True) 
                     *_, arrays = load_work(calibration)
                     fitted = fit_detectors(arrays["q"], arrays["obs"], arrays["legal"])
                     write_detectors(bench.rpf.path, fitted)
-                rules = bench_scores.budget_rules(calibration, fitted, bench.rpf.legal_lanes, CANDIDATES, BUDGET)
+                rules = bench_scores.budget_rules(calibration, fitted, bench.rpf.legal_lanes, candidates, BUDGET,
+                                                  bench.cfg.env)
                 (out / "rules.json").write_text(json.dumps([dataclasses.asdict(r) for r in rules], indent=1) + "\n")
                 policies.update(bench.candidate_policies(rules, fitted))
             for group in groups:
