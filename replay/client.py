@@ -189,7 +189,7 @@ class BatchIterator:
     def __init__(self, transport: Transport, cfg: RunConfig, prefetch: int | None = None,
                  learner_id: str | None = None, credit_period_s: float = 0.5, writable: bool = True,
                  shared_memory: bool = True, zero_copy: bool = False, start_updates: int = -1,
-                 epoch: int = 0):
+                 epoch: int = 0, on_slot: Callable[[int, int], None] | None = None):
         self.learner_id = learner_id or f"learner-{secrets.token_hex(4)}"
         self.prefetch = int(prefetch or cfg.replay.prefetch)
         if not 1 <= self.prefetch <= 1023:
@@ -212,7 +212,8 @@ class BatchIterator:
         self.last_slot: int | None = None             # its shared-memory slot (None: came over Zenoh)
         # called as on_slot(slot, batch_seq) on the Zenoh thread when a batch is announced in a slot
         # (the learner's target helper starts on it: learner/target_helper.py)
-        self.on_slot: Callable[[int, int], None] | None = None
+        # (given here, it sees the first announcement too: the subscription starts below)
+        self.on_slot: Callable[[int, int], None] | None = on_slot
         self.wait_s_total = 0.0
         self._waits: collections.deque[float] = collections.deque(maxlen=10_000)
         self._closed = threading.Event()

@@ -7,6 +7,15 @@ skipped test is named with that reason, so `make test` never quietly tests less 
 """
 from __future__ import annotations
 
+import os
+
+# Each pytest-xdist worker (make test runs two) draws its free ports from a range of its own
+# (wire/transport.free_tcp_port), below the kernel's ephemeral ports: no two workers' runs meet.
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER", "")
+if _WORKER.startswith("gw") and _WORKER[2:].isdigit():
+    _lo = 20000 + 2000 * int(_WORKER[2:])
+    os.environ.setdefault("RPF_PORT_RANGE", f"{_lo}-{_lo + 2000}")
+
 ENABLE = {          # a skip reason's subject -> the command that enables the test
     "promtool": "sudo tests/install_tools.sh   (Debian's prometheus: server and promtool)",
     "prometheus": "sudo tests/install_tools.sh   (Debian's prometheus: server and promtool)",

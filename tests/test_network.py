@@ -171,3 +171,16 @@ def test_bad_shapes_are_named():
         net.views(torch.zeros(5), K)
     with pytest.raises(ValueError, match="must be"):
         net.forward_shared(p, torch.zeros(OBS_DIM))
+
+
+def test_free_ports_come_from_the_workers_range_and_do_not_repeat(monkeypatch):
+    """make test's two workers draw ports from ranges of their own (tests/conftest.py)."""
+    from rpf.wire import transport
+
+    monkeypatch.setenv(transport.PORT_RANGE_ENV, "21500-21510")
+    monkeypatch.setattr(transport, "_next_port", {})
+    ports = [transport.free_tcp_port() for _ in range(6)]
+    assert len(set(ports)) == 6 and all(21500 <= p < 21510 for p in ports)
+    monkeypatch.setenv(transport.PORT_RANGE_ENV, "80-70")
+    with pytest.raises(ValueError, match="RPF_PORT_RANGE"):
+        transport.free_tcp_port()

@@ -560,8 +560,7 @@ def test_shared_memory_batches_come_in_runs_of_slots_each_checked(running):
     t = client()
     _fill(t, cfg, 12)
     seen = []
-    it = BatchIterator(t, cfg, prefetch=16, shared_memory=True)
-    it.on_slot = lambda slot, seq: seen.append(seq)
+    it = BatchIterator(t, cfg, prefetch=16, shared_memory=True, on_slot=lambda slot, seq: seen.append(seq))
     got = [it.next(timeout=10) for _ in range(300)]
     assert all(b is not None for b in got)
     st = replay_status(client(), cfg)

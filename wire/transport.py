@@ -29,11 +29,42 @@ log = logging.getLogger(__name__)
 ROLES = ("replay", "learner", "actor", "client")
 
 
+PORT_RANGE_ENV = "RPF_PORT_RANGE"
+_next_port: dict[tuple[int, int], int] = {}
+
+
 def free_tcp_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that was free a moment ago (for tests: bind-then-release)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
+    """A TCP port that was free a moment ago (for tests: bind-then-release).
+
+    With RPF_PORT_RANGE=LO-HI set (tests/conftest.py gives each pytest-xdist worker its own range,
+    below the kernel's ephemeral ports), the next free port of that range, from a random start per
+    process: the kernel hands a port just released by one process to the next that asks, so two
+    workers choosing at once could otherwise get the same one."""
+    spec = os.environ.get(PORT_RANGE_ENV)
+    if not spec:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.bind((host, 0))
+            return int(s.getsockname()[1])
+    lo, hi = _port_range(spec)
+    key = (lo, hi)
+    port = _next_port.get(key, lo + int.from_bytes(os.urandom(2), "little") % (hi - lo))
+    for _ in range(hi - lo):
+        candidate, port = port, lo + (port + 1 - lo) % (hi - lo)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind((host, candidate))
+            except OSError:
+                continue
+        _next_port[key] = port
+        return candidate
+    raise OSError(f"{PORT_RANGE_ENV}={spec}: no free port in the range")
+
+
+def _port_range(spec: str) -> tuple[int, int]:
+    m = re.fullmatch(r"(\d+)-(\d+)", spec.strip())
+    if not m or not 1024 <= int(m.group(1)) < int(m.group(2)) <= 65536:
+        raise ValueError(f"{PORT_RANGE_ENV} must be LO-HI with 1024 <= LO < HI <= 65536, got {spec!r}")
+    return int(m.group(1)), int(m.group(2))
 
 
 def tcp_endpoint(port: int, host: str = "127.0.0.1") -> str:
