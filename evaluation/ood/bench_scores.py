@@ -113,12 +113,13 @@ def _warned(rows, arrays, step_scores: np.ndarray, theta: float, starts: list[in
     return warned / conflicts if conflicts else math.nan
 
 
-def detector_rows(family: str, work: dict, fitted, lanes, dt: float) -> list[dict[str, Any]]:
+def detector_rows(family: str, work: dict, step_scores: dict) -> list[dict[str, Any]]:
     """A row per detector: AUROC (vs negatives and vs twins) with intervals, TPR at FPR, the paired
-    difference to the input-range baseline."""
+    difference to the input-range baseline.  `step_scores`: group -> detector -> RPF greedy's
+    recorded steps' scores (_step_scores, computed once per group)."""
     (nr, na), (tr, ta), (gr, ga) = work[family], work[f"{family}_twin"], work["negatives"]
     starts = _starts(nr)
-    novel_s, twin_s, neg_s = (_step_scores(a, fitted, lanes) for a in (na, ta, ga))
+    novel_s, twin_s, neg_s = (step_scores[g] for g in (family, f"{family}_twin", "negatives"))
     win = {d: (_episode_windows(na, novel_s[d], starts, len(nr)), _episode_windows(ta, twin_s[d], starts, len(tr)),
                _episode_windows(ga, neg_s[d], [0] * len(gr), len(gr))) for d in DETECTORS}
     rows = []
@@ -173,11 +174,13 @@ def summarise(bench, out: Path, groups: dict) -> dict[str, Any]:
         by.setdefault(group, {})[policy] = (rows, arrays)
     rules = {f"rpf_safe:{rule_label(SafeRule(**r))}": SafeRule(**r)
              for r in json.loads((out / "rules.json").read_text())}
+    step = {g: _step_scores(w["rpf_greedy"][1], fitted, lanes) for g, w in by.items()
+            if g != "calibration" and "rpf_greedy" in w}
     rows, det_rows = [], []
     for f in [*ALL_FAMILIES, "negatives"]:
         prow = policy_rows(f, {p: w[0] for p, w in by[f].items()})
         if f != "negatives":
-            drows = detector_rows(f, {g: by[g]["rpf_greedy"] for g in (f, f"{f}_twin", "negatives")}, fitted, lanes, dt)
+            drows = detector_rows(f, {g: by[g]["rpf_greedy"] for g in (f, f"{f}_twin", "negatives")}, step)
             det_rows += drows
             det = {r["detector"]: r for r in drows}
             nr, na = by[f]["rpf_greedy"]
@@ -192,8 +195,7 @@ def summarise(bench, out: Path, groups: dict) -> dict[str, Any]:
                                              "tpr_at_1pct_fpr", "tpr_at_5pct_fpr")}, detector=rule.detector,
                            theta=rule.theta)
                 if rule.kind != "lcb":
-                    row["warned_share"] = _warned(nr, na, _step_scores(na, fitted, lanes)[rule.detector], rule.theta,
-                                                  starts, dt)
+                    row["warned_share"] = _warned(nr, na, step[f][rule.detector], rule.theta, starts, dt)
         rows += prow
     for ref in ("rpf_greedy", "dqn"):                                # Holm over the families, per policy
         for p in {r["policy"] for r in rows}:

@@ -110,9 +110,9 @@ def step_row(res: EpisodeResult, seen: list[bool]) -> dict[str, Any]:
 
 def _arrays(res: EpisodeResult) -> dict[str, np.ndarray]:
     s = res.steps
+    # a greedy actor's candidates are the legal actions (policy/rules.choose_action)
     return {"q": np.stack([x.q_all for x in s]).astype(np.float32), "obs": np.stack([x.obs for x in s]),
-            "legal": np.array([[not math.isnan(c) for c in x.cv] for x in s], dtype=bool)
-            if s and s[0].cv is not None else np.ones((len(s), 10), bool),
+            "legal": np.array([x.candidates for x in s], dtype=bool),
             "action": np.array([x.action for x in s], np.int8)}
 
 
