@@ -160,7 +160,14 @@ class ActorConfig:
 @dataclass
 class LearnerConfig:
     total_transitions: int = 5_000_000
-    broadcast_every: int = 100              # updates between weight broadcasts
+    broadcast_every: int = 100              # transitions' worth of updates between weight broadcasts
+                                            # (update_every = 1: updates)
+    # one update per n inserted transitions, on a batch n x agent.batch_size per member: the samples
+    # drawn per transition (the replay ratio) stay, the target sync and the broadcasts stay every
+    # as many transitions, and an update's fixed cost is paid once per n (update_plan; docs/training.md)
+    update_every: int = 1
+    device: str = "cpu"                     # "cpu": the fast path; "cuda" or "cuda:<i>": the torch path
+                                            # on that GPU (learner/device_update.py)
     checkpoint_every: int = 50_000          # transitions between checkpoints
     target_helper: bool = True              # a helper process runs the target pass ahead (needs the
                                             # shared-memory batches of a co-located replay, x86-64,
@@ -337,6 +344,28 @@ def replay_entropy(run_seed: int) -> list[int]:
     return [REPLAY_STREAM, int(run_seed)]
 
 
+@dataclass(frozen=True)
+class UpdatePlan:
+    """The per-update settings as `learner.update_every = n` makes them (n = 1: the config's own).
+    Why one place: replay samples the batch and limits updates, the learner syncs its target and
+    broadcasts, and all four must agree, or the replay ratio silently changes."""
+    batch_size: int              # per member per update: agent.batch_size * n
+    updates_per_insert: float    # the rate limiter's ratio: replay.samples_per_insert / n (<= 0: no limit)
+    target_update_period: int    # updates between target syncs: agent.target_update_period / n
+    broadcast_every: int         # updates between broadcasts: ceil(learner.broadcast_every / n)
+
+
+def update_plan(cfg: RunConfig) -> UpdatePlan:
+    n = cfg.learner.update_every
+    spi = cfg.replay.samples_per_insert
+    return UpdatePlan(batch_size=cfg.agent.batch_size * n, updates_per_insert=spi / n if spi > 0 else spi,
+                      target_update_period=cfg.agent.target_update_period // n,
+                      broadcast_every=-(-cfg.learner.broadcast_every // n))
+
+
+DEVICE_PATTERN = re.compile(r"cpu|cuda(:[0-9]+)?")
+
+
 def membership_p(cfg: RunConfig) -> float:
     """The probability that a transition joins each member's data: replay.p_add for RPF's
     bootstrap; 1 for the DQN baseline, whose plain replay memory holds every transition (SPEC §5)."""
@@ -383,8 +412,18 @@ def validate(cfg: RunConfig) -> None:
     _check_agent_numbers(cfg.agent)
     if not 0.0 < cfg.replay.p_add <= 1.0:
         raise ConfigError(f"replay.p_add must be in (0, 1], got {cfg.replay.p_add}")
-    if cfg.replay.capacity < cfg.agent.batch_size:
-        raise ConfigError(f"replay.capacity {cfg.replay.capacity} < batch size {cfg.agent.batch_size}")
+    n = cfg.learner.update_every
+    if n < 1:
+        raise ConfigError(f"learner.update_every must be >= 1 transition per update, got {n}")
+    if cfg.agent.target_update_period % n:
+        raise ConfigError(f"learner.update_every = {n} must divide agent.target_update_period "
+                          f"({cfg.agent.target_update_period}): the target syncs every as many transitions")
+    if cfg.learner.broadcast_every < 1:
+        raise ConfigError(f"learner.broadcast_every must be >= 1, got {cfg.learner.broadcast_every}")
+    if not DEVICE_PATTERN.fullmatch(cfg.learner.device):
+        raise ConfigError(f"learner.device: expected 'cpu', 'cuda' or 'cuda:<index>', got {cfg.learner.device!r}")
+    if cfg.replay.capacity < cfg.agent.batch_size * n:
+        raise ConfigError(f"replay.capacity {cfg.replay.capacity} < batch size {cfg.agent.batch_size * n}")
     if not (cfg.agent.c_v_safe >= 0 and cfg.agent.c_v_safe < float("inf")):
         raise ConfigError(f"agent.c_v_safe must be 0 (the model's calibrated threshold) or a positive number, "
                           f"got {cfg.agent.c_v_safe}")

@@ -54,6 +54,7 @@ import torch
 from rpf.common.config import ALGOS, AgentConfig
 from rpf.learner import adam_step, losses
 from rpf.learner import network as net
+from rpf.learner.device_update import DeviceUpdate
 from rpf.learner.fast_pass import MemberPass, Weights
 from rpf.policy import acting_state, spaces
 from rpf.policy.legal_actions import legal
@@ -74,11 +75,15 @@ class UpdateStats:
 class EnsembleAgent:
     """Online, target and prior stacked networks for cfg.k members, and the Double-DQN update."""
 
-    def __init__(self, cfg: AgentConfig, seed: int = 0, n_lanes: int = 3, shard: Shard | None = None):
+    def __init__(self, cfg: AgentConfig, seed: int = 0, n_lanes: int = 3, shard: Shard | None = None,
+                 device: str = "cpu", torch_path: bool = False):
         """`seed`: the initialisation's torch seed (common/config.agent_seed of the run seed).
         `n_lanes`: the road's (env.n_lanes), for the legal actions of s' (agent.legal_actions).
         `shard`: a learner shard's members only (wire/shards.py), drawn as the whole ensemble's
-        init and sliced, so that every member starts as it would unsharded."""
+        init and sliced, so that every member starts as it would unsharded.
+        `device` (learner.device): "cpu" runs the fast path below; any other device the torch
+        path of learner/device_update.py on it (`torch_path`: that path on the CPU, for tests and
+        benches).  The initial weights are drawn on the CPU either way, so they are the same."""
         if cfg.algo not in ALGOS:
             raise ValueError(f"agent.algo must be one of {ALGOS}, got {cfg.algo!r}")
         self.cfg = cfg
@@ -90,11 +95,26 @@ class EnsembleAgent:
         self.legal_lanes = n_lanes if cfg.legal_actions else None   # policy/legal_actions.py
         self.has_prior = self.beta != 0.0
         gen = torch.Generator().manual_seed(int(seed))
-        self.online = torch.nn.Parameter(self._own(net.init_flat(cfg.k, gen, cfg.init)))
-        self.target = self.online.detach().clone()
+        self.device = torch.device(device)
+        online = self._own(net.init_flat(cfg.k, gen, cfg.init))
         # The prior has its own init (drawn after the online one) and is never trained:
         # a plain tensor, not a Parameter, not in the optimiser.
-        self.prior = self._own(net.init_flat(cfg.k, gen, cfg.init)) if self.has_prior else None
+        prior = self._own(net.init_flat(cfg.k, gen, cfg.init)) if self.has_prior else None
+        self.updates = 0
+        self.target_version = 0      # changes whenever the target weights do (learner/target_helper.py)
+        self.prior_given = self.prior_computed = 0     # updates whose prior outputs came with the batch / not
+        self.target_given = self.target_computed = 0   # updates whose target outputs were given / computed here
+        if self.device.type != "cpu" or torch_path:
+            self.online = torch.nn.Parameter(online.to(self.device))
+            self.target = self.online.detach().clone()
+            self.prior = None if prior is None else prior.to(self.device)
+            self.optimizer = torch.optim.Adam([self.online], lr=cfg.lr, fused=True)
+            self._device_update = DeviceUpdate(self)
+            return
+        self._device_update = None
+        self.online = torch.nn.Parameter(online)
+        self.target = self.online.detach().clone()
+        self.prior = prior
         # Views stay valid: Adam steps the online weights in place, and a target sync or a
         # checkpoint load copies into the target (and the prior) in place.
         # (fast_pass.Weights: their torch, numpy and transposed views, made once.)
@@ -105,14 +125,10 @@ class EnsembleAgent:
         self._grads = Weights(net.views(self.online.grad, k))
         self.optimizer = torch.optim.Adam([self.online], lr=cfg.lr, fused=True)
         self._compiled_adam = adam_step.supports(self.optimizer)    # the reference: optimizer.step()
-        self.updates = 0
-        self.target_version = 0      # changes whenever the target weights do (learner/target_helper.py)
         # One MemberPass per network and state block of the update (learner/fast_pass.py),
         # made on first use per batch size: their buffers are reused every update.
         self._passes: dict[int, dict[str, MemberPass]] = {}
         self._both: dict[int, torch.Tensor] = {}       # [K, 2B, 128] = [s' | s], per batch size
-        self.prior_given = self.prior_computed = 0     # updates whose prior outputs came with the batch / not
-        self.target_given = self.target_computed = 0   # updates whose target outputs were given / computed here
 
     def _own(self, flat: torch.Tensor) -> torch.Tensor:
         """This shard's members of a whole ensemble's flat tensor (all of it, unsharded)."""
@@ -157,6 +173,8 @@ class EnsembleAgent:
                                  f"expected float32 {(self.k, b, 2, spaces.N_ACTIONS)}")
             prior = (torch.from_numpy(np.ascontiguousarray(p[:, :, 0])),     # numpy's copy: ~5x cheaper here
                      torch.from_numpy(np.ascontiguousarray(p[:, :, 1])))
+        if self._device_update is not None:
+            return self._device_update_step(batch)
         if target_outputs is not None and (target_outputs.dtype != torch.float32
                                            or tuple(target_outputs.shape) != (self.k, b, spaces.N_HEAD)):
             raise BatchError(f"target outputs: {target_outputs.dtype} {tuple(target_outputs.shape)}, "
@@ -165,6 +183,26 @@ class EnsembleAgent:
                                    torch.from_numpy(batch.reward), torch.from_numpy(batch.next_obs),
                                    torch.from_numpy(batch.terminated), prior_outputs=prior,
                                    target_outputs=target_outputs)
+
+    def _device_update_step(self, batch: SampledBatch) -> UpdateStats:
+        """`update` on the torch path (learner/device_update.py)."""
+        if self.has_prior:
+            if batch.prior is not None:
+                self.prior_given += 1
+            else:
+                self.prior_computed += 1
+        self.target_computed += 1
+        loss, q_mean, td_target = self._device_update.step(batch.obs, batch.action, batch.reward, batch.next_obs,
+                                                           batch.terminated, batch.prior if self.has_prior else None)
+        return self._stepped(loss, q_mean, td_target)
+
+    def _stepped(self, loss: np.ndarray, q_mean: np.ndarray, td_target: np.ndarray) -> UpdateStats:
+        """After a gradient step: count it, and target <- online every cfg.target_update_period updates."""
+        self.updates += 1
+        synced = self.updates % self.cfg.target_update_period == 0
+        if synced:
+            self.sync_target()
+        return UpdateStats(loss=loss, q_mean=q_mean, td_target=td_target, updates=self.updates, target_synced=synced)
 
     def _passes_for(self, b: int) -> dict[str, MemberPass]:
         passes = self._passes.get(b)
@@ -227,19 +265,14 @@ class EnsembleAgent:
         else:
             self.optimizer.step()
         # Target <- online every cfg.target_update_period updates.
-        self.updates += 1
-        synced = self.updates % cfg.target_update_period == 0
-        if synced:
-            self.sync_target()
-        return UpdateStats(loss=res.loss, q_mean=res.q_mean, td_target=res.td_target, updates=self.updates,
-                           target_synced=synced)
+        return self._stepped(res.loss, res.q_mean, res.td_target)
 
     # --- acting weights --------------------------------------------------------------
     def acting_state(self) -> dict[str, np.ndarray]:
         """Online + prior weights for actors: {"online.w1": [K,4,32], ..., "prior.w1": ...},
         float32 C-contiguous copies, plus "beta" (a 0-d array)."""
-        return acting_state(self.online.detach().numpy(),
-                            self.prior.detach().numpy() if self.has_prior else None, self.k, self.beta)
+        return acting_state(self.online.detach().cpu().numpy(),       # a GPU's: the host copy
+                            self.prior.detach().cpu().numpy() if self.has_prior else None, self.k, self.beta)
 
     # --- resuming (file handling and validation: learner/checkpoint.py) ----------------
     def state_dict(self) -> dict:
@@ -247,9 +280,9 @@ class EnsembleAgent:
         return {"algo": self.cfg.algo, "k": self.k, "beta": self.beta, "legal_lanes": self.legal_lanes,
                 "members": [self.shard.lo, self.shard.hi], "k_total": self.shard.k_total,
                 "layer_shapes": {n: list(s) for n, s in spaces.LAYER_SHAPES.items()},
-                "online": self.online.detach().clone(), "target": self.target.clone(),
-                "prior": None if self.prior is None else self.prior.clone(),
-                "optimizer": self.optimizer.state_dict(), "updates": self.updates}
+                "online": _host(self.online.detach()), "target": _host(self.target),
+                "prior": None if self.prior is None else _host(self.prior),
+                "optimizer": _host(self.optimizer.state_dict()), "updates": self.updates}
 
     def load_state_dict(self, state: dict) -> None:
         """Inverse of state_dict(); the caller (checkpoint.load_checkpoint) has validated it."""
@@ -260,3 +293,15 @@ class EnsembleAgent:
             self.prior.copy_(state["prior"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.updates = int(state["updates"])
+
+
+def _host(x):
+    """A host copy of a tensor, or of every tensor in a (nested) dict or list: checkpoints hold
+    CPU tensors, whatever device the learner trained on."""
+    if isinstance(x, torch.Tensor):
+        return x.to("cpu", copy=True)
+    if isinstance(x, dict):
+        return {key: _host(v) for key, v in x.items()}
+    if isinstance(x, list | tuple):
+        return type(x)(_host(v) for v in x)
+    return x

@@ -17,12 +17,14 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+
+import torch
 
 from rpf.common.atomic import atomic_write
 from rpf.common.cli import EXIT_BAD_CONFIG, config_error, config_parser, parse_config
-from rpf.common.config import ALGOS, ConfigError, RunConfig, agent_seed
+from rpf.common.config import ALGOS, AgentConfig, ConfigError, RunConfig, agent_seed, update_plan
 from rpf.common.logs import RateLimitedLog, setup_logging
 from rpf.common.metric_names import LEARNER, UPDATE_BUCKETS
 from rpf.common.metrics import BulkHistogram, MetricsError, ProcessMetrics
@@ -32,6 +34,7 @@ from rpf.common.run_dir import RunDir, nominal_transitions
 from rpf.common.shutdown import ShutdownFlag
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.checkpoint import CheckpointError, assemble_complete, load_checkpoint, save_checkpoint
+from rpf.learner.device_update import check_device
 from rpf.learner.episode_log import EpisodeLog
 from rpf.learner.process import init_learner_process
 from rpf.learner.target_helper import TargetHelper
@@ -74,6 +77,12 @@ class LearnerCounters:
     member_q_mean: list[float] | None = None
     last_checkpoint_time: float | None = None  # wall time of the newest checkpoint written or resumed from
     replay_size: int | None = None             # transitions replay held at the newest batch
+
+
+def agent_config_of(cfg: RunConfig) -> AgentConfig:
+    """The agent's config as the learner runs it: with learner.update_every = n the target syncs
+    every agent.target_update_period / n updates, every as many transitions as with n = 1."""
+    return replace(cfg.agent, target_update_period=update_plan(cfg).target_update_period)
 
 
 class CheckpointSchedule:
@@ -133,7 +142,9 @@ class LearnerWorker:
         for d in (self.run_dir.checkpoints, self.run_dir.status_dir) + (
                 (self.run_dir.shard_checkpoints,) if self.shard.sharded else ()):
             d.mkdir(parents=True, exist_ok=True)
-        self.agent = EnsembleAgent(cfg.agent, seed=agent_seed(cfg.seed), n_lanes=cfg.env.n_lanes, shard=self.shard)
+        self.plan = update_plan(cfg)        # learner.update_every: batch, target period, broadcasts per update
+        self.agent = EnsembleAgent(agent_config_of(cfg), seed=agent_seed(cfg.seed), n_lanes=cfg.env.n_lanes,
+                                   shard=self.shard, device=cfg.learner.device)
         self.c = LearnerCounters()
         if resume:
             self._resume()
@@ -173,6 +184,10 @@ class LearnerWorker:
 
     def _start_target_helper(self) -> TargetHelper | None:
         if not self.cfg.learner.target_helper:
+            return None
+        if self.agent.device.type != "cpu":
+            log.info("no target helper on %s: the target pass runs there with the rest of the update",
+                     self.agent.device)
             return None
         if self.batches.slots is None or not target_helper_supported():
             log.info("no target helper: it needs shared-memory batches on x86-64; the learner runs the target pass")
@@ -272,6 +287,8 @@ class LearnerWorker:
         s.update(batches_ready=w["ready"], batch_wait_mean_ms=1e3 * w["wait_mean_s"],
                  wait_share=self.c.batch_wait_s / max(1e-9, self.c.batch_wait_s + self.c.update_s),
                  total_transitions=self.cfg.learner.total_transitions, algo=self.cfg.agent.algo,
+                 update_every=self.cfg.learner.update_every, batch_size=self.plan.batch_size,
+                 device=str(self.agent.device),
                  uptime_s=time.monotonic() - self._started, pid=os.getpid())
         if self.agent.has_prior:
             s.update(prior_given_updates=self.agent.prior_given, prior_computed_updates=self.agent.prior_computed)
@@ -321,7 +338,7 @@ class LearnerWorker:
     def run(self) -> None:
         cfg = self.cfg
         total = cfg.learner.total_transitions
-        schedule = CheckpointSchedule(cfg.learner.checkpoint_every, cfg.replay.samples_per_insert,
+        schedule = CheckpointSchedule(cfg.learner.checkpoint_every, self.plan.updates_per_insert,
                                       cfg.replay.error_buffer, self.c.transitions, self.c.updates)
         last_broadcast = last_status = 0.0
         since_broadcast = 0
@@ -343,7 +360,7 @@ class LearnerWorker:
                 self.c.transitions = self._run_transitions.count(last.inserts, self.c.transitions, last.service_id)
                 self.c.replay_size = last.size
                 since_broadcast += 1
-                if since_broadcast >= cfg.learner.broadcast_every:
+                if since_broadcast >= self.plan.broadcast_every:
                     self.c.loss, self.c.q_mean = float(stats.loss.mean()), float(stats.q_mean.mean())
                     self.c.batch_staleness = float(self.c.weight_version - batch.weight_version.mean())
                     self.c.member_loss, self.c.member_q_mean = stats.loss.tolist(), stats.q_mean.tolist()
@@ -353,7 +370,7 @@ class LearnerWorker:
                 replay_answered = self._poll_transitions()
             if replay_answered and not self.ready:
                 self._mark_ready()
-            if since_broadcast >= cfg.learner.broadcast_every or now - last_broadcast > REBROADCAST_S:
+            if since_broadcast >= self.plan.broadcast_every or now - last_broadcast > REBROADCAST_S:
                 self.broadcast()
                 since_broadcast, last_broadcast = 0, now
             if schedule.due(self.c.transitions, self.c.updates):
@@ -455,8 +472,12 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     try:
         init_learner_process(cfg.agent)       # process-wide: threads, allocator, denormals, kernels
+        device = check_device(cfg.learner.device)   # a clear error when a GPU is asked for and absent
     except ValueError as e:
         return config_error(parser, ConfigError(str(e)))
+    if device.type != "cpu":
+        log.info("learner on %s (%s): the torch path of learner/device_update.py", device,
+                 torch.cuda.get_device_name(device))
     try:
         worker = LearnerWorker(cfg, shutdown, args.resume, metrics)
     except CheckpointError as e:

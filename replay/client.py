@@ -24,7 +24,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from rpf.common.config import RunConfig
+from rpf.common.config import RunConfig, update_plan
 from rpf.replay.batch_slots import BatchSlots, host_id
 from rpf.wire.batches import FIELD_DTYPES, SampledBatch, Transitions
 from rpf.wire.keys import Keys
@@ -199,8 +199,8 @@ class BatchIterator:
         self._epoch = epoch                       # the learner process's; the service serves the newest
         self._credit_every = max(1, self.prefetch // 4)
         self.shard = shard_of(cfg)                # batches of this learner shard's members (wire/shards.py)
-        self._slots = (BatchSlots.create(self.shard.k, cfg.agent.batch_size, self.prefetch + 1, cfg.agent.beta != 0.0)
-                       if shared_memory else None)
+        self._slots = (BatchSlots.create(self.shard.k, update_plan(cfg).batch_size, self.prefetch + 1,
+                                         cfg.agent.beta != 0.0) if shared_memory else None)
         self._host = host_id()
         self.via: dict[str, int] = {"shm": 0, "zenoh": 0}   # batches received by each path
         keys = Keys(cfg.transport.namespace)

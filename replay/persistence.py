@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rpf.common.config import RunConfig, membership_p, replay_entropy
+from rpf.common.config import RunConfig, membership_p, replay_entropy, update_plan
 from rpf.replay.buffer import ReplayBuffer
 from rpf.replay.rate_limiter import RateLimiter
 from rpf.replay.snapshot import SnapshotError, load_replay_state, save_replay_state
@@ -156,7 +156,7 @@ class DurableState:
         r = self.cfg.replay
         buf = ReplayBuffer(r.capacity, self.k, membership_p(self.cfg), replay_entropy(self.cfg.seed),
                            with_prior=self.with_prior)
-        limiter = RateLimiter(r.samples_per_insert, max(1, r.learning_starts), r.error_buffer,
+        limiter = RateLimiter(update_plan(self.cfg).updates_per_insert, max(1, r.learning_starts), r.error_buffer,
                               self.cfg.learner.shards)
         restored, writers, wal_next = ReplayCounters(), {}, 0
         if self.snapshot_path.exists():

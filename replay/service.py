@@ -26,7 +26,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from rpf.common.cli import EXIT_BAD_CONFIG, config_error, config_parser, parse_config
-from rpf.common.config import ConfigError, RunConfig, membership_p, replay_entropy
+from rpf.common.config import ConfigError, RunConfig, membership_p, replay_entropy, update_plan
 from rpf.common.logs import RateLimitedLog, setup_logging
 from rpf.common.metric_names import REPLAY
 from rpf.common.metrics import MetricsError, ProcessMetrics
@@ -74,12 +74,13 @@ class ReplayService(DurableState):
         r = cfg.replay
         if r.learning_starts > r.capacity:
             raise ConfigError(f"replay.learning_starts {r.learning_starts} > capacity {r.capacity}")
-        self.cfg, self.k, self.batch_size = cfg, cfg.agent.k, cfg.agent.batch_size
+        plan = update_plan(cfg)            # learner.update_every: the batch and the ratio per update
+        self.cfg, self.k, self.batch_size = cfg, cfg.agent.k, plan.batch_size
         self.keys = Keys(cfg.transport.namespace)
         self.snapshot_path = Path(r.snapshot_path) if r.snapshot_path else RunDir(cfg.run_dir).snapshot
         self.service_id = secrets.randbits(62)
         self.counters = ReplayCounters()
-        self.limiter = RateLimiter(r.samples_per_insert, max(1, r.learning_starts), r.error_buffer,
+        self.limiter = RateLimiter(plan.updates_per_insert, max(1, r.learning_starts), r.error_buffer,
                                    cfg.learner.shards)
         # RPF: every slot keeps the prior outputs its actor sent (wire/batches.py)
         self.with_prior = cfg.agent.beta != 0.0
