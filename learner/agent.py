@@ -151,11 +151,13 @@ class EnsembleAgent:
         self.target_version += 1
 
     # --- the update -----------------------------------------------------------------
-    def update(self, batch: SampledBatch, target_outputs: torch.Tensor | None = None) -> UpdateStats:
+    def update(self, batch: SampledBatch, target_outputs: torch.Tensor | None = None,
+               legal_next: np.ndarray | None = None) -> UpdateStats:
         """One gradient step of every member on its own minibatch batch[k] ([K, B, ...] arrays,
         values as SampledBatch.validate() admits them; only shapes and dtypes are checked here).
         `target_outputs`: the target's head outputs on batch.next_obs [K, B, 11] with the current
-        target weights (learner/target_helper.py), saves the target pass."""
+        target weights (learner/target_helper.py), saves the target pass; `legal_next` [K, B, 10]
+        bool, the actions legal in batch.next_obs (the helper's too), saves their lookup."""
         if batch.k != self.k:
             raise BatchError(f"batch has K={batch.k} member minibatches, agent has K={self.k}")
         b = batch.batch_size
@@ -175,6 +177,10 @@ class EnsembleAgent:
                      torch.from_numpy(np.ascontiguousarray(p[:, :, 1])))
         if self._device_update is not None:
             return self._device_update_step(batch)
+        if legal_next is not None and (self.legal_lanes is None or legal_next.dtype != np.bool_
+                                       or legal_next.shape != (self.k, b, spaces.N_ACTIONS)):
+            raise BatchError(f"legal actions of s': {legal_next.dtype} {legal_next.shape}, expected bool "
+                             f"{(self.k, b, spaces.N_ACTIONS)} and agent.legal_actions on")
         if target_outputs is not None and (target_outputs.dtype != torch.float32
                                            or tuple(target_outputs.shape) != (self.k, b, spaces.N_HEAD)):
             raise BatchError(f"target outputs: {target_outputs.dtype} {tuple(target_outputs.shape)}, "
@@ -182,7 +188,7 @@ class EnsembleAgent:
         return self.update_tensors(torch.from_numpy(batch.obs), torch.from_numpy(batch.action),
                                    torch.from_numpy(batch.reward), torch.from_numpy(batch.next_obs),
                                    torch.from_numpy(batch.terminated), prior_outputs=prior,
-                                   target_outputs=target_outputs)
+                                   target_outputs=target_outputs, legal_next=legal_next)
 
     def _device_update_step(self, batch: SampledBatch) -> UpdateStats:
         """`update` on the torch path (learner/device_update.py)."""
@@ -232,7 +238,8 @@ class EnsembleAgent:
     def update_tensors(self, obs: torch.Tensor, action: torch.Tensor, reward: torch.Tensor,
                        next_obs: torch.Tensor, terminated: torch.Tensor,
                        prior_outputs: tuple[torch.Tensor, torch.Tensor] | None = None,
-                       target_outputs: torch.Tensor | None = None) -> UpdateStats:
+                       target_outputs: torch.Tensor | None = None,
+                       legal_next: np.ndarray | None = None) -> UpdateStats:
         """`update` on tensors.  `prior_outputs` = (p(s), p(s')) [K, B, 10], this agent's prior
         on the batch (sent with it), saves computing them; None computes them here.  Likewise
         `target_outputs`, the target's head outputs on s' [K, B, 11]."""
@@ -252,7 +259,8 @@ class EnsembleAgent:
         prior_s, prior_next = self._prior_q(b, both, prior_outputs)
         # Double-DQN target, Huber loss per member, and dLoss/d(online head output on s).
         # (agent.legal_actions: a* among the actions legal in s', policy/legal_actions.py)
-        legal_next = None if self.legal_lanes is None else legal(next_obs.numpy(), self.legal_lanes)
+        if legal_next is None and self.legal_lanes is not None:
+            legal_next = legal(next_obs.numpy(), self.legal_lanes)
         res = losses.double_dqn_loss_and_grad(
             online_out=online_out, target_next=target_next, prior_next=prior_next, prior_s=prior_s,
             beta=self.beta, action=action, reward=reward, terminated=terminated,

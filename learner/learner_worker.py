@@ -347,9 +347,13 @@ class LearnerWorker:
             batch = self.batches.next(timeout=0.2)
             t1 = time.perf_counter()
             if batch is not None:
-                target = (self.target_helper.outputs(self.batches.last_slot, self.batches.last.batch_seq)
-                          if self.target_helper is not None else None)
-                stats = self.agent.update(batch, target_outputs=target)
+                target = legal_next = None
+                if self.target_helper is not None:
+                    slot = self.batches.last_slot
+                    target = self.target_helper.outputs(slot, self.batches.last.batch_seq)
+                    if target is not None:
+                        legal_next = self.target_helper.legal_next(slot)
+                stats = self.agent.update(batch, target_outputs=target, legal_next=legal_next)
                 t2 = time.perf_counter()
                 self.c.updates = stats.updates
                 self.c.update_s += t2 - t1

@@ -20,6 +20,9 @@ One shared segment (TargetShare), made by the learner:
   stamps      int64 [n_slots, 2] = (batch_seq, version) of each slot's outputs, seq written last
   weights     float32 [n_params], EnsembleAgent.target's flat layout
   outputs     float32 [n_slots, K, B, 11], the target's head outputs on the slot's s'
+  legal       bool [n_slots, K, B, 10], the actions legal in the slot's s' (policy/legal_actions.py;
+              with agent.legal_actions), written before the stamp like the outputs: the lookup
+              was 6-10% of the learner's loop (py-spy, issue 38) and needs nothing but s'
 The learner writes each slot announcement (slot, batch_seq) into a pipe the helper reads (replay
 announces a batch once, so a batch's outputs are written at most once per target version).  A
 slot's outputs are rewritten only for a later batch in that slot, which replay writes only
@@ -48,6 +51,7 @@ from rpf.learner import network as net
 from rpf.learner.fast_pass import MemberPass, Weights
 from rpf.learner.process import init_learner_process
 from rpf.policy import spaces
+from rpf.policy.legal_actions import legal
 from rpf.replay.client import BatchSlots  # the slots a learner offers (replay/batch_slots.py)
 
 if TYPE_CHECKING:
@@ -74,6 +78,7 @@ class TargetShare:
 
     def __init__(self, shm: shared_memory.SharedMemory, k: int, b: int, n_slots: int, n_params: int, owner: bool):
         self._shm, self.k, self.b, self.n_slots, self.owner = shm, k, b, n_slots, owner
+        self.n_lanes: int | None = None          # set by the helper: compute the legal actions too
         self.name = shm.name
         buf = shm.buf
         self._version = np.ndarray((1,), np.int64, buf, 64)
@@ -83,10 +88,13 @@ class TargetShare:
         self.weights = np.ndarray((n_params,), np.float32, buf, off)
         off += _aligned(n_params * 4)
         self.outputs = np.ndarray((n_slots, k, b, spaces.N_HEAD), np.float32, buf, off)
+        off += _aligned(n_slots * k * b * spaces.N_HEAD * 4)
+        self.legal = np.ndarray((n_slots, k, b, spaces.N_ACTIONS), np.bool_, buf, off)
 
     @staticmethod
     def _size(k: int, b: int, n_slots: int, n_params: int) -> int:
-        return _HEADER + _aligned(n_slots * 16) + _aligned(n_params * 4) + n_slots * k * b * spaces.N_HEAD * 4
+        outputs = _aligned(n_slots * k * b * spaces.N_HEAD * 4)
+        return _HEADER + _aligned(n_slots * 16) + _aligned(n_params * 4) + outputs + n_slots * k * b * spaces.N_ACTIONS
 
     @classmethod
     def create(cls, k: int, b: int, n_slots: int, n_params: int) -> TargetShare:
@@ -138,16 +146,19 @@ class TargetShare:
         if counters[0] != batch_seq or v0 % 2 or batch_seq <= self._taken[0]:
             return False
         out = mp.forward(views, torch.from_numpy(slot_views["next_obs"]))
+        legal_next = None if self.n_lanes is None else legal(slot_views["next_obs"], self.n_lanes)
         if counters[0] != batch_seq or self.version != v0:
             return False
         self.stamps[slot, 0] = -1
         self.outputs[slot] = out.numpy()
+        if legal_next is not None:
+            self.legal[slot] = legal_next
         self.stamps[slot, 1] = v0
         self.stamps[slot, 0] = batch_seq
         return True
 
     def close(self) -> None:
-        self._version = self._taken = self.stamps = self.weights = self.outputs = None   # drop our views
+        self._version = self._taken = self.stamps = self.weights = self.outputs = self.legal = None  # drop our views
         try:
             self._shm.close()
         except BufferError:        # a caller still holds an output view: the mapping goes with the process
@@ -160,7 +171,7 @@ class TargetShare:
 
 
 def helper_main(share_name: str, slots_name: str, slots_token: str, k: int, b: int, n_slots: int,
-                with_prior: bool, n_params: int, conn: Connection) -> None:
+                with_prior: bool, n_params: int, conn: Connection, n_lanes: int | None = None) -> None:
     """The helper process: target passes for every announced slot until the pipe closes (the
     learner closed it, or died).  Signals are the learner's to handle: it closes the pipe.
     One torch thread, as the 1-thread learner beside it (the same arithmetic, bit for bit)."""
@@ -168,6 +179,7 @@ def helper_main(share_name: str, slots_name: str, slots_token: str, k: int, b: i
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     init_learner_process(AgentConfig(torch_threads=1))
     share = TargetShare.attach(share_name, k, b, n_slots, n_params)
+    share.n_lanes = n_lanes
     slots = BatchSlots.attach(slots_name, slots_token, k, b, n_slots, with_prior, untrack=False)
     views = Weights(net.views(torch.from_numpy(share.weights), k))
     mp = MemberPass(k, b)
@@ -200,7 +212,7 @@ class TargetHelper:
         recv, send = ctx.Pipe(duplex=False)
         self.proc = ctx.Process(target=helper_main, name="rpf-learner-target", daemon=True,
                                 args=(self.share.name, slots.name, slots.token, agent.k, slots.b, slots.n_slots,
-                                      slots.with_prior, n_params, recv))
+                                      slots.with_prior, n_params, recv, agent.legal_lanes))
         self.proc.start()
         recv.close()
         os.set_blocking(send.fileno(), False)   # a stalled helper must never block the Zenoh thread
@@ -242,6 +254,11 @@ class TargetHelper:
             return None
         self.given += 1
         return torch.from_numpy(out)
+
+    def legal_next(self, slot: int) -> np.ndarray | None:
+        """The actions legal in s' of the batch whose outputs `outputs(slot, ...)` just gave (the
+        same stamp covers both), or None when the agent offers every action."""
+        return None if self.agent.legal_lanes is None else self.share.legal[slot]
 
     @property
     def alive(self) -> bool:

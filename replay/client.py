@@ -217,6 +217,7 @@ class BatchIterator:
         self.wait_s_total = 0.0
         self._waits: collections.deque[float] = collections.deque(maxlen=10_000)
         self._closed = threading.Event()
+        self._credit_due = threading.Event()     # next() asks the credit thread for a credit now
         self._credit_pub = transport.publisher(keys.replay_credit)
         self._sub = transport.subscribe(keys.replay_batch(self.learner_id), self._on_batch)
         self._send_credit()
@@ -225,7 +226,7 @@ class BatchIterator:
         self._credit_thread.start()
         # stop the credit thread at interpreter exit if close() was never called (a daemon
         # thread inside a Zenoh call when the interpreter finalises aborts the process)
-        weakref.finalize(self, _stop_thread, self._closed, self._credit_thread)
+        weakref.finalize(self, _stop_thread, self._closed, self._credit_due, self._credit_thread)
 
     def _on_batch(self, raw: bytes) -> None:
         try:
@@ -294,7 +295,14 @@ class BatchIterator:
             self.shard.index, self.shard.count)))
 
     def _credit_loop(self, period: float) -> None:
-        while not self._closed.wait(period):
+        """Sends a credit when next() asks for one and every `period` s regardless.  Why a thread:
+        a Zenoh put costs the learner's loop more than the rest of its batch handling together
+        (py-spy of bench/bench_learner_loop.py, issue 38); here it runs beside the update."""
+        while True:
+            self._credit_due.wait(period)
+            self._credit_due.clear()
+            if self._closed.is_set():
+                return
             try:
                 self._send_credit()
             except PublishError as e:        # the session was closed under this iterator
@@ -325,7 +333,7 @@ class BatchIterator:
         self.wait_s_total += waited
         self._waits.append(waited)
         if starving or self.consumed % self._credit_every == 0:   # fewer messages, same slack
-            self._send_credit()
+            self._credit_due.set()                                # sent by the credit thread
         self.last, self.last_slot = msg, slot
         return msg.batch
 
@@ -364,6 +372,7 @@ class BatchIterator:
 
     def close(self) -> None:
         self._closed.set()
+        self._credit_due.set()
         with self._cv:
             self._cv.notify_all()
         self._sub.close()
@@ -373,8 +382,9 @@ class BatchIterator:
             self._slots.close()
 
 
-def _stop_thread(flag: threading.Event, thread: threading.Thread) -> None:
+def _stop_thread(flag: threading.Event, due: threading.Event, thread: threading.Thread) -> None:
     flag.set()
+    due.set()
     thread.join(timeout=2)
 
 

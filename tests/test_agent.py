@@ -228,3 +228,16 @@ def test_a_learners_life_never_imports_torch_dynamo(tmp_path):
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.split() == ["4", "False"], out.stdout + out.stderr[-2000:]
+
+
+def test_given_legal_actions_must_fit_the_batch_and_change_nothing_when_right():
+    from rpf.policy.legal_actions import legal
+    a, b = EnsembleAgent(AgentConfig(n_members=3), seed=4), EnsembleAgent(AgentConfig(n_members=3), seed=4)
+    batch = make_batch(3, 8, seed=5)
+    with pytest.raises(BatchError, match="legal actions of s'"):
+        a.update(batch, legal_next=np.ones((3, 8, 9), bool))
+    with pytest.raises(BatchError, match="legal actions of s'"):
+        EnsembleAgent(AgentConfig(n_members=3, legal_actions=False)).update(batch, legal_next=np.ones((3, 8, 10), bool))
+    s1, s2 = a.update(batch, legal_next=legal(batch.next_obs, 3)), b.update(batch)
+    assert np.array_equal(s1.td_target, s2.td_target)
+    assert torch.equal(a.online.detach(), b.online.detach())

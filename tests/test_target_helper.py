@@ -16,6 +16,7 @@ from rpf.common.config import AgentConfig
 from rpf.learner.agent import EnsembleAgent
 from rpf.learner.process import init_learner_process
 from rpf.learner.target_helper import TargetHelper, supported
+from rpf.policy.legal_actions import legal
 from rpf.replay.batch_slots import BatchSlots
 
 pytestmark = [pytest.mark.skipif(not supported(), reason="the helper runs on x86-64 only"),
@@ -73,7 +74,9 @@ def test_helper_outputs_equal_the_learners_own_pass_and_updates_stay_identical(s
         given = wait_given(helper, seq % SLOTS, seq)
         own = alone._passes_for(B)["target"].forward(alone._target_views, torch.from_numpy(batch.next_obs))  # noqa: SLF001
         assert torch.equal(given, own)
-        s1, s2 = agent.update(batch, target_outputs=given), alone.update(batch)
+        legal_next = helper.legal_next(seq % SLOTS)       # the legal actions of s', also the helper's
+        assert np.array_equal(legal_next, legal(batch.next_obs, 3))
+        s1, s2 = agent.update(batch, target_outputs=given, legal_next=legal_next), alone.update(batch)
         assert np.array_equal(s1.td_target, s2.td_target) and s1.target_synced == s2.target_synced
         helper.sync()                                       # new target weights to the helper now
     assert torch.equal(agent.online.detach(), alone.online.detach())
