@@ -2,7 +2,13 @@
 DQN at 1 and 2 threads, the prior outputs from the batch vs computed, compiled vs torch Adam,
 where the time goes against the arithmetic limit, bf16 (speed and c_v accuracy), acting latency.
 
-    python bench/bench_learner.py [--quick]
+    python bench/bench_learner.py [--quick] [--loop [--before DIR]]
+
+--loop also runs bench/bench_learner_loop.py: the learner *process's* CPU per update for m = 1, 2,
+5 and 10 members, fitted as a + b*m (the fixed part of an update: loop, batch hand-over, credits,
+the helper), and with --before DIR the same for the code in DIR, side by side in one run.
+The torch path (learner.device, learner/device_update.py) is timed on the CPU beside the fast
+path, and on the GPU too where torch sees one.
 
 Variants are timed interleaved (round robin in blocks), so drifting machine load hits all
 alike; medians are printed.  Each thread count runs after process.init_learner_process with
@@ -11,7 +17,10 @@ it, the setup of a learner process.  Bounded: about a minute (--quick: ~20 s).
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -142,7 +151,17 @@ def update_timings(threads: int, rng: np.random.Generator, rounds: int, per: int
     plain = autograd_update(ref, ref_opt, autocast=False)
     bf16 = autograd_update(ref, ref_opt, autocast=True)
     cleanrl = cleanrl_dqn_update(dqn.cfg)
+    torch_path = EnsembleAgent(AgentConfig(torch_threads=threads), torch_path=True)
+    variants = {}
+    if torch.cuda.is_available():
+        gpu = EnsembleAgent(AgentConfig(torch_threads=threads), device="cuda")
+
+        def on_gpu(b):
+            gpu.update(b)               # its stats come back to the host: each update ends synchronised
+        variants[f"K=10 RPF, torch path on {torch.cuda.get_device_name()} (learner.device=cuda)"] = Cycle(on_gpu, given)
     return interleaved({
+        **variants,
+        TORCH_PATH: Cycle(torch_path.update, given),
         RUN: Cycle(rpf.update, given),
         HELPED: Cycle(lambda bt: helped.update(bt[0], target_outputs=bt[1]), given_target),
         SHARD: Cycle(lambda bt: shard.update(bt[0], target_outputs=bt[1]), shard_target),
@@ -159,6 +178,7 @@ RUN = "K=10 RPF, fast path, prior outputs from the batch"
 HELPED = "K=10 RPF, prior from the batch, target pass in the helper (a run's learner)"
 SHARD = "K=10 RPF over 2 shards: one shard's K=5 update, target pass in its helper (per learner core)"
 CLEANRL = "K=1 DQN, CleanRL-style nn.Module + autograd"
+TORCH_PATH = "K=10 RPF, torch path (learner.device's code) on the CPU, prior from the batch"
 
 
 def dataclass_slice(b: SampledBatch, k: int = 1) -> SampledBatch:
@@ -308,6 +328,8 @@ def bf16_accuracy(rng: np.random.Generator, n_updates: int) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="fewer rounds (~20 s)")
+    parser.add_argument("--loop", action="store_true", help="also the learner process: a + b*m (bench_learner_loop.py)")
+    parser.add_argument("--before", help="with --loop: a worktree of the earlier code with its own .venv")
     args = parser.parse_args(argv)
     rounds, per = (4, 8) if args.quick else (10, 15)
     rng = np.random.default_rng(0)
@@ -372,7 +394,13 @@ def main(argv: list[str] | None = None) -> int:
               f"[target <= 0.6x: {'met' if r[SHARD] <= 0.6 * plain else 'NOT met'}]")
     print(f"bf16: {'not used' if acc['max |c_v bf16 - c_v fp32|'] > 0.001 else 'accurate enough'} "
           f"(max c_v error {acc['max |c_v bf16 - c_v fp32|']:.4f} vs the 0.01 level)")
+    for name in [n for n in res[1] if "torch path" in n]:
+        print(f"{name}: {res[1][name] * 1e3:.2f} ms = {res[1][name] / res[1][RUN]:.2f}x the fast path (1 thread)")
     torch.set_num_threads(threads_before)
+    if args.loop:
+        print("\n## the learner process: CPU per update against members, a + b*m (bench_learner_loop.py)", flush=True)
+        loop = [sys.executable, str(Path(__file__).with_name("bench_learner_loop.py"))]
+        subprocess.run(loop + (["--before", args.before] if args.before else []), check=True)
     return 0
 
 

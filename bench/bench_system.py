@@ -14,6 +14,11 @@ the measured costs (the assumption is printed with it).
 
 Usage: python bench/bench_system.py [--actor-seconds 30] [--system-seconds 120] [--actors 2]
        [--algos rpf,dqn,rpf+learner.target_helper=false]     (shards: --algos rpf,rpf+learner.shards=2)
+       [--before DIR --algos before:rpf,rpf,before:rpf,rpf]  (the code in DIR beside this checkout's)
+
+With --before DIR (a git worktree of an earlier commit with its own .venv), a system written
+"before:<system>" runs that tree's rpf-train with its own Python: before and after in one run,
+alternated so drifting load hits both alike (issue 38's "the whole system >= 1.5x").
 """
 from __future__ import annotations
 
@@ -102,15 +107,18 @@ def helpers(learner_pid: int | None, name: str = "learner") -> dict[str, int]:
     return out
 
 
-def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path, extra: list[str]) -> dict:
+def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path, extra: list[str],
+                 tree: Path | None = None) -> dict:
+    """One system's steady state; `tree`: run that checkout's code with its .venv (None: this one's)."""
     n = len(list(tmp.glob("system-*")))            # a system named twice (A/B/A) gets a run of its own
     run_dir = RunDir(tmp / (f"system-{n}-" + "-".join(x.replace("=", "_") for x in extra)))
-    args = [sys.executable, "-m", "rpf.deploy.launcher", "--no-eval", "--actors", str(n_actors),
+    py = sys.executable if tree is None else str(tree / ".venv" / "bin" / "python")
+    args = [py, "-m", "rpf.deploy.launcher", "--no-eval", "--actors", str(n_actors),
             "--run-dir", str(run_dir.root), *endpoints("benchs"), "--set", f"replay.learning_starts={learning_starts}",
             "--set", "learner.total_transitions=100000000", "--set", "learner.checkpoint_every=100000000"]
     for item in extra:
         args += ["--set", item]
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tree)
     try:
         while read_status(run_dir).get("updates", 0) < 2000:
             if proc.poll() is not None:
@@ -135,7 +143,8 @@ def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path,
     tps = (s1["transitions"] - s0["transitions"]) / dt
     ups = (s1["updates"] - s0["updates"]) / dt
     resolved = load_config(run_dir.config).agent
-    print(f"whole system, {n_actors} actors, {resolved.algo} K={resolved.k}, overrides {extra or 'none'}, "
+    print(f"whole system{'' if tree is None else f' of {tree}'}, {n_actors} actors, {resolved.algo} K={resolved.k}, "
+          f"overrides {extra or 'none'}, "
           f"paper ratio (1 update per inserted transition), "
           f"steady state over {dt:.0f} s:")
     print(f"  {tps:,.0f} transitions/s, {ups:,.0f} updates/s (ratio {ups / max(tps, 1e-9):.2f})")
@@ -203,17 +212,22 @@ def main() -> None:
     p.add_argument("--set", dest="extra", action="append", default=[], help="config override for the system run")
     p.add_argument("--skip-actor", action="store_true")
     p.add_argument("--algos", default="rpf,dqn,rpf+learner.target_helper=false",
-                   help="the systems to run, one after the other: algo[+key=value...] (default: %(default)s)")
+                   help="the systems to run, one after the other: [before:]algo[+key=value...] (default: %(default)s)")
+    p.add_argument("--before", type=Path, help="a worktree of the earlier code with its own .venv, for before: systems")
     a = p.parse_args()
+    if any(s.startswith("before:") for s in a.algos.split(",")) and (
+            a.before is None or not (a.before / ".venv" / "bin" / "python").exists()):
+        p.error("a before: system needs --before DIR, a worktree with its own .venv (make setup there)")
     print(f"cpus: {os.cpu_count()}")
     with tempfile.TemporaryDirectory() as d:
         if not a.skip_actor:
             actor_alone(a.actor_seconds, Path(d))
         res: dict[str, dict] = {}
         for system in a.algos.split(","):
-            algo, *over = system.split("+")
+            before = system.startswith("before:")
+            algo, *over = system.removeprefix("before:").split("+")
             r = whole_system(a.system_seconds, a.actors, a.learning_starts, Path(d),
-                             [f"agent.algo={algo}", *over, *a.extra])
+                             [f"agent.algo={algo}", *over, *a.extra], a.before.resolve() if before else None)
             if system in res:                          # a system run twice: the mean of its runs
                 res[system] = {k: (res[system][k] + v) / 2 if isinstance(v, float) else v for k, v in r.items()}
             else:
@@ -227,6 +241,10 @@ def main() -> None:
             ratio = r["tps"] / max(res["dqn"]["tps"], 1e-9)
             print(f"RPF / DQN whole system, same bench run: {ratio:.2f}x [target >= 0.8x: "
                   f"{'met' if ratio >= 0.8 else 'NOT met'}]")
+        if "before:rpf" in res:
+            ratio = r["tps"] / max(res["before:rpf"]["tps"], 1e-9)
+            print(f"RPF this checkout / RPF before ({a.before}), same bench run: {ratio:.2f}x [target >= 1.5x: "
+                  f"{'met' if ratio >= 1.5 else 'NOT met'}]")
         for system, other in res.items():
             if system.startswith("rpf+"):
                 print(f"RPF / RPF with {system[4:]}, same bench run: {r['tps'] / max(other['tps'], 1e-9):.2f}x")
