@@ -15,6 +15,7 @@ the measured costs (the assumption is printed with it).
 Usage: python bench/bench_system.py [--actor-seconds 30] [--system-seconds 120] [--actors 2]
        [--algos rpf,dqn,rpf+learner.target_helper=false]     (shards: --algos rpf,rpf+learner.shards=2)
        [--before DIR --algos before:rpf,rpf,before:rpf,rpf]  (the code in DIR beside this checkout's)
+       [--algos rpf,sb3]     (Stable-Baselines3's DQN on the same env at the same replay ratio, the sb3 extra)
 
 With --before DIR (a git worktree of an earlier commit with its own .venv), a system written
 "before:<system>" runs that tree's rpf-train with its own Python: before and after in one run,
@@ -178,6 +179,44 @@ def whole_system(seconds: float, n_actors: int, learning_starts: int, tmp: Path,
             "other_ms": {n: 1e3 * c / max(tps, 1e-9) for n, c in other.items()}}
 
 
+SB3_SCRIPT = """
+import sys, time
+import torch
+from stable_baselines3 import DQN
+from stable_baselines3.common.callbacks import BaseCallback
+import rpf.highway.env  # noqa: F401  (registers rpf/Highway-v0)
+import gymnasium as gym
+seconds, learning_starts = float(sys.argv[1]), int(sys.argv[2])
+torch.set_num_threads(1)              # as the learner: one core for the network
+class Clock(BaseCallback):
+    def _on_step(self):
+        if self.num_timesteps == learning_starts + 1000:
+            self.t0, self.n0 = time.perf_counter(), self.num_timesteps
+        elif self.num_timesteps > learning_starts + 1000 and time.perf_counter() - self.t0 >= seconds:
+            print((self.num_timesteps - self.n0) / (time.perf_counter() - self.t0), flush=True)
+            return False
+        return True
+env = gym.make("rpf/Highway-v0")
+model = DQN("MlpPolicy", env, learning_starts=learning_starts, train_freq=1, gradient_steps=1, batch_size=32,
+            buffer_size=200_000, target_update_interval=20_000, verbose=0, device="cpu")
+model.learn(total_timesteps=10**9, callback=Clock())
+"""
+
+
+def sb3_system(seconds: float, learning_starts: int) -> dict:
+    """Stable-Baselines3's DQN on the project's Gymnasium env in one process at the paper's replay
+    ratio (one update of a 32-batch per env step, MlpPolicy's 64-64 network, one torch thread):
+    env steps/s over `seconds` after its learning starts."""
+    out = subprocess.run([sys.executable, "-c", SB3_SCRIPT, str(seconds), str(learning_starts)],
+                         capture_output=True, text=True, timeout=seconds + 900)
+    if out.returncode != 0:
+        raise SystemExit(f"the SB3 system failed:\n{out.stderr[-2000:]}")
+    sps = float(out.stdout.split()[-1])
+    print(f"Stable-Baselines3 DQN (one process, one env, train_freq=1, batch 32, one torch thread): "
+          f"{sps:,.0f} steps/s over {seconds:.0f} s after learning starts")
+    return {"algo": "sb3", "tps": sps}
+
+
 def projection(one: dict, two: dict, k: int = 10) -> None:
     """Transitions/s on C cores with N shards, from this run's costs.  Assumptions: an update of m
     members costs a + b*m ms of CPU (a line through the measured K=10 and K=5 updates); each
@@ -226,6 +265,9 @@ def main() -> None:
         for system in a.algos.split(","):
             before = system.startswith("before:")
             algo, *over = system.removeprefix("before:").split("+")
+            if algo == "sb3":
+                res[system] = sb3_system(a.system_seconds, a.learning_starts)
+                continue
             r = whole_system(a.system_seconds, a.actors, a.learning_starts, Path(d),
                              [f"agent.algo={algo}", *over, *a.extra], a.before.resolve() if before else None)
             if system in res:                          # a system run twice: the mean of its runs
@@ -241,6 +283,10 @@ def main() -> None:
             ratio = r["tps"] / max(res["dqn"]["tps"], 1e-9)
             print(f"RPF / DQN whole system, same bench run: {ratio:.2f}x [target >= 0.8x: "
                   f"{'met' if ratio >= 0.8 else 'NOT met'}]")
+        if "sb3" in res:
+            ratio = r["tps"] / max(res["sb3"]["tps"], 1e-9)
+            print(f"RPF K=10 whole system / Stable-Baselines3 DQN, same bench run: {ratio:.2f}x [target >= 2x: "
+                  f"{'met' if ratio >= 2 else 'NOT met'}]")
         if "before:rpf" in res:
             ratio = r["tps"] / max(res["before:rpf"]["tps"], 1e-9)
             print(f"RPF this checkout / RPF before ({a.before}), same bench run: {ratio:.2f}x [target >= 1.5x: "
