@@ -173,9 +173,10 @@ class EnsembleAgent:
             if p.dtype != np.float32 or p.shape != (self.k, b, 2, spaces.N_ACTIONS):
                 raise BatchError(f"field 'prior': {p.dtype} {p.shape}, "
                                  f"expected float32 {(self.k, b, 2, spaces.N_ACTIONS)}")
-            prior = (torch.from_numpy(np.ascontiguousarray(p[:, :, 0])),     # numpy's copy: ~5x cheaper here
-                     torch.from_numpy(np.ascontiguousarray(p[:, :, 1])))
-        if self._device_update is not None:
+            if self._device_update is None:
+                prior = (torch.from_numpy(np.ascontiguousarray(p[:, :, 0])),  # numpy's copy: ~5x cheaper here
+                         torch.from_numpy(np.ascontiguousarray(p[:, :, 1])))
+        if self._device_update is not None:          # the torch path copies the batch to its device itself
             return self._device_update_step(batch)
         if legal_next is not None and (self.legal_lanes is None or legal_next.dtype != np.bool_
                                        or legal_next.shape != (self.k, b, spaces.N_ACTIONS)):
