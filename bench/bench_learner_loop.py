@@ -17,7 +17,6 @@ time inside the update (status update_s), updates/s.  Bounded: ~30 s per (tree, 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
@@ -26,6 +25,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+from replay_bench_kit import cpu_seconds
+from system_bench_kit import read_status
+
+from rpf.common.run_dir import RunDir
 
 HERE = Path(__file__).resolve().parent
 FILL = 20_000
@@ -52,11 +55,6 @@ with Transport.for_role(cfg.transport, "actor") as t:
 """
 
 
-def cpu_seconds(pid: int) -> float:
-    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def children(pid: int) -> list[int]:
     try:
         return [int(c) for c in open(f"/proc/{pid}/task/{pid}/children").read().split()]
@@ -65,10 +63,7 @@ def children(pid: int) -> list[int]:
 
 
 def status(run_dir: Path) -> dict:
-    try:
-        return json.loads((run_dir / "status" / "learner.json").read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
-        return {}
+    return read_status(RunDir(run_dir))
 
 
 def config_file(py: str, run_dir: Path, m: int, extra: list[str]) -> Path:
