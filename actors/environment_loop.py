@@ -48,6 +48,8 @@ class StepRecord:
     candidates: list[bool] | None = None  # with record_q: the actions the rule took the best of
     q_all: np.ndarray | None = None   # with record_q: float32 [K, A], every member's Q of every action
     obs: np.ndarray | None = None     # with record_q: the observation decided on (any detector rescores)
+    handover: bool = False            # the SUMO driver drove this step (the `sumo` fallback); `action` is
+                                      # the action table's description of what it did
 
 
 @dataclass
@@ -147,12 +149,22 @@ def run_episode(env: HighwayEnv, actor: Actor, *, seed: int | None = None, scena
                 conf = float(confidence(cv_chosen, c_v_min, c_v_safe))
         if before_step is not None:
             before_step(t)
-        next_obs, reward, terminated, truncated, info = env.step(d.action)
+        if d.handover:
+            next_obs, reward, terminated, truncated, info = env.step(d.action, sumo_drives=True)
+            done_action = int(info["action"])               # what the SUMO driver did
+            if cv_all is not None:
+                cv_chosen = float(cv_all[done_action])
+                if c_v_safe is not None and c_v_min is not None:
+                    conf = float(confidence(cv_chosen, c_v_min, c_v_safe))
+        else:
+            next_obs, reward, terminated, truncated, info = env.step(d.action)
+            done_action = int(d.action)
         actor.observe(obs, d, reward, next_obs, terminated, truncated)
         near = info["near_collision"]
-        rec = StepRecord(t, int(d.action), bool(d.fell_back), speed, cv_chosen, conf, float(reward), list(near),
-                         q_members=None if d.q is None else d.q[:, d.action].astype(np.float64),
-                         lane_change=ACTIONS[d.action][1] if info["lane_change_started"] else 0)
+        rec = StepRecord(t, done_action, bool(d.fell_back), speed, cv_chosen, conf, float(reward), list(near),
+                         q_members=None if d.q is None else d.q[:, done_action].astype(np.float64),
+                         lane_change=ACTIONS[done_action][1] if info["lane_change_started"] else 0,
+                         handover=bool(d.handover))
         if record_q and d.q is not None:
             rec.q_mean = d.q.mean(axis=0).astype(float).tolist()
             cv = cv_all.astype(float).tolist() if cv_all is not None else [math.nan] * d.q.shape[1]

@@ -17,7 +17,7 @@ from rpf.actors.core import Adder, VariableClient
 from rpf.common.config import AgentConfig, EnvConfig
 from rpf.policy import ActingNetwork, Decision, check_rule_fits, choose_action, epsilon
 from rpf.policy.detectors import Fitted, legal_and_safe, per_action
-from rpf.policy.fallbacks import fallback_action
+from rpf.policy.fallbacks import HANDS_OVER, fallback_action
 from rpf.policy.legal_actions import canonical
 from rpf.policy.rules import SafeRule, SafeState
 from rpf.policy.spaces import SAFE_ACTION
@@ -59,8 +59,11 @@ class PolicyActor:
             raise ValueError(f"a safe rule ({safe_rule.name}) needs rule 'safe', not {rule!r}")
         if safe_rule is not None and safe_rule.detector in NEEDS_FIT and detectors is None:
             raise ValueError(f"detector {safe_rule.detector!r} needs constants fitted for the model (detectors=)")
-        if safe_rule is not None and safe_rule.fallback != "brake" and env_cfg is None:
+        if safe_rule is not None and safe_rule.fallback == "follow" and env_cfg is None:
             raise ValueError(f"the {safe_rule.fallback} fallback needs the env's constants (env_cfg=)")
+        if safe_rule is not None and safe_rule.fallback in HANDS_OVER and adder is not None:
+            raise ValueError(f"the {safe_rule.fallback} fallback hands steps to the SUMO driver, whose actions "
+                             f"are not this actor's to store: no adder with it")
         self.safe_rule, self.detectors, self.env_cfg = safe_rule, detectors, env_cfg
         self._safe_state = SafeState()
         self.version = -1          # version of the weights acted with (set by the variable client)

@@ -7,6 +7,10 @@ lasts lc_duration steps and cannot be aborted; lateral commands during it are ig
 cost nothing (with env.lc_cost_mid_change, the authors' rule, each costs r_lc).  With
 ego_driver="sumo" the ego is SUMO's own Krauss/LC2013 truck (tau = t_gap)
 and the action is ignored: the SUMO driver baseline, scored by the same reward code.
+`step(action, sumo_drives=True)` hands one step of the agent's ego to that driver (the `sumo`
+fallback, policy/fallbacks.py): SUMO's speed and lane-change modes and tau = t_gap for the step,
+then the agent's control again; a lane change SUMO starts runs its course like one of the agent's,
+and info["action"] is the action table's nearest description of what SUMO did.
 
 Observation: policy/spaces.py layout, built by `build_observation` (x = front bumper x,
 y = lateral offset from the centre of forward lane 0, v = signed longitudinal velocity,
@@ -34,6 +38,7 @@ from rpf.policy.spaces import ACTIONS, N_ACTIONS, OBS_DIM
 
 ENV_ID = "rpf/Highway-v0"
 EGO_DRIVERS = ("agent", "sumo")
+SUMO_SPEED_MODE, SUMO_LANE_CHANGE_MODE = 31, 1621   # SUMO's defaults: what the SUMO driver's ego runs with
 RENDER_FPS = 4       # frames (= simulated seconds) per second of a recorded video: the GIFs' speed-up
 _POSITIVE = ("n_lanes", "lane_width", "start_zone", "road_length", "v_min", "ego_v_max", "ego_length",
              "ego_width", "car_length", "car_width", "car_decel", "sensor_range", "max_steps", "step_length")
@@ -142,17 +147,23 @@ class HighwayEnv(gymnasium.Env):
                 raise ScenarioError(f"{vid} was inserted at x={x} instead of {w} (seed {sc.seed})")
 
     # ------------------------------------------------------------------------------ step
-    def step(self, action: Any):
+    def step(self, action: Any, *, sumo_drives: bool = False):
+        """One second.  `sumo_drives`: the SUMO driver drives the agent's ego this step (the action
+        is ignored; an ego_driver='sumo' env is SUMO's on every step anyway)."""
         a = action if type(action) is int and 0 <= action < N_ACTIONS else self._check_action(action)
         if self._done:
             when = "before the first reset()" if self._ended_at is None else \
                 f"after the episode ended at step {self._ended_at}"
             raise RuntimeError(f"step() called {when}; call reset() first")
         cfg, ls = self.cfg, self._ls
-        acc, lat = ACTIONS[a]
+        handed = sumo_drives and self._ego_ours
+        acc, lat = (0.0, 0) if handed else ACTIONS[a]
         lc_started = off_road = False
+        lc_before = self._lc_left
         try:
-            if self._ego_ours:
+            if handed:
+                self._hand_to_sumo(True)
+            elif self._ego_ours:
                 v_new = min(max(self._v[0] + acc * cfg.step_length, 0.0), cfg.ego_v_max)
                 ls.vehicle.setSpeed(EGO, v_new)
                 if lat != 0 and self._lc_left == 0:
@@ -164,6 +175,8 @@ class HighwayEnv(gymnasium.Env):
                     else:
                         off_road = True
             ls.simulationStep()
+            if handed:
+                self._hand_to_sumo(False)
             fast = self._sim.fast
             if fast.arrived_number():
                 self._drop_arrived(set(fast.arrived_ids()))
@@ -180,6 +193,12 @@ class HighwayEnv(gymnasium.Env):
         x, y, v, lat_now = self._x, self._y, self._v, self._lat
         if not self._ego_ours:
             lc_started = lat_now[0] != 0.0 and lat_now[0] != plat[0]
+        elif handed:
+            lc_started = lat_now[0] != 0.0 and lc_before == 0
+            if lc_started:            # SUMO began a lane change: it runs its course as the agent's would
+                self._ego_lane += int(lat_now[0])
+                self._lc_left = self._lc_steps - 1
+            a = nearest_action((v[0] - pv[0]) / cfg.step_length, int(lat_now[0]) if lc_started else 0)
         dirs, lengths, widths = self._dir, self._len, self._wid
         collision = sumo_collision or ego_overlaps(x, y, dirs, lengths, widths)
         near = detect_near_collisions(px, py, pv, x, y, v, dirs, lengths, widths, cfg)
@@ -191,17 +210,31 @@ class HighwayEnv(gymnasium.Env):
         near_term = cfg.r_near if near and not terminated else 0.0
         # r_lc for a lane change started; with env.lc_cost_mid_change (the authors' rule) for every
         # lateral command, also one the ongoing change ignores
-        charged = lc_started or (cfg.lc_cost_mid_change and self._ego_ours and lat != 0)
+        charged = lc_started or (cfg.lc_cost_mid_change and self._ego_ours and not handed and lat != 0)
         lc_term = cfg.r_lc if charged else 0.0
         if terminated or truncated:
             self._done, self._ended_at = True, t
-        info = {"seed": self._seed, "step": t, "ego_speed": v0,
+        info = {"seed": self._seed, "step": t, "ego_speed": v0, "action": a, "sumo_drove": handed,
                 "collision": collision, "off_road": off_road, "near_collision": near,
                 "lane_change_started": lc_started, "lane_changing": lat_now[0] != 0.0,
                 "reward_terms": {"speed": speed_term, "collision": col_term,
                                  "near_collision": near_term, "lane_change": lc_term}}
         reward = speed_term + col_term + near_term + lc_term
         return build_observation(x, y, v, lat_now, cfg), reward, terminated, truncated, info
+
+    def _hand_to_sumo(self, give: bool) -> None:
+        """Give the ego's next step to the SUMO driver (its modes, speed and tau = t_gap), or take
+        it back (modes 0, the agent's headway type tau)."""
+        veh, cfg = self._ls.vehicle, self.cfg
+        if give:
+            veh.setSpeedMode(EGO, SUMO_SPEED_MODE)
+            veh.setLaneChangeMode(EGO, SUMO_LANE_CHANGE_MODE)
+            veh.setTau(EGO, cfg.t_gap)
+            veh.setSpeed(EGO, -1.0)
+        else:
+            veh.setSpeedMode(EGO, 0)
+            veh.setLaneChangeMode(EGO, 0)
+            veh.setTau(EGO, cfg.car_tau)
 
     def _check_action(self, action: Any) -> int:
         if type(action) is int and 0 <= action < N_ACTIONS:
@@ -293,6 +326,13 @@ class HighwayEnv(gymnasium.Env):
             self._renderer.close()
             self._renderer = None
         self._sim.close()
+
+
+def nearest_action(acc: float, lateral: int) -> int:
+    """The action of the table closest to acceleration `acc` (m/s^2) with lateral command `lateral`
+    (+1, 0, -1): how a step SUMO drove is written down (ties to the lower index)."""
+    options = [i for i, (_, lat) in enumerate(ACTIONS) if lat == lateral]
+    return min(options, key=lambda i: (abs(ACTIONS[i][0] - acc), i))
 
 
 if ENV_ID not in gymnasium.registry:

@@ -30,15 +30,15 @@ class RecordedDecision:
 
 
 def departure_share(rule: SafeRule, episodes: Sequence[Sequence[RecordedDecision]]) -> float:
-    """The share of the decisions on which `rule` chooses another action than greedy (each
-    episode from a calm state)."""
+    """The share of the decisions on which `rule` chooses another action than greedy or hands the
+    step to the SUMO driver (each episode from a calm state)."""
     n = departed = 0
     for episode in episodes:
         state = SafeState()
         for d in episode:
             out = choose_action(d.q, "safe", safe=rule, u=d.u, canon=d.canon, state=state, fallback_action=d.fallback)
             state = out.state
-            departed += out.action != out.greedy
+            departed += out.action != out.greedy or out.handover
             n += 1
     if n == 0:
         raise ValueError("no recorded decisions to set a budget on")

@@ -5,6 +5,11 @@
             of +1, 0, -1, -4 m/s^2 that does not exceed the acceleration SUMO's Krauss model
             (tau = env.car_tau, b = env.car_decel) allows towards its safe speed
             v_safe = v_l + (g - v_l tau) / ((v + v_l) / (2 b) + tau), -4 where none does
+    sumo    the SUMO driver drives the step (HighwayEnv.step(..., sumo_drives=True)): SUMO's own
+            Krauss and LC2013 with tau = t_gap on the true state, the same driver as the SUMO driver
+            baseline, which collides in none of the benchmark's instances.  Its action is known only
+            after the step (info["action"]); before it, the rule's nominal fallback is a_safe's legal
+            equivalent, and every hand-over counts as a departure from greedy (policy/budget.py)
 
 Why `follow`: the first registered benchmark (results/RESULTS.md) found that a gate falling back
 to full braking avoids every collision but costs in-distribution return, because -4 m/s^2 brakes
@@ -13,6 +18,11 @@ computed from the observation alone (policy/spaces.py's layout, de-normalised wi
 constants), so it needs no simulator: it is not the SUMO driver's own action (which also changes
 lanes), only its longitudinal model on what the agent sees.  A leader's relative speed is clipped
 in the state (SPEC §2), so a stopped car seen at more than 20 m/s relative looks faster than it is.
+
+Why `sumo`: the second registered benchmark found `follow` colliding where greedy would not, for
+exactly that reason (the clipped state).  The authors' later code hands control to a backup policy
+instead; SUMO's driver sees the simulation itself, not the clipped observation, so it is that
+backup here.  It needs the simulator, so it exists only where an env runs the episode.
 """
 from __future__ import annotations
 
@@ -21,7 +31,8 @@ import numpy as np
 from rpf.common.config import EnvConfig
 from rpf.policy.spaces import ACTIONS, EGO, MASK, N_SLOTS, N_VEHICLE_FEATURES, SAFE_ACTION, STAY, VEHICLES
 
-FALLBACKS = ("brake", "follow")
+FALLBACKS = ("brake", "follow", "sumo")
+HANDS_OVER = ("sumo",)         # fallbacks that hand the step to the SUMO driver
 # the in-lane actions by acceleration, strongest first: what `follow` chooses among
 _IN_LANE = sorted(((acc, i) for i, (acc, lat) in enumerate(ACTIONS) if lat == STAY), reverse=True)
 
@@ -63,7 +74,7 @@ def follow_action(obs: np.ndarray, env: EnvConfig, canon: np.ndarray | None = No
 
 def fallback_action(name: str, obs: np.ndarray, env: EnvConfig | None, canon: np.ndarray | None = None) -> int:
     """The action of fallback `name` (FALLBACKS) in this state."""
-    if name == "brake":
+    if name in ("brake", *HANDS_OVER):          # sumo: a_safe is the nominal action (the module docstring)
         return SAFE_ACTION if canon is None else int(canon[SAFE_ACTION])
     if name == "follow":
         if env is None:

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rpf.common.config import AgentConfig
-from rpf.policy.fallbacks import FALLBACKS
+from rpf.policy.fallbacks import FALLBACKS, HANDS_OVER
 from rpf.policy.spaces import SAFE_ACTION
 from rpf.policy.uncertainty import ensemble_stats
 
@@ -54,6 +54,9 @@ class SafeRule:
     def __post_init__(self) -> None:
         if self.fallback not in FALLBACKS:
             raise ValueError(f"fallback must be one of {FALLBACKS}, got {self.fallback!r}")
+        if self.kind == "lcb" and self.fallback in HANDS_OVER:
+            raise ValueError(f"lcb compares Q of the greedy action with Q of its fallback; the {self.fallback} "
+                             f"fallback's action is known only after the step, so lcb cannot use it")
         if self.kind not in SAFE_KINDS:
             raise ValueError(f"safe rule kind must be one of {SAFE_KINDS}, got {self.kind!r}")
         if isinstance(self.theta, bool) or not (math.isfinite(self.theta) and self.theta > 0):
@@ -97,6 +100,8 @@ class Decision:
     candidates: np.ndarray | None = None   # bool [A]: the actions the rule took the best of (safe: those
                                            # under its threshold; None: no network, or a random pick)
     state: SafeState | None = None    # the safe rule's state after this decision (hysteresis)
+    handover: bool = False            # the step goes to the SUMO driver (the `sumo` fallback); `action`
+                                      # is then only nominal (a_safe's legal equivalent)
 
 
 def greedy_actions(q: np.ndarray, legal: np.ndarray | None = None) -> np.ndarray:
@@ -167,7 +172,8 @@ def choose_action(q: np.ndarray, rule: str, *, member: int = 0, eps: float = 0.0
             raise ValueError(f"u must hold one uncertainty per action, shape ({n_actions},), got {np.shape(u)}")
         action, fell_back, candidates, state = _safe(safe, q, mean, np.asarray(u, np.float64), legal, greedy,
                                                      fallback, state or SafeState())
-        return Decision(action, fell_back, q, greedy, legal, candidates, state)
+        return Decision(action, fell_back, q, greedy, legal, candidates, state,
+                        handover=fell_back and safe.fallback in HANDS_OVER)
     else:
         raise ValueError(f"action rule must be one of {ACTION_RULES}, got {rule!r}")
     return Decision(action, fell_back, q, greedy, legal, None if rule == "epsilon" else legal)

@@ -57,4 +57,4 @@ def test_a_rule_with_the_follow_fallback_takes_its_action():
     with pytest.raises(ValueError, match="fallback_action"):
         choose_action(q, "safe", safe=rule)
     with pytest.raises(ValueError, match="fallback must be one of"):
-        SafeRule("gate", 0.1, fallback="sumo")
+        SafeRule("gate", 0.1, fallback="driver")

@@ -56,12 +56,15 @@ NEGATIVE_SEED_BASE = 3_000_000          # training seeds are < 1,000,000, test s
 BUDGET = 0.001                          # a candidate may depart from greedy on <= 0.1% of decisions
 # The candidates, fixed in SPEC §6 before the runs: (kind, detector, hysteresis (leave, hold) or None,
 # fallback); the first registration's six (bench seed 10) with `brake`, the second's (bench seed 11)
-# add the `follow` fallback (policy/fallbacks.py)
+# add the `follow` fallback, the third's (bench seed 13) are the `sumo` fallback's (policy/fallbacks.py)
 CANDIDATES: tuple[tuple[str, str, tuple[float, int] | None, str], ...] = (
     ("paper", "cv", None, "brake"), ("gate", "cv", None, "brake"), ("gate", "std_offset", None, "brake"),
     ("gate", "combined", None, "brake"), ("lcb", "std_d", None, "brake"), ("gate", "combined", (0.5, 3), "brake"),
-    ("gate", "cv", None, "follow"), ("gate", "std_offset", None, "follow"), ("paper", "cv", None, "follow"))
-FIRST_REGISTRATION_SEED = 10          # its candidates were the first six: a run at that seed runs only them
+    ("gate", "cv", None, "follow"), ("gate", "std_offset", None, "follow"), ("paper", "cv", None, "follow"),
+    ("paper", "cv", None, "sumo"), ("gate", "cv", None, "sumo"), ("gate", "std_offset", None, "sumo"),
+    ("gate", "combined", None, "sumo"), ("gate", "cv", (0.5, 3), "sumo"), ("gate", "combined", (0.5, 3), "sumo"))
+# each registration's run evaluates its own candidates, so that its committed results regenerate
+REGISTERED = {10: CANDIDATES[:6], 11: CANDIDATES[:9], 13: CANDIDATES[9:]}
 TWIN_POLICIES = ("dqn", "rpf_greedy", "sumo_driver")
 RECORDED = "rpf_greedy"
 
@@ -81,9 +84,9 @@ def candidate_rule(kind: str, detector: str, hysteresis: tuple[float, int] | Non
 
 
 def candidates_for(bench_seed: int) -> tuple[tuple[str, str, tuple[float, int] | None, str], ...]:
-    """The candidates a run at `bench_seed` evaluates: the first registration's six at its seed (so
-    that its committed results regenerate), every registered one elsewhere."""
-    return CANDIDATES[:6] if bench_seed == FIRST_REGISTRATION_SEED else CANDIDATES
+    """The candidates a run at `bench_seed` evaluates: a registration's own at its seed (REGISTERED),
+    every registered one elsewhere."""
+    return REGISTERED.get(bench_seed, CANDIDATES)
 
 
 def policy_name(rule: SafeRule) -> str:
@@ -104,7 +107,8 @@ def step_row(res: EpisodeResult, seen: list[bool]) -> dict[str, Any]:
         conflict[-1] = True
     return {"collision": bool(res.collision), "off_road": bool(res.off_road), "return": res.ret,
             "steps": res.length, "near_steps": res.near_collisions, "fallbacks": res.fallbacks,
-            "departures": sum(s.greedy_action is not None and s.action != s.greedy_action for s in steps),
+            "departures": sum(s.handover or (s.greedy_action is not None and s.action != s.greedy_action)
+                              for s in steps),
             "conflict": conflict, "seen": seen[:len(steps)], "cv_chosen": [s.cv_chosen for s in steps]}
 
 
