@@ -151,3 +151,12 @@ def test_the_episode_loop_records_what_the_sumo_driver_did():
             assert s.action == nearest_action(speeds[i + 1] - speeds[i], ACTIONS[s.action][1])
     with pytest.raises(ValueError, match="no adder"):
         PolicyActor(ck.net, "safe", cfg, c_v_safe=0.058, safe_rule=rule, adder=object())
+
+
+def test_each_registration_runs_its_own_candidates():
+    from rpf.evaluation.ood.benchmark import CANDIDATES, candidates_for
+    assert [c[3] for c in candidates_for(13)] == ["sumo"] * 6
+    assert {c[3] for c in candidates_for(10)} == {"brake"} and len(candidates_for(11)) == 9
+    assert candidates_for(5) == CANDIDATES
+    for kind, detector, hysteresis, fallback in CANDIDATES:       # every candidate is a valid rule
+        SafeRule(kind, 1.0, detector, *(hysteresis or (None, 0)), fallback)
