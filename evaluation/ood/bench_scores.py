@@ -175,7 +175,7 @@ def summarise(bench, out: Path, groups: dict) -> dict[str, Any]:
     rules = {f"rpf_safe:{rule_label(SafeRule(**r))}": SafeRule(**r)
              for r in json.loads((out / "rules.json").read_text())}
     step = {g: _step_scores(w["rpf_greedy"][1], fitted, lanes) for g, w in by.items()
-            if g != "calibration" and "rpf_greedy" in w}
+            if not g.startswith("calibration") and "rpf_greedy" in w}
     rows, det_rows = [], []
     for f in [*ALL_FAMILIES, "negatives"]:
         prow = policy_rows(f, {p: w[0] for p, w in by[f].items()})
@@ -206,6 +206,8 @@ def summarise(bench, out: Path, groups: dict) -> dict[str, Any]:
             **bench.threshold.as_dict(), "window": WINDOW, "warn_s": WARN_S,
             "redrawn": json.loads((out / "items.json").read_text())["redrawn"],
             "rules": {n: dataclasses.asdict(r) for n, r in rules.items()}}
+    if (out / "calibration.json").exists():                     # thetas set in closed loop (closed_loop.py)
+        meta["closed_loop_calibration"] = json.loads((out / "calibration.json").read_text())
     summary = {"meta": meta, "rows": rows, "detectors": det_rows}
     write_json(out / "summary.json", summary)
     (out / "table.md").write_text("\n".join(table_lines(summary)) + "\n")

@@ -63,8 +63,13 @@ CANDIDATES: tuple[tuple[str, str, tuple[float, int] | None, str], ...] = (
     ("gate", "cv", None, "follow"), ("gate", "std_offset", None, "follow"), ("paper", "cv", None, "follow"),
     ("paper", "cv", None, "sumo"), ("gate", "cv", None, "sumo"), ("gate", "std_offset", None, "sumo"),
     ("gate", "combined", None, "sumo"), ("gate", "cv", (0.5, 3), "sumo"), ("gate", "combined", (0.5, 3), "sumo"))
-# each registration's run evaluates its own candidates, so that its committed results regenerate
-REGISTERED = {10: CANDIDATES[:6], 11: CANDIDATES[:9], 13: CANDIDATES[9:]}
+# each registration's run evaluates its own candidates, so that its committed results regenerate;
+# the fourth (bench seed 14) takes the third's gates with theta set in closed loop (closed_loop.py)
+REGISTERED = {10: CANDIDATES[:6], 11: CANDIDATES[:9], 13: CANDIDATES[9:], 14: CANDIDATES[10:]}
+# seeds whose thetas are set in closed loop: (fresh calibration episodes beside the test episodes,
+# the departure target); their seeds from CALIBRATION_SEED_BASE + 100,000 x bench seed
+CLOSED_LOOP = {14: (200, 0.0005)}
+CALIBRATION_SEED_BASE = 4_000_000
 TWIN_POLICIES = ("dqn", "rpf_greedy", "sumo_driver")
 RECORDED = "rpf_greedy"
 
@@ -154,6 +159,11 @@ class Benchmark:
         seeds, redrawn["negatives"] = precheck.clean_seeds(range(base, base + 100_000), self.n, env)
         groups["negatives"] = [Item(f"seed_{s}", seed=s) for s in seeds]
         groups["calibration"] = [Item(f"seed_{s}", seed=s) for s in TEST_SEEDS[:self.n_calibration]]
+        if self.seed in CLOSED_LOOP:
+            base = CALIBRATION_SEED_BASE + 100_000 * self.seed
+            seeds, redrawn["calibration_extra"] = precheck.clean_seeds(range(base, base + 100_000),
+                                                                        CLOSED_LOOP[self.seed][0], env)
+            groups["calibration_extra"] = [Item(f"seed_{s}", seed=s) for s in seeds]
         with atomic_write(path, "w") as fh:
             fh.write(json.dumps({"redrawn": redrawn, "groups": {g: [i.name for i in its] for g, its in groups.items()},
                                  "seeds": {g: [i.seed for i in its] for g, its in groups.items()
@@ -274,7 +284,7 @@ def run(bench: Benchmark, out: Path, stop: ShutdownFlag, progress: bool = True) 
         env.close()
     candidates = candidates_for(bench.seed)
     per_group = {g: len(TWIN_POLICIES) if g.endswith("_twin") else 4 + len(candidates) for g in groups}
-    total = sum(len(groups[g]) * k for g, k in per_group.items() if g != "calibration")
+    total = sum(len(groups[g]) * k for g, k in per_group.items() if not g.startswith("calibration"))
     bar = None
     if progress:
         from tqdm import tqdm
@@ -282,10 +292,10 @@ def run(bench: Benchmark, out: Path, stop: ShutdownFlag, progress: bool = True) 
 
     def do(env: HighwayEnv, group: str, name: str, actor: Any, record: bool) -> bool:
         if (work / f"{work_stem(group, name)}.json").exists():
-            if bar is not None and group != "calibration":
+            if bar is not None and not group.startswith("calibration"):
                 bar.update(len(groups[group]))
             return True
-        got = bench.rollouts(env, actor, groups[group], record, stop, None if group == "calibration" else bar)
+        got = bench.rollouts(env, actor, groups[group], record, stop, None if group.startswith("calibration") else bar)
         if got is None:
             return False
         save_work(work, group, name, *got)
@@ -298,7 +308,8 @@ def run(bench: Benchmark, out: Path, stop: ShutdownFlag, progress: bool = True) 
             env = HighwayEnv(bench.cfg.env, ego_driver=driver)
             policies = {n: a for n, a in bench.base_policies().items() if getattr(a, "ego_driver", "agent") == driver}
             if driver == "agent":
-                if not do(env, "calibration", RECORDED, policies[RECORDED], True):
+                calibrating = [g for g in ("calibration", "calibration_extra") if g in groups]
+                if not all(do(env, g, RECORDED, policies[RECORDED], True) for g in calibrating):
                     return None
                 fitted = read_detectors(bench.rpf.path)
                 if fitted is None:
@@ -307,10 +318,14 @@ def run(bench: Benchmark, out: Path, stop: ShutdownFlag, progress: bool = True) 
                     write_detectors(bench.rpf.path, fitted)
                 rules = bench_scores.budget_rules(calibration, fitted, bench.rpf.legal_lanes, candidates, BUDGET,
                                                   bench.cfg.env)
+                if bench.seed in CLOSED_LOOP:
+                    rules = closed_loop_rules(bench, env, out, groups, rules, fitted, stop)
+                    if rules is None:
+                        return None
                 (out / "rules.json").write_text(json.dumps([dataclasses.asdict(r) for r in rules], indent=1) + "\n")
                 policies.update(bench.candidate_policies(rules, fitted))
             for group in groups:
-                if group == "calibration":
+                if group.startswith("calibration"):
                     continue
                 for name, actor in policies.items():
                     if group.endswith("_twin") and name not in TWIN_POLICIES:
@@ -325,6 +340,49 @@ def run(bench: Benchmark, out: Path, stop: ShutdownFlag, progress: bool = True) 
         if bar is not None:
             bar.close()
     return bench_scores.summarise(bench, out, groups)
+
+
+def closed_loop_rules(bench: Benchmark, env: HighwayEnv, out: Path, groups: dict[str, list[Item]],
+                      open_loop: list[SafeRule], fitted, stop: ShutdownFlag) -> list[SafeRule] | None:
+    """Each candidate's theta set in closed loop (evaluation/ood/closed_loop.py) on the calibration
+    episodes (the test episodes and the fresh ones, greedy's records of both) to CLOSED_LOOP's
+    target; OUT/calibration.json keeps the open-loop theta beside it.  None when stopped."""
+    from rpf.evaluation.ood.closed_loop import closed_loop_theta, episode_maxima
+
+    work = out / "work"
+    records = [load_work(work / f"{work_stem(g, RECORDED)}.json") for g in ("calibration", "calibration_extra")]
+    items = groups["calibration"] + groups["calibration_extra"]
+    lengths = np.array([r["steps"] for _, _, rows, _ in records for r in rows])
+    offset = len(records[0][2])
+    arrays = {k: np.concatenate([records[0][3][k], records[1][3][k] + (offset if k == "episode" else 0)])
+              for k in ("q", "obs", "legal", "episode")}
+    target = CLOSED_LOOP[bench.seed][1]
+
+    class Stopped(Exception):
+        pass
+
+    def run_rule(rule: SafeRule, episodes) -> tuple[int, int]:
+        actor = bench.candidate_policies([rule], fitted)[policy_name(rule)]
+        got = bench.rollouts(env, actor, [items[e] for e in episodes], False, stop)
+        if got is None:
+            raise Stopped
+        return sum(r["departures"] for r in got[0]), sum(r["steps"] for r in got[0])
+
+    rules, notes = [], []
+    for rule in open_loop:
+        maxima = episode_maxima(arrays, rule.detector, fitted, bench.rpf.legal_lanes)
+        try:
+            theta, share, trials = closed_loop_theta(rule, maxima, lengths, run_rule, target)
+        except Stopped:
+            return None
+        rules.append(dataclasses.replace(rule, theta=theta))
+        notes.append({"policy": policy_name(rule), "open_loop_theta": rule.theta, "theta": theta,
+                      "closed_loop_share": share, "target": target, "trials": trials,
+                      "episodes": len(items), "episodes_alarmed": int((~(maxima <= theta)).sum())})
+        log.info("%s: theta %.4g in closed loop (open loop %.4g), departures %.4f%% of the calibration decisions, "
+                 "%d trials", policy_name(rule), theta, rule.theta, 100 * share, trials)
+    (out / "calibration.json").write_text(json.dumps(notes, indent=1) + "\n")
+    return rules
 
 
 def non_inferiority(bench: Benchmark, out: Path, rule: SafeRule, n: int, stop: ShutdownFlag,
