@@ -21,6 +21,7 @@ class ConfigError(ValueError):
 
 
 ALGOS = ("rpf", "dqn")             # agent.algo: ensemble RPF, or the DQN baseline (K=1, no prior)
+SAFE_RULE_CHOICES = ("registered", "paper")   # eval.safe_rule (policy/registered_rule.py)
 POLICY_RULES = ("greedy", "safe")  # eval.policy: argmax of the ensemble mean, or SPEC §3's safe rule
 INITS = ("keras", "torch")         # agent.init: the networks' and priors' draw (learner/network.py)
 
@@ -183,6 +184,9 @@ class EvalConfig:
     evaluates every checkpoint, so learner.checkpoint_every is the evaluation interval."""
     n_episodes: int = 100
     policy: str = "greedy"                  # "greedy" (mean Q) or "safe"
+    safe_rule: str = "registered"           # the safe policy's rule: "registered" (SPEC §6's decision, with the
+                                            # model's CKPT_STEM.safe_rule.json; the paper's rule where it has
+                                            # none) or "paper" (the paper's rule at c_v_safe)
     safe_policy: bool = True                # rpf-eval --watch, greedy: also the safe policy at each ensemble
                                             # checkpoint's calibrated threshold (a second history row)
     # value calibration (evaluation/value_calibration.py): the first N of the evaluated test episodes
@@ -429,6 +433,8 @@ def validate(cfg: RunConfig) -> None:
                           f"got {cfg.agent.c_v_safe}")
     if cfg.eval.policy not in POLICY_RULES:
         raise ConfigError(f"eval.policy: expected one of {POLICY_RULES}, got {cfg.eval.policy!r}")
+    if cfg.eval.safe_rule not in SAFE_RULE_CHOICES:
+        raise ConfigError(f"eval.safe_rule: expected one of {SAFE_RULE_CHOICES}, got {cfg.eval.safe_rule!r}")
     if cfg.eval.value_episodes < 0 or cfg.eval.value_horizon < 1:
         raise ConfigError(f"eval.value_episodes must be >= 0 and eval.value_horizon >= 1, got "
                           f"{cfg.eval.value_episodes} and {cfg.eval.value_horizon}")

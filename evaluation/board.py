@@ -19,6 +19,7 @@ from rpf.common.config import LearnerConfig, RunConfig, load_config
 from rpf.common.run_dir import RunDir, nominal_transitions, transitions_of_checkpoint
 from rpf.common.tensorboard_log import InOrder, RunBoard
 from rpf.evaluation.outputs import one_per_point, read_history, to_float
+from rpf.policy.registered_rule import registered_rule
 from rpf.policy.rules import rule_label
 
 log = logging.getLogger(__name__)
@@ -61,8 +62,10 @@ class EvalBoard:
         self.cfg, self.run_dir, self.figures = cfg, run_dir, figures
         self.order = InOrder(run_dir.tb_dir / ".eval_written.json")
         self.board = RunBoard(run_dir.tb_dir, "eval")
-        self.board.text("eval/safe/rule", f"the safe policy's rule: {rule_label(None)} at the model's c_v_safe "
-                        "(policy/rules.py)")
+        self.board.text("eval/safe/rule", "the safe policy's rule: SPEC §6's registered one "
+                        f"({registered_rule(1.0).name}/{registered_rule(1.0).fallback}) where the checkpoint has its "
+                        f"calibrated theta (CKPT_STEM.safe_rule.json), else {rule_label(None)} at the model's "
+                        "c_v_safe; each evaluation's summary.json names it (safe_rule)")
         self.interval = load_config(run_dir.config).learner.checkpoint_every if run_dir.config.exists() else \
             LearnerConfig().checkpoint_every
 

@@ -30,6 +30,7 @@ class EvalMetrics:
         self.last: dict[str, dict[str, float]] = {}
         self.sources: dict[str, str] = {}          # policy -> source of its c_v_safe (policy/threshold.SOURCES)
         self.calibrated: float | None = None       # the newest greedy evaluation's calibration
+        self.safe_rule = rule_label(None)          # the newest safe evaluation's rule (evaluator.safe_rule_of)
         self.evaluations = {r: 0 for r in rules}
         metrics.add(self.read, EVAL)
 
@@ -38,6 +39,8 @@ class EvalMetrics:
         self._set(summary)
         with self._lock:
             self.evaluations[summary["policy"]] = self.evaluations.get(summary["policy"], 0) + 1
+            if summary["policy"] == "safe" and summary.get("safe_rule"):
+                self.safe_rule = str(summary["safe_rule"])
 
     def on_history_row(self, row: dict[str, str]) -> None:
         """A row of eval/history.csv (strings): what a restarted evaluator showed last."""
@@ -59,7 +62,7 @@ class EvalMetrics:
             out["c_v_safe"] = {(p, self.sources[p]): v["c_v_safe"] for p, v in self.last.items()
                                if v["c_v_safe"] is not None and self.sources.get(p)}
             out["c_v_safe_calibrated"] = self.calibrated
-            out["safe_rule"] = rule_label(None)
+            out["safe_rule"] = self.safe_rule
             out["evaluations"] = dict(self.evaluations)
         return out
 

@@ -23,6 +23,9 @@ from rpf.evaluation.value_calibration import reference_values, step_values, valu
 from rpf.highway.env import HighwayEnv
 from rpf.highway.episode_seeds import TEST_SEEDS
 from rpf.policy.acting_checkpoint import read_acting_checkpoint
+from rpf.policy.detectors import read_detectors
+from rpf.policy.registered_rule import read_rule
+from rpf.policy.rules import SafeRule, rule_label
 from rpf.policy.threshold import Calibration, calibrates_to, calibration_of, resolve, write_calibration
 
 log = logging.getLogger(__name__)
@@ -61,8 +64,9 @@ class CheckpointEvaluator:
         if rule == "safe" and threshold.source == "paper":
             log.warning("%s has no c_v_safe calibration: the safe policy uses the paper's %g "
                         "(rpf-eval --calibrate --checkpoint %s calibrates it)", Path(path).name, threshold.value, path)
+        safe_rule, fitted, rule_source = self.safe_rule_of(path, rule, c_v_safe)
         actor = PolicyActor(ck.net, rule, self.cfg.agent, c_v_safe=threshold, name=f"{ck.algo}_{rule}",
-                            legal_lanes=ck.legal_lanes)
+                            legal_lanes=ck.legal_lanes, safe_rule=safe_rule, detectors=fitted, env_cfg=self.cfg.env)
         results = run_test_episodes(self.env, actor, self.seeds, progress=self.progress, stop=self.stop,
                                     desc=f"{Path(path).name} {rule}", max_steps=self.cfg.env.max_steps)
         if len(results) < len(self.seeds):
@@ -81,6 +85,9 @@ class CheckpointEvaluator:
                                    nominal_transitions(ck.transitions, self.cfg.learner.checkpoint_every),
                                    "seed": ck.seed, "k": ck.k, "policy": rule, **threshold.as_dict(),
                                    "c_v_min": self.cfg.agent.c_v_min, "seeds": self.seeds}
+        if rule == "safe":
+            summary.update(safe_rule=rule_label(safe_rule), safe_rule_theta=threshold.value if safe_rule is None
+                           else safe_rule.theta, safe_rule_source=rule_source)
         summary.update(summarise(results, self.sumo_returns))
         summary.update(values)
         summary["c_v_safe_calibrated"] = calibrates_to(ck.k, rule, summary["cv_mean"])
@@ -93,6 +100,23 @@ class CheckpointEvaluator:
             if write_steps:
                 write_csv(d / "steps.csv", step_rows(results))
         return summary
+
+    def safe_rule_of(self, path: Path, rule: str, c_v_safe: float | None) -> tuple[SafeRule | None, Any, str]:
+        """(rule, detectors' fit, source) of the safe policy for this model: SPEC §6's registered rule
+        with the model's theta (CKPT_STEM.safe_rule.json) when eval.safe_rule is "registered", no
+        threshold was given and the model has its files; otherwise None, the paper's rule at c_v_safe."""
+        if rule != "safe":
+            return None, None, ""
+        if c_v_safe is not None:
+            return None, None, "paper's rule: --c-v-safe given"
+        if self.cfg.eval.safe_rule == "paper":
+            return None, None, "paper's rule: eval.safe_rule = paper"
+        found, fitted = read_rule(path), read_detectors(path)
+        if found is None or fitted is None:
+            log.warning("%s has no calibrated registered rule: the safe policy uses the paper's rule at c_v_safe "
+                        "(rpf-eval --calibrate-rule --checkpoint %s sets it)", Path(path).name, path)
+            return None, None, "paper's rule: no CKPT_STEM.safe_rule.json"
+        return found, fitted, f"registered: {Path(path).stem}.safe_rule.json"
 
     def calibrate(self, path: Path) -> Calibration | None:
         """The model's c_v_safe the paper's way (a greedy evaluation on the test episodes),

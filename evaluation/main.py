@@ -2,6 +2,7 @@
 
     rpf-eval --checkpoint CKPT [--policy greedy|safe] [--c-v-safe X] [--episodes N] [--out DIR]
     rpf-eval --calibrate --checkpoint CKPT [--episodes N]     (the model's c_v_safe, stored beside it)
+    rpf-eval --calibrate-rule --checkpoint CKPT              (the registered safe rule's theta, stored beside it)
     rpf-eval --sumo-driver [--episodes N] [--out DIR]        (the baseline through the same code)
     rpf-eval --watch RUN_DIR [--once] [--poll-s S]           (periodic evaluation during training)
     rpf-eval --ood-bench --checkpoint RPF_CKPT --dqn-checkpoint DQN_CKPT [--instances 200] [--out DIR]
@@ -15,7 +16,10 @@ checkpoints/ folder, or --run-dir), else the defaults; --set overrides on top.  
 RUN_DIR/eval, RUN_DIR/ood and RUN_DIR/figures unless --out says otherwise (no RUN_DIR: next to
 the checkpoint).  The safe policy's threshold: --c-v-safe, else agent.c_v_safe when positive, else
 the model's calibration (CKPT_STEM.c_v_safe.json beside it: --calibrate, or the evaluator during
-training), else the paper's 0.02; the outputs say which (c_v_safe_source).  Exit codes: 0 done,
+training), else the paper's 0.02; the outputs say which (c_v_safe_source).  The safe policy's rule:
+SPEC §6's registered one with the model's theta (CKPT_STEM.safe_rule.json: --calibrate-rule) unless
+--c-v-safe is given or eval.safe_rule = "paper", else the paper's rule at c_v_safe; the outputs say
+which (safe_rule, safe_rule_source).  Exit codes: 0 done,
 1 failed (bad checkpoint, SUMO error, ...), 2 bad usage or config, 130 interrupted.
 """
 from __future__ import annotations
@@ -46,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--calibrate", action="store_true",
                       help="calibrate --checkpoint's c_v_safe the paper's way (2 x the mean c_v of the chosen "
                            "action, greedy, on the test episodes) and store it beside the checkpoint")
+    mode.add_argument("--calibrate-rule", action="store_true",
+                      help="set --checkpoint's threshold for the registered safe rule in closed loop (SPEC §6) and "
+                           "store it beside the checkpoint, with the detectors' fit where there is none")
     p.add_argument("--checkpoint", help="checkpoint to evaluate (the RPF one with --ood)")
     p.add_argument("--dqn-checkpoint", help="with --ood: the DQN checkpoint to compare")
     p.add_argument("--run-dir", help="run directory (config.toml and default outputs)")
@@ -84,11 +91,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.ood_bench and args.instances < 1:
         logger.error("--instances must be >= 1, got %d", args.instances)
         return 2
-    if args.calibrate and not args.checkpoint:
-        logger.error("--calibrate needs --checkpoint (an RPF checkpoint)")
-        return 2
-    if args.calibrate and (args.c_v_safe is not None or args.policy):
-        logger.error("--calibrate measures the threshold greedily: it takes no --c-v-safe or --policy")
+    for flag, on in (("--calibrate", args.calibrate), ("--calibrate-rule", args.calibrate_rule)):
+        if on and not args.checkpoint:
+            logger.error("%s needs --checkpoint (an RPF checkpoint)", flag)
+            return 2
+        if on and (args.c_v_safe is not None or args.policy):
+            logger.error("%s measures the threshold itself: it takes no --c-v-safe or --policy", flag)
+            return 2
+    if args.calibrate_rule and args.episodes is not None:
+        logger.error("--calibrate-rule runs its registered calibration episodes: it takes no --episodes")
         return 2
     if args.cases_file and not args.ood:
         logger.error("--cases-file goes with --ood")
@@ -240,6 +251,24 @@ def _calibrate(args: argparse.Namespace, logger, stop: ShutdownFlag, outputs) ->
     return 0
 
 
+def _calibrate_rule(args: argparse.Namespace, logger, stop: ShutdownFlag, outputs) -> int:
+    """The registered safe rule's theta for --checkpoint, set in closed loop and stored beside it."""
+    cfg, ckpt, _ = _target(args, outputs)
+    from dataclasses import asdict
+
+    from rpf.evaluation.rule_calibration import Stopped, calibrate_rule
+    from rpf.policy.registered_rule import rule_path
+
+    try:
+        rule, how = calibrate_rule(cfg, ckpt, stop)
+    except Stopped:
+        logger.warning("interrupted by %s", stop.signal_name)
+        return stop.exit_code(130)
+    logger.info("%s: theta %g written to %s", rule.name, rule.theta, rule_path(ckpt))
+    print(json.dumps({"rule": asdict(rule), **{k: v for k, v in how.items() if k != "fresh_seeds"}}))
+    return 0
+
+
 def _sumo_driver(args: argparse.Namespace, logger, stop: ShutdownFlag, outputs) -> int:
     """SUMO's driver through the agents' code path: its normalised return must be 1.0."""
     cfg, _, base = _target(args, outputs)
@@ -296,7 +325,8 @@ def _cache_dir(cfg, default: Path) -> Path:
 
 # Each mode flag (its argparse dest) to its function; "evaluate" (--checkpoint alone) comes last, the fallback.
 _MODES: dict[str, Callable[..., int]] = {"figures": _figures, "watch": _watch, "ood": _ood, "ood_bench": _ood_bench,
-                                        "calibrate": _calibrate, "sumo_driver": _sumo_driver, "evaluate": _evaluate}
+                                        "calibrate": _calibrate, "calibrate_rule": _calibrate_rule,
+                                        "sumo_driver": _sumo_driver, "evaluate": _evaluate}
 
 
 def cli() -> None:
