@@ -68,9 +68,11 @@ def calibration_seeds(cfg: RunConfig) -> list[int]:
     return seeds
 
 
-def calibrate_rule(cfg: RunConfig, path: Path, stop: ShutdownFlag | None = None) -> tuple[SafeRule, dict[str, Any]]:
+def calibrate_rule(cfg: RunConfig, path: Path, stop: ShutdownFlag | None = None,
+                   env: HighwayEnv | None = None) -> tuple[SafeRule, dict[str, Any]]:
     """The registered rule with this model's theta, and how it was set; both files written beside
     the checkpoint (CKPT_STEM.safe_rule.json, and CKPT_STEM.detectors.json where there was none).
+    `env`: an agent env to run on (the evaluator's; None: one is opened and closed here).
     ValueError for a single network; Stopped when `stop` is set."""
     path = Path(path)
     ck = read_acting_checkpoint(path)
@@ -78,7 +80,8 @@ def calibrate_rule(cfg: RunConfig, path: Path, stop: ShutdownFlag | None = None)
         raise ValueError(f"{path.name} is a K={ck.k} network: the safe rule's detectors need an ensemble")
     threshold = resolve(cfg.agent, None, ck.calibration)
     seeds = list(TEST_SEEDS) + calibration_seeds(cfg)
-    env = HighwayEnv(cfg.env)
+    own = env is None
+    env = HighwayEnv(cfg.env) if own else env
     try:
         def episode(actor: PolicyActor, seed: int) -> EpisodeResult:
             if stop is not None and stop.requested:
@@ -105,7 +108,8 @@ def calibrate_rule(cfg: RunConfig, path: Path, stop: ShutdownFlag | None = None)
 
         theta, share, trials = closed_loop_theta(template, maxima, lengths, run, TARGET)
     finally:
-        env.close()
+        if own:
+            env.close()
     rule = registered_rule(theta)
     how = {"method": "closed loop (evaluation/ood/closed_loop.py)", "target": TARGET, "departure_share": share,
            "episodes": len(seeds), "test_episodes": len(TEST_SEEDS), "fresh_seeds": seeds[len(TEST_SEEDS):],

@@ -23,8 +23,10 @@ from rpf.common.shutdown import ShutdownFlag
 from rpf.evaluation.board import EvalBoard
 from rpf.evaluation.evaluator import CheckpointEvaluator
 from rpf.evaluation.outputs import read_history
+from rpf.evaluation.rule_calibration import Stopped, calibrate_rule
 from rpf.evaluation.value_calibration import VALUE_KEYS
 from rpf.policy.acting_checkpoint import read_acting_checkpoint
+from rpf.policy.registered_rule import read_rule
 from rpf.policy.threshold import (
     calibration_of,
     record_calibration,
@@ -37,6 +39,15 @@ HISTORY_COLUMNS = ["checkpoint", "transitions", "nominal_transitions", "updates"
                    "sumo_mean_return", "cv_mean", "cv_std", "cv_p1", "cv_p99", "cv_max", "cv_nonfinite",
                    "fallback_share", "collisions", "off_road", "near_time_gap", "near_emergency_brake",
                    "lane_changes", *VALUE_KEYS, "wall_s", "evaluated_at"]
+
+
+def final_needs_rule(cfg, summary: dict[str, Any], path: Path) -> bool:
+    """Whether this is the run's final ensemble checkpoint (transitions >= learner.total_transitions)
+    without its registered rule's theta: the model a run delivers gets its own (policy/registered_rule.py).
+    Earlier checkpoints' safe evaluations use the paper's rule: their 300 calibration episodes
+    would double each evaluation's cost."""
+    return (cfg.eval.safe_rule == "registered" and summary["k"] > 1 and summary.get("transitions") is not None
+            and summary["transitions"] >= cfg.learner.total_transitions and read_rule(path) is None)
 
 
 # ------------------------------------------------------------------------- history
@@ -121,6 +132,11 @@ def watch(run_dir: str | Path, evaluator: CheckpointEvaluator, stop: ShutdownFla
             record_calibration(run_dir, cal, path)
         summaries = [summary]
         if rule == "greedy" and evaluator.cfg.eval.safe_policy and summary["k"] > 1:
+            if final_needs_rule(evaluator.cfg, summary, path):
+                try:
+                    calibrate_rule(evaluator.cfg, path, stop, env=evaluator.env)   # the run's model: its own rule
+                except Stopped:
+                    break                           # interrupted: this checkpoint is evaluated again
             safe = evaluator.evaluate(path, rule="safe", out_dir=run_dir.eval_dir, write_steps=False)
             if safe is None:
                 break                               # interrupted: this checkpoint is evaluated again

@@ -100,3 +100,23 @@ def test_calibrate_rule_refuses_what_it_does_not_take(tmp_path):
         r = subprocess.run(args, capture_output=True, text=True, timeout=120)
         assert r.returncode == 2, r.stderr
         assert "--calibrate-rule" in r.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_the_periodic_evaluator_gives_a_runs_final_model_its_rule(tmp_path):
+    from eval_helpers import new_agent, save_run_checkpoint, write_run_config
+
+    run = tmp_path / "run"
+    write_run_config(run, ["eval.n_episodes=2", "learner.total_transitions=100000"])
+    save_run_checkpoint(run, new_agent("rpf", seed=3), 50_000)
+    final = save_run_checkpoint(run, new_agent("rpf", seed=4), 100_000)
+    r = subprocess.run([sys.executable, "-m", "rpf.evaluation.main", "--watch", str(run), "--once"],
+                       capture_output=True, text=True, timeout=540, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    assert read_rule(final) is not None and read_rule(run / "checkpoints" / "ckpt_0000050000.pt") is None
+    safe = {n: json.loads((run / "eval" / n / "safe" / "summary.json").read_text())
+            for n in ("ckpt_0000050000", "ckpt_0000100000")}
+    assert safe["ckpt_0000100000"]["safe_rule"] == "gate/combined+hyst0.5x3/sumo"
+    assert safe["ckpt_0000100000"]["safe_rule_theta"] == read_rule(final).theta
+    assert safe["ckpt_0000050000"]["safe_rule"] == "paper/cv/brake"
