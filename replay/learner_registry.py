@@ -8,7 +8,11 @@ served batches of its shard's members only.  A dropped link is closed
 by the sampler thread, between two sends (`_pick`): the credit thread that supersedes it
 must not undeclare a publisher, or unmap slots, that a send in progress is using.  Credits are idempotent (consumed so
 far + window), so a lost or repeated credit does no harm and a restarted service
-resynchronises from the next one; a learner silent for `expiry_s` is dropped.  A shard with no
+resynchronises from the next one; a learner silent for `expiry_s` is dropped.  A dropped
+learner that credits again (it was stopped, not gone: a VM pause, SIGSTOP) gets a link that goes
+on from the old link's batches sent: it may still hold announced slots it has not read, and a link
+that started again at its consumed count would write over them and, its count then always ahead of
+the slots it reads, over every later one too (each batch dropped as "not the one announced").  A shard with no
 learner for `expiry_s` (none since this service started, or since its last was dropped) is not
 live, and `on_shard_live(shard, False)` says so; its next learner's credit makes it live again
 (the rate limiter's live shards: replay/rate_limiter.py).  A learner
@@ -29,6 +33,7 @@ from rpf.wire.shards import Shard
 from rpf.wire.transport import Publisher, Transport
 
 log = logging.getLogger("rpf.replay")
+MAX_REMEMBERED = 64                      # dropped learners whose batches sent are kept for their return
 
 
 @dataclass
@@ -63,6 +68,7 @@ class LearnerRegistry:
         self.shards = shards
         self._links: dict[str, LearnerLink] = {}
         self._retired: list[LearnerLink] = []    # superseded, closed by the sampler in _pick
+        self._dropped_sent: dict[str, int] = {}  # a silent learner's batches sent, for its return
         self.epochs = [0] * shards           # the newest learner epoch seen, per shard
         self._on_shard_live = on_shard_live
         self.live = [True] * shards          # a learner of the shard seen within expiry_s
@@ -104,7 +110,8 @@ class LearnerRegistry:
                     return None
                 pub = self._transport.publisher(self._keys.replay_batch(msg.learner_id))
                 shard = Shard(msg.shard, self.shards, self._k)
-                ln = self._links[msg.learner_id] = LearnerLink(msg.learner_id, pub, epoch=msg.epoch, shard=shard)
+                ln = self._links[msg.learner_id] = LearnerLink(msg.learner_id, pub, epoch=msg.epoch, shard=shard,
+                                                               sent=self._dropped_sent.pop(msg.learner_id, 0))
                 log.info("learner %s connected (%s, window %d, %s updates)", msg.learner_id,
                          shard if shard.sharded else "all members", msg.window,
                          msg.updates if msg.updates >= 0 else "unknown")
@@ -145,7 +152,11 @@ class LearnerRegistry:
         now = time.monotonic()
         for lid in [i for i, ln in self._links.items() if now - ln.last_seen > self._expiry]:
             log.info("learner %s silent for %.0f s: dropped", lid, self._expiry)
-            self._links.pop(lid).close()
+            gone = self._links.pop(lid)
+            gone.close()
+            self._dropped_sent[lid] = gone.sent
+            while len(self._dropped_sent) > MAX_REMEMBERED:             # oldest first
+                self._dropped_sent.pop(next(iter(self._dropped_sent)))
         for i in range(self.shards):
             if self.live[i] and now - self._shard_seen[i] > self._expiry:
                 self._set_live(i, False)

@@ -625,3 +625,49 @@ def test_a_shard_that_finished_first_lets_the_other_train_to_its_end(running):
     assert len(seen) == 300 and it0.last.inserts == 900            # shard 0 to its bound again (500), at 900
     assert it0.next(timeout=2.0) is None and svc.limiter.shard_samples[0] == 500
     it0.close()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_learner_frozen_past_the_expiry_is_served_again_without_losing_its_slots(running):
+    """A learner process stopped (SIGSTOP: a VM pause, a debugger, a swapped-out host) for longer
+    than the registry's expiry is dropped while it still holds announced, unread slots; when it
+    wakes and credits again, its new link must go on where the old one's slots ended.  Before the
+    fix it restarted at the learner's consumed count, wrote over the slots the learner was about
+    to read, and from then on every batch was dropped as "not the one announced" (seen in a real
+    run: a starved learner for 700k transitions after a 9-minute pause)."""
+    from rpf.replay.service import LEARNER_EXPIRY_S
+    cfg, svc, client = running("agent.n_members=5", "replay.samples_per_insert=0")
+    _fill(client(), cfg, 12)
+    args = [f"transport.replay_listen={cfg.transport.replay_listen[0]}",
+            f"transport.learner_listen={cfg.transport.learner_listen[0]}",
+            f"transport.namespace={cfg.transport.namespace}", f"run_dir={cfg.run_dir}", "agent.n_members=5"]
+    err = open(os.path.join(cfg.run_dir, "frozen_learner.err"), "w+")        # a file: a flood of warnings
+    proc = subprocess.Popen([sys.executable, os.path.join(os.path.dirname(__file__), "frozen_learner.py"), *args],
+                            stdout=subprocess.PIPE, stderr=err, text=True)  # must not block the learner
+
+    def reading(min_got: int, deadline_s: float) -> dict:
+        end = time.monotonic() + deadline_s
+        while time.monotonic() < end:
+            line = proc.stdout.readline()
+            if not line:
+                err.seek(0)
+                raise AssertionError(f"learner exited: {err.read()[-2000:]}")
+            r = json.loads(line)
+            if r["got"] >= min_got:
+                return r
+        raise AssertionError(f"the learner read fewer than {min_got} batches in {deadline_s} s")
+
+    try:
+        before = reading(100, 60)
+        proc.send_signal(signal.SIGSTOP)
+        time.sleep(LEARNER_EXPIRY_S + 3)            # dropped by the registry meanwhile
+        proc.send_signal(signal.SIGCONT)
+        woke = reading(0, 10)
+        after = reading(woke["got"] + 500, 120)             # served again
+    finally:
+        proc.kill()
+        proc.wait(10)
+        err.close()
+    # the slots announced before the freeze are read as announced: nothing beyond those is dropped
+    assert after["rejected"] - before["rejected"] <= 0, (before, woke, after)
