@@ -324,12 +324,13 @@ def test_status_queries_with_junk_payloads_are_answered_and_change_nothing(tmp_p
     try:
         svc.start(server)
         assert client.wait_for_peers(1, 10)
-        before = replay_status(client, cfg)
+        before = replay_status(client, cfg, timeout=30.0)         # a busy host: a deadline with margin
         for _ in range(10_000):
             junk = rng.bytes(int(rng.integers(0, 2000))) if rng.random() < 0.9 else None
             replies = client.get(svc.keys.replay_status, payload=junk, timeout=5.0)
             assert len(replies) == 1
-        after = replay_status(client, cfg)
+        after = replay_status(client, cfg, timeout=30.0)
+        assert after is not None and before is not None
         for key in ("size", "inserts", "messages_stored", "rejected", "rejected_credits"):
             assert after[key] == before[key], key
     finally:

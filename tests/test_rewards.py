@@ -176,7 +176,10 @@ def episodes_digest(env, seeds, stay_on_road: bool) -> str:
                 a = (0, 1, 2)[(a - 4) % 3]
             obs, r, term, trunc, info = env.step(a)
             h.update(obs.tobytes())
-            h.update(repr((r, term, trunc, sorted(info.items()))).encode())
+            # info's "action" and "sumo_drove" (the sumo fallback's) came after the pins: left out,
+            # so the pins still say the env moves exactly as before
+            h.update(repr((r, term, trunc, sorted((k, v) for k, v in info.items()
+                                                  if k not in ("action", "sumo_drove")))).encode())
             done = term or trunc
     return h.hexdigest()[:16]
 
