@@ -12,6 +12,7 @@ import pytest
 
 from rpf.common.config import load_config
 from rpf.common.shutdown import ShutdownFlag
+from rpf.evaluation.ood import benchmark
 from rpf.evaluation.ood.benchmark import CANDIDATES, Benchmark, run
 from rpf.evaluation.ood.families import ALL_FAMILIES
 
@@ -19,7 +20,9 @@ REPO = Path(__file__).resolve().parents[1]
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]
 
 
-def test_a_tiny_benchmark_gives_every_row_and_resumes(tmp_path):
+def test_a_tiny_benchmark_gives_every_row_and_resumes(tmp_path, monkeypatch):
+    # the first two registrations' candidates (the sumo ones run in tests/test_closed_loop.py's)
+    monkeypatch.setitem(benchmark.REGISTERED, 5, CANDIDATES[:9])
     models = tmp_path / "models"
     models.mkdir()
     for name in ("rpf_seed0.pt", "rpf_seed0.c_v_safe.json", "dqn_seed0.pt"):
@@ -30,7 +33,7 @@ def test_a_tiny_benchmark_gives_every_row_and_resumes(tmp_path):
     summary = run(bench, out, ShutdownFlag(), progress=False)
     rows = {(r["family"], r["policy"]): r for r in summary["rows"]}
     policies = {"dqn", "rpf_greedy", "rpf_safe", "sumo_driver"} | {p for _, p in rows if p.startswith("rpf_safe:")}
-    assert len(policies) == 4 + len(CANDIDATES)
+    assert len(policies) == 4 + 9
     for f in (*ALL_FAMILIES, "negatives"):
         for p in policies:
             r = rows[(f, p)]
