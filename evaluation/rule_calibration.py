@@ -22,7 +22,8 @@ from rpf.actors.policy_actor import PolicyActor
 from rpf.common.config import RunConfig
 from rpf.common.shutdown import ShutdownFlag
 from rpf.evaluation.ood import precheck
-from rpf.evaluation.ood.closed_loop import closed_loop_theta, episode_maxima
+from rpf.evaluation.ood.benchmark import episode_arrays
+from rpf.evaluation.ood.closed_loop import closed_loop_theta, departures, episode_maxima
 from rpf.highway.env import HighwayEnv
 from rpf.highway.episode_seeds import TEST_SEEDS
 from rpf.policy.acting_checkpoint import read_acting_checkpoint
@@ -45,16 +46,12 @@ class Stopped(Exception):
     """The shutdown flag was set during the calibration."""
 
 
-def departures(res: EpisodeResult) -> int:
-    """Decisions that departed from greedy: a hand-over, or another action than greedy's."""
-    return sum(s.handover or (s.greedy_action is not None and s.action != s.greedy_action) for s in res.steps)
-
-
 def _arrays(results: list[EpisodeResult]) -> dict[str, np.ndarray]:
-    steps = [(i, s) for i, r in enumerate(results) for s in r.steps]
-    return {"q": np.stack([s.q_all for _, s in steps]).astype(np.float32), "obs": np.stack([s.obs for _, s in steps]),
-            "legal": np.array([s.candidates for _, s in steps], dtype=bool),
-            "episode": np.array([i for i, _ in steps], dtype=np.int32)}
+    """The recorded episodes' steps as arrays, with each step's episode index (as the benchmark keeps them)."""
+    each = [episode_arrays(r) for r in results]
+    out = {k: np.concatenate([a[k] for a in each]) for k in ("q", "obs", "legal")}
+    out["episode"] = np.concatenate([np.full(len(r.steps), i, np.int32) for i, r in enumerate(results)])
+    return out
 
 
 def calibration_seeds(cfg: RunConfig) -> list[int]:
@@ -104,7 +101,7 @@ def calibrate_rule(cfg: RunConfig, path: Path, stop: ShutdownFlag | None = None,
             actor = PolicyActor(ck.net, "safe", cfg.agent, c_v_safe=threshold, legal_lanes=ck.legal_lanes,
                                 safe_rule=rule, detectors=fitted, env_cfg=cfg.env)
             got = [episode(actor, seeds[i]) for i in idx]
-            return sum(map(departures, got)), sum(r.length for r in got)
+            return sum(departures(r.steps) for r in got), sum(r.length for r in got)
 
         theta, share, trials = closed_loop_theta(template, maxima, lengths, run, TARGET)
     finally:

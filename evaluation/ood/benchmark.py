@@ -42,6 +42,7 @@ from rpf.common.config import RunConfig
 from rpf.common.shutdown import ShutdownFlag
 from rpf.evaluation.ood import precheck
 from rpf.evaluation.ood.cases import OODCase, apply_events
+from rpf.evaluation.ood.closed_loop import departures
 from rpf.evaluation.ood.families import ALL_FAMILIES, to_toml, twin
 from rpf.evaluation.ood.suite import keep_lanes
 from rpf.evaluation.outputs import json_ready
@@ -112,12 +113,12 @@ def step_row(res: EpisodeResult, seen: list[bool]) -> dict[str, Any]:
         conflict[-1] = True
     return {"collision": bool(res.collision), "off_road": bool(res.off_road), "return": res.ret,
             "steps": res.length, "near_steps": res.near_collisions, "fallbacks": res.fallbacks,
-            "departures": sum(s.handover or (s.greedy_action is not None and s.action != s.greedy_action)
-                              for s in steps),
+            "departures": departures(steps),
             "conflict": conflict, "seen": seen[:len(steps)], "cv_chosen": [s.cv_chosen for s in steps]}
 
 
-def _arrays(res: EpisodeResult) -> dict[str, np.ndarray]:
+def episode_arrays(res: EpisodeResult) -> dict[str, np.ndarray]:
+    """One recorded episode's steps as arrays: every member's Q, the observation, the legal set, the action."""
     s = res.steps
     # a greedy actor's candidates are the legal actions (policy/rules.choose_action)
     return {"q": np.stack([x.q_all for x in s]).astype(np.float32), "obs": np.stack([x.obs for x in s]),
@@ -222,7 +223,7 @@ class Benchmark:
                                   before_step=before)
             rows.append({"item": item.name, **step_row(res, seen)})
             if record and res.steps:
-                a = _arrays(res)
+                a = episode_arrays(res)
                 a["episode"] = np.full(len(res.steps), len(rows) - 1, np.int32)
                 a["t"] = np.arange(len(res.steps), dtype=np.int32)
                 arrays.append(a)

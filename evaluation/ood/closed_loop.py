@@ -31,6 +31,12 @@ from rpf.policy.spaces import SAFE_ACTION
 RunEpisodes = Callable[[SafeRule, Sequence[int]], tuple[int, int]]
 
 
+def departures(steps) -> int:
+    """Decisions (StepRecords) that departed from greedy: a hand-over to the SUMO driver, or another
+    action than greedy's.  The one count: the budget's closed loop, the benchmark and criterion 2."""
+    return sum(s.handover or (s.greedy_action is not None and s.action != s.greedy_action) for s in steps)
+
+
 def episode_maxima(arrays: dict[str, np.ndarray], detector: str, fitted, lanes: int | None) -> np.ndarray:
     """Per recorded episode (arrays["episode"] 0..E-1, in order), the maximum over its decisions of
     the detector's u at the greedy action: the smallest threshold at which a gate never alarms there."""
