@@ -23,7 +23,7 @@ from rpf.common.config import RunConfig
 from rpf.common.shutdown import ShutdownFlag
 from rpf.evaluation.ood import precheck
 from rpf.evaluation.ood.benchmark import episode_arrays
-from rpf.evaluation.ood.closed_loop import closed_loop_theta, departures, episode_maxima
+from rpf.evaluation.ood.closed_loop import Stopped, calibrate, departures
 from rpf.highway.env import HighwayEnv
 from rpf.highway.episode_seeds import TEST_SEEDS
 from rpf.policy.acting_checkpoint import read_acting_checkpoint
@@ -42,8 +42,7 @@ from rpf.policy.threshold import resolve
 log = logging.getLogger(__name__)
 
 
-class Stopped(Exception):
-    """The shutdown flag was set during the calibration."""
+__all__ = ["Stopped", "calibrate_rule", "calibration_seeds"]
 
 
 def _arrays(results: list[EpisodeResult]) -> dict[str, np.ndarray]:
@@ -92,9 +91,7 @@ def calibrate_rule(cfg: RunConfig, path: Path, stop: ShutdownFlag | None = None,
             test = _arrays(records[:len(TEST_SEEDS)])
             fitted = fit_detectors(test["q"], test["obs"], test["legal"])
             write_detectors(path, fitted)
-        template = registered_rule(1.0)
         arrays = _arrays(records)
-        maxima = episode_maxima(arrays, template.detector, fitted, ck.legal_lanes)
         lengths = np.array([r.length for r in records])
 
         def run(rule: SafeRule, idx) -> tuple[int, int]:
@@ -103,15 +100,15 @@ def calibrate_rule(cfg: RunConfig, path: Path, stop: ShutdownFlag | None = None,
             got = [episode(actor, seeds[i]) for i in idx]
             return sum(departures(r.steps) for r in got), sum(r.length for r in got)
 
-        theta, share, trials = closed_loop_theta(template, maxima, lengths, run, TARGET)
+        rule, found = calibrate(registered_rule(1.0), arrays, lengths, fitted, ck.legal_lanes, run, TARGET)
     finally:
         if own:
             env.close()
-    rule = registered_rule(theta)
-    how = {"method": "closed loop (evaluation/ood/closed_loop.py)", "target": TARGET, "departure_share": share,
-           "episodes": len(seeds), "test_episodes": len(TEST_SEEDS), "fresh_seeds": seeds[len(TEST_SEEDS):],
-           "episodes_alarmed": int((~(maxima <= theta)).sum()), "trials": trials}
+    how = {"method": "closed loop (evaluation/ood/closed_loop.py)", "target": TARGET,
+           "departure_share": found["closed_loop_share"], "episodes": len(seeds), "test_episodes": len(TEST_SEEDS),
+           "fresh_seeds": seeds[len(TEST_SEEDS):], "episodes_alarmed": found["episodes_alarmed"],
+           "trials": found["trials"]}
     write_rule(path, rule, how)
     log.info("%s: %s at theta %.6g (closed-loop departures %.4f%% of %d episodes' decisions)", path.name,
-             rule.name, theta, 100 * share, len(seeds))
+             rule.name, rule.theta, 100 * found["closed_loop_share"], len(seeds))
     return rule, how

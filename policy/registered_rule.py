@@ -15,6 +15,7 @@ the paper's rule at its c_v_safe, and every output says which rule it used.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -49,8 +50,7 @@ def rule_path(checkpoint: Path) -> Path:
 def write_rule(checkpoint: Path, rule: SafeRule, how: dict[str, Any]) -> Path:
     """CKPT_STEM.safe_rule.json: the rule, how its theta was set, the checkpoint's name and sha256."""
     data = {"checkpoint": Path(checkpoint).name, "sha256": file_sha256(checkpoint),
-            "rule": {"kind": rule.kind, "theta": rule.theta, "detector": rule.detector, "leave": rule.leave,
-                     "hold": rule.hold, "fallback": rule.fallback}, "calibration": how}
+            "rule": dataclasses.asdict(rule), "calibration": how}
     with atomic_write(path := rule_path(checkpoint), "w") as f:
         f.write(json.dumps(data, indent=1, allow_nan=False) + "\n")
     return path

@@ -42,13 +42,14 @@ from rpf.common.config import RunConfig
 from rpf.common.shutdown import ShutdownFlag
 from rpf.evaluation.ood import precheck
 from rpf.evaluation.ood.cases import OODCase, apply_events
-from rpf.evaluation.ood.closed_loop import departures
+from rpf.evaluation.ood.closed_loop import Stopped, calibrate, departures
 from rpf.evaluation.ood.families import ALL_FAMILIES, to_toml, twin
 from rpf.evaluation.ood.suite import keep_lanes
 from rpf.evaluation.outputs import json_ready
 from rpf.highway.env import HighwayEnv
 from rpf.highway.episode_seeds import TEST_SEEDS
 from rpf.policy.acting_checkpoint import read_acting_checkpoint
+from rpf.policy.registered_rule import CALIBRATION_BENCH_SEED, CALIBRATION_SEED_BASE, N_FRESH, TARGET
 from rpf.policy.rules import SafeRule, rule_label
 from rpf.policy.threshold import Threshold, resolve
 
@@ -68,9 +69,9 @@ CANDIDATES: tuple[tuple[str, str, tuple[float, int] | None, str], ...] = (
 # the fourth (bench seed 14) takes the third's gates with theta set in closed loop (closed_loop.py)
 REGISTERED = {10: CANDIDATES[:6], 11: CANDIDATES[:9], 13: CANDIDATES[9:], 14: CANDIDATES[10:]}
 # seeds whose thetas are set in closed loop: (fresh calibration episodes beside the test episodes,
-# the departure target); their seeds from CALIBRATION_SEED_BASE + 100,000 x bench seed
-CLOSED_LOOP = {14: (200, 0.0005)}
-CALIBRATION_SEED_BASE = 4_000_000
+# the departure target); their seeds from CALIBRATION_SEED_BASE + 100,000 x bench seed.  The
+# fourth registration's numbers are the registered rule's own (policy/registered_rule.py)
+CLOSED_LOOP = {CALIBRATION_BENCH_SEED: (N_FRESH, TARGET)}
 TWIN_POLICIES = ("dqn", "rpf_greedy", "sumo_driver")
 RECORDED = "rpf_greedy"
 
@@ -348,8 +349,6 @@ def closed_loop_rules(bench: Benchmark, env: HighwayEnv, out: Path, groups: dict
     """Each candidate's theta set in closed loop (evaluation/ood/closed_loop.py) on the calibration
     episodes (the test episodes and the fresh ones, greedy's records of both) to CLOSED_LOOP's
     target; OUT/calibration.json keeps the open-loop theta beside it.  None when stopped."""
-    from rpf.evaluation.ood.closed_loop import closed_loop_theta, episode_maxima
-
     work = out / "work"
     records = [load_work(work / f"{work_stem(g, RECORDED)}.json") for g in ("calibration", "calibration_extra")]
     items = groups["calibration"] + groups["calibration_extra"]
@@ -358,9 +357,6 @@ def closed_loop_rules(bench: Benchmark, env: HighwayEnv, out: Path, groups: dict
     arrays = {k: np.concatenate([records[0][3][k], records[1][3][k] + (offset if k == "episode" else 0)])
               for k in ("q", "obs", "legal", "episode")}
     target = CLOSED_LOOP[bench.seed][1]
-
-    class Stopped(Exception):
-        pass
 
     def run_rule(rule: SafeRule, episodes) -> tuple[int, int]:
         actor = bench.candidate_policies([rule], fitted)[policy_name(rule)]
@@ -371,17 +367,15 @@ def closed_loop_rules(bench: Benchmark, env: HighwayEnv, out: Path, groups: dict
 
     rules, notes = [], []
     for rule in open_loop:
-        maxima = episode_maxima(arrays, rule.detector, fitted, bench.rpf.legal_lanes)
         try:
-            theta, share, trials = closed_loop_theta(rule, maxima, lengths, run_rule, target)
+            set_rule, found = calibrate(rule, arrays, lengths, fitted, bench.rpf.legal_lanes, run_rule, target)
         except Stopped:
             return None
-        rules.append(dataclasses.replace(rule, theta=theta))
-        notes.append({"policy": policy_name(rule), "open_loop_theta": rule.theta, "theta": theta,
-                      "closed_loop_share": share, "target": target, "trials": trials,
-                      "episodes": len(items), "episodes_alarmed": int((~(maxima <= theta)).sum())})
+        rules.append(set_rule)
+        notes.append({"policy": policy_name(rule), "open_loop_theta": rule.theta, **found})
         log.info("%s: theta %.4g in closed loop (open loop %.4g), departures %.4f%% of the calibration decisions, "
-                 "%d trials", policy_name(rule), theta, rule.theta, 100 * share, trials)
+                 "%d trials", policy_name(rule), found["theta"], rule.theta, 100 * found["closed_loop_share"],
+                 found["trials"])
     (out / "calibration.json").write_text(json.dumps(notes, indent=1) + "\n")
     return rules
 

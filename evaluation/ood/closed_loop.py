@@ -18,7 +18,9 @@ is what the search assumes, and the share at the chosen theta is measured, not a
 """
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -29,6 +31,10 @@ from rpf.policy.spaces import SAFE_ACTION
 
 # run(rule, episode indices) -> (departures, decisions) of those calibration episodes with the rule
 RunEpisodes = Callable[[SafeRule, Sequence[int]], tuple[int, int]]
+
+
+class Stopped(Exception):
+    """The shutdown flag was set while a closed-loop calibration ran its episodes."""
 
 
 def departures(steps) -> int:
@@ -98,3 +104,15 @@ def closed_loop_theta(rule: SafeRule, maxima: np.ndarray, lengths: np.ndarray, r
         else:
             bad = mid
     return float(values[good]), share[good], len(share)
+
+
+def calibrate(rule: SafeRule, arrays: dict[str, np.ndarray], lengths: np.ndarray, fitted, lanes: int | None,
+              run: RunEpisodes, target: float) -> tuple[SafeRule, dict[str, Any]]:
+    """`rule` with its theta set in closed loop on the calibration episodes recorded by greedy
+    (`arrays`: q, obs, legal, episode; `lengths`: each episode's decisions), and what the search
+    found: theta, the closed-loop share, the trials, how many episodes alarm at that theta."""
+    maxima = episode_maxima(arrays, rule.detector, fitted, lanes)
+    theta, share, trials = closed_loop_theta(rule, maxima, lengths, run, target)
+    return dataclasses.replace(rule, theta=theta), {
+        "theta": theta, "closed_loop_share": share, "target": target, "trials": trials,
+        "episodes": len(lengths), "episodes_alarmed": int((~(maxima <= theta)).sum())}
