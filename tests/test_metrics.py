@@ -129,6 +129,9 @@ def test_eval_metrics_from_a_summary_and_after_a_restart_from_history(tmp_path):
     assert s[("rpf_eval_normalised_return", safe)] == pytest.approx(0.0)
     assert s[("rpf_eval_chosen_action_cv_p99", safe)] == pytest.approx(summary["cv_p99"])
     assert s[("rpf_eval_transitions", safe)] == 50_000 and s[("rpf_eval_evaluations_total", safe)] == 1
+    assert s[("rpf_eval_safe_rule_info", (("rule", "paper/cv/brake"),))] == 1     # no rule named: the paper's
+    ev.on_summary({**summary, "safe_rule": "gate/combined+hyst0.5x3/sumo"})        # the evaluator names its rule
+    assert samples(m.text())[("rpf_eval_safe_rule_info", (("rule", "gate/combined+hyst0.5x3/sumo"),))] == 1
     history = tmp_path / "history.csv"
     append_history(history, summary)                  # what a restarted evaluator starts from
     m2 = ProcessMetrics("eval", load_config().metrics)
