@@ -19,6 +19,10 @@ episode to t, take the member's argmax, follow pi to the horizon.
 
     python results/max_bias.py --checkpoint results/models/rpf_seed0.pt [--config RUN/config.toml]
         [--episodes 100] [--out results/max_bias/rpf_seed0.json]
+    python results/max_bias.py --levels results/runs/grid5m/rpf_seed0 [RUN ...]
+
+`--levels` answers the registration's question 1 per run: the least-squares slope of the greedy
+overestimation ratio over the evaluations at 4M-5M, per million transitions ("levels" at <= 0.05).
 
 Prints the decomposition and the registered figures (s = mean B / mean e with its episode
 bootstrap interval, f the real-advantage share of B with its interval over the draws); `--out`
@@ -35,15 +39,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from ablation_table import points
 
 from rpf.actors.environment_loop import run_episode
 from rpf.actors.policy_actor import PolicyActor
 from rpf.common.config import RunConfig, load_config
+from rpf.evaluation.outputs import to_float
 from rpf.evaluation.value_calibration import value_env_config
 from rpf.highway.env import HighwayEnv
 from rpf.highway.episode_seeds import TEST_SEEDS
 from rpf.policy.acting_checkpoint import read_acting_checkpoint
 
+LEVEL_FROM, LEVEL_TO, LEVEL_SLOPE_MAX = 4_000_000, 5_000_000, 0.05   # question 1 (SPEC §6)
 BRANCH_T_MAX = 230          # a branch starts early enough that >= 230 steps follow it (gamma^230 ~ 0.1)
 N_BOOT = 2000
 
@@ -126,9 +133,14 @@ def draw(episode: Episode, gap: np.ndarray, gamma: float, rng: np.random.Generat
     return divmod(int(i), gap.shape[1])
 
 
-def branch(env: HighwayEnv, actor: PolicyActor, ep: Episode, t: int, k: int, horizon: int, gamma: float) -> float:
-    """adv: the discounted return from t with member k's argmax at t and pi after, minus pi's own."""
-    a = int(np.argmax(np.where(ep.legal[t], ep.q[t, k], -np.inf)))
+def branch(env: HighwayEnv, actor: PolicyActor, ep: Episode, t: int, k: int | None, horizon: int, gamma: float,
+           rng: np.random.Generator | None = None) -> float:
+    """adv: the discounted return from t with member k's argmax at t and pi after, minus pi's own.
+    k None: a legal action other than pi's drawn uniformly with `rng` instead (the control)."""
+    if k is None:
+        a = int(rng.choice([x for x in np.flatnonzero(ep.legal[t]) if x != ep.action[t]]))
+    else:
+        a = int(np.argmax(np.where(ep.legal[t], ep.q[t, k], -np.inf)))
     res = run_episode(env, BranchActor(actor, t, a, ep.obs[t]), seed=ep.seed, max_steps=horizon)
     mine, pis = np.array([x.reward for x in res.steps][t:]), ep.reward[t:]
     return float((mine * gamma ** np.arange(len(mine))).sum() - (pis * gamma ** np.arange(len(pis))).sum())
@@ -142,12 +154,14 @@ def boot_ratio(num: np.ndarray, den: np.ndarray, rng: np.random.Generator) -> tu
 
 
 def analyse(cfg: RunConfig, checkpoint: Path, n_episodes: int, branches: bool = True,
-            progress=None) -> dict[str, Any]:
+            progress=None, control: bool = False) -> dict[str, Any]:
+    """The registered figures; `control` adds, at each drawn t, a branch on a random other legal
+    action (added after seed 0's result: is a member's choice better than pi's, or any deviation?)."""
     ck = read_acting_checkpoint(checkpoint)
     gamma, horizon = cfg.agent.gamma, cfg.eval.value_horizon
     env = HighwayEnv(value_env_config(cfg.env, horizon))
     actor = PolicyActor(ck.net, "greedy", cfg.agent, legal_lanes=ck.legal_lanes)
-    rng = np.random.default_rng(0)
+    rng, control_rng = np.random.default_rng(0), np.random.default_rng(2)
     rows, draws = [], []
     try:
         for i, seed in enumerate(list(TEST_SEEDS)[:n_episodes]):
@@ -163,6 +177,8 @@ def analyse(cfg: RunConfig, checkpoint: Path, n_episodes: int, branches: bool = 
                 t, k = pick
                 draws.append({"seed": seed, "t": t, "k": k, "gap": float(d["gap"][t, k]),
                               "adv": branch(env, actor, ep, t, k, horizon, gamma)})
+                if control:
+                    draws[-1]["adv_random"] = branch(env, actor, ep, t, None, horizon, gamma, control_rng)
             if progress:
                 progress(i + 1, row)
     finally:
@@ -186,7 +202,14 @@ def summarise(rows: list[dict], draws: list[dict], k: int, name: str) -> dict[st
         ratio = adv / gap
         idx = rng.integers(len(ratio), size=(N_BOOT, len(ratio)))
         out.update(f=float(ratio.mean()), f_ci=[float(np.percentile(ratio[idx].mean(axis=1), q)) for q in (2.5, 97.5)],
-                   draws=len(draws), mean_gap_drawn=float(gap.mean()), mean_adv_drawn=float(adv.mean()))
+                   draws=len(draws), mean_gap_drawn=float(gap.mean()), mean_adv_drawn=float(adv.mean()),
+                   mean_adv_drawn_ci=[float(np.percentile(adv[idx].mean(axis=1), q)) for q in (2.5, 97.5)])
+        if "adv_random" in draws[0]:
+            rnd = np.array([x["adv_random"] for x in draws])
+            out.update(mean_adv_random=float(rnd.mean()),
+                       mean_adv_random_ci=[float(np.percentile(rnd[idx].mean(axis=1), q)) for q in (2.5, 97.5)],
+                       adv_member_minus_random_ci=[float(np.percentile((adv - rnd)[idx].mean(axis=1), q))
+                                                   for q in (2.5, 97.5)])
     else:
         out.update(f=math.nan, f_ci=[math.nan, math.nan], draws=0)
     out["verdict"] = verdict(out)
@@ -216,19 +239,53 @@ def report(o: dict[str, Any]) -> str:
     if o["draws"]:
         lines.append(f"  f = real advantage / gap over {o['draws']} branches = {o['f']:.3f} "
                      f"[{o['f_ci'][0]:.3f}, {o['f_ci'][1]:.3f}] (mean gap {o['mean_gap_drawn']:.3f}, "
-                     f"mean adv {o['mean_adv_drawn']:+.3f})")
+                     f"mean adv {o['mean_adv_drawn']:+.3f} [{o['mean_adv_drawn_ci'][0]:+.3f}, "
+                     f"{o['mean_adv_drawn_ci'][1]:+.3f}])")
+    if "mean_adv_random" in o:
+        ci, diff = o["mean_adv_random_ci"], o["adv_member_minus_random_ci"]
+        lines.append(f"  control, a random other legal action at the same t: mean adv {o['mean_adv_random']:+.3f} "
+                     f"[{ci[0]:+.3f}, {ci[1]:+.3f}]; the member's minus it: [{diff[0]:+.3f}, {diff[1]:+.3f}]")
     lines.append(f"  verdict: {o['verdict']}")
+    return "\n".join(lines)
+
+
+def ratio_slope(rows: dict[int, dict]) -> tuple[float, int]:
+    """Least-squares slope of the overestimation ratio per million transitions over LEVEL_FROM..LEVEL_TO
+    (nominal points -> greedy history rows), and how many evaluations it rests on."""
+    pts = [(t, to_float(r.get("overestimation_ratio"))) for t, r in rows.items() if LEVEL_FROM <= t <= LEVEL_TO]
+    pts = [(t, v) for t, v in pts if math.isfinite(v)]
+    if len(pts) < 3:
+        return math.nan, len(pts)
+    x, y = np.array([t for t, _ in pts]) / 1e6, np.array([v for _, v in pts])
+    return float(np.polyfit(x, y, 1)[0]), len(pts)
+
+
+def levels(runs: list[Path]) -> str:
+    lines = [f"| run | evaluations at {LEVEL_FROM / 1e6:g}M-{LEVEL_TO / 1e6:g}M | slope of the ratio per 1M "
+             f"| levels (<= {LEVEL_SLOPE_MAX}) |", "| --- | --- | --- | --- |"]
+    for run in runs:
+        slope, n = ratio_slope(points(run))
+        lines.append(f"| {run.name} | {n} | {slope:+.3f} | "
+                     f"{'-' if not math.isfinite(slope) else 'yes' if slope <= LEVEL_SLOPE_MAX else 'no'} |")
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--levels", type=Path, nargs="+", metavar="RUN", help="question 1: the runs' slopes, then exit")
+    p.add_argument("--checkpoint", type=Path)
     p.add_argument("--config", type=Path, help="the run's config.toml (default: the defaults)")
     p.add_argument("--episodes", type=int, default=len(TEST_SEEDS))
     p.add_argument("--no-branches", action="store_true", help="the decomposition only")
+    p.add_argument("--random-control", action="store_true",
+                   help="at each drawn t also branch on a random other legal action (not registered)")
     p.add_argument("--out", type=Path)
     args = p.parse_args(argv)
+    if args.levels:
+        print(levels(args.levels))
+        return 0
+    if args.checkpoint is None:
+        p.error("--checkpoint is required (or --levels)")
     if not 1 <= args.episodes <= len(TEST_SEEDS):
         p.error(f"--episodes must be in 1..{len(TEST_SEEDS)}")
     if not args.checkpoint.is_file():
@@ -239,7 +296,8 @@ def main(argv: list[str] | None = None) -> int:
         if i % 10 == 0:
             print(f"max_bias: {i}/{args.episodes} episodes", file=sys.stderr, flush=True)
 
-    out = analyse(cfg, args.checkpoint, args.episodes, branches=not args.no_branches, progress=progress)
+    out = analyse(cfg, args.checkpoint, args.episodes, branches=not args.no_branches, progress=progress,
+                  control=args.random_control)
     print(report(out))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

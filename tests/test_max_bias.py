@@ -3,6 +3,7 @@ ensembles, its hand-worked case, the verdict's three outcomes, and real libsumo 
 identity on recorded steps, a branch that takes pi's own action changes nothing)."""
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -105,7 +106,20 @@ def test_real_episodes_decompose_and_a_branch_on_pis_own_action_changes_nothing(
         with pytest.raises(RuntimeError, match="not the recorded one"):
             run_episode(env, max_bias.BranchActor(actor, t, int(ep.action[t]), ep.obs[t] + 1.0), seed=ep.seed,
                         max_steps=40)
-        out = max_bias.analyse(cfg, ckpt, 2)
-        assert out["episodes"] == 2 and out["k"] == 10 and "verdict" in out
+        out = max_bias.analyse(cfg, ckpt, 2, control=True)
+        assert out["episodes"] == 2 and out["k"] == 10 and out["draws"] == 2    # a random ensemble disagrees
+        for d in out["branches"]:
+            assert d["t"] < max_bias.BRANCH_T_MAX and d["gap"] > 0 and np.isfinite(d["adv_random"])
+        assert "mean_adv_random" in out and out["verdict"] in ("supported", "refuted", "not settled")
     finally:
         env.close()
+
+
+def test_question_one_is_the_slope_over_the_last_million():
+    rows = {t: {"overestimation_ratio": str(1.0 + 0.1 * t / 1e6)} for t in range(3_000_000, 5_000_001, 50_000)}
+    rows[4_500_000]["overestimation_ratio"] = "nan"                  # an evaluation without a reference
+    slope, n = max_bias.ratio_slope(rows)
+    assert slope == pytest.approx(0.1) and n == 20
+    assert math.isnan(max_bias.ratio_slope({4_000_000: rows[4_000_000]})[0])
+    text = max_bias.levels([REPO / "results" / "runs" / "grid5m" / "dqn_seed0"])
+    assert "| dqn_seed0 | 21 |" in text
