@@ -20,6 +20,7 @@ episode to t, take the member's argmax, follow pi to the horizon.
     python results/max_bias.py --checkpoint results/models/rpf_seed0.pt [--config RUN/config.toml]
         [--episodes 100] [--out results/max_bias/rpf_seed0.json]
     python results/max_bias.py --levels results/runs/grid5m/rpf_seed0 [RUN ...]
+    python results/max_bias.py --report results/max_bias/rpf_seed0.json     # its figures again, no SUMO
 
 `--levels` answers the registration's question 1 per run: the least-squares slope of the greedy
 overestimation ratio over the evaluations at 4M-5M, per million transitions ("levels" at <= 0.05).
@@ -218,9 +219,12 @@ def summarise(rows: list[dict], draws: list[dict], k: int, name: str) -> dict[st
 
 
 def verdict(o: dict[str, Any]) -> str:
-    """SPEC §6's criterion at one seed: supported, refuted or neither ("-" for a single network)."""
+    """SPEC §6's criterion at one seed: supported, refuted or neither ("-" for a single network; a model
+    whose values lie below the returns has no overestimate for the max to explain)."""
     if o["k"] < 2:
         return "-"
+    if not o["mean_error"] > 0:
+        return "no overestimate to explain (e <= 0)"
     lo, hi = o["s_ci"]
     if hi < 0.5 or (o["draws"] and o["f_ci"][0] > 0.5):
         return "refuted"
@@ -273,6 +277,7 @@ def levels(runs: list[Path]) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--levels", type=Path, nargs="+", metavar="RUN", help="question 1: the runs' slopes, then exit")
+    p.add_argument("--report", type=Path, metavar="JSON", help="summarise an --out file again and print it")
     p.add_argument("--checkpoint", type=Path)
     p.add_argument("--config", type=Path, help="the run's config.toml (default: the defaults)")
     p.add_argument("--episodes", type=int, default=len(TEST_SEEDS))
@@ -284,8 +289,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.levels:
         print(levels(args.levels))
         return 0
+    if args.report:
+        o = json.loads(args.report.read_text())
+        print(report(summarise(o["rows"], o["branches"], o["k"], o["checkpoint"])))
+        return 0
     if args.checkpoint is None:
-        p.error("--checkpoint is required (or --levels)")
+        p.error("--checkpoint is required (or --levels, --report)")
     if not 1 <= args.episodes <= len(TEST_SEEDS):
         p.error(f"--episodes must be in 1..{len(TEST_SEEDS)}")
     if not args.checkpoint.is_file():

@@ -3,6 +3,7 @@ ensembles, its hand-worked case, the verdict's three outcomes, and real libsumo 
 identity on recorded steps, a branch that takes pi's own action changes nothing)."""
 from __future__ import annotations
 
+import json
 import math
 import sys
 from pathlib import Path
@@ -86,6 +87,7 @@ def test_the_verdict_has_three_outcomes():
     half = _summary(e, 0.5 * e + rng.normal(0, 2, 60), advs=rng.normal(0.05, 0.02, 60), gaps=np.ones(60))
     assert half["s_ci"][0] < 0.5 < half["s_ci"][1] and half["verdict"] == "not settled"
     assert _summary(e, 0.9 * e)["verdict"] == "not settled"          # no branches: f unknown
+    assert _summary(-e, 0.9 * e)["verdict"].startswith("no overestimate")
 
 
 def test_real_episodes_decompose_and_a_branch_on_pis_own_action_changes_nothing(tmp_path):
@@ -107,10 +109,12 @@ def test_real_episodes_decompose_and_a_branch_on_pis_own_action_changes_nothing(
             run_episode(env, max_bias.BranchActor(actor, t, int(ep.action[t]), ep.obs[t] + 1.0), seed=ep.seed,
                         max_steps=40)
         out = max_bias.analyse(cfg, ckpt, 2, control=True)
+        (tmp_path / "out.json").write_text(json.dumps(out))
+        assert max_bias.main(["--report", str(tmp_path / "out.json")]) == 0
         assert out["episodes"] == 2 and out["k"] == 10 and out["draws"] == 2    # a random ensemble disagrees
         for d in out["branches"]:
             assert d["t"] < max_bias.BRANCH_T_MAX and d["gap"] > 0 and np.isfinite(d["adv_random"])
-        assert "mean_adv_random" in out and out["verdict"] in ("supported", "refuted", "not settled")
+        assert "mean_adv_random" in out and isinstance(out["verdict"], str)
     finally:
         env.close()
 
