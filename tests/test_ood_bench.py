@@ -188,3 +188,18 @@ def test_seed_1s_greedy_standstill_collisions_replay_as_read_in_results_md(tmp_p
                  for p in (out, REPO / "results" / "ood_bench" / "seed1_5m" / "greedy_collisions.csv"))
     assert got == want
     assert all(row["where"].startswith("own lane") for row in got)
+
+
+@pytest.mark.parametrize("name,column", [("ablation_b10_3m", 2), ("ablation_b0_3m", 3)])
+def test_the_prior_scale_table_quotes_each_arms_committed_benchmark(name, column):
+    """RESULTS.md's prior-scale table puts each arm's greedy collision rates on the four safety
+    families side by side; each cell is what that arm's committed summary.json gives."""
+    summary = json.loads((REPO / "results" / "ood_bench" / name / "summary.json").read_text())
+    rates = {(r["family"], r["policy"]): r for r in summary["rows"]}
+    results_md = (REPO / "results" / "RESULTS.md").read_text()
+    table = results_md[results_md.index("| family | greedy RPF β = 50 (5M) | β = 10 | β = 0 |"):]
+    for family in ("standstill", "cut_out", "hard_braking", "slow_obstacles"):
+        row = next(line for line in table.splitlines() if line.startswith(f"| {family} |"))
+        r = rates[(family, "rpf_greedy")]
+        want = f"{r['collision_rate']:.3f} [{r['collision_rate_ci_low']:.3f}, {r['collision_rate_ci_high']:.3f}]"
+        assert row.split(" | ")[column].strip() == want, (family, row)
