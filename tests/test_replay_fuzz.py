@@ -327,7 +327,8 @@ def test_status_queries_with_junk_payloads_are_answered_and_change_nothing(tmp_p
         before = replay_status(client, cfg, timeout=30.0)         # a busy host: a deadline with margin
         for _ in range(10_000):
             junk = rng.bytes(int(rng.integers(0, 2000))) if rng.random() < 0.9 else None
-            replies = client.get(svc.keys.replay_status, payload=junk, timeout=5.0)
+            # 30 s, not 5: one query of 10,000 went unanswered for 5 s beside two training runs
+            replies = client.get(svc.keys.replay_status, payload=junk, timeout=30.0)
             assert len(replies) == 1
         after = replay_status(client, cfg, timeout=30.0)
         assert after is not None and before is not None
