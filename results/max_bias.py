@@ -202,15 +202,16 @@ def summarise(rows: list[dict], draws: list[dict], k: int, name: str) -> dict[st
         adv, gap = np.array([x["adv"] for x in draws]), np.array([x["gap"] for x in draws])
         ratio = adv / gap
         idx = rng.integers(len(ratio), size=(N_BOOT, len(ratio)))
-        out.update(f=float(ratio.mean()), f_ci=[float(np.percentile(ratio[idx].mean(axis=1), q)) for q in (2.5, 97.5)],
-                   draws=len(draws), mean_gap_drawn=float(gap.mean()), mean_adv_drawn=float(adv.mean()),
-                   mean_adv_drawn_ci=[float(np.percentile(adv[idx].mean(axis=1), q)) for q in (2.5, 97.5)])
+
+        def ci(x: np.ndarray) -> list[float]:          # the same resampled draws for every figure
+            return [float(np.percentile(x[idx].mean(axis=1), q)) for q in (2.5, 97.5)]
+
+        out.update(f=float(ratio.mean()), f_ci=ci(ratio), draws=len(draws), mean_gap_drawn=float(gap.mean()),
+                   mean_adv_drawn=float(adv.mean()), mean_adv_drawn_ci=ci(adv))
         if "adv_random" in draws[0]:
             rnd = np.array([x["adv_random"] for x in draws])
-            out.update(mean_adv_random=float(rnd.mean()),
-                       mean_adv_random_ci=[float(np.percentile(rnd[idx].mean(axis=1), q)) for q in (2.5, 97.5)],
-                       adv_member_minus_random_ci=[float(np.percentile((adv - rnd)[idx].mean(axis=1), q))
-                                                   for q in (2.5, 97.5)])
+            out.update(mean_adv_random=float(rnd.mean()), mean_adv_random_ci=ci(rnd),
+                       adv_member_minus_random_ci=ci(adv - rnd))
     else:
         out.update(f=math.nan, f_ci=[math.nan, math.nan], draws=0)
     out["verdict"] = verdict(out)

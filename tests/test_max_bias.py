@@ -1,5 +1,5 @@
 """results/max_bias.py, the registered max-bias test (docs/SPEC.md §6): the identity on made-up
-ensembles, its hand-worked case, the verdict's three outcomes, and real libsumo episodes (the
+ensembles, its hand-worked case, the verdict's outcomes, and real libsumo episodes (the
 identity on recorded steps, a branch that takes pi's own action changes nothing)."""
 from __future__ import annotations
 
