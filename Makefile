@@ -20,7 +20,7 @@ setup: $(STAMP)
 train: $(STAMP)
 	$(BIN)/rpf-train $(ARGS)
 
-# the paper's grid (RPF and DQN x seeds 0, 1; 5M transitions each), resumable; then results/
+# the paper's grid (RPF and DQN x seeds 0-3; 5M transitions each), resumable; then results/ (docs/training.md)
 reproduce: $(STAMP)
 	$(BIN)/rpf-reproduce $(ARGS)
 

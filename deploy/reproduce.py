@@ -1,7 +1,8 @@
 """rpf-reproduce: the paper's whole experiment, RPF and DQN x seeds, from one resumable command.
 
-    rpf-reproduce [--root runs/reproduce] [--algos rpf,dqn] [--seeds 0,1] [--parallel N]
+    rpf-reproduce [--root runs/reproduce] [--algos rpf,dqn] [--seeds 0,1,2,3] [--parallel N]
                   [--config F] [--set KEY=VALUE ...] [--no-results] [--results-out DIR]
+                  [--results-bench N]
                   [--arm NAME=KEY=VALUE[,KEY=VALUE] ...]     (ablation arms: each run once per arm)
     rpf-reproduce --status [--root runs/reproduce]
 
@@ -13,7 +14,8 @@ left alone.  Runs go seed-major (seed 0 of every algorithm, then seed 1), the on
 first, one after the other or N at a time (default: one per 4 cores); the second at once listens
 on the configured ports + 10, the third + 20.  When every run is done, results/make_results.py
 regenerates the results (models, curves, calibrations, threshold sweep, OOD, figures, tables.md,
-the fingerprint) from the grid, into results/ or --results-out.  --status prints per run:
+the fingerprint, and each seed's safe-rule calibration and OOD benchmark at --results-bench
+instances per family, default 200, 0: none) from the grid, into results/ or --results-out.  --status prints per run:
 transitions done, the recent rate, the ETA and the newest evaluation.  Ctrl-C (or SIGTERM) stops
 the running runs cleanly (each writes its final checkpoint) and exits 130 (143); a run that fails
 ends the grid with exit 1.
@@ -226,7 +228,7 @@ def run_grid(runs: list[GridRun], cfg: RunConfig, cfg_path: str | None, override
     return 0 if all(r.done(cfg) for r in runs) else shutdown.exit_code(130)
 
 
-def make_results(runs: list[GridRun], out: str | None, episodes: int | None) -> int:
+def make_results(runs: list[GridRun], out: str | None, episodes: int | None, bench: int | None = None) -> int:
     if not MAKE_RESULTS.exists():
         log.error("%s is not here (an installed package has no results/): run it from a clone", MAKE_RESULTS)
         return 1
@@ -240,6 +242,8 @@ def make_results(runs: list[GridRun], out: str | None, episodes: int | None) -> 
         argv += ["--out", out]
     if episodes:
         argv += ["--episodes", str(episodes), "--no-gif"]
+    if bench is not None:
+        argv += ["--bench-instances", str(bench)]
     log.info("regenerating the results: %s", " ".join(argv[1:]))
     return subprocess.run(argv, env={**os.environ, "PYTHONPATH": str(MAKE_RESULTS.parent)}).returncode
 
@@ -249,7 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
                       epilog=__doc__)
     p.add_argument("--root", default="runs/reproduce", help="where the grid's run directories go")
     p.add_argument("--algos", default="rpf,dqn", help=f"comma-separated, of {ALGOS}")
-    p.add_argument("--seeds", default="0,1", help="comma-separated run seeds")
+    p.add_argument("--seeds", default="0,1,2,3", help="comma-separated run seeds (default: the four of issue 37)")
     p.add_argument("--parallel", type=int, default=max(1, (os.cpu_count() or 1) // 4),
                    help="runs at once (default: one per 4 cores)")
     p.add_argument("--arm", action="append", default=[], metavar="NAME=KEY=VALUE[,KEY=VALUE]",
@@ -258,6 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-results", action="store_true", help="do not regenerate the results at the end")
     p.add_argument("--results-out", help="where make_results writes (default: results/)")
     p.add_argument("--results-episodes", type=int, help="make_results on the first N test episodes (quick grids)")
+    p.add_argument("--results-bench", type=int, help="make_results' OOD benchmark: instances per family "
+                                                     "(default 200; 0: none)")
     return p
 
 
@@ -276,6 +282,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--seeds: expected comma-separated integers, got {args.seeds!r}") from None
         if not seeds or args.parallel < 1:
             raise ConfigError("--seeds needs at least one seed and --parallel at least 1")
+        if args.results_bench is not None and args.results_bench < 0:
+            raise ConfigError(f"--results-bench: expected 0 (none) or more, got {args.results_bench}")
     except ConfigError as e:
         return config_error(parser, e)
     try:
@@ -296,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
         return code
     log.info("all %d runs done", len(runs))
     print_status(runs, cfg, sys.stderr)
-    return 0 if args.no_results else make_results(runs, args.results_out, args.results_episodes)
+    return 0 if args.no_results else make_results(runs, args.results_out, args.results_episodes, args.results_bench)
 
 
 if __name__ == "__main__":

@@ -15,6 +15,13 @@ results/seed_spread.py too; then results/headline.py's table and its three expec
 writes all of it elsewhere (the tests do), --episodes calibrates and sweeps on the first N test
 episodes only.
 
+Last, for every seed with both an RPF and a DQN run, the uncertainty benchmark the way SPEC §6
+registered it (docs/evaluation.md): the RPF model's threshold for the registered safe rule, set in
+closed loop (`rpf-eval --calibrate-rule`, stored beside the model), then the OOD benchmark on the
+pair, --bench-instances per family (default 200) at --bench-seed (default 10), into
+OUT/ood_bench/seed<N>_b<bench seed>/ (resumable: run again, it goes on).  --bench-instances 0 skips
+both (the quick grids of the tests do).
+
 Every shipped RPF model is calibrated the paper's way (policy/threshold.py: twice the mean c_v of
 the chosen action on the test episodes, the paper: settled near 0.01 -> 0.02) and carries its
 threshold beside it (models/<name>.c_v_safe.json); the OOD suite and the fingerprint use the first
@@ -30,6 +37,7 @@ from pathlib import Path
 
 from rpf.common.config import load_config
 from rpf.common.run_dir import RunDir
+from rpf.common.shutdown import ShutdownFlag
 from rpf.evaluation.evaluator import CheckpointEvaluator
 from rpf.evaluation.figures import collect_histories, make_figures
 from rpf.evaluation.fingerprint import fingerprint
@@ -61,6 +69,9 @@ def ship_run(run: Path, out: Path) -> tuple[str, Path]:
     models = out / "models"
     models.mkdir(parents=True, exist_ok=True)
     shipped = models / f"{name}.pt"
+    if shipped.exists() and shipped.read_bytes() != ckpt.read_bytes():
+        for stale in models.glob(f"{name}.*.json"):        # c_v_safe, detectors, safe rule: the old model's
+            stale.unlink()
     shutil.copyfile(ckpt, shipped)
     runs = out / "runs" / name
     runs.mkdir(parents=True, exist_ok=True)
@@ -130,6 +141,40 @@ def headline_lines(runs: list[str]) -> None:
         emit(f"headline: {e}")
 
 
+def seed_pairs(shipped: dict[str, Path]) -> list[tuple[int, Path, Path]]:
+    """(seed, RPF model, DQN model) for every seed shipped with both algorithms, by seed."""
+    by_seed: dict[int, dict[str, Path]] = {}
+    for name, path in shipped.items():
+        algo, _, seed = name.partition("_seed")
+        by_seed.setdefault(int(seed), {})[algo] = path
+    return [(s, m["rpf"], m["dqn"]) for s, m in sorted(by_seed.items()) if {"rpf", "dqn"} <= m.keys()]
+
+
+def ood_benchmarks(pairs: list[tuple[int, Path, Path]], cfg, out: Path, instances: int, bench_seed: int,
+                   episodes: int | None) -> int:
+    """Each pair's safe-rule calibration and OOD benchmark (the module docstring); 130 when stopped."""
+    from rpf.evaluation.ood.benchmark import Benchmark, run
+    from rpf.evaluation.rule_calibration import Stopped, calibrate_rule
+    from rpf.highway.episode_seeds import TEST_SEEDS
+
+    stop = ShutdownFlag()
+    for seed, rpf, dqn in pairs:
+        try:
+            rule, _ = calibrate_rule(cfg, rpf, stop)
+        except Stopped:
+            return stop.exit_code(130)
+        emit(f"\n{rpf.name}: the registered safe rule {rule.name}, theta {rule.theta:g}")
+        bench = Benchmark(cfg, rpf, dqn, instances, bench_seed, n_calibration=episodes or len(TEST_SEEDS))
+        where = out / "ood_bench" / f"seed{seed}_b{bench_seed}"
+        print(f"seed {seed}: the OOD benchmark, {instances} instances per family -> {where}")
+        if run(bench, where, stop, progress=True) is None:
+            return stop.exit_code(130)
+        emit(f"\nseed {seed}: the OOD benchmark ({where.relative_to(out)}/table.md)")
+        for line in (where / "table.md").read_text().splitlines():
+            emit(line)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rpf", action="append", required=True, help="an RPF run directory (repeatable)")
@@ -139,7 +184,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=str(RESULTS), help="where the results go (default: results/)")
     p.add_argument("--episodes", type=int, help="test episodes for the calibration and the sweep (default all 100)")
     p.add_argument("--no-gif", action="store_true")
+    p.add_argument("--bench-instances", type=int, default=200,
+                   help="the OOD benchmark's instances per family on each seed's pair (0: no benchmark)")
+    p.add_argument("--bench-seed", type=int, default=10, help="the OOD benchmark's families' seed (default 10)")
     a = p.parse_args(argv)
+    if a.bench_instances < 0:
+        p.error(f"--bench-instances: expected 0 (no benchmark) or more, got {a.bench_instances}")
     out = Path(a.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     _tables.clear()
@@ -179,10 +229,12 @@ def main(argv: list[str] | None = None) -> int:
     expected["models"] = {"rpf": str(rpf_ckpt.relative_to(out.parent)), "dqn": str(dqn_ckpt.relative_to(out.parent))}
     (out / "expected.json").write_text(json.dumps(json_ready(expected), indent=1, allow_nan=False) + "\n")
     print(f"fingerprint for tests/test_shipped_results.py in {out / 'expected.json'}")
+    code = ood_benchmarks(seed_pairs(shipped), cfg, out, a.bench_instances, a.bench_seed, a.episodes) \
+        if a.bench_instances else 0
     (out / "tables.md").write_text("# Tables generated by results/make_results.py (do not edit)\n"
                                    + "\n".join(_tables) + "\n")
     print(f"tables in {out / 'tables.md'}")
-    return 0
+    return code
 
 
 if __name__ == "__main__":

@@ -33,7 +33,8 @@ def _argv(tmp_path: Path, *extra: str) -> list[str]:
                       "transport.learner_listen": f"tcp/127.0.0.1:{free_tcp_port()}"})
     sets = {**TINY, **PORTS, "transport.namespace": f"rep{os.getpid()}"}
     argv = [sys.executable, "-m", "rpf.deploy.reproduce", "--root", str(tmp_path / "grid"), "--seeds", "0",
-            "--parallel", "1", "--results-out", str(tmp_path / "results"), "--results-episodes", "2", *extra]
+            "--parallel", "1", "--results-out", str(tmp_path / "results"), "--results-episodes", "2",
+            "--results-bench", "0", *extra]
     for k, v in sets.items():
         argv += ["--set", f"{k}={v}"]
     return argv
@@ -69,6 +70,7 @@ def test_the_grid_resumes_after_an_interruption_and_ends_in_results(tmp_path):
                  "ood/summary.json", "figures/learning_curves.png", "tables.md"):
         assert (results / name).exists(), name
     assert read_calibration(results / "models" / "rpf_seed0.pt") is not None
+    assert not (results / "ood_bench").exists()                # --results-bench 0: no benchmark
     expected = json.loads((results / "expected.json").read_text())
     assert expected["models"] == {"rpf": "results/models/rpf_seed0.pt", "dqn": "results/models/dqn_seed0.pt"}
     tables = (results / "tables.md").read_text()

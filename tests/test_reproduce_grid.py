@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from rpf.common.config import ConfigError, load_config, save_config
-from rpf.deploy.reproduce import grid, pending, shift_port, train_argv
+from rpf.deploy.reproduce import build_parser, grid, main, pending, shift_port, train_argv
 
 
 def _sets(argv: list[str]) -> dict[str, str]:
@@ -49,3 +49,10 @@ def test_an_endpoint_without_a_port_is_named():
     assert shift_port("tls/host.example:7447", 20) == "tls/host.example:7467"
     with pytest.raises(ConfigError, match="unix/sock"):
         shift_port("unix/sock", 10)
+
+
+def test_the_default_grid_is_four_seeds_and_a_negative_benchmark_size_is_refused_by_name(tmp_path, capsys):
+    assert build_parser().parse_args([]).seeds == "0,1,2,3"
+    assert main(["--root", str(tmp_path / "grid"), "--results-bench", "-1"]) == 2
+    assert "--results-bench" in capsys.readouterr().err
+    assert not (tmp_path / "grid").exists()                 # refused before anything was made
