@@ -18,9 +18,10 @@ episodes only.
 Last, for every seed with both an RPF and a DQN run, the uncertainty benchmark the way SPEC §6
 registered it (docs/evaluation.md): the RPF model's threshold for the registered safe rule, set in
 closed loop (`rpf-eval --calibrate-rule`, stored beside the model), then the OOD benchmark on the
-pair, --bench-instances per family (default 200) at --bench-seed (default 10), into
-OUT/ood_bench/seed<N>_b<bench seed>/ (resumable: run again, it goes on).  --bench-instances 0 skips
-both (the quick grids of the tests do).
+pair, --bench-instances per family (default 200) at --bench-seed (default 14: the instances and
+candidate rules of the run that decided the rule, so a new seed's table lines up with seeds 0 and
+1's ood_bench/seed<N>_b14/), into OUT/ood_bench/seed<N>_b<bench seed>/ (resumable: run again, it
+goes on).  --bench-instances 0 skips both (the quick grids of the tests do).
 
 Every shipped RPF model is calibrated the paper's way (policy/threshold.py: twice the mean c_v of
 the chosen action on the test episodes, the paper: settled near 0.01 -> 0.02) and carries its
@@ -45,6 +46,7 @@ from rpf.evaluation.ood.suite import run_ood_suite
 from rpf.evaluation.outputs import json_ready, one_per_point, read_history, write_csv
 from rpf.learner.episode_log import training_curve
 from rpf.policy.acting_checkpoint import read_acting_checkpoint
+from rpf.policy.registered_rule import CALIBRATION_BENCH_SEED
 from rpf.policy.threshold import Calibration
 
 RESULTS = Path(__file__).resolve().parent
@@ -186,7 +188,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-gif", action="store_true")
     p.add_argument("--bench-instances", type=int, default=200,
                    help="the OOD benchmark's instances per family on each seed's pair (0: no benchmark)")
-    p.add_argument("--bench-seed", type=int, default=10, help="the OOD benchmark's families' seed (default 10)")
+    p.add_argument("--bench-seed", type=int, default=CALIBRATION_BENCH_SEED,
+                   help=f"the OOD benchmark's families' seed (default {CALIBRATION_BENCH_SEED}, the rule's decision's)")
     a = p.parse_args(argv)
     if a.bench_instances < 0:
         p.error(f"--bench-instances: expected 0 (no benchmark) or more, got {a.bench_instances}")
