@@ -15,10 +15,10 @@ first, one after the other or N at a time (default: one per 4 cores); the second
 on the configured ports + 10, the third + 20.  When every run is done, results/make_results.py
 regenerates the results (models, curves, calibrations, threshold sweep, OOD, figures, tables.md,
 the fingerprint, and each seed's safe-rule calibration and OOD benchmark at --results-bench
-instances per family, default 200, 0: none) from the grid, into results/ or --results-out.  --status prints per run:
-transitions done, the recent rate, the ETA and the newest evaluation.  Ctrl-C (or SIGTERM) stops
-the running runs cleanly (each writes its final checkpoint) and exits 130 (143); a run that fails
-ends the grid with exit 1.
+instances per family, default 200, 0: none) from the grid, into results/ or --results-out.
+--status prints per run: transitions done, the recent rate, the ETA and the newest evaluation.
+Ctrl-C (or SIGTERM) stops the running runs cleanly (each writes its final checkpoint) and exits 130
+(143); a run that fails ends the grid with exit 1.
 """
 from __future__ import annotations
 

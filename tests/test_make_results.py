@@ -1,7 +1,8 @@
 """results/make_results.py's bookkeeping: which seeds get the OOD benchmark, and a shipped model
-never keeps the calibration files of the model it replaced.  (The whole of make_results runs in
-tests/test_reproduce.py on a tiny grid; the benchmark and the rule's calibration it calls have their
-own tests: test_benchmark.py, test_registered_rule.py.)"""
+never keeps the calibration files of the model it replaced.  (The rest of make_results runs in
+tests/test_reproduce.py on a tiny grid, with --results-bench 0: the rule's calibration and the
+benchmark it calls take minutes even there, and have their own tests, test_registered_rule.py and
+test_benchmark.py.)"""
 from __future__ import annotations
 
 import importlib.util
