@@ -71,9 +71,6 @@ def ship_run(run: Path, out: Path) -> tuple[str, Path]:
     models = out / "models"
     models.mkdir(parents=True, exist_ok=True)
     shipped = models / f"{name}.pt"
-    if shipped.exists() and shipped.read_bytes() != ckpt.read_bytes():
-        for stale in models.glob(f"{name}.*.json"):        # c_v_safe, detectors, safe rule: the old model's
-            stale.unlink()
     shutil.copyfile(ckpt, shipped)
     runs = out / "runs" / name
     runs.mkdir(parents=True, exist_ok=True)

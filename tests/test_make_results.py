@@ -1,5 +1,5 @@
 """results/make_results.py's bookkeeping: which seeds get the OOD benchmark, and a shipped model
-never keeps the calibration files of the model it replaced.  (The rest of make_results runs in
+is never taken for the model it replaced.  (The rest of make_results runs in
 tests/test_reproduce.py on a tiny grid, with --results-bench 0: the rule's calibration and the
 benchmark it calls take minutes even there, and have their own tests, test_registered_rule.py and
 test_benchmark.py.)"""
@@ -13,6 +13,9 @@ from pathlib import Path
 import pytest
 
 from rpf.common.run_dir import RunDir
+from rpf.policy.detectors import read_detectors
+from rpf.policy.registered_rule import read_rule
+from rpf.policy.threshold import read_calibration
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "results"))
@@ -45,23 +48,20 @@ def _run(root: Path) -> Path:
     return root
 
 
-def test_a_replaced_model_loses_its_old_calibrations_and_the_same_model_keeps_them(tmp_path):
+def test_a_replaced_models_calibrations_are_not_believed_for_the_new_one(tmp_path):
+    """Shipping over another model needs no clean-up: each calibration file carries its model's
+    sha256, so the old model's files beside the new one read as none (and are rewritten)."""
     run, out = _run(tmp_path / "run"), tmp_path / "out"
     models = out / "models"
     models.mkdir(parents=True)
-    sidecars = ("rpf_seed0.c_v_safe.json", "rpf_seed0.detectors.json", "rpf_seed0.safe_rule.json")
-    shutil.copyfile(MODELS / "rpf_seed0.pt", models / "rpf_seed0.pt")          # the same model shipped again
-    for name in sidecars:
-        (models / name).write_text("{}")
-    (models / "rpf_seed1.safe_rule.json").write_text("{}")
-    assert make_results.ship_run(run, out)[0] == "rpf_seed0"
-    assert all((models / name).exists() for name in sidecars)
-
     shutil.copyfile(MODELS / "rpf_seed1.pt", models / "rpf_seed0.pt")          # another model where it goes
-    make_results.ship_run(run, out)
-    assert not any((models / name).exists() for name in sidecars)
-    assert (models / "rpf_seed1.safe_rule.json").exists()                       # another model's: untouched
-    assert (models / "rpf_seed0.pt").read_bytes() == (MODELS / "rpf_seed0.pt").read_bytes()
+    for suffix in (".c_v_safe.json", ".detectors.json", ".safe_rule.json"):
+        shutil.copyfile(MODELS / f"rpf_seed1{suffix}", models / f"rpf_seed0{suffix}")
+    assert read_calibration(models / "rpf_seed0.pt") is not None                # believed for its own model
+    assert make_results.ship_run(run, out)[0] == "rpf_seed0"
+    shipped = models / "rpf_seed0.pt"
+    assert shipped.read_bytes() == (MODELS / "rpf_seed0.pt").read_bytes()
+    assert read_calibration(shipped) is None and read_detectors(shipped) is None and read_rule(shipped) is None
 
 
 def test_a_negative_benchmark_size_is_refused_by_name(capsys):
