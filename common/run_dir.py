@@ -158,6 +158,14 @@ class RunDir:
         return self.eval_dir / "history.csv"
 
     @property
+    def history(self) -> Path:
+        """The evaluations to read: the live eval/history.csv, or where a run is kept under
+        results/runs/ (history.csv beside config.toml, results/in_progress.py), that copy; so
+        that the tables read a finished run's kept curves and a live run's alike."""
+        kept = self.root / "history.csv"
+        return kept if kept.is_file() and not self.eval_history.is_file() else self.eval_history
+
+    @property
     def ood_dir(self) -> Path:
         return self.root / "ood"
 

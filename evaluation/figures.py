@@ -48,7 +48,7 @@ def collect_histories(run_dirs: list[Path], policy: str = "greedy") -> dict[str,
         interval = load_config(layout.config).learner.checkpoint_every if layout.config.exists() else \
             LearnerConfig().checkpoint_every
         per_algo: dict[str, dict[int, dict]] = defaultdict(dict)
-        for (point, row_policy), row in one_per_point(read_history(layout.eval_history), interval).items():
+        for (point, row_policy), row in one_per_point(read_history(layout.history), interval).items():
             if row_policy == policy:
                 per_algo[row["algo"]][point] = row
         for algo, rows in per_algo.items():

@@ -36,8 +36,7 @@ def points(run: Path) -> dict[int, dict]:
     or from its copy under results/runs/ (history.csv and config.toml side by side)."""
     layout = RunDir(run)
     every = load_config(layout.config).learner.checkpoint_every
-    history = layout.eval_history if layout.eval_history.is_file() else run / "history.csv"
-    return {point: r for (point, policy), r in one_per_point(read_history(history), every).items()
+    return {point: r for (point, policy), r in one_per_point(read_history(layout.history), every).items()
             if policy == "greedy"}
 
 

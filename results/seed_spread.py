@@ -3,6 +3,9 @@
     .venv/bin/python results/seed_spread.py --rpf runs/rpf5m_s0 --rpf runs/rpf5m_s1 \
         --dqn runs/dqn5m_s0 --dqn runs/dqn5m_s1 [--from 1500000] [--every 500000]
 
+A run is a run directory or its kept copy (results/runs/grid5m/rpf_seed0: history.csv beside
+config.toml), so the committed curves give the same tables as the runs that made them.
+
 The paper's Fig. 3 shows the mean and std band over seeds; "more stable" means a narrower
 band.  The band of the learning curves (evaluation/figures.py) is the std over runs at each
 evaluation point, here printed as numbers: per algorithm, a table of each seed's collision-free
@@ -20,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rpf.common.run_dir import RunDir
 from rpf.evaluation.figures import collect_histories
 from rpf.evaluation.outputs import to_float
 
@@ -88,9 +92,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--from", dest="start", type=int, default=1_500_000, help="summary over points from here on")
     p.add_argument("--every", type=int, default=500_000, help="table rows every this many transitions")
     a = p.parse_args(argv)
-    missing = [d for d in [*a.rpf, *a.dqn] if not (Path(d) / "eval" / "history.csv").is_file()]
+    missing = [d for d in [*a.rpf, *a.dqn] if not RunDir(d).history.is_file()]
     if missing or not (a.rpf or a.dqn):
-        print(f"no eval/history.csv in: {', '.join(missing) or '(no runs given)'}", file=sys.stderr)
+        print(f"no eval/history.csv or kept history.csv in: {', '.join(missing) or '(no runs given)'}",
+              file=sys.stderr)
         return 1
     groups = collect_histories([Path(d) for d in [*a.rpf, *a.dqn]])
     for algo, dirs in (("rpf", a.rpf), ("dqn", a.dqn)):

@@ -50,3 +50,16 @@ def test_a_run_under_the_wrong_flag_or_without_history_is_refused(tmp_path, caps
     assert "wrong flag" in capsys.readouterr().err
     assert seed_spread.main(["--rpf", str(tmp_path / "missing")]) == 1
     assert "missing" in capsys.readouterr().err
+
+
+def test_a_kept_copy_reads_like_its_run_directory(tmp_path, capsys):
+    # results/runs/grid5m/<run>/: history.csv at the top (in_progress.py, make_results.ship_run)
+    live = write_run(tmp_path / "live" / "rpf_a", "rpf", [(1_500_010, 1.0, 0.9), (2_000_020, 0.98, 1.0)])
+    kept = tmp_path / "kept" / "rpf_a"
+    kept.mkdir(parents=True)
+    (kept / "history.csv").write_bytes((live / "eval" / "history.csv").read_bytes())
+    assert seed_spread.main(["--rpf", str(live)]) == 0
+    from_live = capsys.readouterr().out
+    assert seed_spread.main(["--rpf", str(kept)]) == 0
+    assert capsys.readouterr().out == from_live
+    assert "| 2,000,000 | 0.98 / 1.000 | - |" in from_live
