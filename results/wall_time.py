@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import re
+import statistics
 import sys
 from datetime import datetime
 from pathlib import Path
@@ -26,6 +27,7 @@ PROGRESS = re.compile(LAUNCHER + r"(\d+)/(\d+) transitions")
 FINISHED = re.compile(r"learner finished: (\d+) transitions")
 # a start's first line, logged just before its "run ..." line: it must not extend the start before
 SERVING = re.compile(r" train \w+ rpf\.common\.metrics: serving Prometheus metrics")
+LOAD = re.compile(r"^(\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d)Z load=([\d.]+),")
 
 
 def first_count(log: Path) -> int:
@@ -55,12 +57,26 @@ def starts(log: Path) -> list[tuple[datetime, datetime, int]]:
     return [(a, b, n) for a, b, n in out]
 
 
+def loads_while_running(load_log: Path, segs: list[tuple[datetime, datetime, int]]) -> list[float]:
+    """The 1-minute load averages load_log.py logged inside one of the starts."""
+    if not load_log.is_file():
+        return []
+    out = []
+    for line in load_log.read_text(errors="replace").splitlines():
+        m = LOAD.match(line)
+        if m:
+            t = datetime.strptime(m.group(1), "%Y-%m-%dT%H:%M:%S")
+            if any(a <= t <= b for a, b, _ in segs):
+                out.append(float(m.group(2)))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("runs", nargs="+", type=Path, help="run directories")
     args = ap.parse_args(argv)
-    print("| run | starts | transitions logged | wall time | mean rate |")
-    print("| --- | --- | --- | --- | --- |")
+    print("| run | starts | transitions logged | wall time | mean rate | load median (range) |")
+    print("| --- | --- | --- | --- | --- | --- |")
     for run in args.runs:
         log = run / "logs" / "train.log"
         if not log.is_file():
@@ -74,7 +90,9 @@ def main(argv: list[str] | None = None) -> int:
         begin = 0 if first < 50_000 else first
         rate = f"{(reached - begin) / wall:,.0f}/s" if wall > 0 else "-"
         covered = f"{reached:,}" if begin == 0 else f"{begin:,}–{reached:,}"
-        print(f"| {run} | {len(segs)} | {covered} | {wall / 3600:.2f} h | {rate} |")
+        loads = loads_while_running(run / "load.log", segs)
+        load = f"{statistics.median(loads):.1f} ({min(loads):.1f}–{max(loads):.1f})" if loads else "-"
+        print(f"| {run} | {len(segs)} | {covered} | {wall / 3600:.2f} h | {rate} | {load} |")
     return 0
 
 
