@@ -12,9 +12,12 @@ point; a stop-and-resume adds an extra row at the stop's transition count).
 c_v of the chosen action, value calibration: evaluation/figures.py, as make_results.py draws them
 for finished runs).
 
---resumable also keeps the run's newest checkpoint (and its c_v_safe calibration) and episodes.csv
-there, ~2 MB, so that a session on another machine can go on with the run: --restore copies them
-into a run directory, and `rpf-train --resume` (or rpf-reproduce) continues from the checkpoint.
+--resumable also keeps the run's newest checkpoint (and its c_v_safe calibration), episodes.csv and
+the launcher's log (logs/train.log) there, ~2 MB, so that a session on another machine can go on
+with the run: --restore copies them into a run directory, and `rpf-train --resume` (or
+rpf-reproduce) continues from the checkpoint, its log going on where it was (wall_time.py sums the
+starts of every machine).  A run's load.log (results/load_log.py) is kept beside history.csv with
+or without --resumable, and --restore puts it back too.
 What does not travel is the replay buffer (a full one is ~1 GB): the resumed run starts with an
 empty replay, which refills to replay.learning_starts before the learner trains again.
 """
@@ -33,6 +36,8 @@ from rpf.learner.episode_log import training_curve
 from rpf.policy.threshold import calibration_path
 
 RESULTS = Path(__file__).resolve().parent
+LOAD_LOG = "load.log"           # results/load_log.py's, in the run directory
+LAUNCHER_LOG = "train"          # logs/train.log: the launcher's, read by wall_time.py
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -56,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
         shutil.copy(layout.eval_history, out / "history.csv")
         shutil.copy(layout.config, out / "config.toml")
         write_csv(out / "training_curve.csv", training_curve(layout.episodes_csv, 50_000))
+        if (layout.root / LOAD_LOG).is_file():
+            shutil.copy(layout.root / LOAD_LOG, out / LOAD_LOG)
         if args.resumable:
             keep_resumable(layout, out)
         rows = [r for r in read_history(layout.eval_history) if r["policy"] == "greedy"]
@@ -76,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def keep_resumable(layout: RunDir, out: Path) -> None:
-    """The newest checkpoint (and calibration) and episodes.csv into out/resume/, replacing older ones."""
+    """The newest checkpoint (and calibration), episodes.csv and the launcher's log into out/resume/,
+    replacing older ones."""
     ckpt = layout.latest_checkpoint()
     if ckpt is None:
         return
@@ -89,6 +97,8 @@ def keep_resumable(layout: RunDir, out: Path) -> None:
         shutil.copy(calibration_path(ckpt), keep / calibration_path(ckpt).name)
     shutil.copy(layout.episodes_csv, keep / "episodes.csv")
     shutil.copy(layout.config, keep / "config.toml")
+    if layout.log(LAUNCHER_LOG).is_file():
+        shutil.copy(layout.log(LAUNCHER_LOG), keep / f"{LAUNCHER_LOG}.log")
     print(f"{layout.root.name}: resumable from {ckpt.name} in {keep}")
 
 
@@ -110,6 +120,11 @@ def restore(kept: Path, run: Path) -> int:
     shutil.copy(src / "config.toml", layout.config)
     shutil.copy(src / "episodes.csv", layout.episodes_csv)
     shutil.copy(kept / "history.csv", layout.eval_history)
+    if (src / f"{LAUNCHER_LOG}.log").is_file():
+        layout.logs.mkdir(parents=True, exist_ok=True)
+        shutil.copy(src / f"{LAUNCHER_LOG}.log", layout.log(LAUNCHER_LOG))
+    if (kept / LOAD_LOG).is_file():
+        shutil.copy(kept / LOAD_LOG, layout.root / LOAD_LOG)
     print(f"{run}: restored from {ckpts[-1].name}; continue with rpf-train --resume --run-dir {run}")
     return 0
 

@@ -39,3 +39,29 @@ def test_the_table_and_the_three_curves_of_runs_still_going(tmp_path):
     for name in ("learning_curves.png", "cv_evolution.png", "value_calibration.png"):
         assert (figures / name).stat().st_size > 10_000, name
     assert (tmp_path / "kept" / "rpf_seed0" / "history.csv").is_file()
+
+
+def test_the_launcher_log_and_the_load_log_travel_with_a_resumable_run(tmp_path):
+    """So that wall_time.py sums a run's starts on every machine it ran on, and its load with them
+    (the checkpoint here is bytes: this checks what is copied; tests/test_training_e2e.py resumes
+    a real one)."""
+    run = _run(tmp_path, "rpf")
+    layout = RunDir(run)
+    layout.checkpoints.mkdir()
+    layout.checkpoint(150_000).write_bytes(b"a checkpoint")
+    layout.logs.mkdir()
+    layout.log("train").write_text("2026-12-25 12:20:00,000 train INFO __main__: run x: rpf\n")
+    (run / "load.log").write_text("2026-12-25T12:21:00Z load=5.00,5.00,5.00 transitions=150000\n")
+    kept = tmp_path / "kept"
+    r = subprocess.run([sys.executable, str(TOOL), str(run), "--resumable", "--out", str(kept)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert (kept / run.name / "load.log").read_text() == (run / "load.log").read_text()
+    assert (kept / run.name / "resume" / "train.log").read_text() == layout.log("train").read_text()
+    moved = RunDir(tmp_path / "moved")
+    r = subprocess.run([sys.executable, str(TOOL), "--restore", str(kept / run.name), str(moved.root)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert moved.latest_checkpoint().read_bytes() == b"a checkpoint"
+    assert moved.log("train").read_text() == layout.log("train").read_text()
+    assert (moved.root / "load.log").read_text() == (run / "load.log").read_text()
