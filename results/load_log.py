@@ -27,11 +27,11 @@ from rpf.common.run_dir import RunDir
 LOADAVG = Path("/proc/loadavg")
 
 
-def load_line(run: Path, now: float | None = None) -> str:
+def load_line(run: Path) -> str:
     """One line of RUN/load.log for the present moment."""
     loads = LOADAVG.read_text().split()[:3]
     newest = RunDir(run).list_checkpoints()
-    stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(time.time() if now is None else now))
+    stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     return f"{stamp} load={','.join(loads)} transitions={newest[-1][0] if newest else ''}"
 
 
