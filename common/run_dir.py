@@ -7,6 +7,7 @@ a rename in one would silently break another.  All of them ask `RunDir`.
 
     RUN_DIR/config.toml                          resolved config (what the run used)
     RUN_DIR/logs/<process>.log                   one log per process
+    RUN_DIR/load.log                             the machine's load beside the run (results/load_log.py)
     RUN_DIR/checkpoints/ckpt_<transitions:010d>.pt    the whole ensemble (a sharded run's: assembled)
     RUN_DIR/checkpoints/shards/ckpt_<T>.shard<i>of<N>.pt   learner shard i's members (wire/shards.py)
     RUN_DIR/replay/snapshot.bin                  the replay service's snapshot
@@ -79,6 +80,11 @@ class RunDir:
 
     def log(self, process: str) -> Path:
         return self.logs / f"{process}.log"
+
+    @property
+    def load_log(self) -> Path:
+        """The load average a minute beside the run (results/load_log.py; wall_time.py reads it)."""
+        return self.root / "load.log"
 
     # --- the learner's --------------------------------------------------------------
     @property

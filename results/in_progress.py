@@ -36,7 +36,6 @@ from rpf.learner.episode_log import training_curve
 from rpf.policy.threshold import calibration_path
 
 RESULTS = Path(__file__).resolve().parent
-LOAD_LOG = "load.log"           # results/load_log.py's, in the run directory
 LAUNCHER_LOG = "train"          # logs/train.log: the launcher's, read by wall_time.py
 
 
@@ -61,8 +60,8 @@ def main(argv: list[str] | None = None) -> int:
         shutil.copy(layout.eval_history, out / "history.csv")
         shutil.copy(layout.config, out / "config.toml")
         write_csv(out / "training_curve.csv", training_curve(layout.episodes_csv, 50_000))
-        if (layout.root / LOAD_LOG).is_file():
-            shutil.copy(layout.root / LOAD_LOG, out / LOAD_LOG)
+        if layout.load_log.is_file():
+            shutil.copy(layout.load_log, out / layout.load_log.name)
         if args.resumable:
             keep_resumable(layout, out)
         rows = [r for r in read_history(layout.eval_history) if r["policy"] == "greedy"]
@@ -123,8 +122,8 @@ def restore(kept: Path, run: Path) -> int:
     if (src / f"{LAUNCHER_LOG}.log").is_file():
         layout.logs.mkdir(parents=True, exist_ok=True)
         shutil.copy(src / f"{LAUNCHER_LOG}.log", layout.log(LAUNCHER_LOG))
-    if (kept / LOAD_LOG).is_file():
-        shutil.copy(kept / LOAD_LOG, layout.root / LOAD_LOG)
+    if (kept / layout.load_log.name).is_file():
+        shutil.copy(kept / layout.load_log.name, layout.load_log)
     print(f"{run}: restored from {ckpts[-1].name}; continue with rpf-train --resume --run-dir {run}")
     return 0
 

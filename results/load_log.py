@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     while True:
         for run in args.runs:
-            with open(run / "load.log", "a") as f:
+            with open(RunDir(run).load_log, "a") as f:
                 f.write(load_line(run) + "\n")
         if args.once or stop.wait(args.every):
             return 0

@@ -20,6 +20,8 @@ import sys
 from datetime import datetime
 from pathlib import Path
 
+from rpf.common.run_dir import RunDir
+
 STAMP = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d),\d+ ")
 LAUNCHER = r" train \w+ (?:rpf\.deploy\.launcher|__main__): "
 START = re.compile(LAUNCHER + r"run \S+(?: \(id \w+\))?: ")
@@ -90,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         begin = 0 if first < 50_000 else first
         rate = f"{(reached - begin) / wall:,.0f}/s" if wall > 0 else "-"
         covered = f"{reached:,}" if begin == 0 else f"{begin:,}–{reached:,}"
-        loads = loads_while_running(run / "load.log", segs)
+        loads = loads_while_running(RunDir(run).load_log, segs)
         load = f"{statistics.median(loads):.1f} ({min(loads):.1f}–{max(loads):.1f})" if loads else "-"
         print(f"| {run} | {len(segs)} | {covered} | {wall / 3600:.2f} h | {rate} | {load} |")
     return 0
