@@ -66,12 +66,14 @@ CANDIDATES: tuple[tuple[str, str, tuple[float, int] | None, str], ...] = (
     ("paper", "cv", None, "sumo"), ("gate", "cv", None, "sumo"), ("gate", "std_offset", None, "sumo"),
     ("gate", "combined", None, "sumo"), ("gate", "cv", (0.5, 3), "sumo"), ("gate", "combined", (0.5, 3), "sumo"))
 # each registration's run evaluates its own candidates, so that its committed results regenerate;
-# the fourth (bench seed 14) takes the third's gates with theta set in closed loop (closed_loop.py)
-REGISTERED = {10: CANDIDATES[:6], 11: CANDIDATES[:9], 13: CANDIDATES[9:], 14: CANDIDATES[10:]}
+# the fourth (bench seed 14) takes the third's gates with theta set in closed loop (closed_loop.py);
+# the fifth (bench seed 15) runs the same candidates on fresh instances over four seeds' pairs
+REGISTERED = {10: CANDIDATES[:6], 11: CANDIDATES[:9], 13: CANDIDATES[9:], 14: CANDIDATES[10:], 15: CANDIDATES[10:]}
 # seeds whose thetas are set in closed loop: (fresh calibration episodes beside the test episodes,
-# the departure target); their seeds from CALIBRATION_SEED_BASE + 100,000 x bench seed.  The
-# fourth registration's numbers are the registered rule's own (policy/registered_rule.py)
-CLOSED_LOOP = {CALIBRATION_BENCH_SEED: (N_FRESH, TARGET)}
+# the departure target).  Both registrations calibrate on the same fresh episodes, from
+# CALIBRATION_SEED_BASE + 100,000 x CALIBRATION_BENCH_SEED, so a rule's theta is the one
+# policy/registered_rule.py ships whichever bench seed's instances it is then judged on
+CLOSED_LOOP = {CALIBRATION_BENCH_SEED: (N_FRESH, TARGET), 15: (N_FRESH, TARGET)}
 TWIN_POLICIES = ("dqn", "rpf_greedy", "sumo_driver")
 RECORDED = "rpf_greedy"
 
@@ -162,7 +164,7 @@ class Benchmark:
         groups["negatives"] = [Item(f"seed_{s}", seed=s) for s in seeds]
         groups["calibration"] = [Item(f"seed_{s}", seed=s) for s in TEST_SEEDS[:self.n_calibration]]
         if self.seed in CLOSED_LOOP:
-            base = CALIBRATION_SEED_BASE + 100_000 * self.seed
+            base = CALIBRATION_SEED_BASE + 100_000 * CALIBRATION_BENCH_SEED
             seeds, redrawn["calibration_extra"] = precheck.clean_seeds(range(base, base + 100_000),
                                                                         CLOSED_LOOP[self.seed][0], env)
             groups["calibration_extra"] = [Item(f"seed_{s}", seed=s) for s in seeds]
