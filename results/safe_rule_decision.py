@@ -118,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
                 break
     elif ranked:
         decision["winner"] = ranked[0]["policy"]
-    print(f"winner: {decision['winner'] or 'none: the default stays the paper rule'}")
+    print(f"winner: {decision['winner'] or 'none: the safe rule stays as it is'}")
     if args.out:
         args.out.write_text(json.dumps(decision, indent=1) + "\n")
     return 0
