@@ -41,7 +41,7 @@ def test_a_rule_file_is_believed_only_beside_its_own_checkpoint(tmp_path):
         read_rule(ck)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_the_shipped_models_carry_the_registered_runs_thresholds(seed):
     rule = read_rule(MODELS / f"rpf_seed{seed}.pt")
     kind, detector, (leave, hold), fallback = REGISTERED
