@@ -29,8 +29,7 @@ from rpf.highway.episode_seeds import TEST_SEEDS
 from rpf.policy.acting_checkpoint import read_acting_checkpoint
 from rpf.policy.detectors import fit_detectors, read_detectors, write_detectors
 from rpf.policy.registered_rule import (
-    CALIBRATION_BENCH_SEED,
-    CALIBRATION_SEED_BASE,
+    FRESH_SEEDS,
     N_FRESH,
     TARGET,
     registered_rule,
@@ -57,8 +56,7 @@ def calibration_seeds(cfg: RunConfig) -> list[int]:
     """The fresh calibration episodes' seeds: the first N_FRESH clean ones from the registered base."""
     env = HighwayEnv(cfg.env, ego_driver="sumo")
     try:
-        base = CALIBRATION_SEED_BASE + 100_000 * CALIBRATION_BENCH_SEED
-        seeds, _ = precheck.clean_seeds(range(base, base + 100_000), N_FRESH, env)
+        seeds, _ = precheck.clean_seeds(FRESH_SEEDS, N_FRESH, env)
     finally:
         env.close()
     return seeds

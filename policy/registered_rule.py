@@ -30,6 +30,9 @@ TARGET = 0.0005                     # closed-loop departures on the calibration 
 N_FRESH = 200                       # fresh in-distribution calibration episodes beside the 100 test episodes
 CALIBRATION_SEED_BASE = 4_000_000   # their seeds: from CALIBRATION_SEED_BASE + 100,000 x CALIBRATION_BENCH_SEED
 CALIBRATION_BENCH_SEED = 14         # the registered run's, so that the shipped models' thetas regenerate
+# where the fresh calibration episodes are drawn from, the first N_FRESH that start clean
+FRESH_SEEDS = range(CALIBRATION_SEED_BASE + 100_000 * CALIBRATION_BENCH_SEED,
+                    CALIBRATION_SEED_BASE + 100_000 * (CALIBRATION_BENCH_SEED + 1))
 SUFFIX = ".safe_rule.json"
 
 

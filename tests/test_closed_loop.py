@@ -19,7 +19,7 @@ from rpf.evaluation.ood.closed_loop import closed_loop_theta
 from rpf.highway.env import HighwayEnv
 from rpf.highway.episode_seeds import TEST_SEEDS
 from rpf.policy.acting_checkpoint import read_acting_checkpoint
-from rpf.policy.registered_rule import CALIBRATION_BENCH_SEED, CALIBRATION_SEED_BASE
+from rpf.policy.registered_rule import CALIBRATION_BENCH_SEED, FRESH_SEEDS
 from rpf.policy.rules import SafeRule
 
 REPO = Path(__file__).resolve().parents[1]
@@ -95,8 +95,7 @@ def test_a_tiny_closed_loop_benchmark_sets_each_gate_in_closed_loop(tmp_path, mo
         assert n["episodes"] == 6 and n["closed_loop_share"] <= 0.0005 and n["theta"] > 0
         assert summary["meta"]["rules"][n["policy"]]["theta"] == n["theta"]
     extra = json.loads((out / "items.json").read_text())["seeds"]["calibration_extra"]
-    base = CALIBRATION_SEED_BASE + 100_000 * CALIBRATION_BENCH_SEED     # whatever the bench seed
-    assert len(extra) == 3 and all(base <= s < base + 100_000 for s in extra)
+    assert len(extra) == 3 and all(s in FRESH_SEEDS for s in extra)        # whatever the bench seed
     assert {r["policy"] for r in summary["rows"]} >= {"rpf_safe:gate/cv/sumo", "rpf_safe:gate/std_offset/sumo"}
 
 

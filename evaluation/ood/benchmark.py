@@ -49,7 +49,7 @@ from rpf.evaluation.outputs import json_ready
 from rpf.highway.env import HighwayEnv
 from rpf.highway.episode_seeds import TEST_SEEDS
 from rpf.policy.acting_checkpoint import read_acting_checkpoint
-from rpf.policy.registered_rule import CALIBRATION_BENCH_SEED, CALIBRATION_SEED_BASE, N_FRESH, TARGET
+from rpf.policy.registered_rule import CALIBRATION_BENCH_SEED, FRESH_SEEDS, N_FRESH, TARGET
 from rpf.policy.rules import SafeRule, rule_label
 from rpf.policy.threshold import Threshold, resolve
 
@@ -70,8 +70,8 @@ CANDIDATES: tuple[tuple[str, str, tuple[float, int] | None, str], ...] = (
 # the fifth (bench seed 15) runs the same candidates on fresh instances over four seeds' pairs
 REGISTERED = {10: CANDIDATES[:6], 11: CANDIDATES[:9], 13: CANDIDATES[9:], 14: CANDIDATES[10:], 15: CANDIDATES[10:]}
 # seeds whose thetas are set in closed loop: (fresh calibration episodes beside the test episodes,
-# the departure target).  Both registrations calibrate on the same fresh episodes, from
-# CALIBRATION_SEED_BASE + 100,000 x CALIBRATION_BENCH_SEED, so a rule's theta is the one
+# the departure target).  Both registrations calibrate on the same fresh episodes
+# (registered_rule.FRESH_SEEDS), so a rule's theta is the one
 # policy/registered_rule.py ships whichever bench seed's instances it is then judged on
 CLOSED_LOOP = {CALIBRATION_BENCH_SEED: (N_FRESH, TARGET), 15: (N_FRESH, TARGET)}
 TWIN_POLICIES = ("dqn", "rpf_greedy", "sumo_driver")
@@ -164,9 +164,7 @@ class Benchmark:
         groups["negatives"] = [Item(f"seed_{s}", seed=s) for s in seeds]
         groups["calibration"] = [Item(f"seed_{s}", seed=s) for s in TEST_SEEDS[:self.n_calibration]]
         if self.seed in CLOSED_LOOP:
-            base = CALIBRATION_SEED_BASE + 100_000 * CALIBRATION_BENCH_SEED
-            seeds, redrawn["calibration_extra"] = precheck.clean_seeds(range(base, base + 100_000),
-                                                                        CLOSED_LOOP[self.seed][0], env)
+            seeds, redrawn["calibration_extra"] = precheck.clean_seeds(FRESH_SEEDS, CLOSED_LOOP[self.seed][0], env)
             groups["calibration_extra"] = [Item(f"seed_{s}", seed=s) for s in seeds]
         with atomic_write(path, "w") as fh:
             fh.write(json.dumps({"redrawn": redrawn, "groups": {g: [i.name for i in its] for g, its in groups.items()},
